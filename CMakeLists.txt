@@ -1,0 +1,59 @@
+cmake_minimum_required(VERSION 3.18)
+project(fwfs_rt VERSION 0.1.0 LANGUAGES CXX)
+
+# The core is header-only: target fwfs_rt::core (interface library) carries the
+# include path, C++17, Eigen and FFTW (float and double, with threads).
+option(FWFS_RT_PYTHON "Build the pybind11 extension fwfs_rt._core" ${SKBUILD})
+option(FWFS_RT_WERROR "Treat compiler warnings as errors" OFF)
+
+list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
+find_package(Eigen3 3.3 NO_MODULE)
+if(NOT Eigen3_FOUND)
+  message(FATAL_ERROR "fwfs_rt needs Eigen 3.3 or newer (Eigen3Config.cmake not found). "
+                      "On Debian/Ubuntu: apt-get install libeigen3-dev")
+endif()
+find_package(FFTW3 REQUIRED)
+
+add_library(fwfs_rt_core INTERFACE)
+add_library(fwfs_rt::core ALIAS fwfs_rt_core)
+set_target_properties(fwfs_rt_core PROPERTIES EXPORT_NAME core)
+target_compile_features(fwfs_rt_core INTERFACE cxx_std_17)
+target_include_directories(fwfs_rt_core INTERFACE
+  $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
+  $<INSTALL_INTERFACE:include>)
+target_link_libraries(fwfs_rt_core INTERFACE Eigen3::Eigen FFTW3::fftw3 FFTW3::fftw3f)
+
+function(fwfs_rt_warnings tgt)
+  if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+    target_compile_options(${tgt} PRIVATE -Wall -Wextra -Wpedantic)
+    if(FWFS_RT_WERROR)
+      target_compile_options(${tgt} PRIVATE -Werror)
+    endif()
+  endif()
+endfunction()
+
+if(FWFS_RT_PYTHON)
+  find_package(Python 3.10 REQUIRED COMPONENTS Interpreter Development.Module)
+  find_package(pybind11 CONFIG REQUIRED)
+  pybind11_add_module(_core MODULE WITH_SOABI cpp/src/bindings.cpp)
+  target_link_libraries(_core PRIVATE fwfs_rt::core)
+  fwfs_rt_warnings(_core)
+  install(TARGETS _core LIBRARY DESTINATION fwfs_rt)
+else()
+  # Stand-alone C++ install: headers plus a CMake package (find_package(fwfs_rt)).
+  include(GNUInstallDirs)
+  include(CMakePackageConfigHelpers)
+  install(DIRECTORY cpp/include/fwfs DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+  install(TARGETS fwfs_rt_core EXPORT fwfs_rtTargets)
+  install(EXPORT fwfs_rtTargets NAMESPACE fwfs_rt::
+          DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)
+  configure_package_config_file(cmake/fwfs_rtConfig.cmake.in
+    ${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfig.cmake
+    INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)
+  write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfigVersion.cmake
+    COMPATIBILITY SameMajorVersion ARCH_INDEPENDENT)
+  install(FILES ${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfig.cmake
+                ${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfigVersion.cmake
+                cmake/FindFFTW3.cmake
+          DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)
+endif()

@@ -1,0 +1,192 @@
+// fwfs/sensor.hpp -- the Fourier-type sensor model, its derivative and adjoint
+// (SPEC sections 1 and 3; paper eqs. i1, n3).
+//
+//   u = chi exp(-i phi),  A_c = T_c u,  T_c w = F^-1(M_c . F(w)),
+//   I(phi)        = sum_c w_c |A_c|^2
+//   I'(phi) h     = sum_c w_c 2 Re( conj(A_c) . T_c(-i h u) )
+//   I'(phi)^* r   = sum_c w_c 2 Re( i conj(u) . T_c^*(A_c . W r) ),  T_c^* w = F^-1(conj(M_c) . F(w))
+//
+// F is the unnormalised DFT, F^-1 its inverse (numpy fft2 / ifft2); W the pixel
+// weights (1 when none), so the adjoint is taken with respect to <a, b>_W = sum W a b
+// on the detector and <a, b> = sum a b on the phase grid.
+//
+// Usage: set_phase(phi) computes u, F(u) and every A_c once (1 + n_c FFTs) and keeps
+// them; intensity(), derivative() (1 + n_c FFTs) and adjoint() (n_c + 1 FFTs, channels
+// summed in the frequency domain) then work at that phase. Every buffer and plan is
+// made in the constructor: none of these calls allocates. A Sensor is not re-entrant
+// (its scratch buffers are shared): use one per thread; its plans may be shared.
+#pragma once
+
+#include <Eigen/Core>
+
+#include <complex>
+#include <cstddef>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "fft.hpp"
+#include "masks.hpp"
+
+namespace fwfs {
+
+template <class T>
+class Sensor {
+ public:
+  using Real = T;
+  using Complex = std::complex<T>;
+
+  /// n: grid size; pupil: n*n real amplitude chi (row-major); masks: sampled channels in
+  /// FFT order (fwfs::sample); pixel_weights: n*n weights W >= 0 or nullptr.
+  Sensor(int n, const T* pupil, const SampledMasks& masks, const T* pixel_weights = nullptr,
+         const FftOptions& fft = {})
+      : n_(check_n(n)),
+        nn_(static_cast<std::size_t>(n) * n),
+        fft_(n, n, fft),
+        pupil_(nn_),
+        u_(nn_),
+        spectrum_(nn_),
+        work_(nn_),
+        acc_(nn_) {
+    if (masks.n != n)
+      throw std::invalid_argument("masks: sampled for N=" + std::to_string(masks.n) + ", the pupil is " +
+                                  std::to_string(n) + " x " + std::to_string(n));
+    if (masks.masks.empty() || masks.masks.size() != masks.weights.size())
+      throw std::invalid_argument("masks: need at least one channel and one weight per channel");
+    bool lit = false;
+    for (std::size_t i = 0; i < nn_; ++i) {
+      if (!std::isfinite(pupil[i])) throw std::invalid_argument("pupil: must be finite");
+      pupil_[i] = pupil[i];
+      lit = lit || pupil[i] != T(0);
+    }
+    if (!lit) throw std::invalid_argument("pupil: has no non-zero pixel");
+    if (pixel_weights) {
+      weights_px_ = AlignedBuffer<T>(nn_);
+      for (std::size_t i = 0; i < nn_; ++i) {
+        if (!(std::isfinite(pixel_weights[i]) && pixel_weights[i] >= 0))
+          throw std::invalid_argument("pixel_weights: must be finite and >= 0");
+        weights_px_[i] = pixel_weights[i];
+      }
+    }
+    // The 1/N^2 of F^-1 is folded into the stored masks, so FFTW's unnormalised
+    // backward transform gives F^-1 exactly.
+    const double scale = 1.0 / static_cast<double>(nn_);
+    for (std::size_t c = 0; c < masks.masks.size(); ++c) {
+      const auto& m = masks.masks[c];
+      if (m.size() != nn_) throw std::invalid_argument("masks: channel " + std::to_string(c) + " has the wrong size");
+      if (!std::isfinite(masks.weights[c])) throw std::invalid_argument("masks: weights must be finite");
+      AlignedBuffer<Complex> buf(nn_);
+      for (std::size_t i = 0; i < nn_; ++i) buf[i] = Complex(m[i] * scale);
+      masks_.push_back(std::move(buf));
+      channel_weights_.push_back(static_cast<T>(masks.weights[c]));
+      fields_.emplace_back(nn_);
+    }
+  }
+
+  int n() const noexcept { return n_; }
+  int channels() const noexcept { return static_cast<int>(masks_.size()); }
+  bool has_pixel_weights() const noexcept { return weights_px_.size() != 0; }
+  const T* pupil() const noexcept { return pupil_.data(); }
+  const T* pixel_weights() const noexcept { return weights_px_.data(); }
+
+  /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated.
+  void set_phase(const T* phi) noexcept {
+    for (std::size_t i = 0; i < nn_; ++i) {
+      const T a = pupil_[i];
+      u_[i] = a != T(0) ? Complex(a * std::cos(phi[i]), -a * std::sin(phi[i])) : Complex(0);
+    }
+    cmap(spectrum_) = cmap(u_);
+    fft_.forward(spectrum_.data());
+    for (std::size_t c = 0; c < masks_.size(); ++c) {
+      cmap(fields_[c]) = cmap(masks_[c]) * cmap(spectrum_);
+      fft_.backward(fields_[c].data());
+    }
+  }
+
+  /// I(phi) at the current phase into out (n*n).
+  void intensity(T* out) const noexcept {
+    auto o = rmap(out);
+    o = channel_weights_[0] * cmap(fields_[0]).abs2();
+    for (std::size_t c = 1; c < masks_.size(); ++c) o += channel_weights_[c] * cmap(fields_[c]).abs2();
+  }
+
+  /// I'(phi) h at the current phase into out (n*n); out may alias h.
+  void derivative(const T* h, T* out) noexcept {
+    // acc = F(-i h u); -i (a + i b) = b - i a
+    for (std::size_t i = 0; i < nn_; ++i) acc_[i] = Complex(h[i] * u_[i].imag(), -h[i] * u_[i].real());
+    fft_.forward(acc_.data());
+    auto o = rmap(out);
+    for (std::size_t c = 0; c < masks_.size(); ++c) {
+      cmap(work_) = cmap(masks_[c]) * cmap(acc_);
+      fft_.backward(work_.data());
+      const T w2 = T(2) * channel_weights_[c];
+      // Re(conj(A) B) = Ar Br + Ai Bi
+      auto term = w2 * (cmap(fields_[c]).conjugate() * cmap(work_)).real();
+      if (c == 0)
+        o = term;
+      else
+        o += term;
+    }
+  }
+
+  /// I'(phi)^* r at the current phase into out (n*n, zero off the pupil); out may alias r.
+  void adjoint(const T* r, T* out) noexcept {
+    cmap(acc_).setZero();
+    auto rv = rmap(r);
+    for (std::size_t c = 0; c < masks_.size(); ++c) {
+      if (has_pixel_weights())
+        cmap(work_) = cmap(fields_[c]) * (rv * rmap(weights_px_.data()));
+      else
+        cmap(work_) = cmap(fields_[c]) * rv;
+      fft_.forward(work_.data());
+      cmap(acc_) += channel_weights_[c] * (cmap(masks_[c]).conjugate() * cmap(work_));
+    }
+    fft_.backward(acc_.data());
+    // 2 Re(i conj(u) z) = -2 Im(conj(u) z) = -2 (ur zi - ui zr)
+    auto o = rmap(out);
+    o = T(-2) * (cmap(u_).conjugate() * cmap(acc_)).imag();
+  }
+
+  /// Convenience forms that set the phase first.
+  void intensity(const T* phi, T* out) noexcept {
+    set_phase(phi);
+    intensity(out);
+  }
+  void derivative(const T* phi, const T* h, T* out) noexcept {
+    set_phase(phi);
+    derivative(h, out);
+  }
+  void adjoint(const T* phi, const T* r, T* out) noexcept {
+    set_phase(phi);
+    adjoint(r, out);
+  }
+
+ private:
+  using CArr = Eigen::Array<Complex, Eigen::Dynamic, 1>;
+  using RArr = Eigen::Array<T, Eigen::Dynamic, 1>;
+  Eigen::Map<CArr, Eigen::Aligned16> cmap(AlignedBuffer<Complex>& b) noexcept {
+    return {b.data(), static_cast<Eigen::Index>(nn_)};
+  }
+  Eigen::Map<const CArr, Eigen::Aligned16> cmap(const AlignedBuffer<Complex>& b) const noexcept {
+    return {b.data(), static_cast<Eigen::Index>(nn_)};
+  }
+  Eigen::Map<RArr> rmap(T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
+  Eigen::Map<const RArr> rmap(const T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
+
+  static int check_n(int n) {
+    if (n < 2) throw std::invalid_argument("N: must be >= 2, got " + std::to_string(n));
+    return n;
+  }
+
+  int n_;
+  std::size_t nn_;
+  Fft2<T> fft_;
+  AlignedBuffer<T> pupil_;
+  AlignedBuffer<T> weights_px_;
+  std::vector<AlignedBuffer<Complex>> masks_;
+  std::vector<T> channel_weights_;
+  std::vector<AlignedBuffer<Complex>> fields_;  // A_c at the current phase
+  AlignedBuffer<Complex> u_, spectrum_, work_, acc_;
+};
+
+}  // namespace fwfs

@@ -1,0 +1,264 @@
+// Python bindings of the fwfs_rt C++ core (module fwfs_rt._core).
+//
+// Arrays cross the boundary without copies: every array argument is a C-contiguous
+// numpy array of exactly the operator's dtype (py::array_t without forcecast); the
+// pure-Python layer (fwfs_rt.sensor) converts and validates user input and gives clear
+// errors, these functions re-check shapes so that a direct call cannot crash. The GIL
+// is released while the core computes. std::invalid_argument becomes ValueError.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <complex>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "fwfs/fwfs.hpp"
+
+namespace py = pybind11;
+
+namespace {
+
+template <class T>
+using Arr = py::array_t<T, py::array::c_style>;
+using CArr = py::array_t<std::complex<double>, py::array::c_style>;
+
+void require_square(const py::array& a, int n, const char* name) {
+  if (a.ndim() != 2 || a.shape(0) != n || a.shape(1) != n)
+    throw std::invalid_argument(std::string(name) + ": expected shape (" + std::to_string(n) + ", " +
+                                std::to_string(n) + ")");
+}
+
+int square_size(const py::array& a, const char* name) {
+  if (a.ndim() != 2 || a.shape(0) != a.shape(1) || a.shape(0) < 2)
+    throw std::invalid_argument(std::string(name) + ": expected a square 2-D array of size >= 2");
+  return static_cast<int>(a.shape(0));
+}
+
+std::vector<std::complex<double>> to_vector(const CArr& a, int n, const char* name) {
+  require_square(a, n, name);
+  return {a.data(), a.data() + static_cast<std::size_t>(n) * n};
+}
+
+fwfs::Planner planner_from(const std::string& s) {
+  if (s == "estimate") return fwfs::Planner::Estimate;
+  if (s == "measure") return fwfs::Planner::Measure;
+  if (s == "patient") return fwfs::Planner::Patient;
+  if (s == "exhaustive") return fwfs::Planner::Exhaustive;
+  throw std::invalid_argument("planner: expected 'estimate', 'measure', 'patient' or 'exhaustive', got '" + s + "'");
+}
+
+py::tuple sample_py(const fwfs::MaskSet& set, int n, double radius, int points) {
+  fwfs::SampledMasks s;
+  {
+    py::gil_scoped_release release;
+    s = fwfs::sample(set, n, radius, points);
+  }
+  py::list masks;
+  for (auto& m : s.masks) {
+    CArr a({n, n});
+    std::copy(m.begin(), m.end(), a.mutable_data());
+    masks.append(a);
+  }
+  return py::make_tuple(masks, s.weights);
+}
+
+template <class T>
+void bind_sensor(py::module_& m, const char* name) {
+  using S = fwfs::Sensor<T>;
+  py::class_<S>(m, name, "Fourier-type sensor model (see fwfs/sensor.hpp); use fwfs_rt.Sensor.")
+      .def(py::init([](const Arr<T>& pupil, const std::vector<CArr>& masks, const std::vector<double>& weights,
+                       const std::optional<Arr<T>>& pixel_weights, int threads, const std::string& planner,
+                       const std::string& wisdom_file) {
+             const int n = square_size(pupil, "pupil");
+             fwfs::SampledMasks sm;
+             sm.n = n;
+             for (const auto& a : masks) sm.masks.push_back(to_vector(a, n, "masks"));
+             sm.weights = weights;
+             if (pixel_weights) require_square(*pixel_weights, n, "pixel_weights");
+             fwfs::FftOptions opt;
+             opt.threads = threads;
+             opt.planner = planner_from(planner);
+             opt.wisdom_file = wisdom_file;
+             const T* pw = pixel_weights ? pixel_weights->data() : nullptr;
+             py::gil_scoped_release release;
+             return new S(n, pupil.data(), sm, pw, opt);
+           }),
+           py::arg("pupil"), py::arg("masks"), py::arg("weights"), py::arg("pixel_weights") = py::none(),
+           py::arg("threads") = 1, py::arg("planner") = "measure", py::arg("wisdom_file") = "")
+      .def_property_readonly("n", &S::n)
+      .def_property_readonly("channels", &S::channels)
+      .def("intensity",
+           [](S& s, const Arr<T>& phi, Arr<T>& out) {
+             require_square(phi, s.n(), "phi");
+             require_square(out, s.n(), "out");
+             const T* p = phi.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             s.intensity(p, o);
+           },
+           py::arg("phi"), py::arg("out"))
+      .def("derivative",
+           [](S& s, const Arr<T>& phi, const Arr<T>& h, Arr<T>& out) {
+             require_square(phi, s.n(), "phi");
+             require_square(h, s.n(), "h");
+             require_square(out, s.n(), "out");
+             const T *p = phi.data(), *hp = h.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             s.derivative(p, hp, o);
+           },
+           py::arg("phi"), py::arg("h"), py::arg("out"))
+      .def("adjoint",
+           [](S& s, const Arr<T>& phi, const Arr<T>& r, Arr<T>& out) {
+             require_square(phi, s.n(), "phi");
+             require_square(r, s.n(), "r");
+             require_square(out, s.n(), "out");
+             const T *p = phi.data(), *rp = r.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             s.adjoint(p, rp, o);
+           },
+           py::arg("phi"), py::arg("r"), py::arg("out"));
+}
+
+template <class T>
+void bind_geometry(py::module_& m, const char* name) {
+  using G = fwfs::ImageGeometry<T>;
+  py::class_<G>(m, name, "Pupil-image geometry (see fwfs/geometry.hpp); use fwfs_rt.Sensor.images.")
+      .def(py::init([](const Arr<T>& pupil, const std::vector<std::pair<double, double>>& images,
+                       const std::vector<double>& slope_x, const std::vector<double>& slope_y) {
+             const int n = square_size(pupil, "pupil");
+             std::vector<fwfs::ImageOffset> off;
+             for (auto [dy, dx] : images) off.push_back({dy, dx});
+             return new G(n, pupil.data(), off, slope_x, slope_y);
+           }),
+           py::arg("pupil"), py::arg("images"), py::arg("slope_x"), py::arg("slope_y"))
+      .def_property_readonly("rows", &G::rows)
+      .def_property_readonly("cols", &G::cols)
+      .def_property_readonly("pupil_corner", [](const G& g) { return py::make_tuple(g.pupil_row(), g.pupil_col()); })
+      .def_property_readonly("corners",
+                             [](const G& g) {
+                               std::vector<std::pair<int, int>> c;
+                               for (auto k : g.corners()) c.emplace_back(k.row, k.col);
+                               return c;
+                             })
+      .def_property_readonly("has_slopes", &G::has_slopes)
+      .def("slopes",
+           [](const G& g, const Arr<T>& frame, Arr<T>& sx, Arr<T>& sy) {
+             const int n = square_size(frame, "frame");
+             (void)n;
+             if (sx.ndim() != 2 || sx.shape(0) != g.rows() || sx.shape(1) != g.cols() || sy.ndim() != 2 ||
+                 sy.shape(0) != g.rows() || sy.shape(1) != g.cols())
+               throw std::invalid_argument("sx, sy: expected the pupil box shape");
+             const T* f = frame.data();
+             T *x = sx.mutable_data(), *y = sy.mutable_data();
+             py::gil_scoped_release release;
+             return g.slopes(f, x, y);
+           },
+           py::arg("frame"), py::arg("sx"), py::arg("sy"));
+}
+
+template <class T>
+void bind_fft(py::module_& m, const char* name) {
+  using F = fwfs::Fft2<T>;
+  using C = std::complex<T>;
+  // The FFTW transforms alone, on an aligned buffer owned by the object: what the
+  // operators' FFTs cost, for benchmarks (bench/).
+  struct Holder {
+    F fft;
+    fwfs::AlignedBuffer<C> buf;
+  };
+  py::class_<Holder>(m, name, "In-place N x N FFTW transform pair on an owned aligned buffer (benchmarks).")
+      .def(py::init([](int n, int threads, const std::string& planner) {
+             fwfs::FftOptions opt;
+             opt.threads = threads;
+             opt.planner = planner_from(planner);
+             py::gil_scoped_release release;
+             return new Holder{F(n, n, opt), fwfs::AlignedBuffer<C>(static_cast<std::size_t>(n) * n)};
+           }),
+           py::arg("n"), py::arg("threads") = 1, py::arg("planner") = "measure")
+      .def("forward", [](Holder& h, int repeat) {
+             py::gil_scoped_release release;
+             for (int i = 0; i < repeat; ++i) h.fft.forward(h.buf.data());
+           }, py::arg("repeat") = 1, "Run the forward transform `repeat` times in place.")
+      .def("backward", [](Holder& h, int repeat) {
+             py::gil_scoped_release release;
+             for (int i = 0; i < repeat; ++i) h.fft.backward(h.buf.data());
+           }, py::arg("repeat") = 1, "Run the backward transform `repeat` times in place.");
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_core, m) {
+  m.doc() = "fwfs_rt C++ core: mask catalogue, Fourier-type sensor operators, image geometry.";
+  py::register_exception_translator([](std::exception_ptr p) {
+    try {
+      if (p) std::rethrow_exception(p);
+    } catch (const std::invalid_argument& e) {
+      PyErr_SetString(PyExc_ValueError, e.what());
+    }
+  });
+
+  m.def("disc_pupil",
+        [](int n, double d, double obstruction) {
+          auto v = fwfs::disc_pupil(n, d, obstruction);
+          Arr<double> a({n, n});
+          std::copy(v.begin(), v.end(), a.mutable_data());
+          return a;
+        },
+        py::arg("n"), py::arg("d"), py::arg("obstruction") = 0.0);
+
+  py::class_<fwfs::MaskSet>(m, "MaskSetSpec", "A catalogue mask set as analytic functions (see fwfs/masks.hpp).")
+      .def_readonly("name", &fwfs::MaskSet::name)
+      .def_property_readonly("weights",
+                             [](const fwfs::MaskSet& s) {
+                               std::vector<double> w;
+                               for (const auto& c : s.channels) w.push_back(c.weight);
+                               return w;
+                             })
+      .def_property_readonly("images",
+                             [](const fwfs::MaskSet& s) {
+                               std::vector<std::pair<double, double>> v;
+                               for (auto o : s.images) v.emplace_back(o.dy, o.dx);
+                               return v;
+                             })
+      .def_readonly("slope_x", &fwfs::MaskSet::slope_x)
+      .def_readonly("slope_y", &fwfs::MaskSet::slope_y);
+
+  m.def("sample", &sample_py, py::arg("spec"), py::arg("n"), py::arg("modulation_radius") = 0.0,
+        py::arg("modulation_points") = 0,
+        "Sample a mask set on the n x n grid (FFT order); returns (list of complex arrays, weights).");
+
+  namespace mk = fwfs::masks;
+  m.def("pyramid", &mk::pyramid, py::arg("n"), py::arg("offset"));
+  m.def("flattened_pyramid", &mk::flattened_pyramid, py::arg("n"), py::arg("offset"));
+  m.def("n_sided_pyramid", &mk::n_sided_pyramid, py::arg("n"), py::arg("sides"), py::arg("radius"),
+        py::arg("theta0"));
+  m.def("three_sided_pyramid", &mk::three_sided_pyramid, py::arg("n"), py::arg("radius"), py::arg("theta0"));
+  m.def("x_roof", &mk::x_roof, py::arg("n"), py::arg("offset"));
+  m.def("y_roof", &mk::y_roof, py::arg("n"), py::arg("offset"));
+  m.def("two_roofs", &mk::two_roofs, py::arg("n"), py::arg("offset"));
+  m.def("cone", &mk::cone, py::arg("n"), py::arg("radius"));
+  m.def("zernike", &mk::zernike, py::arg("n"), py::arg("d"), py::arg("delta"), py::arg("diameter"));
+  m.def("iquad", &mk::iquad, py::arg("n"));
+  m.def("bio_edge", &mk::bio_edge, py::arg("n"), py::arg("d"), py::arg("offset"), py::arg("width"));
+  m.def("deep_pyramid",
+        [](int n, double a, const CArr& d) { return mk::deep_pyramid(n, a, to_vector(d, n, "d")); },
+        py::arg("n"), py::arg("offset"), py::arg("d"));
+  m.def("custom",
+        [](int n, const std::vector<CArr>& arrays, const std::vector<double>& weights) {
+          std::vector<std::vector<std::complex<double>>> v;
+          for (const auto& a : arrays) v.push_back(to_vector(a, n, "masks"));
+          return mk::custom(n, std::move(v), weights);
+        },
+        py::arg("n"), py::arg("masks"), py::arg("weights"));
+
+  bind_sensor<float>(m, "SensorF32");
+  bind_sensor<double>(m, "SensorF64");
+  bind_geometry<float>(m, "GeometryF32");
+  bind_geometry<double>(m, "GeometryF64");
+  bind_fft<float>(m, "FftF32");
+  bind_fft<double>(m, "FftF64");
+}
