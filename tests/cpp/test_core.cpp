@@ -1,0 +1,196 @@
+// C++ tests of the real-time core:
+//  1. no heap allocation in set_phase / intensity / derivative / adjoint / slopes after
+//     construction (every allocation function of the C library is interposed and
+//     counted, so FFTW's and the STL's allocations are seen too);
+//  2. one FFTW plan executed from several threads at once gives the serial result;
+//  3. sensors planned concurrently from several threads (the planner lock) work.
+// Prints one line per check and "N passed, M failed"; exit status 1 on any failure.
+#include <fwfs/fwfs.hpp>
+
+#include <atomic>
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <functional>
+#include <random>
+#include <thread>
+#include <vector>
+
+extern "C" {
+void* __libc_malloc(std::size_t);
+void* __libc_calloc(std::size_t, std::size_t);
+void* __libc_realloc(void*, std::size_t);
+void* __libc_memalign(std::size_t, std::size_t);
+void __libc_free(void*);
+}
+
+namespace {
+std::atomic<long> g_allocations{0};
+std::atomic<bool> g_counting{false};
+inline void count() {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+}
+}  // namespace
+
+extern "C" {
+void* malloc(std::size_t n) {
+  count();
+  return __libc_malloc(n);
+}
+void* calloc(std::size_t a, std::size_t b) {
+  count();
+  return __libc_calloc(a, b);
+}
+void* realloc(void* p, std::size_t n) {
+  count();
+  return __libc_realloc(p, n);
+}
+void free(void* p) { __libc_free(p); }
+void* memalign(std::size_t al, std::size_t n) {
+  count();
+  return __libc_memalign(al, n);
+}
+void* aligned_alloc(std::size_t al, std::size_t n) {
+  count();
+  return __libc_memalign(al, n);
+}
+int posix_memalign(void** p, std::size_t al, std::size_t n) {
+  count();
+  *p = __libc_memalign(al, n);
+  return *p ? 0 : ENOMEM;
+}
+}
+
+namespace {
+
+int g_passed = 0, g_failed = 0;
+void check(bool ok, const char* what) {
+  std::printf("%s: %s\n", ok ? "PASS" : "FAIL", what);
+  (ok ? g_passed : g_failed)++;
+}
+
+long allocations_during(const std::function<void()>& f) {
+  g_allocations = 0;
+  g_counting = true;
+  f();
+  g_counting = false;
+  return g_allocations.load();
+}
+
+template <class T>
+void no_allocation(const char* label, int threads) {
+  const int n = 64;
+  const auto p64 = fwfs::disc_pupil(n, 16);
+  std::vector<T> pupil(p64.begin(), p64.end());
+  fwfs::FftOptions opt;
+  opt.threads = threads;
+  opt.planner = fwfs::Planner::Estimate;
+  // a modulated pyramid: several channels, the heaviest path
+  const auto masks = fwfs::sample(fwfs::masks::pyramid(n, 12), n, 4.0, 8);
+  fwfs::Sensor<T> s(n, pupil.data(), masks, nullptr, opt);
+  const auto spec = fwfs::masks::pyramid(n, 12);
+  fwfs::ImageGeometry<T> geo(n, pupil.data(), spec.images, spec.slope_x, spec.slope_y);
+  std::vector<T> phi(n * n), h(n * n), out(n * n), sx(geo.rows() * geo.cols()), sy(sx.size());
+  std::mt19937 rng(3);
+  std::normal_distribution<double> g;
+  for (int i = 0; i < n * n; ++i) phi[i] = T(0.3 * g(rng) * pupil[i]), h[i] = T(g(rng));
+  s.intensity(phi.data(), out.data());  // warm-up outside the counted region
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 50; ++k) {
+      s.set_phase(phi.data());
+      s.intensity(out.data());
+      s.derivative(h.data(), out.data());
+      s.adjoint(h.data(), out.data());
+      s.adjoint(phi.data(), h.data(), out.data());
+      s.intensity(phi.data(), out.data());
+      geo.slopes(out.data(), sx.data(), sy.data());
+    }
+  });
+  std::printf("  %s, %d FFTW thread(s): %ld allocations in 50 x 7 calls\n", label, threads, count);
+  check(count == 0, label);
+}
+
+void counter_sees_allocations() {
+  const long count = allocations_during([] {
+    std::vector<double> v(1000, 1.0);
+    void* volatile p = fwfs::detail::fftw<float>::malloc(64);
+    fwfs::detail::fftw<float>::free(p);
+    (void)v;
+  });
+  check(count >= 2, "the allocation counter sees operator new and fftw_malloc");
+}
+
+// 20 normalised forward + backward round trips, in place
+void round_trips(const fwfs::Fft2<float>& fft, fwfs::AlignedBuffer<std::complex<float>>& b, int n) {
+  for (int k = 0; k < 20; ++k) {
+    fft.forward(b.data());
+    fft.backward(b.data());
+    for (int i = 0; i < n * n; ++i) b[i] *= 1.0f / float(n * n);
+  }
+}
+
+void shared_plan_from_threads() {
+  const int n = 96, jobs = 4;
+  fwfs::Fft2<float> fft(n, n, {});
+  std::vector<fwfs::AlignedBuffer<std::complex<float>>> bufs;
+  for (int j = 0; j < jobs; ++j) {
+    bufs.emplace_back(n * n);
+    for (int i = 0; i < n * n; ++i) bufs[j][i] = std::complex<float>(std::sin(0.01f * i * (j + 1)), std::cos(0.02f * i));
+  }
+  // serial reference
+  std::vector<std::vector<std::complex<float>>> ref(jobs);
+  for (int j = 0; j < jobs; ++j) {
+    fwfs::AlignedBuffer<std::complex<float>> b(n * n);
+    for (int i = 0; i < n * n; ++i) b[i] = bufs[j][i];
+    round_trips(fft, b, n);
+    ref[j].assign(b.data(), b.data() + n * n);
+  }
+  std::vector<std::thread> pool;
+  for (int j = 0; j < jobs; ++j)
+    pool.emplace_back([&, j] {
+      round_trips(fft, bufs[j], n);
+    });
+  for (auto& t : pool) t.join();
+  bool same = true;
+  for (int j = 0; j < jobs; ++j)
+    for (int i = 0; i < n * n; ++i) same = same && bufs[j][i] == ref[j][i];
+  check(same, "one FFTW plan executed from 4 threads equals the serial result bit for bit");
+}
+
+void concurrent_planning() {
+  const int n = 48, jobs = 4;
+  const auto p64 = fwfs::disc_pupil(n, 12);
+  std::vector<double> phi(n * n);
+  for (int i = 0; i < n * n; ++i) phi[i] = 0.2 * std::sin(0.37 * i) * p64[i];
+  std::vector<std::vector<double>> frames(jobs, std::vector<double>(n * n));
+  std::vector<std::thread> pool;
+  for (int j = 0; j < jobs; ++j)
+    pool.emplace_back([&, j] {
+      fwfs::FftOptions opt;
+      opt.planner = fwfs::Planner::Measure;
+      fwfs::Sensor<double> s(n, p64.data(), fwfs::sample(fwfs::masks::cone(n, 12), n), nullptr, opt);
+      s.intensity(phi.data(), frames[j].data());
+    });
+  for (auto& t : pool) t.join();
+  double worst = 0, flux = 0, chi2 = 0;
+  for (int i = 0; i < n * n; ++i) {
+    for (int j = 1; j < jobs; ++j) worst = std::max(worst, std::abs(frames[j][i] - frames[0][i]));
+    flux += frames[0][i], chi2 += p64[i];
+  }
+  check(worst < 1e-12 && std::abs(flux - chi2) < 1e-9 * chi2,
+        "4 sensors planned concurrently (planner lock) agree and conserve flux");
+}
+
+}  // namespace
+
+int main() {
+  counter_sees_allocations();
+  no_allocation<float>("no allocation after construction, float", 1);
+  no_allocation<double>("no allocation after construction, double", 1);
+  no_allocation<float>("no allocation after construction, float, FFTW threads", 2);
+  shared_plan_from_threads();
+  concurrent_planning();
+  std::printf("%d passed, %d failed\n", g_passed, g_failed);
+  return g_failed == 0 ? 0 : 1;
+}
