@@ -30,6 +30,47 @@
 
 namespace fwfs {
 
+namespace detail {
+// Pointwise kernels on interleaved complex arrays (std::complex<T>[n] is T[2n] by the
+// standard). Written with real arithmetic so that the compiler vectorises them; Eigen's
+// conjugate-product expressions were 2-4x slower here.
+
+/// acc += w conj(m) b
+template <class T>
+inline void add_conj_product(std::complex<T>* acc, const std::complex<T>* m, const std::complex<T>* b, T w,
+                             std::size_t n) noexcept {
+  T* a = reinterpret_cast<T*>(acc);
+  const T* x = reinterpret_cast<const T*>(m);
+  const T* y = reinterpret_cast<const T*>(b);
+  for (std::size_t i = 0; i < n; ++i) {
+    const T xr = x[2 * i], xi = x[2 * i + 1], yr = y[2 * i], yi = y[2 * i + 1];
+    a[2 * i] += w * (xr * yr + xi * yi);
+    a[2 * i + 1] += w * (xr * yi - xi * yr);
+  }
+}
+
+/// out (+)= w Re(conj(a) b)
+template <class T>
+inline void real_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w, bool accumulate,
+                              std::size_t n) noexcept {
+  const T* x = reinterpret_cast<const T*>(a);
+  const T* y = reinterpret_cast<const T*>(b);
+  if (accumulate)
+    for (std::size_t i = 0; i < n; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+  else
+    for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+}
+
+/// out = w Im(conj(a) b)
+template <class T>
+inline void imag_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w,
+                              std::size_t n) noexcept {
+  const T* x = reinterpret_cast<const T*>(a);
+  const T* y = reinterpret_cast<const T*>(b);
+  for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i + 1] - x[2 * i + 1] * y[2 * i]);
+}
+}  // namespace detail
+
 template <class T>
 class Sensor {
  public:
@@ -60,6 +101,13 @@ class Sensor {
       lit = lit || pupil[i] != T(0);
     }
     if (!lit) throw std::invalid_argument("pupil: has no non-zero pixel");
+    // u = chi exp(-i phi) is only computed on the pupil's support; elsewhere it stays 0.
+    for (std::size_t i = 0; i < nn_; ++i)
+      if (pupil_[i] != T(0)) support_.push_back(static_cast<Eigen::Index>(i));
+    const auto ns = static_cast<Eigen::Index>(support_.size());
+    support_phase_.resize(ns);
+    support_cos_.resize(ns);
+    support_sin_.resize(ns);
     if (pixel_weights) {
       weights_px_ = AlignedBuffer<T>(nn_);
       for (std::size_t i = 0; i < nn_; ++i) {
@@ -91,9 +139,15 @@ class Sensor {
 
   /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated.
   void set_phase(const T* phi) noexcept {
-    for (std::size_t i = 0; i < nn_; ++i) {
+    // gather the pupil's phases, take cos and sin with Eigen's vectorised kernels, scatter
+    const auto ns = static_cast<Eigen::Index>(support_.size());
+    for (Eigen::Index j = 0; j < ns; ++j) support_phase_[j] = phi[support_[j]];
+    support_cos_ = support_phase_.cos();
+    support_sin_ = support_phase_.sin();
+    for (Eigen::Index j = 0; j < ns; ++j) {
+      const auto i = support_[j];
       const T a = pupil_[i];
-      u_[i] = a != T(0) ? Complex(a * std::cos(phi[i]), -a * std::sin(phi[i])) : Complex(0);
+      u_[i] = Complex(a * support_cos_[j], -a * support_sin_[j]);
     }
     cmap(spectrum_) = cmap(u_);
     fft_.forward(spectrum_.data());
@@ -115,17 +169,10 @@ class Sensor {
     // acc = F(-i h u); -i (a + i b) = b - i a
     for (std::size_t i = 0; i < nn_; ++i) acc_[i] = Complex(h[i] * u_[i].imag(), -h[i] * u_[i].real());
     fft_.forward(acc_.data());
-    auto o = rmap(out);
     for (std::size_t c = 0; c < masks_.size(); ++c) {
       cmap(work_) = cmap(masks_[c]) * cmap(acc_);
       fft_.backward(work_.data());
-      const T w2 = T(2) * channel_weights_[c];
-      // Re(conj(A) B) = Ar Br + Ai Bi
-      auto term = w2 * (cmap(fields_[c]).conjugate() * cmap(work_)).real();
-      if (c == 0)
-        o = term;
-      else
-        o += term;
+      detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0, nn_);
     }
   }
 
@@ -139,12 +186,11 @@ class Sensor {
       else
         cmap(work_) = cmap(fields_[c]) * rv;
       fft_.forward(work_.data());
-      cmap(acc_) += channel_weights_[c] * (cmap(masks_[c]).conjugate() * cmap(work_));
+      detail::add_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
     }
     fft_.backward(acc_.data());
-    // 2 Re(i conj(u) z) = -2 Im(conj(u) z) = -2 (ur zi - ui zr)
-    auto o = rmap(out);
-    o = T(-2) * (cmap(u_).conjugate() * cmap(acc_)).imag();
+    // 2 Re(i conj(u) z) = -2 Im(conj(u) z)
+    detail::imag_conj_product(out, u_.data(), acc_.data(), T(-2), nn_);
   }
 
   /// Convenience forms that set the phase first.
@@ -187,6 +233,8 @@ class Sensor {
   std::vector<T> channel_weights_;
   std::vector<AlignedBuffer<Complex>> fields_;  // A_c at the current phase
   AlignedBuffer<Complex> u_, spectrum_, work_, acc_;
+  std::vector<Eigen::Index> support_;  // pixels where the pupil is non-zero
+  RArr support_phase_, support_cos_, support_sin_;
 };
 
 }  // namespace fwfs
