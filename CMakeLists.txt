@@ -5,6 +5,7 @@ project(fwfs_rt VERSION 0.1.0 LANGUAGES CXX)
 # include path, C++17, Eigen and FFTW (float and double, with threads).
 option(FWFS_RT_PYTHON "Build the pybind11 extension fwfs_rt._core" ${SKBUILD})
 option(FWFS_RT_WERROR "Treat compiler warnings as errors" OFF)
+option(FWFS_RT_NATIVE "Compile the extension for this machine's CPU (-march=native); off: portable" OFF)
 
 list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 find_package(Eigen3 3.3 NO_MODULE)
@@ -38,6 +39,9 @@ if(FWFS_RT_PYTHON)
   pybind11_add_module(_core MODULE WITH_SOABI cpp/src/bindings.cpp)
   target_link_libraries(_core PRIVATE fwfs_rt::core)
   fwfs_rt_warnings(_core)
+  if(FWFS_RT_NATIVE)
+    target_compile_options(_core PRIVATE -march=native)
+  endif()
   install(TARGETS _core LIBRARY DESTINATION fwfs_rt)
 else()
   # Stand-alone C++ install: headers plus a CMake package (find_package(fwfs_rt)).

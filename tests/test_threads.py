@@ -40,3 +40,12 @@ def test_multithreaded_fftw_matches_single_thread(pupil):
     one = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64", threads=1)
     two = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64", threads=2)
     np.testing.assert_allclose(two.intensity(phi), one.intensity(phi), rtol=0, atol=1e-13)
+
+
+def test_wisdom_file_is_written_and_reused(pupil, tmp_path):
+    wisdom = tmp_path / "fftw.wisdom"
+    a = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", wisdom_file=str(wisdom))
+    assert wisdom.is_file() and "fftw" in wisdom.read_text()
+    b = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", wisdom_file=str(wisdom))
+    phi = smooth_phase(pupil, 1.0, seed=13)
+    np.testing.assert_allclose(a.intensity(phi), b.intensity(phi), rtol=0, atol=1e-6)

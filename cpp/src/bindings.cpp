@@ -161,6 +161,61 @@ void bind_geometry(py::module_& m, const char* name) {
 }
 
 template <class T>
+void bind_nope(py::module_& m, const char* name) {
+  using N = fwfs::Nope<T>;
+  py::class_<N>(m, name, "NOPE solver (see fwfs/nope.hpp); use fwfs_rt.Nope.")
+      .def(py::init([](fwfs::Sensor<T>& sensor, int iterations, double alpha, const std::string& step,
+                       double fixed_step, double tau, double delta, bool warm_start,
+                       const std::vector<std::pair<Arr<double>, double>>& bands) {
+             fwfs::NopeOptions o;
+             o.iterations = iterations;
+             o.alpha = alpha;
+             if (step == "steepest")
+               o.step = fwfs::StepRule::SteepestDescent;
+             else if (step == "fixed")
+               o.step = fwfs::StepRule::Fixed;
+             else
+               throw std::invalid_argument("step: expected 'steepest' or 'fixed', got '" + step + "'");
+             o.fixed_step = fixed_step;
+             o.tau = tau;
+             o.delta = delta;
+             o.warm_start = warm_start;
+             for (const auto& [filter, weight] : bands) {
+               require_square(filter, sensor.n(), "bands");
+               o.bands.push_back({{filter.data(), filter.data() + filter.size()}, weight});
+             }
+             return new N(sensor, std::move(o));
+           }),
+           py::arg("sensor"), py::arg("iterations"), py::arg("alpha"), py::arg("step"), py::arg("fixed_step"),
+           py::arg("tau"), py::arg("delta"), py::arg("warm_start"), py::arg("bands"), py::keep_alive<1, 2>())
+      .def_property_readonly("has_warm_state", &N::has_warm_state)
+      .def("reset", &N::reset)
+      .def("reconstruct",
+           [](N& solver, const Arr<T>& frame, const std::optional<Arr<T>>& phi0, Arr<T>& out,
+              std::optional<Arr<T>> history) {
+             const int n = square_size(frame, "frame");
+             require_square(out, n, "out");
+             if (phi0) require_square(*phi0, n, "phi0");
+             const int iters = solver.options().iterations;
+             if (history && (history->ndim() != 3 || history->shape(0) != iters || history->shape(1) != n ||
+                             history->shape(2) != n))
+               throw std::invalid_argument("history: expected shape (iterations, N, N)");
+             const T* f = frame.data();
+             const T* p0 = phi0 ? phi0->data() : nullptr;
+             T* o = out.mutable_data();
+             T* h = history ? history->mutable_data() : nullptr;
+             fwfs::NopeReport<T> rep;
+             {
+               py::gil_scoped_release release;
+               rep = solver.reconstruct(f, p0, o, h);
+             }
+             std::vector<double> res(rep.residual_norms, rep.residual_norms + rep.residuals);
+             return py::make_tuple(rep.iterations, std::string(fwfs::to_string(rep.status)), res);
+           },
+           py::arg("frame"), py::arg("phi0"), py::arg("out"), py::arg("history") = py::none());
+}
+
+template <class T>
 void bind_fft(py::module_& m, const char* name) {
   using F = fwfs::Fft2<T>;
   using C = std::complex<T>;
@@ -259,6 +314,8 @@ PYBIND11_MODULE(_core, m) {
   bind_sensor<double>(m, "SensorF64");
   bind_geometry<float>(m, "GeometryF32");
   bind_geometry<double>(m, "GeometryF64");
+  bind_nope<float>(m, "NopeF32");
+  bind_nope<double>(m, "NopeF64");
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
 }

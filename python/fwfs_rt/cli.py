@@ -89,7 +89,7 @@ def _cmd_demo(args, parser: argparse.ArgumentParser) -> int:
         print(f"{PROG} demo: error: --output: cannot create {str(out_dir)!r}: {e.strerror}",
               file=sys.stderr)
         return 1
-    path = sensor_gallery(pupil, phase, catalogue, out_dir / "demo_sensors.png")
+    path = sensor_gallery(pupil, phase, catalogue, out_dir / "demo_sensors.png", D=D)
     print(f"wrote {path}")
     return 0
 

@@ -1,5 +1,5 @@
-"""Figures (headless: a :class:`matplotlib.figure.Figure` drawn by the Agg canvas, so
-nothing needs a display or pyplot's global state)."""
+"""Figures, drawn headless: a :class:`matplotlib.figure.Figure` on the Agg canvas, so
+nothing needs a display or pyplot's global state."""
 
 from __future__ import annotations
 
@@ -19,42 +19,71 @@ from .sensor import Sensor
 
 __all__ = ["sensor_gallery"]
 
-_TOL = 1e-9
+_UNIMODULAR_TOL = 1e-9
+_INPUT = object()  # the leading "input" column
+
+# layout [inches]
+_IMG = 1.8         # image side
+_COL = 2.12        # column pitch
+_LEFT = 0.42       # left margin (row labels)
+_HEADER = 0.95     # suptitle and legend line
+_TITLE = 0.44      # two title lines above each image
+_CBAR_GAP = 0.05
+_CBAR = 0.09
+_BELOW = 0.42      # colour-bar ticks and labels, and the gap to the next row
 
 
-def _mask_view(ms: MaskSet):
-    """What to draw for a mask set: ``(kind, image)`` with kind ``"phase"`` (arg M of
-    channel 0 [rad], wrapped to (-pi, pi]) or ``"transmission"`` (|M|^2 of channel 0).
-
-    Pure phase masks (|M| = 1) and general complex masks show the phase; masks whose
-    channel 0 is real and >= 0 (amplitude masks such as the Bi-O knife edge, whose
-    ``sum_c w_c |M_c|^2`` is 1 everywhere and so shows nothing) show the intensity
-    transmission of channel 0.
-    """
+def _mask_view(ms: MaskSet) -> tuple[str, np.ndarray]:
+    """``("phase", arg M_0)`` [rad] for a pure phase mask (|M_0| = 1), else
+    ``("transmission", |M_0|^2)``: amplitude masks such as the Bi-O edge, whose channels
+    carry a tilt (placing their pupil image) on top of a knife-edge transmission, read
+    best as the transmission; their ``sum_c w_c |M_c|^2`` is 1 everywhere (lossless), so
+    it would show nothing."""
     m = ms.masks[0]
     a = np.abs(m)
-    if np.max(np.abs(a - 1.0)) <= _TOL:
+    if np.max(np.abs(a - 1.0)) <= _UNIMODULAR_TOL:
         return "phase", np.angle(m)
-    lit = a > _TOL
-    if not lit.any() or np.max(np.abs(np.angle(m[lit]))) <= _TOL:
-        return "transmission", a ** 2
-    return "phase", np.angle(m)
+    return "transmission", a ** 2
+
+
+# display names of the catalogue's sensors; other names are shown with spaces for "_"
+_LABELS = {
+    "three_sided_pyramid": "3-sided pyramid", "five_sided_pyramid": "5-sided pyramid",
+    "x_roof": "x-roof", "y_roof": "y-roof", "iquad": "iQuad",
+    "bio_edge_sharp": "Bi-O edge, sharp", "bio_edge_grey": "Bi-O edge, grey",
+    "zernike": "Zernike",
+}
 
 
 def _title(name: str, ms: MaskSet, kind: str) -> str:
-    label = name.replace("_", " ")
+    label = _LABELS.get(name, str(name).replace("_", " "))
+    shown = "|M|²" if kind == "transmission" else ""
     if ms.channels > 1:
-        what = "|M|²" if kind == "transmission" else "arg M"
-        return f"{label}\n{ms.channels} channels ({what} of ch. 1)"
-    if kind == "transmission":
-        return f"{label}\n(|M|²)"
-    return f"{label}\n"
+        return f"{label}\n{ms.channels} channels, ch. 1{': ' + shown if shown else ' shown'}"
+    return f"{label}\n{shown}"
+
+
+def _colorbar(fig, ax, im, ticks=None, ticklabels=None, label=None):
+    pos = ax.get_position()
+    h = _CBAR / fig.get_figheight()
+    gap = _CBAR_GAP / fig.get_figheight()
+    cax = fig.add_axes((pos.x0, pos.y0 - gap - h, pos.width, h))
+    cb = fig.colorbar(im, cax=cax, orientation="horizontal")
+    cb.ax.tick_params(labelsize=7, length=2, pad=1)
+    if ticks is not None:
+        cb.set_ticks(ticks, labels=ticklabels)
+    else:
+        cb.ax.locator_params(nbins=4)
+    if label:
+        cb.set_label(label, fontsize=7, labelpad=1)
+    return cb
 
 
 def sensor_gallery(pupil, phase, mask_sets: Mapping[str, MaskSet], path,
-                   dtype: str = "float64", *, mask_extent: float = 8.0, max_columns: int = 7,
-                   show_input: bool = True, dpi: int = 110) -> pathlib.Path:
-    """Gallery of Fourier-type sensors (like fig. 2 of the paper), saved as a PNG.
+                   dtype: str = "float64", *, D: float | None = None,
+                   mask_extent: float = 4.0, max_columns: int = 7, show_input: bool = True,
+                   dpi: int = 100) -> pathlib.Path:
+    """Gallery of Fourier-type sensors (like fig. 2 of the paper), written as a PNG.
 
     One column per sensor: on top its focal-plane mask, below the detector frame
     ``Sensor(pupil, mask_set, dtype=dtype).intensity(phase)`` for the given phase.
@@ -62,22 +91,24 @@ def sensor_gallery(pupil, phase, mask_sets: Mapping[str, MaskSet], path,
     pupil: (N, N) real pupil amplitude chi. phase: (N, N) phase [rad].
     mask_sets: sensor name -> :class:`~fwfs_rt.masks.MaskSet` (e.g.
         ``fwfs_rt.masks.catalogue(N, D)``), drawn in the mapping's order.
-    path: where to write the PNG (its folder must exist).
+    path: the PNG file to write (its folder must exist).
     dtype: the sensors' dtype, ``"float32"`` or ``"float64"``.
+    D: the pupil diameter [pixels] that sets the focal scale (a focal pixel is D/N
+        lambda/D); by default the extent of the pupil's non-zero pixels.
     mask_extent: the mask panels show the central ``+-mask_extent`` [lambda/D] of the
-        focal plane (all of it when the grid is smaller). The pupil diameter in pixels
-        is taken as the largest extent of the pupil's non-zero pixels.
-    max_columns: sensors per band; longer galleries wrap into further bands.
-    show_input: add a leading column with the input phase over the pupil.
-    dpi: resolution of the PNG [dots per inch].
+        focal plane (all of it on smaller grids).
+    max_columns: sensors per band (>= 1); longer galleries wrap into further bands.
+    show_input: add a leading column with the input phase over the pupil and the
+        pupil on the detector grid (where an image with no mask would fall).
+    dpi: resolution [dots per inch].
 
-    Mask panels: the phase arg M [rad] of channel 0 on a cyclic colour map (for
-    multi-channel sensors, e.g. a modulated pyramid or two roofs, the title gives the
-    channel count; a dashed circle marks the modulation path); amplitude masks (the Bi-O
-    edges) show the intensity transmission |M|^2 of channel 0 instead. Detector panels:
-    intensity in units of the mean pupil-plane intensity (1 = the unaberrated pupil's
-    level, so flux split over k images reads ~1/k), each panel on its own scale with a
-    colour bar. Returns the path as a :class:`pathlib.Path`.
+    Mask panels: the phase arg M [rad] of channel 0 in centred order on a cyclic colour
+    map (a multi-channel sensor, e.g. the modulated pyramid or the two roofs, has its
+    channel count in the title; a dashed circle marks the modulation radius); masks with
+    |M| != 1 (the Bi-O edges) show the intensity transmission |M|^2 of channel 0 in grey.
+    Detector panels: intensity in units of the mean pupil-plane intensity (1 = the
+    unaberrated pupil's level; flux split over k images reads ~1/k), each on its own
+    scale with a colour bar. Returns the path as a :class:`pathlib.Path`.
     """
     if not isinstance(mask_sets, Mapping) or not mask_sets:
         raise ValueError("mask_sets: expected a non-empty dict of name -> MaskSet")
@@ -86,11 +117,12 @@ def sensor_gallery(pupil, phase, mask_sets: Mapping[str, MaskSet], path,
             raise ValueError(f"mask_sets: {name!r} is a {type(ms).__name__}, expected a MaskSet")
     mask_extent = real_number("mask_extent", mask_extent, minimum=0.0, strict_minimum=True)
     max_columns = integer("max_columns", max_columns, minimum=1)
-    dpi = integer("dpi", dpi, minimum=10)
+    dpi = integer("dpi", dpi, minimum=10, maximum=1200)
     try:
         path = pathlib.Path(os.fspath(path))
     except TypeError:
-        raise ValueError(f"path: expected a str or os.PathLike, got {type(path).__name__}") from None
+        raise ValueError(f"path: expected a str or os.PathLike, "
+                         f"got {type(path).__name__}") from None
 
     # The sensors check pupil, phase and dtype (shape, finiteness) with clear messages.
     frames = {}
@@ -104,93 +136,101 @@ def sensor_gallery(pupil, phase, mask_sets: Mapping[str, MaskSet], path,
     inside = chi != 0
     rows_in = np.flatnonzero(inside.any(axis=1))
     cols_in = np.flatnonzero(inside.any(axis=0))
-    D = float(max(rows_in[-1] - rows_in[0], cols_in[-1] - cols_in[0]) + 1)
-    # the pupil-plane intensity |chi|^2 averaged over the pupil: the flux unit
-    level = float(np.mean(chi[inside] ** 2))
+    pbox = (slice(rows_in[0], rows_in[-1] + 1), slice(cols_in[0], cols_in[-1] + 1))
+    if D is None:
+        D = float(max(rows_in[-1] - rows_in[0], cols_in[-1] - cols_in[0]) + 1)
+    else:
+        D = real_number("D", D, minimum=0.0, maximum=N, strict_minimum=True)
+    level = float(np.mean(chi[inside] ** 2))  # mean pupil-plane intensity: the flux unit
+    phi_in = phi[inside] - np.mean(phi[inside])
+    rms = float(np.sqrt(np.mean(phi_in ** 2)))
 
-    # focal coordinates in lambda/D: index i (centred order) is frequency (i - N//2) D/N
+    # focal plane in lambda/D: centred index i is the frequency (i - N//2) D/N
     step = D / N
     lo, hi = -(N // 2), N - N // 2 - 1
-    half = min(mask_extent / step, N // 2)
-    k0, k1 = max(lo, -int(math.floor(half))), min(hi, int(math.floor(half)))
+    half = int(math.floor(min(mask_extent / step + 1e-9, N // 2)))
+    k0, k1 = max(lo, -half), min(hi, half)
     crop = slice(k0 - lo, k1 - lo + 1)
-    mask_box = [(k0 - 0.5) * step, (k1 + 0.5) * step, (k1 + 0.5) * step, (k0 - 0.5) * step]
+    mask_box = ((k0 - 0.5) * step, (k1 + 0.5) * step, (k1 + 0.5) * step, (k0 - 0.5) * step)
+    shown_extent = min(-k0, k1) * step
 
-    names = list(mask_sets)
-    entries = (["__input__"] if show_input else []) + names
-    ncols = min(max_columns + (1 if show_input else 0), len(entries))
-    if show_input and len(entries) > ncols:  # the input column counts in the first band only
-        bands = [entries[:ncols]]
-        rest = entries[ncols:]
-        bands += [rest[i:i + max_columns] for i in range(0, len(rest), max_columns)]
-    else:
-        bands = [entries[i:i + ncols] for i in range(0, len(entries), ncols)]
+    # bands of columns; the input column rides in the first band
+    entries = ([_INPUT] if show_input else []) + list(mask_sets)
+    first = max_columns + (1 if show_input else 0)
+    bands = [entries[:first]]
+    rest = entries[first:]
+    bands += [rest[i:i + max_columns] for i in range(0, len(rest), max_columns)]
+    ncols = max(len(b) for b in bands)
 
-    panel = 2.05
-    fig = Figure(figsize=(panel * ncols, 2 * len(bands) * panel * 1.17 + 0.55), dpi=dpi)
+    row_h = _TITLE + _IMG + _CBAR_GAP + _CBAR + _BELOW
+    width = _LEFT + ncols * _COL
+    height = _HEADER + 2 * len(bands) * row_h
+    fig = Figure(figsize=(width, height), dpi=dpi)
     FigureCanvasAgg(fig)
-    rms = float(np.sqrt(np.mean((phi[inside] - phi[inside].mean()) ** 2)))
-    fig.suptitle(f"Fourier-type wavefront sensors: N = {N}, D = {D:g} pixels, input phase "
-                 f"rms {rms:.3g} rad over the pupil", fontsize=12, fontweight="bold")
-    grid = fig.add_gridspec(2 * len(bands), ncols, left=0.03, right=0.99, bottom=0.015,
-                            top=1 - 0.55 / fig.get_figheight(), hspace=0.55, wspace=0.25)
-    pbox = (slice(rows_in[0], rows_in[-1] + 1), slice(cols_in[0], cols_in[-1] + 1))
+    fig.text(0.5, 1 - 0.18 / height,
+             f"Fourier-type wavefront sensors — N = {N} pixels, pupil D = {D:g} pixels, "
+             f"input phase rms {rms:.3g} rad over the pupil",
+             ha="center", va="top", fontsize=13, fontweight="bold")
+    fig.text(0.5, 1 - 0.52 / height,
+             f"top: focal-plane mask, central ±{shown_extent:.3g} λ/D (phase arg M in cyclic "
+             f"colours, or intensity transmission |M|² in grey)    bottom: detector image, "
+             f"intensity / mean pupil intensity, own scale each",
+             ha="center", va="top", fontsize=9.5, color="0.25")
 
-    first_sensor = [next(n for n in band if n != "__input__") if band != ["__input__"] else None
-                    for band in bands]
+    def axes_at(row: int, col: int):
+        x = (_LEFT + col * _COL + (_COL - _IMG) / 2) / width
+        y_top = height - _HEADER - row * row_h - _TITLE
+        return fig.add_axes((x, (y_top - _IMG) / height, _IMG / width, _IMG / height))
+
+    first_sensor_col = 1 if show_input else 0
     for b, band in enumerate(bands):
         for j, name in enumerate(band):
-            ax_m = fig.add_subplot(grid[2 * b, j])
-            ax_d = fig.add_subplot(grid[2 * b + 1, j])
+            ax_m, ax_d = axes_at(2 * b, j), axes_at(2 * b + 1, j)
             for ax in (ax_m, ax_d):
                 ax.set_xticks([])
                 ax.set_yticks([])
-            if name == "__input__":
-                shown = np.where(inside, phi - phi[inside].mean(), np.nan)[pbox]
-                v = float(np.nanmax(np.abs(shown))) or 1.0
-                im = ax_m.imshow(shown, cmap="RdBu_r", vmin=-v, vmax=v, interpolation="nearest")
-                ax_m.set_title("input phase φ\n(pupil)", fontsize=9)
-                _colorbar(fig, ax_m, im, "rad")
-                im = ax_d.imshow(chi[pbox] ** 2, cmap="gray", vmin=0,
-                                 vmax=max(float(np.max(chi ** 2)), 1e-300), interpolation="nearest")
-                ax_d.set_title("no mask: |χ|²", fontsize=9)
-                _colorbar(fig, ax_d, im, "")
+            if name is _INPUT:
+                shown = np.full(chi.shape, np.nan)
+                shown[inside] = phi_in
+                v = float(np.max(np.abs(phi_in))) or 1.0
+                im = ax_m.imshow(shown[pbox], cmap="RdBu_r", vmin=-v, vmax=v,
+                                 interpolation="nearest")
+                ax_m.set_title("input phase φ\nover the pupil", fontsize=9)
+                _colorbar(fig, ax_m, im, label="rad")
+                im = ax_d.imshow(chi ** 2 / level, cmap="inferno", vmin=0,
+                                 interpolation="nearest")
+                ax_d.set_title("pupil, no mask\n(same grid)", fontsize=9)
+                _colorbar(fig, ax_d, im)
                 continue
+
             ms = mask_sets[name]
             kind, img = _mask_view(ms)
             img = img[crop, crop]
             if kind == "phase":
                 im = ax_m.imshow(img, cmap="twilight", vmin=-np.pi, vmax=np.pi, extent=mask_box,
                                  interpolation="nearest")
-                cb = _colorbar(fig, ax_m, im, "rad")
-                cb.set_ticks([-np.pi, 0, np.pi], labels=["-π", "0", "π"])
+                _colorbar(fig, ax_m, im, ticks=[-np.pi, 0, np.pi], ticklabels=["−π", "0", "π"],
+                          label="arg M [rad]")
             else:
                 im = ax_m.imshow(img, cmap="gray", vmin=0, vmax=1, extent=mask_box,
                                  interpolation="nearest")
-                cb = _colorbar(fig, ax_m, im, "")
-                cb.set_ticks([0, 0.5, 1])
+                _colorbar(fig, ax_m, im, ticks=[0, 0.5, 1], label="|M|²")
             mod = ms.parameters.get("modulation", 0.0) if isinstance(ms.parameters, dict) else 0.0
             if mod:
-                for offset, colour in ((0, "k"), (3, "w")):  # black-white dashes
+                for offset, colour in ((0, "k"), (3, "w")):  # black and white dashes
                     ax_m.add_patch(Circle((0, 0), mod, fill=False, lw=1.2, color=colour,
                                           ls=(offset, (3, 3))))
+            ax_m.set_xlim(mask_box[0], mask_box[1])
+            ax_m.set_ylim(mask_box[2], mask_box[3])
             ax_m.set_title(_title(name, ms, kind), fontsize=9)
 
             frame = frames[name] / level
-            vmax = float(np.max(frame)) or 1.0
-            im = ax_d.imshow(frame, cmap="inferno", vmin=0, vmax=vmax, interpolation="nearest")
-            _colorbar(fig, ax_d, im, "")
-            if name == first_sensor[b]:
-                ax_m.set_ylabel(f"mask, ±{k1 * step:.3g} λ/D", fontsize=9)
+            im = ax_d.imshow(frame, cmap="inferno", vmin=0, vmax=float(np.max(frame)) or 1.0,
+                             interpolation="nearest")
+            _colorbar(fig, ax_d, im)
+            if j == (first_sensor_col if b == 0 else 0):
+                ax_m.set_ylabel("focal-plane mask", fontsize=9)
                 ax_d.set_ylabel("detector", fontsize=9)
 
     fig.savefig(path, format="png", dpi=dpi)
     return path
-
-
-def _colorbar(fig, ax, im, label):
-    cb = fig.colorbar(im, ax=ax, location="bottom", fraction=0.06, pad=0.03, aspect=18)
-    cb.ax.tick_params(labelsize=7, length=2, pad=1)
-    if label:
-        cb.set_label(label, fontsize=7, labelpad=0)
-    return cb

@@ -14,6 +14,7 @@
 #include <cstdlib>
 #include <functional>
 #include <random>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -79,13 +80,13 @@ long allocations_during(const std::function<void()>& f) {
 }
 
 template <class T>
-void no_allocation(const char* label, int threads) {
+void no_allocation(const char* label, int threads, fwfs::Planner planner = fwfs::Planner::Estimate) {
   const int n = 64;
   const auto p64 = fwfs::disc_pupil(n, 16);
   std::vector<T> pupil(p64.begin(), p64.end());
   fwfs::FftOptions opt;
   opt.threads = threads;
-  opt.planner = fwfs::Planner::Estimate;
+  opt.planner = planner;
   // a modulated pyramid: several channels, the heaviest path
   const auto masks = fwfs::sample(fwfs::masks::pyramid(n, 12), n, 4.0, 8);
   fwfs::Sensor<T> s(n, pupil.data(), masks, nullptr, opt);
@@ -109,6 +110,73 @@ void no_allocation(const char* label, int threads) {
   });
   std::printf("  %s, %d FFTW thread(s): %ld allocations in 50 x 7 calls\n", label, threads, count);
   check(count == 0, label);
+}
+
+template <class T>
+void nope_no_allocation() {
+  const int n = 64;
+  const auto p64 = fwfs::disc_pupil(n, 16);
+  std::vector<T> pupil(p64.begin(), p64.end());
+  fwfs::FftOptions opt;
+  opt.planner = fwfs::Planner::Estimate;
+  fwfs::Sensor<T> s(n, pupil.data(), fwfs::sample(fwfs::masks::pyramid(n, 16), n), nullptr, opt);
+  fwfs::NopeOptions no;
+  no.iterations = 5;
+  no.warm_start = true;
+  // a low/high band split, the variant with the most work per iteration
+  std::vector<double> low(n * n), high(n * n);
+  for (int y = 0; y < n; ++y)
+    for (int x = 0; x < n; ++x) {
+      const double k = std::hypot(fwfs::fft_frequency(y, n), fwfs::fft_frequency(x, n));
+      low[y * n + x] = k < 8 ? 1.0 : 0.0;
+      high[y * n + x] = 1.0 - low[y * n + x];
+    }
+  no.bands = {{low, 1.0}, {high, 0.5}};
+  fwfs::Nope<T> solver(s, no);
+  std::vector<T> truth(n * n), frame(n * n), out(n * n), hist(5 * n * n);
+  for (int i = 0; i < n * n; ++i) truth[i] = T(0.2 * std::sin(0.05 * i) * pupil[i]);
+  s.intensity(truth.data(), frame.data());
+  solver.reconstruct(frame.data(), nullptr, out.data());
+  int iterations = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 20; ++k) iterations += solver.reconstruct(frame.data(), nullptr, out.data(), hist.data()).iterations;
+  });
+  std::printf("  NOPE %s: %ld allocations in 20 calls (%d iterations)\n", sizeof(T) == 4 ? "float" : "double", count,
+              iterations);
+  check(count == 0 && iterations == 100, "no allocation in Nope::reconstruct");
+}
+
+// FFTW's solvers for some sizes (buffered, generic/Rader for large prime factors)
+// allocate at execution; the core plans with FFTW_NO_BUFFERING. Single precision (the
+// real-time one) must not allocate at FFT-friendly sizes (factors 2, 3, 5, 7); other
+// sizes and double precision are reported, as documented in the README.
+template <class T>
+std::string allocating_sizes(const std::vector<int>& sizes, int threads) {
+  std::string offenders;
+  for (int n : sizes) {
+    fwfs::FftOptions opt;
+    opt.threads = threads;
+    opt.planner = fwfs::Planner::Measure;
+    fwfs::Fft2<T> fft(n, n, opt);
+    fwfs::AlignedBuffer<std::complex<T>> b(static_cast<std::size_t>(n) * n);
+    fft.forward(b.data());
+    const long c = allocations_during([&] {
+      for (int k = 0; k < 5; ++k) fft.forward(b.data()), fft.backward(b.data());
+    });
+    if (c) offenders += " " + std::to_string(n) + "(" + std::to_string(c) + ")";
+  }
+  std::printf("  FFTW %s, %d thread(s), measured plans, sizes allocating in 10 executions:%s\n",
+              sizeof(T) == 4 ? "float" : "double", threads, offenders.empty() ? " none" : offenders.c_str());
+  return offenders;
+}
+
+void fft_sizes_no_allocation() {
+  const std::vector<int> friendly = {48, 64, 96, 128, 160, 192, 256};
+  const bool ok1 = allocating_sizes<float>(friendly, 1).empty();
+  const bool ok2 = allocating_sizes<float>(friendly, 2).empty();
+  check(ok1 && ok2, "no allocation in single-precision FFTW execution at FFT-friendly sizes");
+  allocating_sizes<double>(friendly, 1);
+  allocating_sizes<float>({74, 148}, 1);  // prime factor 37: reported, not required
 }
 
 void counter_sees_allocations() {
@@ -189,6 +257,11 @@ int main() {
   no_allocation<float>("no allocation after construction, float", 1);
   no_allocation<double>("no allocation after construction, double", 1);
   no_allocation<float>("no allocation after construction, float, FFTW threads", 2);
+  no_allocation<float>("no allocation after construction, float, measured plans", 1, fwfs::Planner::Measure);
+  no_allocation<double>("no allocation after construction, double, measured plans", 1, fwfs::Planner::Measure);
+  fft_sizes_no_allocation();
+  nope_no_allocation<float>();
+  nope_no_allocation<double>();
   shared_plan_from_threads();
   concurrent_planning();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);

@@ -158,7 +158,9 @@ class Fft2 {
     if (detail::threads_ready_locked<T>()) W::plan_with_nthreads(opt.threads);
     // Planning with MEASURE and above overwrites the scratch array; that is why plans
     // are made on a scratch buffer and not on the caller's data.
-    const unsigned flags = detail::planner_flags(opt.planner);
+    // FFTW_NO_BUFFERING: buffered solvers allocate scratch on every execution, which a
+    // real-time call must not do (seen with MEASURE plans in double precision).
+    const unsigned flags = detail::planner_flags(opt.planner) | FFTW_NO_BUFFERING;
     fwd_ = W::plan_2d(n0, n1, s, s, FFTW_FORWARD, flags);
     bwd_ = W::plan_2d(n0, n1, s, s, FFTW_BACKWARD, flags);
     if (!fwd_ || !bwd_) {

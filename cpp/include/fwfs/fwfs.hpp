@@ -8,5 +8,6 @@
 #include "fft.hpp"
 #include "geometry.hpp"
 #include "masks.hpp"
+#include "nope.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"
