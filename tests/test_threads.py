@@ -49,3 +49,12 @@ def test_wisdom_file_is_written_and_reused(pupil, tmp_path):
     b = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", wisdom_file=str(wisdom))
     phi = smooth_phase(pupil, 1.0, seed=13)
     np.testing.assert_allclose(a.intensity(phi), b.intensity(phi), rtol=0, atol=1e-6)
+
+
+def test_fft_plan_is_described(pupil):
+    s = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", planner="estimate")
+    assert "dft" in s.fft_plan
+    assert s.fft_may_allocate is False   # 64 = 2^6, estimated plans: no buffered solver
+    odd = fwfs_rt.Sensor(fwfs_rt.disc_pupil(74, 20), fwfs_rt.masks.pyramid(74, 18),
+                         dtype="float32", planner="estimate")
+    assert odd.fft_may_allocate is True  # prime factor 37: generic/Rader codelets

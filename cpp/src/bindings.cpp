@@ -89,6 +89,8 @@ void bind_sensor(py::module_& m, const char* name) {
            py::arg("threads") = 1, py::arg("planner") = "measure", py::arg("wisdom_file") = "")
       .def_property_readonly("n", &S::n)
       .def_property_readonly("channels", &S::channels)
+      .def_property_readonly("fft_description", [](const S& s) { return s.fft().description(); })
+      .def_property_readonly("fft_may_allocate", [](const S& s) { return s.fft().may_allocate(); })
       .def("intensity",
            [](S& s, const Arr<T>& phi, Arr<T>& out) {
              require_square(phi, s.n(), "phi");

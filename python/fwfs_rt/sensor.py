@@ -126,6 +126,17 @@ class Sensor:
         return self._threads
 
     @property
+    def fft_plan(self) -> str:
+        """FFTW's description of the sensor's forward and backward plans."""
+        return self._core.fft_description
+
+    @property
+    def fft_may_allocate(self) -> bool:
+        """True when an FFTW plan uses a solver that may take heap memory at execution
+        (sizes with prime factors > 7, some measured plans): pick another N for real time."""
+        return self._core.fft_may_allocate
+
+    @property
     def mask_set(self) -> MaskSet:
         return self._masks
 

@@ -18,6 +18,7 @@
 
 #include <complex>
 #include <cstddef>
+#include <cstdlib>
 #include <mutex>
 #include <new>
 #include <stdexcept>
@@ -71,6 +72,7 @@ struct fftw<float> {
   static void plan_with_nthreads(int n) { fftwf_plan_with_nthreads(n); }
   static int import_wisdom(const char* f) { return fftwf_import_wisdom_from_filename(f); }
   static int export_wisdom(const char* f) { return fftwf_export_wisdom_to_filename(f); }
+  static char* sprint(plan p) { return fftwf_sprint_plan(p); }
 };
 
 template <>
@@ -88,6 +90,7 @@ struct fftw<double> {
   static void plan_with_nthreads(int n) { fftw_plan_with_nthreads(n); }
   static int import_wisdom(const char* f) { return fftw_import_wisdom_from_filename(f); }
   static int export_wisdom(const char* f) { return fftw_export_wisdom_to_filename(f); }
+  static char* sprint(plan p) { return fftw_sprint_plan(p); }
 };
 
 /// Initialises FFTW threads for precision T once. Caller holds planner_mutex().
@@ -168,6 +171,14 @@ class Fft2 {
       throw std::runtime_error("Fft2: FFTW could not make a plan");
     }
     if (!opt.wisdom_file.empty()) W::export_wisdom(opt.wisdom_file.c_str());
+    for (auto p : {fwd_, bwd_}) {
+      char* text = W::sprint(p);
+      if (text) {
+        description_ += text;
+        description_ += "\n";
+        std::free(text);
+      }
+    }
   }
   Fft2(const Fft2&) = delete;
   Fft2& operator=(const Fft2&) = delete;
@@ -178,6 +189,21 @@ class Fft2 {
 
   int rows() const noexcept { return n0_; }
   int cols() const noexcept { return n1_; }
+
+  /// FFTW's description of the forward and backward plans (fftw_sprint_plan).
+  const std::string& description() const noexcept { return description_; }
+
+  /// True when a plan uses an FFTW solver that may take heap memory at execution:
+  /// buffered solvers with large buffers, the generic, Rader and Bluestein codelets of
+  /// large prime factors, the TOMS 513 transpose. FFTW_NO_BUFFERING removes most of them;
+  /// sizes with prime factors > 7, and some measured plans (e.g. double 128^2) keep one.
+  /// Real-time code should pick N so that this is false (tests/cpp checks that every
+  /// plan that allocated was flagged here).
+  bool may_allocate() const {
+    for (const char* solver : {"directbuf", "buffered", "generic", "rader", "bluestein", "toms513"})
+      if (description_.find(solver) != std::string::npos) return true;
+    return false;
+  }
 
   /// Forward unnormalised DFT, in place. `data` must come from an AlignedBuffer.
   void forward(complex* data) const noexcept { run(fwd_, data); }
@@ -196,6 +222,7 @@ class Fft2 {
     bwd_ = nullptr;
   }
   int n0_, n1_;
+  std::string description_;
   typename W::plan fwd_ = nullptr;
   typename W::plan bwd_ = nullptr;
 };

@@ -24,7 +24,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstddef>
-#include <memory>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -119,7 +118,6 @@ class Nope {
     const T* p = sensor.pupil();
     for (std::size_t i = 0; i < nn_; ++i) support_.push_back(p[i] != T(0) ? T(1) : T(0));
     if (!opt_.bands.empty()) {
-      band_fft_ = std::make_unique<Fft2<T>>(n_, n_, FftOptions{});
       band_work_ = AlignedBuffer<Complex>(nn_);
       for (std::size_t b = 0; b < opt_.bands.size(); ++b) {
         const auto& band = opt_.bands[b];
@@ -137,6 +135,8 @@ class Nope {
   }
 
   const NopeOptions& options() const noexcept { return opt_; }
+  /// True when an FFT plan of the solver or its sensor may allocate at execution.
+  bool fft_may_allocate() const { return sensor_.fft().may_allocate(); }
   bool has_warm_state() const noexcept { return has_warm_; }
   /// Forgets the warm-start state: the next call starts flat (or from phi0).
   void reset() noexcept { has_warm_ = false; }
@@ -240,10 +240,10 @@ class Nope {
   // g <- support . F^-1(H_b F(g)) (the weight and 1/N^2 are folded into H_b)
   void filter_band(std::size_t b) noexcept {
     for (std::size_t i = 0; i < nn_; ++i) band_work_[i] = Complex(g_[i], 0);
-    band_fft_->forward(band_work_.data());
+    sensor_.fft().forward(band_work_.data());
     const T* h = band_filters_[b].data();
     for (std::size_t i = 0; i < nn_; ++i) band_work_[i] *= h[i];
-    band_fft_->backward(band_work_.data());
+    sensor_.fft().backward(band_work_.data());
     for (std::size_t i = 0; i < nn_; ++i) g_[i] = band_work_[i].real() * support_[i];
   }
 
@@ -255,7 +255,6 @@ class Nope {
   std::vector<double> residuals_;
   std::vector<T> support_;
   bool has_warm_ = false;
-  std::unique_ptr<Fft2<T>> band_fft_;
   AlignedBuffer<Complex> band_work_;
   std::vector<AlignedBuffer<T>> band_filters_;
 };

@@ -136,6 +136,8 @@ class Sensor {
   bool has_pixel_weights() const noexcept { return weights_px_.size() != 0; }
   const T* pupil() const noexcept { return pupil_.data(); }
   const T* pixel_weights() const noexcept { return weights_px_.data(); }
+  /// The FFT plans (FFTW's description, and whether a solver may allocate at run time).
+  const Fft2<T>& fft() const noexcept { return fft_; }
 
   /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated.
   void set_phase(const T* phi) noexcept {
