@@ -38,6 +38,59 @@ def _add_demo(subparsers) -> None:
     p.set_defaults(func=_cmd_demo, parser=p)
 
 
+def _add_grid(p, N: int, D: float, seed: bool = True) -> None:
+    p.add_argument("--N", type=int, default=N, metavar="N", help="grid size [pixels] (default: %(default)s)")
+    p.add_argument("--D", type=float, default=D, metavar="D",
+                   help="pupil diameter [pixels]; the catalogue needs N >= 2 D, the Zernike "
+                        "sensor N >= 4 D (default: %(default)g)")
+    if seed:
+        p.add_argument("--seed", type=int, default=1, help="seed of the phase screen (default: %(default)s)")
+    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"),
+                   metavar="DIR", help="output folder, created if missing (default: %(default)s)")
+
+
+def _add_compare(subparsers) -> None:
+    p = subparsers.add_parser(
+        "compare-sensors", help="the paper's sensor comparison: NOPE on every catalogue sensor",
+        description="Every catalogue sensor, one von Karman phase in the linear regime, NOPE "
+                    "from flat, noise-free and with photon noise. Writes sensor_comparison.png "
+                    "(relative RMS error against iteration), sensor_residuals.png and "
+                    "sensor_comparison.csv, and prints a table.")
+    _add_grid(p, 128, 32.0)
+    p.add_argument("--rms", type=float, default=0.2, metavar="RAD",
+                   help="phase rms over the pupil [rad] (default: %(default)g, linear regime)")
+    p.add_argument("--iterations", type=int, default=100, help="NOPE iterations (default: %(default)s)")
+    p.add_argument("--photons", type=float, default=1e4,
+                   help="photons per pupil pixel for the noisy case (default: %(default)g)")
+    p.set_defaults(func=_cmd_compare, parser=p)
+
+
+def _add_unseen(subparsers) -> None:
+    p = subparsers.add_parser(
+        "unseen-modes", help="the weakest-seen modes of every sensor (Jacobian SVD at flat)",
+        description="For every catalogue sensor, the singular values and right singular "
+                    "vectors of the Jacobian at a flat wavefront (piston removed): null-space "
+                    "dimension, the Zernike modes inside it, the weakest seen modes. Writes "
+                    "unseen_modes.png and unseen_modes.csv, and prints a table.")
+    _add_grid(p, 128, 32.0, seed=False)
+    p.add_argument("--modes", type=int, default=4, help="weakest modes drawn per sensor (default: %(default)s)")
+    p.set_defaults(func=_cmd_unseen, parser=p)
+
+
+def _add_nonlinear(subparsers) -> None:
+    p = subparsers.add_parser(
+        "nonlinear", help="linear least squares against NOPE as the phase rms grows (pyramid)",
+        description="For a 4-sided pyramid and phase rms 0.1 to 3 rad (noise-free), the "
+                    "relative error of a linear reconstruction (least squares on the Jacobian "
+                    "at flat), NOPE from flat and NOPE seeded by the linear result. Writes "
+                    "nonlinear.png and nonlinear.csv, and prints a table.")
+    _add_grid(p, 128, 32.0)
+    p.add_argument("--iterations", type=int, default=100, help="NOPE iterations (default: %(default)s)")
+    p.add_argument("--rms", type=float, nargs="+", default=[0.1, 0.5, 1.0, 1.5, 2.0, 3.0],
+                   metavar="RAD", help="phase rms values [rad] (default: %(default)s)")
+    p.set_defaults(func=_cmd_nonlinear, parser=p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``fwfs-rt`` parser with its subcommands."""
     from . import __version__
@@ -47,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_demo(subparsers)
+    _add_compare(subparsers)
+    _add_unseen(subparsers)
+    _add_nonlinear(subparsers)
     return parser
 
 
@@ -92,6 +148,76 @@ def _cmd_demo(args, parser: argparse.ArgumentParser) -> int:
     path = sensor_gallery(pupil, phase, catalogue, out_dir / "demo_sensors.png", D=D)
     print(f"wrote {path}")
     return 0
+
+
+def _grid(args, parser, need_4d: bool = False) -> tuple[int, float]:
+    from ._checks import integer, real_number
+
+    try:
+        N = integer("--N", args.N, minimum=8)
+        D = real_number("--D", args.D, minimum=2.0, maximum=N / 2)
+        if need_4d and N < 4 * D:
+            raise ValueError(f"--N: the catalogue's Zernike sensor needs N >= 4 D, got N={N}, "
+                             f"D={D:g}")
+        if hasattr(args, "seed"):
+            integer("--seed", args.seed, minimum=0)
+    except ValueError as e:
+        parser.error(str(e))
+    if args.output.exists() and not args.output.is_dir():
+        parser.error(f"--output: {str(args.output)!r} exists and is not a folder")
+    return N, D
+
+
+def _report(table: str, paths) -> int:
+    print(table)
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+def _cmd_compare(args, parser) -> int:
+    from ._checks import integer, real_number
+
+    N, D = _grid(args, parser, need_4d=True)
+    try:
+        rms = real_number("--rms", args.rms, minimum=0.0, strict_minimum=True)
+        iterations = integer("--iterations", args.iterations, minimum=1)
+        photons = real_number("--photons", args.photons, minimum=0.0, strict_minimum=True)
+    except ValueError as e:
+        parser.error(str(e))
+    from .studies import sensor_comparison as sc
+
+    res = sc.compare_sensors(N, D, rms=rms, seed=args.seed, iterations=iterations, photons=photons)
+    return _report(sc.table(res), sc.write_outputs(res, args.output))
+
+
+def _cmd_unseen(args, parser) -> int:
+    from ._checks import integer
+
+    N, D = _grid(args, parser, need_4d=True)
+    try:
+        count = integer("--modes", args.modes, minimum=1, maximum=16)
+    except ValueError as e:
+        parser.error(str(e))
+    from .studies import unseen_modes as um
+
+    res = um.unseen_modes(N, D, count=count)
+    return _report(um.table(res), um.write_outputs(res, args.output))
+
+
+def _cmd_nonlinear(args, parser) -> int:
+    from ._checks import integer, real_number
+
+    N, D = _grid(args, parser)
+    try:
+        iterations = integer("--iterations", args.iterations, minimum=1)
+        rms = [real_number("--rms", r, minimum=0.0, strict_minimum=True) for r in args.rms]
+    except ValueError as e:
+        parser.error(str(e))
+    from .studies import nonlinear as nl
+
+    res = nl.nonlinear_regime(N, D, rms_values=rms, iterations=iterations, seed=args.seed)
+    return _report(nl.table(res), nl.write_outputs(res, args.output))
 
 
 def main(argv: list[str] | None = None) -> int:

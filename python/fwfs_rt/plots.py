@@ -17,7 +17,7 @@ from ._checks import integer, real_number
 from .masks import MaskSet
 from .sensor import Sensor
 
-__all__ = ["sensor_gallery"]
+__all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot", "label"]
 
 _UNIMODULAR_TOL = 1e-9
 _INPUT = object()  # the leading "input" column
@@ -234,3 +234,110 @@ def sensor_gallery(pupil, phase, mask_sets: Mapping[str, MaskSet], path,
 
     fig.savefig(path, format="png", dpi=dpi)
     return path
+
+
+def label(name: str) -> str:
+    """Display name of a catalogue sensor."""
+    return _LABELS.get(name, str(name).replace("_", " "))
+
+
+def _save(fig: Figure, path) -> pathlib.Path:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def convergence_plot(errors: Mapping[str, Mapping[str, np.ndarray]], path, title: str) -> pathlib.Path:
+    """Relative RMS error against iteration, one panel per noise case, one line per sensor."""
+    panels = list(errors)
+    fig = Figure(figsize=(5.6 * len(panels) + 1.8, 4.8))
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    colors = [f"C{i}" for i in range(10)]
+    for ax, noise in zip(axes, panels):
+        for i, (name, e) in enumerate(errors[noise].items()):
+            k = np.arange(1, len(e) + 1)
+            ax.semilogy(k, np.maximum(e, 1e-16), color=colors[i % 10], lw=1.4,
+                        label=label(name) if ax is axes[0] else None,
+                        ls=("-", "--", ":")[(i // 10) % 3])
+        ax.set_xlabel("NOPE iteration")
+        ax.set_title(noise, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("relative RMS wavefront error (piston removed)")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / fig.get_figwidth(), 1))
+    fig.legend(fontsize=8, loc="center right", frameon=False)
+    return _save(fig, path)
+
+
+def _crop(pupil):
+    on = np.asarray(pupil) > 0
+    rows, cols = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
+def residual_maps(maps: Mapping[str, np.ndarray], pupil, path, title: str,
+                  columns: int = 7) -> pathlib.Path:
+    """One phase map per sensor over the pupil [rad], each on its own symmetric scale."""
+    names = list(maps)
+    cols = min(columns, len(names))
+    rows = math.ceil(len(names) / cols)
+    fig = Figure(figsize=(2.1 * cols, 2.3 * rows + 0.5))
+    sl = _crop(pupil)
+    on = (np.asarray(pupil) > 0)[sl]
+    for i, name in enumerate(names):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        m = np.where(on, maps[name][sl], np.nan)
+        v = np.nanmax(np.abs(m)) or 1.0
+        im = ax.imshow(m, cmap="RdBu_r", vmin=-v, vmax=v, origin="lower")
+        ax.set_title(f"{label(name)}\nrms {np.sqrt(np.nanmean((m - np.nanmean(m)) ** 2)):.1e}",
+                     fontsize=7)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+        cb.ax.tick_params(labelsize=6)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def mode_gallery(modes: Mapping[str, tuple[np.ndarray, np.ndarray]], pupil, path,
+                 title: str) -> pathlib.Path:
+    """Rows: sensors; columns: their weakest modes (phase maps over the pupil), titled
+    with the singular value relative to the largest."""
+    names = list(modes)
+    ncol = max(v[0].shape[0] for v in modes.values())
+    fig = Figure(figsize=(1.9 * ncol + 1.4, 1.9 * len(names) + 0.6))
+    sl = _crop(pupil)
+    on = (np.asarray(pupil) > 0)[sl]
+    for r, name in enumerate(names):
+        maps, sigmas = modes[name]
+        for c in range(maps.shape[0]):
+            ax = fig.add_subplot(len(names), ncol, r * ncol + c + 1)
+            m = np.where(on, maps[c][sl], np.nan)
+            v = np.nanmax(np.abs(m)) or 1.0
+            ax.imshow(m, cmap="RdBu_r", vmin=-v, vmax=v, origin="lower")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"σ/σmax = {sigmas[c]:.1e}", fontsize=7)
+            if c == 0:
+                ax.set_ylabel(label(name), fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
+    return _save(fig, path)
+
+
+def regime_plot(rms_values, curves: Mapping[str, np.ndarray], path, title: str) -> pathlib.Path:
+    """Relative error against the phase rms, one line per reconstruction."""
+    fig = Figure(figsize=(6.2, 4.6))
+    ax = fig.subplots()
+    for name, e in curves.items():
+        ax.semilogy(rms_values, np.maximum(e, 1e-16), "o-", label=name)
+    ax.set_xlabel("phase rms over the pupil [rad]")
+    ax.set_ylabel("relative RMS error (piston removed)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -183,6 +183,27 @@ class Sensor:
         self._core.adjoint(phi, r, out)
         return out
 
+    def jacobian(self, phi=None) -> tuple[np.ndarray, np.ndarray]:
+        """The Jacobian ``I'(phi)`` on the pupil pixels, column by column.
+
+        Returns ``(J, index)``: J is (N*N, n_p) float64, column j the frame response to
+        a unit phase [rad] at pupil pixel ``index[j]`` (row-major flat index); phi
+        defaults to flat. Costs n_p derivative calls (exact, no finite differences).
+        """
+        shape = self._shape()
+        phi = np.zeros(shape, self._dtype) if phi is None else self._in("phi", phi)
+        index = np.flatnonzero(self._pupil.ravel() != 0)
+        J = np.empty((self._N * self._N, index.size))
+        h = np.zeros(shape, self._dtype)
+        out = np.empty(shape, self._dtype)
+        flat_h = h.reshape(-1)
+        for j, i in enumerate(index):
+            flat_h[i] = 1.0
+            self._core.derivative(phi, h, out)
+            flat_h[i] = 0.0
+            J[:, j] = out.reshape(-1)
+        return J, index
+
     # ---- image geometry and slopes ----------------------------------------------
     def _geom(self):
         if self._geometry is None:

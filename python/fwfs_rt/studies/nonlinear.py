@@ -1,0 +1,110 @@
+"""The non-linear regime of the pyramid: for growing phase rms, the error of a linear
+reconstruction (least squares on the Jacobian at a flat wavefront) against NOPE from
+flat and NOPE seeded by the linear result (noise-free, the model exact).
+
+The linear reconstructor is the pseudo-inverse of ``J = I'(0)`` on the piston-free
+pupil phases, applied to ``s - I(0)``; singular values below 1e-6 of the largest are
+dropped (none are, for the pyramid at these samplings).
+"""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import masks as masks_mod
+from ..atmosphere import von_karman_phase
+from ..metrics import relative_rms_error
+from ..nope import Nope
+from ..pupil import disc_pupil
+from ..sensor import Sensor
+from .unseen_modes import piston_free_basis
+
+__all__ = ["Regime", "LinearReconstructor", "nonlinear_regime", "write_outputs", "table"]
+
+RMS_VALUES = (0.1, 0.5, 1.0, 1.5, 2.0, 3.0)
+METHODS = ("linear", "NOPE from flat", "NOPE seeded by linear")
+
+
+class LinearReconstructor:
+    """Least squares on the Jacobian at a flat wavefront: ``phi = R (s - I(0))``."""
+
+    def __init__(self, sensor: Sensor, rcond: float = 1e-6):
+        J, self.index = sensor.jacobian()
+        B = piston_free_basis(self.index.size)
+        u, s, vt = np.linalg.svd(J @ B, full_matrices=False)
+        keep = s > rcond * s[0]
+        self.R = (B @ vt[keep].T) @ ((u[:, keep] / s[keep]).T)
+        self.reference = sensor.intensity(np.zeros((sensor.N, sensor.N))).astype(np.float64)
+        self.N = sensor.N
+
+    def reconstruct(self, frame) -> np.ndarray:
+        phi = np.zeros(self.N * self.N)
+        phi[self.index] = self.R @ (np.asarray(frame, np.float64) - self.reference).ravel()
+        return phi.reshape(self.N, self.N)
+
+
+@dataclass
+class Regime:
+    N: int
+    D: float
+    iterations: int
+    rms_values: tuple
+    errors: dict = field(default_factory=dict)   # method -> array over rms_values
+
+
+def nonlinear_regime(N: int = 128, D: float = 32, rms_values=RMS_VALUES, iterations: int = 100,
+                     seed: int = 1, progress=True) -> Regime:
+    pupil = disc_pupil(N, D)
+    sensor = Sensor(pupil, masks_mod.pyramid(N, N // 4), dtype="float64")
+    t0 = time.perf_counter()
+    linear = LinearReconstructor(sensor)
+    if progress:
+        print(f"Jacobian and least-squares reconstructor: {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr)
+    shape = von_karman_phase(N, D, rms=1.0, seed=seed) * (pupil > 0)
+    res = Regime(N, D, iterations, tuple(float(r) for r in rms_values))
+    res.errors = {m: np.zeros(len(rms_values)) for m in METHODS}
+    nope = Nope(sensor, iterations=iterations)
+    for i, r in enumerate(res.rms_values):
+        truth = shape * r
+        frame = sensor.intensity(truth)
+        lin = linear.reconstruct(frame)
+        res.errors["linear"][i] = relative_rms_error(lin, truth, pupil)
+        res.errors["NOPE from flat"][i] = relative_rms_error(nope.reconstruct(frame).phase,
+                                                             truth, pupil)
+        res.errors["NOPE seeded by linear"][i] = relative_rms_error(
+            nope.reconstruct(frame, phi0=lin).phase, truth, pupil)
+        if progress:
+            print(f"[{i + 1}/{len(res.rms_values)}] {r:g} rad rms: " + ", ".join(
+                f"{m} {res.errors[m][i]:.2e}" for m in METHODS), file=sys.stderr)
+    return res
+
+
+def write_outputs(res: Regime, out_dir) -> list[pathlib.Path]:
+    from ..plots import regime_plot
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "nonlinear.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["phase_rms_rad", *METHODS])
+        for i, r in enumerate(res.rms_values):
+            w.writerow([r, *(f"{res.errors[m][i]:.6e}" for m in METHODS)])
+    p = regime_plot(res.rms_values, res.errors, out / "nonlinear.png",
+                    f"4-sided pyramid, N = {res.N}, D = {res.D:g}, noise-free; NOPE "
+                    f"{res.iterations} iterations")
+    return [csv_path, p]
+
+
+def table(res: Regime) -> str:
+    lines = ["| phase rms [rad] | " + " | ".join(METHODS) + " |", "|---|---|---|---|"]
+    for i, r in enumerate(res.rms_values):
+        lines.append(f"| {r:g} | " + " | ".join(f"{res.errors[m][i]:.2e}" for m in METHODS) + " |")
+    return "\n".join(lines)

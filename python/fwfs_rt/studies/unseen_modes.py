@@ -1,0 +1,164 @@
+"""Which wavefronts a sensor does not see (goes past the paper, which says the iQuad's
+unseen modes "have not been identified yet").
+
+For each sensor, the Jacobian ``J = I'(0)`` at a flat wavefront is built exactly, one
+pupil pixel at a time (``Sensor.jacobian``); piston, invisible to every phase mask, is
+projected out; the smallest singular values of ``J`` on the piston-free phases and their
+right singular vectors are the weakest-seen modes. Each is named by its closest Zernike
+mode. Where several singular values vanish (below 1e-8 of the largest: a true null
+space, e.g. the x-roof, blind to every phase that varies along y only), the study
+reports its dimension and the Zernike mode lying most completely inside it; the x-roof's
+null space must contain the tilt along y: the check that the tool finds a known answer.
+"""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import masks as masks_mod
+from ..modes import NOLL_NAMES, name_mode, zernike_basis
+from ..pupil import disc_pupil
+from ..sensor import Sensor
+
+__all__ = ["UnseenModes", "unseen_modes", "write_outputs", "table"]
+
+
+@dataclass
+class UnseenModes:
+    """Per sensor: ``sigmas[name]`` all singular values / the largest (decreasing),
+    ``modes[name]`` the `count` weakest modes as (count, N, N) maps (weakest first),
+    ``names[name]`` their closest Zernike mode and its energy fraction,
+    ``null_dimension[name]`` the number of singular values below `NULL_TOL` and
+    ``null_zernike[name]`` the Zernike mode with the largest energy fraction inside that
+    null space (None when it is empty), ``weakest_seen[name]`` the smallest singular
+    value above the null space with its closest Zernike mode and energy fraction."""
+
+    N: int
+    D: float
+    count: int
+    pupil: np.ndarray
+    sigmas: dict = field(default_factory=dict)
+    modes: dict = field(default_factory=dict)
+    names: dict = field(default_factory=dict)
+    null_dimension: dict = field(default_factory=dict)
+    null_zernike: dict = field(default_factory=dict)
+    weakest_seen: dict = field(default_factory=dict)
+
+
+NULL_TOL = 1e-8   # relative singular value below which a mode is unseen (float64 rounding ~1e-15)
+
+
+def piston_free_basis(n: int) -> np.ndarray:
+    """(n, n-1) orthonormal basis of the vectors with zero mean (a Householder reflection
+    of the constant vector)."""
+    e = np.ones(n) / np.sqrt(n)
+    v = e.copy()
+    v[0] += 1.0
+    H = np.eye(n) - 2.0 * np.outer(v, v) / (v @ v)   # H e = -e_0
+    return H[:, 1:]
+
+
+def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
+                 progress=True) -> UnseenModes:
+    pupil = disc_pupil(N, D)
+    catalogue = masks_mod.catalogue(N, D)
+    names = list(catalogue) if names is None else list(names)
+    unknown = [n for n in names if n not in catalogue]
+    if unknown:
+        raise ValueError(f"names: unknown sensors {unknown}; expected some of {list(catalogue)}")
+    on = pupil > 0
+    zb = zernike_basis(pupil)
+    res = UnseenModes(N, D, count, pupil)
+    B = None
+    for i, name in enumerate(names):
+        t0 = time.perf_counter()
+        J, index = Sensor(pupil, catalogue[name], dtype="float64").jacobian()
+        if B is None:
+            B = piston_free_basis(index.size)
+        _, s, vt = np.linalg.svd(J @ B, full_matrices=False)
+        res.sigmas[name] = s / s[0]
+        weak = (B @ vt[::-1][:count].T).T          # weakest first, on the pupil pixels
+        maps = np.zeros((count, N, N))
+        maps[:, on] = weak
+        res.modes[name] = maps
+        res.names[name] = [name_mode(w, zb) for w in weak]
+        null = vt[s / s[0] < NULL_TOL]                # rows: null vectors in the B basis
+        res.null_dimension[name] = int(null.shape[0])
+        if null.shape[0]:
+            frac = np.sum((null @ (B.T @ zb[1:].T)) ** 2, axis=0)   # Zernikes 2.. (no piston)
+            j = int(np.argmax(frac))
+            res.null_zernike[name] = (NOLL_NAMES.get(j + 2, f"Z{j + 2}"), float(frac[j]))
+        else:
+            res.null_zernike[name] = None
+        k = null.shape[0]
+        if k < s.size:
+            v = B @ vt[s.size - 1 - k]
+            z, f = name_mode(v, zb)
+            m = np.zeros((N, N))
+            m[on] = v
+            res.weakest_seen[name] = (float(s[s.size - 1 - k] / s[0]), z, f,
+                                      mean_frequency(m, D))
+        if progress:
+            print(f"[{i + 1}/{len(names)}] {name}: {_summary(res, name)} "
+                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return res
+
+
+def mean_frequency(phase_map, D: float) -> float:
+    """Power-weighted mean spatial frequency of a phase map [cycles per pupil]; the
+    grid's Nyquist limit is D/2."""
+    n = phase_map.shape[0]
+    p = np.abs(np.fft.fft2(phase_map)) ** 2
+    k = np.fft.fftfreq(n) * n * (D / n)
+    rho = np.hypot(k[:, None], k[None, :])
+    return float(np.sum(rho * p) / np.sum(p))
+
+
+def _summary(res: UnseenModes, name: str) -> str:
+    if res.null_dimension[name]:
+        z, f = res.null_zernike[name]
+        return f"null space of dimension {res.null_dimension[name]}, holding {f:.0%} of {z}"
+    sigma, z, f, nu = res.weakest_seen[name]
+    return (f"no null space; weakest sigma/sigma_max {sigma:.2e} (closest Zernike {z}, {f:.0%}; "
+            f"mean frequency {nu:.1f} cycles/pupil)")
+
+
+def write_outputs(res: UnseenModes, out_dir) -> list[pathlib.Path]:
+    from ..plots import mode_gallery
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "unseen_modes.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sensor", "rank_from_weakest", "sigma_over_sigma_max", "closest_zernike",
+                    "energy_fraction", "null_dimension"])
+        for name in res.sigmas:
+            s = res.sigmas[name][::-1]
+            for k in range(res.count):
+                z, frac = res.names[name][k]
+                w.writerow([name, k + 1, f"{s[k]:.6e}", z, f"{frac:.4f}", res.null_dimension[name]])
+    modes = {n: (res.modes[n], res.sigmas[n][::-1][:res.count]) for n in res.modes}
+    p = mode_gallery(modes, res.pupil, out / "unseen_modes.png",
+                     f"Weakest-seen modes at a flat wavefront (piston removed), N = {res.N}, "
+                     f"D = {res.D:g}: right singular vectors of the Jacobian")
+    return [csv_path, p]
+
+
+def table(res: UnseenModes) -> str:
+    lines = ["| sensor | null-space dimension | Zernike most inside it | weakest seen "
+             "sigma/sigma_max | its closest Zernike (energy) | its mean frequency "
+             "[cycles/pupil] |", "|---|---|---|---|---|---|"]
+    for name in res.sigmas:
+        k = res.null_dimension[name]
+        nz = res.null_zernike[name]
+        inside = f"{nz[0]} ({nz[1]:.0%})" if nz else "-"
+        sigma, z, f, nu = res.weakest_seen[name]
+        lines.append(f"| {name} | {k} | {inside} | {sigma:.2e} | {z} ({f:.0%}) | {nu:.1f} |")
+    return "\n".join(lines)
