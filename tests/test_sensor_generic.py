@@ -138,3 +138,22 @@ def test_out_is_written_in_place(pupil):
     res = s.intensity(smooth_phase(pupil, 1.0, seed=10), out=out)
     assert res is out
     assert np.array_equal(out, s.intensity(smooth_phase(pupil, 1.0, seed=10)))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_pruned_transforms_equal_the_plain_ones(name, dtype, pupil, rng):
+    """The optimised path (pruned FFTs of pupil-supported fields) against the plain one."""
+    phi = smooth_phase(pupil, 1.0, seed=14)
+    h, r = rng.normal(size=pupil.shape) * pupil, rng.normal(size=pupil.shape)
+    fast = sensor(name, dtype, pupil)
+    plain = fwfs_rt.Sensor(pupil, CATALOGUE[name], dtype=dtype, planner="estimate", prune=False)
+    for op, args in (("intensity", (phi,)), ("derivative", (phi, h)), ("adjoint", (phi, r))):
+        a, b = getattr(fast, op)(*args), getattr(plain, op)(*args)
+        err = np.max(np.abs(a - b)) / np.max(np.abs(b))
+        assert err <= RTOL[dtype], f"{name} {op}: pruned vs plain {err:.2e}"
+    it_fast = fwfs_rt.Nope(fast, iterations=20).reconstruct(fast.intensity(phi), record=True)
+    it_plain = fwfs_rt.Nope(plain, iterations=20).reconstruct(plain.intensity(phi), record=True)
+    scale = np.max(np.abs(phi))
+    # 20 iterations compound the rounding: 1e-3 of the phase in float32, 1e-9 in float64
+    tol = {"float64": 1e-9, "float32": 1e-3}[dtype]
+    assert np.max(np.abs(it_fast.history - it_plain.history)) <= tol * scale, name

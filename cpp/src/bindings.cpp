@@ -9,6 +9,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <chrono>
 #include <complex>
 #include <optional>
 #include <string>
@@ -19,6 +20,25 @@
 namespace py = pybind11;
 
 namespace {
+
+/// Per-call wall times [ns] of `calls` runs of f, timed in C++ (GIL released): the
+/// latency a C++ caller sees, without the Python layer.
+template <class F>
+py::array_t<std::int64_t> time_calls(int calls, F&& f) {
+  if (calls < 1) throw std::invalid_argument("calls: must be >= 1");
+  std::vector<std::int64_t> ns(static_cast<std::size_t>(calls));
+  {
+    py::gil_scoped_release release;
+    for (auto& t : ns) {
+      const auto t0 = std::chrono::steady_clock::now();
+      f();
+      t = std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - t0).count();
+    }
+  }
+  py::array_t<std::int64_t> out(calls);
+  std::copy(ns.begin(), ns.end(), out.mutable_data());
+  return out;
+}
 
 template <class T>
 using Arr = py::array_t<T, py::array::c_style>;
@@ -70,7 +90,7 @@ void bind_sensor(py::module_& m, const char* name) {
   py::class_<S>(m, name, "Fourier-type sensor model (see fwfs/sensor.hpp); use fwfs_rt.Sensor.")
       .def(py::init([](const Arr<T>& pupil, const std::vector<CArr>& masks, const std::vector<double>& weights,
                        const std::optional<Arr<T>>& pixel_weights, int threads, const std::string& planner,
-                       const std::string& wisdom_file) {
+                       const std::string& wisdom_file, bool prune) {
              const int n = square_size(pupil, "pupil");
              fwfs::SampledMasks sm;
              sm.n = n;
@@ -81,16 +101,18 @@ void bind_sensor(py::module_& m, const char* name) {
              opt.threads = threads;
              opt.planner = planner_from(planner);
              opt.wisdom_file = wisdom_file;
+             opt.prune = prune;
              const T* pw = pixel_weights ? pixel_weights->data() : nullptr;
              py::gil_scoped_release release;
              return new S(n, pupil.data(), sm, pw, opt);
            }),
            py::arg("pupil"), py::arg("masks"), py::arg("weights"), py::arg("pixel_weights") = py::none(),
-           py::arg("threads") = 1, py::arg("planner") = "measure", py::arg("wisdom_file") = "")
+           py::arg("threads") = 1, py::arg("planner") = "measure", py::arg("wisdom_file") = "",
+           py::arg("prune") = true)
       .def_property_readonly("n", &S::n)
       .def_property_readonly("channels", &S::channels)
-      .def_property_readonly("fft_description", [](const S& s) { return s.fft().description(); })
-      .def_property_readonly("fft_may_allocate", [](const S& s) { return s.fft().may_allocate(); })
+      .def_property_readonly("fft_description", &S::fft_description)
+      .def_property_readonly("fft_may_allocate", &S::fft_may_allocate)
       .def("intensity",
            [](S& s, const Arr<T>& phi, Arr<T>& out) {
              require_square(phi, s.n(), "phi");
@@ -214,7 +236,16 @@ void bind_nope(py::module_& m, const char* name) {
              std::vector<double> res(rep.residual_norms, rep.residual_norms + rep.residuals);
              return py::make_tuple(rep.iterations, std::string(fwfs::to_string(rep.status)), res);
            },
-           py::arg("frame"), py::arg("phi0"), py::arg("out"), py::arg("history") = py::none());
+           py::arg("frame"), py::arg("phi0"), py::arg("out"), py::arg("history") = py::none())
+      .def("time_calls",
+           [](N& solver, const Arr<T>& frame, int calls) {
+             const int n = square_size(frame, "frame");
+             std::vector<T> out(static_cast<std::size_t>(n) * n);
+             const T* f = frame.data();
+             return time_calls(calls, [&] { solver.reconstruct(f, nullptr, out.data()); });
+           },
+           py::arg("frame"), py::arg("calls"),
+           "Per-call wall time [ns] of reconstruct(frame) (start as configured), timed in C++.");
 }
 
 template <class T>
@@ -243,7 +274,14 @@ void bind_fft(py::module_& m, const char* name) {
       .def("backward", [](Holder& h, int repeat) {
              py::gil_scoped_release release;
              for (int i = 0; i < repeat; ++i) h.fft.backward(h.buf.data());
-           }, py::arg("repeat") = 1, "Run the backward transform `repeat` times in place.");
+           }, py::arg("repeat") = 1, "Run the backward transform `repeat` times in place.")
+      .def("time_calls", [](Holder& h, int calls, int forward, int backward) {
+             return time_calls(calls, [&] {
+               for (int i = 0; i < forward; ++i) h.fft.forward(h.buf.data());
+               for (int i = 0; i < backward; ++i) h.fft.backward(h.buf.data());
+             });
+           }, py::arg("calls"), py::arg("forward"), py::arg("backward"),
+           "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
 }
 
 }  // namespace

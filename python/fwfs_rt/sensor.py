@@ -64,10 +64,14 @@ class Sensor:
     planner: FFTW planning effort, ``"estimate"``, ``"measure"`` (default),
         ``"patient"`` or ``"exhaustive"``. wisdom_file: FFTW wisdom read before and
         written after planning.
+    prune: transform pupil-supported fields with pruned FFTs (only the pupil's columns
+        in the first pass; only its rows in the adjoint's last pass). Same results to
+        rounding; off gives the plain full transforms.
     """
 
     def __init__(self, pupil, masks, weights=None, dtype="float32", threads: int = 1,
-                 pixel_weights=None, planner: str = "measure", wisdom_file: str | None = None):
+                 pixel_weights=None, planner: str = "measure", wisdom_file: str | None = None,
+                 prune: bool = True):
         if dtype not in _DTYPES and np.dtype(dtype).name not in _DTYPES:
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         self._dtype = np.dtype(_DTYPES.get(dtype, dtype))
@@ -102,7 +106,7 @@ class Sensor:
         self._pixel_weights = pw
         cls = _core.SensorF32 if self._dtype == np.float32 else _core.SensorF64
         self._core = cls(self._pupil, mask_set.fft_order(), list(mask_set.weights), pw,
-                         threads, planner, wisdom_file or "")
+                         threads, planner, wisdom_file or "", bool(prune))
         self._N = N
         self._threads = threads
         self._geometry = None

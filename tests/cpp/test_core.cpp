@@ -110,8 +110,8 @@ void no_allocation(const char* label, int threads, fwfs::Planner planner = fwfs:
   });
   // a measured plan may legitimately pick a solver that allocates (see fft_sizes_allocation)
   std::printf("  %s, %d FFTW thread(s): %ld allocations in 50 x 7 calls%s\n", label, threads, count,
-              s.fft().may_allocate() ? " (plan flagged may_allocate)" : "");
-  check(count == 0 || s.fft().may_allocate(), label);
+              s.fft_may_allocate() ? " (plan flagged may_allocate)" : "");
+  check(count == 0 || s.fft_may_allocate(), label);
 }
 
 template <class T>

@@ -1,8 +1,9 @@
 // fwfs/fft.hpp -- FFTW plans and aligned buffers for the real-time core.
 //
-// Plan, then execute: an Fft2 makes its FFTW plans once, in its constructor, on a
-// scratch buffer; forward()/backward() afterwards run the plan in place on any
-// AlignedBuffer of the same size (FFTW's new-array execute), without allocating.
+// Plan, then execute: an Fft2 makes its FFTW plans once, in its constructor, on
+// scratch buffers; forward()/backward() afterwards run a plan in place (or forward out
+// of place, the input preserved) on any AlignedBuffer of the same size (FFTW's
+// new-array execute), without allocating.
 //
 // Conventions: forward is the unnormalised DFT  X(k) = sum_x x(x) exp(-2 pi i k.x / N),
 // backward the unnormalised inverse (exp(+...), no 1/N^2), as numpy's fft2 and
@@ -18,6 +19,7 @@
 
 #include <complex>
 #include <cstddef>
+#include <algorithm>
 #include <cstdlib>
 #include <mutex>
 #include <new>
@@ -35,6 +37,7 @@ struct FftOptions {
   int threads = 1;                      ///< FFTW threads per transform [count, >= 1]
   Planner planner = Planner::Measure;   ///< planning effort
   std::string wisdom_file;              ///< wisdom read before and written after planning; "" = none
+  bool prune = true;                    ///< pruned transforms of pupil-supported fields (SPEC section 7)
 };
 
 namespace detail {
@@ -66,6 +69,10 @@ struct fftw<float> {
   static plan plan_2d(int n0, int n1, complex* in, complex* out, int sign, unsigned flags) {
     return fftwf_plan_dft_2d(n0, n1, in, out, sign, flags);
   }
+  static plan plan_many(int n, int howmany, complex* in, int istride, int idist, complex* out, int ostride,
+                        int odist, int sign, unsigned flags) {
+    return fftwf_plan_many_dft(1, &n, howmany, in, nullptr, istride, idist, out, nullptr, ostride, odist, sign, flags);
+  }
   static void execute(plan p, complex* in, complex* out) { fftwf_execute_dft(p, in, out); }
   static void destroy(plan p) { fftwf_destroy_plan(p); }
   static int init_threads() { return fftwf_init_threads(); }
@@ -83,6 +90,10 @@ struct fftw<double> {
   static void free(void* p) { fftw_free(p); }
   static plan plan_2d(int n0, int n1, complex* in, complex* out, int sign, unsigned flags) {
     return fftw_plan_dft_2d(n0, n1, in, out, sign, flags);
+  }
+  static plan plan_many(int n, int howmany, complex* in, int istride, int idist, complex* out, int ostride,
+                        int odist, int sign, unsigned flags) {
+    return fftw_plan_many_dft(1, &n, howmany, in, nullptr, istride, idist, out, nullptr, ostride, odist, sign, flags);
   }
   static void execute(plan p, complex* in, complex* out) { fftw_execute_dft(p, in, out); }
   static void destroy(plan p) { fftw_destroy_plan(p); }
@@ -143,6 +154,48 @@ class AlignedBuffer {
   std::size_t n_ = 0;
 };
 
+namespace detail {
+/// Planner set-up shared by the plan classes; caller holds planner_mutex().
+template <class T>
+unsigned begin_planning_locked(const FftOptions& opt) {
+  if (opt.threads < 1) throw std::invalid_argument("FFT: threads must be >= 1, got " + std::to_string(opt.threads));
+  if (!opt.wisdom_file.empty()) fftw<T>::import_wisdom(opt.wisdom_file.c_str());  // a missing file is fine
+  if (threads_ready_locked<T>()) fftw<T>::plan_with_nthreads(opt.threads);
+  // FFTW_NO_BUFFERING: buffered solvers allocate scratch on every execution, which a
+  // real-time call must not do (seen with MEASURE plans in double precision).
+  return planner_flags(opt.planner) | FFTW_NO_BUFFERING;
+}
+
+/// See Fft2::may_allocate: does an FFTW plan description name a solver that may take
+/// heap memory at execution? `real_size` is sizeof(T).
+inline bool may_allocate(const std::string& description, std::size_t real_size) {
+  for (const char* solver : {"buffered", "generic", "rader", "bluestein", "toms513"})
+    if (description.find(solver) != std::string::npos) return true;
+  // "(dft-directbuf/B-S ...": a buffer of B transforms of size S, complex, on the stack
+  // up to FFTW's 64 KiB limit, on the heap above
+  const std::string tag = "directbuf/";
+  for (auto at = description.find(tag); at != std::string::npos; at = description.find(tag, at + 1)) {
+    const char* p = description.c_str() + at + tag.size();
+    char* end = nullptr;
+    const unsigned long batch = std::strtoul(p, &end, 10);
+    const unsigned long size = (end && *end == '-') ? std::strtoul(end + 1, nullptr, 10) : 0;
+    if (batch * size * 2 * real_size > 64 * 1024) return true;
+  }
+  return false;
+}
+
+/// Appends FFTW's description of plan p to text.
+template <class T>
+void describe(typename fftw<T>::plan p, std::string& text) {
+  char* t = fftw<T>::sprint(p);
+  if (t) {
+    text += t;
+    text += "\n";
+    std::free(t);
+  }
+}
+}  // namespace detail
+
 /// In-place 2-D complex FFT of n0 x n1 (rows x columns), planned once.
 template <class T>
 class Fft2 {
@@ -153,32 +206,23 @@ class Fft2 {
 
   Fft2(int n0, int n1, const FftOptions& opt = {}) : n0_(n0), n1_(n1) {
     if (n0 < 1 || n1 < 1) throw std::invalid_argument("Fft2: sizes must be >= 1");
-    if (opt.threads < 1) throw std::invalid_argument("Fft2: threads must be >= 1, got " + std::to_string(opt.threads));
-    AlignedBuffer<complex> scratch(static_cast<std::size_t>(n0) * n1);
+    AlignedBuffer<complex> scratch(static_cast<std::size_t>(n0) * n1), scratch2(static_cast<std::size_t>(n0) * n1);
     auto* s = reinterpret_cast<typename W::complex*>(scratch.data());
+    auto* s2 = reinterpret_cast<typename W::complex*>(scratch2.data());
     std::lock_guard<std::mutex> lock(detail::planner_mutex());
-    if (!opt.wisdom_file.empty()) W::import_wisdom(opt.wisdom_file.c_str());  // a missing file is fine
-    if (detail::threads_ready_locked<T>()) W::plan_with_nthreads(opt.threads);
     // Planning with MEASURE and above overwrites the scratch array; that is why plans
     // are made on a scratch buffer and not on the caller's data.
-    // FFTW_NO_BUFFERING: buffered solvers allocate scratch on every execution, which a
-    // real-time call must not do (seen with MEASURE plans in double precision).
-    const unsigned flags = detail::planner_flags(opt.planner) | FFTW_NO_BUFFERING;
+    const unsigned flags = detail::begin_planning_locked<T>(opt);
     fwd_ = W::plan_2d(n0, n1, s, s, FFTW_FORWARD, flags);
     bwd_ = W::plan_2d(n0, n1, s, s, FFTW_BACKWARD, flags);
-    if (!fwd_ || !bwd_) {
+    // out of place, input preserved (FFTW's default for complex transforms)
+    fwd_oop_ = W::plan_2d(n0, n1, s, s2, FFTW_FORWARD, flags | FFTW_PRESERVE_INPUT);
+    if (!fwd_ || !bwd_ || !fwd_oop_) {
       destroy_locked();
       throw std::runtime_error("Fft2: FFTW could not make a plan");
     }
     if (!opt.wisdom_file.empty()) W::export_wisdom(opt.wisdom_file.c_str());
-    for (auto p : {fwd_, bwd_}) {
-      char* text = W::sprint(p);
-      if (text) {
-        description_ += text;
-        description_ += "\n";
-        std::free(text);
-      }
-    }
+    for (auto p : {fwd_, bwd_, fwd_oop_}) detail::describe<T>(p, description_);
   }
   Fft2(const Fft2&) = delete;
   Fft2& operator=(const Fft2&) = delete;
@@ -193,22 +237,24 @@ class Fft2 {
   /// FFTW's description of the forward and backward plans (fftw_sprint_plan).
   const std::string& description() const noexcept { return description_; }
 
-  /// True when a plan uses an FFTW solver that may take heap memory at execution:
-  /// buffered solvers with large buffers, the generic, Rader and Bluestein codelets of
-  /// large prime factors, the TOMS 513 transpose. FFTW_NO_BUFFERING removes most of them;
-  /// sizes with prime factors > 7, and some measured plans (e.g. double 128^2) keep one.
-  /// Real-time code should pick N so that this is false (tests/cpp checks that every
-  /// plan that allocated was flagged here).
-  bool may_allocate() const {
-    for (const char* solver : {"directbuf", "buffered", "generic", "rader", "bluestein", "toms513"})
-      if (description_.find(solver) != std::string::npos) return true;
-    return false;
-  }
+  /// True when a plan uses an FFTW solver that may take heap memory at execution: a
+  /// buffered direct codelet whose buffer exceeds FFTW's 64 KiB stack limit, the
+  /// generic, Rader and Bluestein solvers of large prime factors, the TOMS 513
+  /// transpose. FFTW_NO_BUFFERING removes the other buffered solvers; sizes with prime
+  /// factors > 7 and some measured plans (e.g. double 128^2) keep one. Real-time code
+  /// should pick N so that this is false (tests/cpp checks that every plan that
+  /// allocated is flagged here).
+  bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
 
   /// Forward unnormalised DFT, in place. `data` must come from an AlignedBuffer.
   void forward(complex* data) const noexcept { run(fwd_, data); }
   /// Backward unnormalised DFT (no 1/N^2), in place.
   void backward(complex* data) const noexcept { run(bwd_, data); }
+  /// Forward unnormalised DFT from `in` (left unchanged) to `out`, both AlignedBuffers.
+  void forward(const complex* in, complex* out) const noexcept {
+    W::execute(fwd_oop_, const_cast<typename W::complex*>(reinterpret_cast<const typename W::complex*>(in)),
+               reinterpret_cast<typename W::complex*>(out));
+  }
 
  private:
   void run(typename W::plan p, complex* data) const noexcept {
@@ -218,13 +264,92 @@ class Fft2 {
   void destroy_locked() noexcept {
     if (fwd_) W::destroy(fwd_);
     if (bwd_) W::destroy(bwd_);
-    fwd_ = nullptr;
-    bwd_ = nullptr;
+    if (fwd_oop_) W::destroy(fwd_oop_);
+    fwd_ = bwd_ = fwd_oop_ = nullptr;
   }
   int n0_, n1_;
   std::string description_;
   typename W::plan fwd_ = nullptr;
   typename W::plan bwd_ = nullptr;
+  typename W::plan fwd_oop_ = nullptr;
+};
+
+/// The 2-D transforms of a field supported on a box (rows [r0, r1), columns
+/// [c0, c1)) of an n x n grid, pruned (SPEC section 7): forward() of such a field runs
+/// the column transforms of the box's columns only, then every row; backward_rows()
+/// runs every column, then only the rows of the box, so its result is right on those
+/// rows alone. Equal to the full transform to rounding (tests compare both paths).
+template <class T>
+class PrunedFft2 {
+  using W = detail::fftw<T>;
+
+ public:
+  using complex = std::complex<T>;
+
+  PrunedFft2(int n, int r0, int r1, int c0, int c1, const FftOptions& opt = {})
+      : n_(n), r0_(r0), r1_(r1), c0_(c0), c1_(c1) {
+    if (n < 1 || r0 < 0 || r1 > n || r0 >= r1 || c0 < 0 || c1 > n || c0 >= c1)
+      throw std::invalid_argument("PrunedFft2: the box must lie inside the grid");
+    const std::size_t nn = static_cast<std::size_t>(n) * n;
+    AlignedBuffer<complex> a(nn), b(nn);
+    auto* x = reinterpret_cast<typename W::complex*>(a.data());
+    auto* y = reinterpret_cast<typename W::complex*>(b.data());
+    std::lock_guard<std::mutex> lock(detail::planner_mutex());
+    const unsigned flags = detail::begin_planning_locked<T>(opt);
+    // forward: columns c0..c1 along y, out of place (input preserved), then all rows in place
+    cols_fwd_ = W::plan_many(n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags | FFTW_PRESERVE_INPUT);
+    rows_fwd_ = W::plan_many(n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags);
+    // backward: all columns in place, then rows r0..r1 in place
+    cols_bwd_ = W::plan_many(n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags);
+    rows_bwd_ = W::plan_many(n, r1 - r0, y + static_cast<std::size_t>(r0) * n, 1, n,
+                             y + static_cast<std::size_t>(r0) * n, 1, n, FFTW_BACKWARD, flags);
+    if (!cols_fwd_ || !rows_fwd_ || !cols_bwd_ || !rows_bwd_) {
+      destroy_locked();
+      throw std::runtime_error("PrunedFft2: FFTW could not make a plan");
+    }
+    if (!opt.wisdom_file.empty()) W::export_wisdom(opt.wisdom_file.c_str());
+    for (auto p : {cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_}) detail::describe<T>(p, description_);
+  }
+  PrunedFft2(const PrunedFft2&) = delete;
+  PrunedFft2& operator=(const PrunedFft2&) = delete;
+  ~PrunedFft2() {
+    std::lock_guard<std::mutex> lock(detail::planner_mutex());
+    destroy_locked();
+  }
+
+  const std::string& description() const noexcept { return description_; }
+  bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
+
+  /// out = F(in) for `in` zero outside the box (in is left unchanged).
+  void forward(const complex* in, complex* out) const noexcept {
+    auto* i = const_cast<typename W::complex*>(reinterpret_cast<const typename W::complex*>(in));
+    auto* o = reinterpret_cast<typename W::complex*>(out);
+    W::execute(cols_fwd_, i + c0_, o + c0_);
+    for (int r = 0; r < n_; ++r) {  // the columns outside the box transform to zero
+      complex* row = out + static_cast<std::size_t>(r) * n_;
+      std::fill(row, row + c0_, complex(0));
+      std::fill(row + c1_, row + n_, complex(0));
+    }
+    W::execute(rows_fwd_, o, o);
+  }
+
+  /// data = F^-1(data) (unnormalised), in place, right on the box's rows only.
+  void backward_rows(complex* data) const noexcept {
+    auto* d = reinterpret_cast<typename W::complex*>(data);
+    W::execute(cols_bwd_, d, d);
+    W::execute(rows_bwd_, d + static_cast<std::size_t>(r0_) * n_, d + static_cast<std::size_t>(r0_) * n_);
+  }
+
+ private:
+  void destroy_locked() noexcept {
+    for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) {
+      if (*p) W::destroy(*p);
+      *p = nullptr;
+    }
+  }
+  int n_, r0_, r1_, c0_, c1_;
+  std::string description_;
+  typename W::plan cols_fwd_ = nullptr, rows_fwd_ = nullptr, cols_bwd_ = nullptr, rows_bwd_ = nullptr;
 };
 
 }  // namespace fwfs

@@ -26,6 +26,7 @@
 #include <cstddef>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "fft.hpp"
@@ -136,7 +137,7 @@ class Nope {
 
   const NopeOptions& options() const noexcept { return opt_; }
   /// True when an FFT plan of the solver or its sensor may allocate at execution.
-  bool fft_may_allocate() const { return sensor_.fft().may_allocate(); }
+  bool fft_may_allocate() const { return sensor_.fft_may_allocate(); }
   bool has_warm_state() const noexcept { return has_warm_; }
   /// Forgets the warm-start state: the next call starts flat (or from phi0).
   void reset() noexcept { has_warm_ = false; }
@@ -163,36 +164,32 @@ class Nope {
         finish(out, /*store=*/false);
         return rep;
       }
-    const T* w = sensor_.pixel_weights();
     const bool discrepancy = opt_.tau > 0.0;
     const double bound = opt_.tau * opt_.delta;
+    const auto& sup = sensor_.support();  // the phase lives on the pupil's pixels
+    const std::size_t ns = sup.size();
     for (int k = 0; k < opt_.iterations; ++k) {
       const T beta = static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0));
-      for (std::size_t i = 0; i < nn_; ++i) psi_[i] = phi_[i] + beta * (phi_[i] - prev_[i]);
-      sensor_.set_phase(psi_.data());
-      sensor_.intensity(r_.data());
-      double rr = 0;
-      for (std::size_t i = 0; i < nn_; ++i) {
-        r_[i] = frame[i] - r_[i];
-        rr += (w ? double(w[i]) : 1.0) * double(r_[i]) * r_[i];
+      T *phi = phi_.data(), *prev = prev_.data(), *psi = psi_.data(), *g = g_.data();
+      for (std::size_t j = 0; j < ns; ++j) {
+        const auto i = sup[j];
+        psi[i] = phi[i] + beta * (phi[i] - prev[i]);
       }
-      residuals_[k] = std::sqrt(rr);
+      sensor_.set_phase(psi);
+      residuals_[k] = std::sqrt(sensor_.residual(frame, r_.data()));  // r_ = W (s - I(psi))
       rep.residuals = k + 1;
       if (discrepancy && residuals_[k] <= bound) {
-        copy(psi_.data(), phi_.data());
+        for (std::size_t j = 0; j < ns; ++j) phi[sup[j]] = psi[sup[j]];
         rep.status = NopeStatus::Discrepancy;
         break;
       }
-      sensor_.adjoint(r_.data(), g_.data());
+      sensor_.adjoint_on_pupil(r_.data(), g);  // g = I'(psi)^* r; zero off the pupil
       if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
       double omega = opt_.fixed_step;
       if (opt_.step == StepRule::SteepestDescent) {
-        sensor_.derivative(g_.data(), dg_.data());
-        double num = 0, den = 0;
-        for (std::size_t i = 0; i < nn_; ++i) {
-          num += double(g_[i]) * g_[i];
-          den += (w ? double(w[i]) : 1.0) * double(dg_[i]) * dg_[i];
-        }
+        double num = 0;
+        for (std::size_t j = 0; j < ns; ++j) num += double(g[sup[j]]) * g[sup[j]];
+        const double den = sensor_.derivative(g, dg_.data());  // ||I'(psi) g||_W^2
         if (!std::isfinite(num) || !std::isfinite(den)) {
           rep.status = NopeStatus::NonFiniteStep;
           break;
@@ -203,19 +200,20 @@ class Nope {
         }
         omega = num / den;
       }
+      // phi_{k+1} = psi + omega g, written over phi_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
       bool finite = std::isfinite(om);
-      for (std::size_t i = 0; i < nn_ && finite; ++i) {
-        const T next = psi_[i] + om * g_[i];
-        finite = std::isfinite(next);
-        dg_[i] = next;  // dg_ is free now: candidate phi_{k+1}
+      for (std::size_t j = 0; j < ns && finite; ++j) {
+        const auto i = sup[j];
+        prev[i] = psi[i] + om * g[i];
+        finite = std::isfinite(prev[i]);
       }
       if (!finite) {
+        // only phi_{k-1} was overwritten: the call ends with phi_k, intact
         rep.status = NopeStatus::NonFiniteStep;
         break;
       }
-      copy(phi_.data(), prev_.data());
-      copy(dg_.data(), phi_.data());
+      std::swap(phi_, prev_);
       rep.iterations = k + 1;
       if (history) copy(phi_.data(), history + static_cast<std::size_t>(k) * nn_);
     }

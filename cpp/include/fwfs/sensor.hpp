@@ -19,8 +19,10 @@
 
 #include <Eigen/Core>
 
+#include <algorithm>
 #include <complex>
 #include <cstddef>
+#include <memory>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -34,6 +36,20 @@ namespace detail {
 // Pointwise kernels on interleaved complex arrays (std::complex<T>[n] is T[2n] by the
 // standard). Written with real arithmetic so that the compiler vectorises them; Eigen's
 // conjugate-product expressions were 2-4x slower here.
+
+/// acc = w conj(m) b
+template <class T>
+inline void set_conj_product(std::complex<T>* acc, const std::complex<T>* m, const std::complex<T>* b, T w,
+                             std::size_t n) noexcept {
+  T* a = reinterpret_cast<T*>(acc);
+  const T* x = reinterpret_cast<const T*>(m);
+  const T* y = reinterpret_cast<const T*>(b);
+  for (std::size_t i = 0; i < n; ++i) {
+    const T xr = x[2 * i], xi = x[2 * i + 1], yr = y[2 * i], yi = y[2 * i + 1];
+    a[2 * i] = w * (xr * yr + xi * yi);
+    a[2 * i + 1] = w * (xr * yi - xi * yr);
+  }
+}
 
 /// acc += w conj(m) b
 template <class T>
@@ -49,26 +65,27 @@ inline void add_conj_product(std::complex<T>* acc, const std::complex<T>* m, con
   }
 }
 
-/// out (+)= w Re(conj(a) b)
+/// out (+)= w Re(conj(a) b); with `norm`, returns sum W out^2 (W = pw, 1 when null).
+/// out is only read when accumulating (it may hold anything, NaN included, otherwise).
 template <class T>
-inline void real_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w, bool accumulate,
-                              std::size_t n) noexcept {
+inline double real_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w, bool accumulate,
+                                bool norm, const T* pw, std::size_t n) noexcept {
   const T* x = reinterpret_cast<const T*>(a);
   const T* y = reinterpret_cast<const T*>(b);
   if (accumulate)
     for (std::size_t i = 0; i < n; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
   else
     for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+  if (!norm) return 0.0;
+  T sum = 0;  // accumulated in T in blocks added to a double: vectorisable and accurate
+  double total = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    sum += (pw ? pw[i] : T(1)) * out[i] * out[i];
+    if ((i & 1023) == 1023) total += sum, sum = 0;
+  }
+  return total + sum;
 }
 
-/// out = w Im(conj(a) b)
-template <class T>
-inline void imag_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w,
-                              std::size_t n) noexcept {
-  const T* x = reinterpret_cast<const T*>(a);
-  const T* y = reinterpret_cast<const T*>(b);
-  for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i + 1] - x[2 * i + 1] * y[2 * i]);
-}
 }  // namespace detail
 
 template <class T>
@@ -85,7 +102,6 @@ class Sensor {
         nn_(static_cast<std::size_t>(n) * n),
         fft_(n, n, fft),
         pupil_(nn_),
-        u_(nn_),
         spectrum_(nn_),
         work_(nn_),
         acc_(nn_) {
@@ -108,6 +124,16 @@ class Sensor {
     support_phase_.resize(ns);
     support_cos_.resize(ns);
     support_sin_.resize(ns);
+    u_ = AlignedBuffer<Complex>(support_.size());
+    on_pupil_ = AlignedBuffer<Complex>(nn_);
+    if (fft.prune) {
+      int r0 = n, r1 = 0, c0 = n, c1 = 0;
+      for (auto i : support_) {
+        const int y = static_cast<int>(i / n), x = static_cast<int>(i % n);
+        r0 = std::min(r0, y), r1 = std::max(r1, y + 1), c0 = std::min(c0, x), c1 = std::max(c1, x + 1);
+      }
+      pruned_ = std::make_unique<PrunedFft2<T>>(n, r0, r1, c0, c1, fft);
+    }
     if (pixel_weights) {
       weights_px_ = AlignedBuffer<T>(nn_);
       for (std::size_t i = 0; i < nn_; ++i) {
@@ -136,12 +162,18 @@ class Sensor {
   bool has_pixel_weights() const noexcept { return weights_px_.size() != 0; }
   const T* pupil() const noexcept { return pupil_.data(); }
   const T* pixel_weights() const noexcept { return weights_px_.data(); }
-  /// The FFT plans (FFTW's description, and whether a solver may allocate at run time).
+  /// The full-grid FFT plans (also usable by a solver on this sensor's grid).
   const Fft2<T>& fft() const noexcept { return fft_; }
+  /// FFTW's description of every plan of the sensor.
+  std::string fft_description() const { return fft_.description() + (pruned_ ? pruned_->description() : ""); }
+  /// True when one of the sensor's plans may allocate at execution (Fft2::may_allocate).
+  bool fft_may_allocate() const { return fft_.may_allocate() || (pruned_ && pruned_->may_allocate()); }
 
-  /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated.
+  /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated. Only
+  /// the pupil's pixels of phi are read.
   void set_phase(const T* phi) noexcept {
-    // gather the pupil's phases, take cos and sin with Eigen's vectorised kernels, scatter
+    // gather the pupil's phases, take cos and sin with Eigen's vectorised kernels; u is
+    // kept on the support only, and scattered into the zeroed spectrum buffer
     const auto ns = static_cast<Eigen::Index>(support_.size());
     for (Eigen::Index j = 0; j < ns; ++j) support_phase_[j] = phi[support_[j]];
     support_cos_ = support_phase_.cos();
@@ -149,10 +181,10 @@ class Sensor {
     for (Eigen::Index j = 0; j < ns; ++j) {
       const auto i = support_[j];
       const T a = pupil_[i];
-      u_[i] = Complex(a * support_cos_[j], -a * support_sin_[j]);
+      u_[j] = Complex(a * support_cos_[j], -a * support_sin_[j]);
+      on_pupil_[i] = u_[j];
     }
-    cmap(spectrum_) = cmap(u_);
-    fft_.forward(spectrum_.data());
+    forward_on_pupil(spectrum_.data());
     for (std::size_t c = 0; c < masks_.size(); ++c) {
       cmap(fields_[c]) = cmap(masks_[c]) * cmap(spectrum_);
       fft_.backward(fields_[c].data());
@@ -166,34 +198,67 @@ class Sensor {
     for (std::size_t c = 1; c < masks_.size(); ++c) o += channel_weights_[c] * cmap(fields_[c]).abs2();
   }
 
-  /// I'(phi) h at the current phase into out (n*n); out may alias h.
-  void derivative(const T* h, T* out) noexcept {
-    // acc = F(-i h u); -i (a + i b) = b - i a
-    for (std::size_t i = 0; i < nn_; ++i) acc_[i] = Complex(h[i] * u_[i].imag(), -h[i] * u_[i].real());
-    fft_.forward(acc_.data());
-    for (std::size_t c = 0; c < masks_.size(); ++c) {
+  /// Weighted residual of a frame s at the current phase: rw = W (s - I(phi)) into rw
+  /// (n*n); returns ||s - I(phi)||_W^2 = sum W (s - I)^2. One pass per channel.
+  double residual(const T* frame, T* rw) const noexcept {
+    const std::size_t nc = masks_.size();
+    const T* w = weights_px_.data();
+    double rr = 0;
+    for (std::size_t c = 0; c < nc; ++c) {
+      const T* a = reinterpret_cast<const T*>(fields_[c].data());
+      const T wc = channel_weights_[c];
+      const T* base = c == 0 ? frame : rw;
+      if (c + 1 < nc) {
+        for (std::size_t i = 0; i < nn_; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+      } else {
+        for (std::size_t i = 0; i < nn_; ++i) {
+          const T r = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+          const T wr = w ? w[i] * r : r;
+          rr += double(wr) * r;
+          rw[i] = wr;
+        }
+      }
+    }
+    return rr;
+  }
+
+  /// I'(phi) h at the current phase into out (n*n); out may alias h. Only the pupil's
+  /// pixels of h are read. Returns ||I'(phi) h||_W^2.
+  double derivative(const T* h, T* out) noexcept {
+    // acc = F(-i h u); -i (a + i b) = b - i a; off the pupil on_pupil_ is always 0
+    for (std::size_t j = 0; j < support_.size(); ++j) {
+      const auto i = support_[j];
+      on_pupil_[i] = Complex(h[i] * u_[j].imag(), -h[i] * u_[j].real());
+    }
+    forward_on_pupil(acc_.data());
+    const std::size_t nc = masks_.size();
+    double norm2 = 0;
+    for (std::size_t c = 0; c < nc; ++c) {
       cmap(work_) = cmap(masks_[c]) * cmap(acc_);
       fft_.backward(work_.data());
-      detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0, nn_);
+      // the last channel's pass also accumulates ||I'h||_W^2
+      norm2 = detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0,
+                                        c + 1 == nc, weights_px_.data(), nn_);
     }
+    return norm2;
   }
 
   /// I'(phi)^* r at the current phase into out (n*n, zero off the pupil); out may alias r.
   void adjoint(const T* r, T* out) noexcept {
-    cmap(acc_).setZero();
-    auto rv = rmap(r);
-    for (std::size_t c = 0; c < masks_.size(); ++c) {
-      if (has_pixel_weights())
-        cmap(work_) = cmap(fields_[c]) * (rv * rmap(weights_px_.data()));
-      else
-        cmap(work_) = cmap(fields_[c]) * rv;
-      fft_.forward(work_.data());
-      detail::add_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
-    }
-    fft_.backward(acc_.data());
-    // 2 Re(i conj(u) z) = -2 Im(conj(u) z)
-    detail::imag_conj_product(out, u_.data(), acc_.data(), T(-2), nn_);
+    adjoint_impl(r, has_pixel_weights());
+    for (std::size_t i = 0; i < nn_; ++i) out[i] = T(0);  // off the pupil
+    scatter_adjoint(out);
   }
+
+  /// I'(phi)^* applied to an already weighted residual rw = W r (see residual()),
+  /// written on the pupil's pixels of out only (the others are left as they are).
+  void adjoint_on_pupil(const T* rw, T* out) noexcept {
+    adjoint_impl(rw, false);
+    scatter_adjoint(out);
+  }
+
+  /// The pupil's pixels (row-major flat indices).
+  const std::vector<Eigen::Index>& support() const noexcept { return support_; }
 
   /// Convenience forms that set the phase first.
   void intensity(const T* phi, T* out) noexcept {
@@ -221,6 +286,42 @@ class Sensor {
   Eigen::Map<RArr> rmap(T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
   Eigen::Map<const RArr> rmap(const T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
 
+  // acc = sum_c w_c conj(M_c) F(A_c . (W) r), then acc = F^-1(acc)
+  void adjoint_impl(const T* r, bool apply_weights) noexcept {
+    auto rv = rmap(r);
+    for (std::size_t c = 0; c < masks_.size(); ++c) {
+      if (apply_weights)
+        cmap(work_) = cmap(fields_[c]) * (rv * rmap(weights_px_.data()));
+      else
+        cmap(work_) = cmap(fields_[c]) * rv;
+      fft_.forward(work_.data());
+      if (c == 0)
+        detail::set_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
+      else
+        detail::add_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
+    }
+    if (pruned_)
+      pruned_->backward_rows(acc_.data());  // only the pupil's rows are read afterwards
+    else
+      fft_.backward(acc_.data());
+  }
+
+  void forward_on_pupil(Complex* out) const noexcept {
+    if (pruned_)
+      pruned_->forward(on_pupil_.data(), out);
+    else
+      fft_.forward(on_pupil_.data(), out);
+  }
+
+  // out = 2 Re(i conj(u) z) = -2 Im(conj(u) z) on the pupil, z = acc
+  void scatter_adjoint(T* out) const noexcept {
+    for (std::size_t j = 0; j < support_.size(); ++j) {
+      const auto i = support_[j];
+      const Complex z = acc_[i], u = u_[j];
+      out[i] = T(-2) * (u.real() * z.imag() - u.imag() * z.real());
+    }
+  }
+
   static int check_n(int n) {
     if (n < 2) throw std::invalid_argument("N: must be >= 2, got " + std::to_string(n));
     return n;
@@ -234,7 +335,10 @@ class Sensor {
   std::vector<AlignedBuffer<Complex>> masks_;
   std::vector<T> channel_weights_;
   std::vector<AlignedBuffer<Complex>> fields_;  // A_c at the current phase
-  AlignedBuffer<Complex> u_, spectrum_, work_, acc_;
+  AlignedBuffer<Complex> spectrum_, work_, acc_;
+  AlignedBuffer<Complex> u_;         // chi exp(-i phi) on the support (compact)
+  AlignedBuffer<Complex> on_pupil_;  // FFT input; zero off the pupil, always
+  std::unique_ptr<PrunedFft2<T>> pruned_;  // null when FftOptions::prune is off
   std::vector<Eigen::Index> support_;  // pixels where the pupil is non-zero
   RArr support_phase_, support_cos_, support_sin_;
 };
