@@ -7,7 +7,8 @@ N=128, D=56, with 1 and 2 FFTW threads and 1, 3, 5, 10 iterations per call:
   (``_core.NopeF32.time_calls``: the latency an RTC sees, without Python) — median,
   p99 and max over `--calls` calls;
 * FFT-only: the iteration's FFTs alone (3 + 3 n_c = 6 per iteration: 3 forward,
-  3 backward, in place, same plans' sizes and thread count), timed the same way;
+  3 backward, full N x N transforms with the sensor's own plans), timed the same way,
+  interleaved with the NOPE calls;
 * NumPy: the same iteration written in NumPy (complex64/float32), per iteration,
   timed in Python over fewer calls (it is slow).
 
@@ -31,7 +32,6 @@ import time
 import numpy as np
 
 import fwfs_rt
-from fwfs_rt import _core
 from fwfs_rt.atmosphere import von_karman_phase
 
 CASES = [(160, 74, 40), (128, 56, 32)]
@@ -89,7 +89,6 @@ def main(argv=None) -> int:
         for threads in (1, 2):
             sensor = fwfs_rt.Sensor(pupil, ms, dtype="float32", threads=threads)
             frame = sensor.intensity(truth)
-            fft = _core.FftF32(N, threads=threads)
             # same computation: the core against the NumPy iteration
             got = fwfs_rt.Nope(sensor, iterations=3).reconstruct(frame).phase
             want = ref.run(frame, 3)
@@ -114,7 +113,7 @@ def main(argv=None) -> int:
             for sv in solvers.values():
                 sv._core.time_calls(frame, 20)                 # warm-up
             for _ in range(max(1, calls // chunk)):
-                fft_samples.append(fft.time_calls(chunk, 3, 3))
+                fft_samples.append(sensor._core.time_fft_calls(chunk, 3, 3))
                 for it, sv in solvers.items():
                     samples[it].append(sv._core.time_calls(frame, chunk))
             fft_it = stats(np.concatenate(fft_samples))["median"]

@@ -35,10 +35,9 @@ NumPy/fwfs_rt and the overhead ratio fwfs_rt/FFTW-only (1 = nothing but the FFTs
 
 How to run
 ----------
-From any directory, with the package on the path::
+From the repository, with the package installed in ``.venv``::
 
-    cd /tmp && PYTHONPATH=/work/main/python /work/main/.venv/bin/python \\
-        /work/main/bench/bench_sensor.py [--calls 2000] [--quick] [--json out.json]
+    .venv/bin/python bench/bench_sensor.py [--calls 2000] [--quick] [--json out.json]
 
 ``--quick`` takes few calls (a smoke test); progress goes to stderr, the table to stdout.
 """

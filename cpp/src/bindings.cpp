@@ -113,6 +113,17 @@ void bind_sensor(py::module_& m, const char* name) {
       .def_property_readonly("channels", &S::channels)
       .def_property_readonly("fft_description", &S::fft_description)
       .def_property_readonly("fft_may_allocate", &S::fft_may_allocate)
+      .def("time_fft_calls",
+           [](const S& s, int calls, int forward, int backward) {
+             fwfs::AlignedBuffer<std::complex<T>> buf(static_cast<std::size_t>(s.n()) * s.n());
+             return time_calls(calls, [&] {
+               for (int i = 0; i < forward; ++i) s.fft().forward(buf.data());
+               for (int i = 0; i < backward; ++i) s.fft().backward(buf.data());
+             });
+           },
+           py::arg("calls"), py::arg("forward"), py::arg("backward"),
+           "Per-call wall time [ns] of `forward` + `backward` full transforms with this sensor's own "
+           "plans, timed in C++ (the FFT-only floor of its operators).")
       .def("intensity",
            [](S& s, const Arr<T>& phi, Arr<T>& out) {
              require_square(phi, s.n(), "phi");
