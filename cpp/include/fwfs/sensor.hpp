@@ -37,32 +37,23 @@ namespace detail {
 // standard). Written with real arithmetic so that the compiler vectorises them; Eigen's
 // conjugate-product expressions were 2-4x slower here.
 
-/// acc = w conj(m) b
+/// acc (+)= w conj(m) b; acc is only read when accumulating
 template <class T>
-inline void set_conj_product(std::complex<T>* acc, const std::complex<T>* m, const std::complex<T>* b, T w,
-                             std::size_t n) noexcept {
+inline void conj_product(std::complex<T>* acc, const std::complex<T>* m, const std::complex<T>* b, T w,
+                         bool accumulate, std::size_t n) noexcept {
   T* a = reinterpret_cast<T*>(acc);
   const T* x = reinterpret_cast<const T*>(m);
   const T* y = reinterpret_cast<const T*>(b);
-  for (std::size_t i = 0; i < n; ++i) {
-    const T xr = x[2 * i], xi = x[2 * i + 1], yr = y[2 * i], yi = y[2 * i + 1];
-    a[2 * i] = w * (xr * yr + xi * yi);
-    a[2 * i + 1] = w * (xr * yi - xi * yr);
-  }
-}
-
-/// acc += w conj(m) b
-template <class T>
-inline void add_conj_product(std::complex<T>* acc, const std::complex<T>* m, const std::complex<T>* b, T w,
-                             std::size_t n) noexcept {
-  T* a = reinterpret_cast<T*>(acc);
-  const T* x = reinterpret_cast<const T*>(m);
-  const T* y = reinterpret_cast<const T*>(b);
-  for (std::size_t i = 0; i < n; ++i) {
-    const T xr = x[2 * i], xi = x[2 * i + 1], yr = y[2 * i], yi = y[2 * i + 1];
-    a[2 * i] += w * (xr * yr + xi * yi);
-    a[2 * i + 1] += w * (xr * yi - xi * yr);
-  }
+  if (accumulate)
+    for (std::size_t i = 0; i < n; ++i) {
+      a[2 * i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+      a[2 * i + 1] += w * (x[2 * i] * y[2 * i + 1] - x[2 * i + 1] * y[2 * i]);
+    }
+  else
+    for (std::size_t i = 0; i < n; ++i) {
+      a[2 * i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+      a[2 * i + 1] = w * (x[2 * i] * y[2 * i + 1] - x[2 * i + 1] * y[2 * i]);
+    }
 }
 
 /// out (+)= w Re(conj(a) b); with `norm`, returns sum W out^2 (W = pw, 1 when null).
@@ -295,10 +286,7 @@ class Sensor {
       else
         cmap(work_) = cmap(fields_[c]) * rv;
       fft_.forward(work_.data());
-      if (c == 0)
-        detail::set_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
-      else
-        detail::add_conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], nn_);
+      detail::conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], c > 0, nn_);
     }
     if (pruned_)
       pruned_->backward_rows(acc_.data());  // only the pupil's rows are read afterwards

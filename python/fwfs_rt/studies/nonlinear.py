@@ -9,7 +9,6 @@ dropped (none are, for the pyramid at these samplings).
 
 from __future__ import annotations
 
-import csv
 import pathlib
 import sys
 import time
@@ -23,6 +22,7 @@ from ..metrics import relative_rms_error
 from ..nope import Nope
 from ..pupil import disc_pupil
 from ..sensor import Sensor
+from ._io import write_csv
 from .unseen_modes import piston_free_basis
 
 __all__ = ["Regime", "LinearReconstructor", "nonlinear_regime", "write_outputs", "table"]
@@ -90,13 +90,9 @@ def write_outputs(res: Regime, out_dir) -> list[pathlib.Path]:
     from ..plots import regime_plot
 
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "nonlinear.csv"
-    with open(csv_path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["phase_rms_rad", *METHODS])
-        for i, r in enumerate(res.rms_values):
-            w.writerow([r, *(f"{res.errors[m][i]:.6e}" for m in METHODS)])
+    csv_path = write_csv(out / "nonlinear.csv", ["phase_rms_rad", *METHODS],
+                         ([r, *(f"{res.errors[m][i]:.6e}" for m in METHODS)]
+                          for i, r in enumerate(res.rms_values)))
     p = regime_plot(res.rms_values, res.errors, out / "nonlinear.png",
                     f"4-sided pyramid, N = {res.N}, D = {res.D:g}, noise-free; NOPE "
                     f"{res.iterations} iterations")

@@ -8,7 +8,6 @@ steepest-descent step rule, which needs no tuning.
 
 from __future__ import annotations
 
-import csv
 import pathlib
 import sys
 import time
@@ -22,6 +21,7 @@ from ..metrics import add_photon_noise, relative_rms_error
 from ..nope import Nope
 from ..pupil import disc_pupil
 from ..sensor import Sensor
+from ._io import write_csv
 
 __all__ = ["SensorComparison", "compare_sensors"]
 
@@ -96,15 +96,10 @@ def write_outputs(res: SensorComparison, out_dir) -> list[pathlib.Path]:
     from ..plots import convergence_plot, residual_maps
 
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "sensor_comparison.csv"
-    with open(csv_path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sensor", "noise", "iteration", "relative_rms_error"])
-        for noise, per in res.errors.items():
-            for name, errs in per.items():
-                for k, e in enumerate(errs, start=1):
-                    w.writerow([name, noise, k, f"{e:.6e}"])
+    csv_path = write_csv(out / "sensor_comparison.csv",
+                         ["sensor", "noise", "iteration", "relative_rms_error"],
+                         ([name, noise, k, f"{e:.6e}"] for noise, per in res.errors.items()
+                          for name, errs in per.items() for k, e in enumerate(errs, start=1)))
     title = (f"NOPE from flat, von Karman phase {res.rms:g} rad rms, N = {res.N}, D = {res.D:g}; "
              f"photon noise {res.photons:g} photons per pupil pixel")
     p1 = convergence_plot(res.errors, out / "sensor_comparison.png", title)

@@ -13,7 +13,6 @@ null space must contain the tilt along y: the check that the tool finds a known 
 
 from __future__ import annotations
 
-import csv
 import pathlib
 import sys
 import time
@@ -25,6 +24,7 @@ from .. import masks as masks_mod
 from ..modes import NOLL_NAMES, name_mode, zernike_basis
 from ..pupil import disc_pupil
 from ..sensor import Sensor
+from ._io import write_csv
 
 __all__ = ["UnseenModes", "unseen_modes", "write_outputs", "table"]
 
@@ -133,17 +133,15 @@ def write_outputs(res: UnseenModes, out_dir) -> list[pathlib.Path]:
     from ..plots import mode_gallery
 
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "unseen_modes.csv"
-    with open(csv_path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sensor", "rank_from_weakest", "sigma_over_sigma_max", "closest_zernike",
-                    "energy_fraction", "null_dimension"])
-        for name in res.sigmas:
-            s = res.sigmas[name][::-1]
-            for k in range(res.count):
-                z, frac = res.names[name][k]
-                w.writerow([name, k + 1, f"{s[k]:.6e}", z, f"{frac:.4f}", res.null_dimension[name]])
+    rows = []
+    for name in res.sigmas:
+        s = res.sigmas[name][::-1]
+        for k in range(res.count):
+            z, frac = res.names[name][k]
+            rows.append([name, k + 1, f"{s[k]:.6e}", z, f"{frac:.4f}", res.null_dimension[name]])
+    csv_path = write_csv(out / "unseen_modes.csv",
+                         ["sensor", "rank_from_weakest", "sigma_over_sigma_max", "closest_zernike",
+                          "energy_fraction", "null_dimension"], rows)
     modes = {n: (res.modes[n], res.sigmas[n][::-1][:res.count]) for n in res.modes}
     p = mode_gallery(modes, res.pupil, out / "unseen_modes.png",
                      f"Weakest-seen modes at a flat wavefront (piston removed), N = {res.N}, "
