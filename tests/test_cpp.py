@@ -1,7 +1,8 @@
 """The C++ core without Python: the installed CMake package (find_package(fwfs_rt),
 target fwfs_rt::core) and add_subdirectory both build the example; the C++ tests
 (no allocation after construction, one plan from several threads, concurrent
-planning) build with -Werror and pass."""
+planning) build with -Werror and pass, also under UBSan; the example under ASan +
+UBSan."""
 
 import os
 import shutil
@@ -52,3 +53,22 @@ def test_cpp_core_tests(workdir):
     _build(ROOT / "tests" / "cpp", workdir / "cpptests")
     out = _run([str(workdir / "cpptests" / "test_core")])
     assert "0 failed" in out and "FAIL" not in out, out
+
+
+def test_example_under_address_and_undefined_sanitizers(workdir):
+    """The example under ASan + UBSan: no out-of-bounds access, leak or undefined
+    behaviour in the core's construction and operators."""
+    flags = "-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all"
+    _build(ROOT / "examples" / "cpp", workdir / "ex_asan", f"-DFWFS_RT_SOURCE_DIR={ROOT}",
+           f"-DCMAKE_CXX_FLAGS={flags}", "-DCMAKE_BUILD_TYPE=RelWithDebInfo")
+    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=1")
+    out = _run([str(workdir / "ex_asan" / "pyramid_example")], env=env)
+    assert "adjoint identity" in out
+
+
+def test_cpp_core_tests_under_undefined_sanitizer(workdir):
+    """The C++ tests (which interpose malloc, so no ASan) under UBSan."""
+    flags = "-fsanitize=undefined -fno-sanitize-recover=all"
+    _build(ROOT / "tests" / "cpp", workdir / "cpptests_ubsan", f"-DCMAKE_CXX_FLAGS={flags}")
+    out = _run([str(workdir / "cpptests_ubsan" / "test_core")])
+    assert "0 failed" in out, out

@@ -295,7 +295,7 @@ def residual_maps(maps: Mapping[str, np.ndarray], pupil, path, title: str,
                      fontsize=7)
         ax.set_xticks([])
         ax.set_yticks([])
-        cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+        cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, format="%.0e")
         cb.ax.tick_params(labelsize=6)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
