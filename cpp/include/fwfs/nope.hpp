@@ -202,13 +202,13 @@ class Nope {
       }
       // phi_{k+1} = psi + omega g, written over phi_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
-      bool finite = std::isfinite(om);
-      for (std::size_t j = 0; j < ns && finite; ++j) {
+      double bad = 0;  // sum of (x - x): 0 while every x is finite, NaN otherwise
+      for (std::size_t j = 0; j < ns; ++j) {
         const auto i = sup[j];
         prev[i] = psi[i] + om * g[i];
-        finite = std::isfinite(prev[i]);
+        bad += double(prev[i] - prev[i]);
       }
-      if (!finite) {
+      if (!std::isfinite(om) || bad != 0.0) {
         // only phi_{k-1} was overwritten: the call ends with phi_k, intact
         rep.status = NopeStatus::NonFiniteStep;
         break;

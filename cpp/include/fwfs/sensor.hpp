@@ -63,18 +63,27 @@ inline double real_conj_product(T* out, const std::complex<T>* a, const std::com
                                 bool norm, const T* pw, std::size_t n) noexcept {
   const T* x = reinterpret_cast<const T*>(a);
   const T* y = reinterpret_cast<const T*>(b);
-  if (accumulate)
-    for (std::size_t i = 0; i < n; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
-  else
-    for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
-  if (!norm) return 0.0;
-  T sum = 0;  // accumulated in T in blocks added to a double: vectorisable and accurate
-  double total = 0;
-  for (std::size_t i = 0; i < n; ++i) {
-    sum += (pw ? pw[i] : T(1)) * out[i] * out[i];
-    if ((i & 1023) == 1023) total += sum, sum = 0;
+  if (!norm) {
+    if (accumulate)
+      for (std::size_t i = 0; i < n; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    else
+      for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    return 0.0;
   }
-  return total + sum;
+  // one pass: the product and the weighted square sum, accumulated in T over blocks of
+  // 1024 added to a double (vectorisable and accurate)
+  double total = 0;
+  for (std::size_t i0 = 0; i0 < n; i0 += 1024) {
+    const std::size_t i1 = std::min(n, i0 + 1024);
+    T sum = 0;
+    for (std::size_t i = i0; i < i1; ++i) {
+      const T v = (accumulate ? out[i] : T(0)) + w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+      out[i] = v;
+      sum += (pw ? pw[i] : T(1)) * v * v;
+    }
+    total += sum;
+  }
+  return total;
 }
 
 }  // namespace detail
