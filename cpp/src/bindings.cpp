@@ -260,6 +260,102 @@ void bind_nope(py::module_& m, const char* name) {
 }
 
 template <class T>
+void bind_mirror(py::module_& m, const char* name) {
+  using M = fwfs::FriedMirror<T>;
+  py::class_<M>(m, name, "Fried-geometry deformable mirror (see fwfs/mirror.hpp); use fwfs_rt.FriedDM.")
+      .def(py::init([](int n, const Arr<T>& pupil, const std::string& influence, double coupling,
+                       double regularisation) {
+             const int g = square_size(pupil, "pupil");
+             fwfs::MirrorOptions o;
+             if (influence == "bilinear")
+               o.influence = fwfs::Influence::Bilinear;
+             else if (influence == "gaussian")
+               o.influence = fwfs::Influence::Gaussian;
+             else
+               throw std::invalid_argument("influence: expected 'bilinear' or 'gaussian', got '" + influence + "'");
+             o.coupling = coupling;
+             o.regularisation = regularisation;
+             py::gil_scoped_release release;
+             return new M(n, g, pupil.data(), o);
+           }),
+           py::arg("n"), py::arg("pupil"), py::arg("influence"), py::arg("coupling"), py::arg("regularisation"))
+      .def_property_readonly("actuators", &M::actuators)
+      .def_property_readonly("pitch", &M::pitch)
+      .def_property_readonly("active", &M::active)
+      .def_property_readonly("positions_y", &M::positions_y)
+      .def_property_readonly("positions_x", &M::positions_x)
+      .def("phase",
+           [](const M& dm, const Arr<T>& c, Arr<T>& out) {
+             if (c.ndim() != 1 || c.shape(0) != dm.actuators()) throw std::invalid_argument("commands: wrong length");
+             require_square(out, dm.grid(), "out");
+             const T* cp = c.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             dm.phase(cp, o);
+           },
+           py::arg("commands"), py::arg("out"))
+      .def("fit",
+           [](M& dm, const Arr<T>& phase, Arr<T>& out) {
+             require_square(phase, dm.grid(), "phase");
+             if (out.ndim() != 1 || out.shape(0) != dm.actuators()) throw std::invalid_argument("out: wrong length");
+             const T* p = phase.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             dm.fit(p, o);
+           },
+           py::arg("phase"), py::arg("out"));
+}
+
+template <class T>
+void bind_mvm(py::module_& m, const char* name) {
+  using V = fwfs::Mvm<T>;
+  py::class_<V>(m, name, "Matrix-vector reconstructor (see fwfs/mvm.hpp); use fwfs_rt.MVM.")
+      .def(py::init([](int n, const std::string& kind, const fwfs::ImageGeometry<T>* geometry) {
+             if (kind == "full-frame") return new V(n, fwfs::SignalKind::FullFrame, nullptr);
+             if (kind == "slopes") return new V(n, fwfs::SignalKind::Slopes, geometry);
+             throw std::invalid_argument("signal: expected 'full-frame' or 'slopes', got '" + kind + "'");
+           }),
+           py::arg("n"), py::arg("signal"), py::arg("geometry") = nullptr)
+      .def_property_readonly("signal_length", &V::signal_length)
+      .def("signal",
+           [](V& v, const Arr<T>& frame, Arr<T>& out) {
+             square_size(frame, "frame");
+             if (out.ndim() != 1 || out.shape(0) != v.signal_length()) throw std::invalid_argument("out: wrong length");
+             const T* f = frame.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             return v.signal(f, o);
+           },
+           py::arg("frame"), py::arg("out"))
+      .def("set_reconstructor",
+           [](V& v, const Arr<T>& R, const Arr<T>& reference) {
+             if (R.ndim() != 2 || R.shape(1) != v.signal_length())
+               throw std::invalid_argument("R: expected shape (actuators, signal_length)");
+             if (reference.ndim() != 1 || reference.shape(0) != v.signal_length())
+               throw std::invalid_argument("reference: expected shape (signal_length,)");
+             v.set_reconstructor(R.data(), R.shape(0), reference.data());
+           },
+           py::arg("R"), py::arg("reference"))
+      .def("reconstruct",
+           [](V& v, const Arr<T>& frame, Arr<T>& out) {
+             square_size(frame, "frame");
+             if (out.ndim() != 1 || out.shape(0) != v.actuators()) throw std::invalid_argument("out: wrong length");
+             const T* f = frame.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             return v.reconstruct(f, o);
+           },
+           py::arg("frame"), py::arg("out"))
+      .def("time_calls",
+           [](V& v, const Arr<T>& frame, int calls) {
+             std::vector<T> out(static_cast<std::size_t>(v.actuators()));
+             const T* f = frame.data();
+             return time_calls(calls, [&] { v.reconstruct(f, out.data()); });
+           },
+           py::arg("frame"), py::arg("calls"));
+}
+
+template <class T>
 void bind_fft(py::module_& m, const char* name) {
   using F = fwfs::Fft2<T>;
   using C = std::complex<T>;
@@ -367,6 +463,10 @@ PYBIND11_MODULE(_core, m) {
   bind_geometry<double>(m, "GeometryF64");
   bind_nope<float>(m, "NopeF32");
   bind_nope<double>(m, "NopeF64");
+  bind_mirror<float>(m, "FriedMirrorF32");
+  bind_mirror<double>(m, "FriedMirrorF64");
+  bind_mvm<float>(m, "MvmF32");
+  bind_mvm<double>(m, "MvmF64");
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
 }

@@ -7,10 +7,12 @@ the mask catalogue (:mod:`fwfs_rt.masks`), validation, the command line and figu
 
 from . import masks
 from .masks import MaskSet
+from .mirror import FriedDM
 from .nope import Nope, NopeResult
 from .pupil import disc_pupil
+from .reconstructors import MVM
 from .sensor import Sensor, SensorImages
 
 __version__ = "0.1.0"
 
-__all__ = ["Sensor", "SensorImages", "MaskSet", "Nope", "NopeResult", "disc_pupil", "masks", "__version__"]
+__all__ = ["Sensor", "SensorImages", "MaskSet", "Nope", "NopeResult", "FriedDM", "MVM", "disc_pupil", "masks", "__version__"]

@@ -88,11 +88,14 @@ class Nope:
         spatial frequencies, e.g. :func:`radial_bands`): iteration k updates band
         ``k mod len(bands)`` only, scaled by its weight.
     warm_start: start each call from the previous call's result (unless `phi0` is given).
+    seed: a linear reconstructor (e.g. :class:`fwfs_rt.MVM`) whose ``phase(frame)`` starts
+        every call ("MVM-NOPE"); the start is `phi0` if given, else the seed's phase,
+        else the warm state, else flat. The warm state is still kept and reset as usual.
     """
 
     def __init__(self, sensor: Sensor, iterations: int = 10, alpha: float = 3.0,
                  step="steepest", tau: float | None = None, delta: float | None = None,
-                 bands=None, warm_start: bool = False):
+                 bands=None, warm_start: bool = False, seed=None):
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         self._sensor = sensor
@@ -116,11 +119,15 @@ class Nope:
             f = real_array(f"bands[{i}] filter", b[0], (N, N), np.float64)
             core_bands.append((np.ascontiguousarray(np.fft.ifftshift(f)),
                                real_number(f"bands[{i}] weight", b[1])))
+        if seed is not None and not callable(getattr(seed, "phase", None)):
+            raise ValueError("seed: expected a linear reconstructor with a phase(frame) method")
+        self._seed = seed
         cls = _core.NopeF32 if sensor.dtype == np.float32 else _core.NopeF64
         self._core = cls(sensor._core, self._iterations, alpha, rule, fixed, t, d,
                          bool(warm_start), core_bands)
         self._params = dict(iterations=self._iterations, alpha=alpha, step=step, tau=tau,
-                            delta=delta, bands=len(core_bands), warm_start=bool(warm_start))
+                            delta=delta, bands=len(core_bands), warm_start=bool(warm_start),
+                            seed=type(seed).__name__ if seed is not None else None)
 
     @property
     def sensor(self) -> Sensor:
@@ -171,6 +178,8 @@ class Nope:
         if f.shape != shape or f.dtype.kind not in "fiu":
             raise ValueError(f"frame: expected a real array of shape {shape}, got {f.shape} {f.dtype}")
         f = np.ascontiguousarray(f, dtype=s.dtype)   # NaN allowed through: reported as a status
+        if phi0 is None and self._seed is not None and np.all(np.isfinite(f)):
+            phi0 = self._seed.phase(f)
         p0 = None if phi0 is None else real_array("phi0", phi0, shape, s.dtype)
         res = np.empty(shape, s.dtype) if out is None else out_array("out", out, shape, s.dtype)
         hist = np.zeros((self._iterations, *shape), s.dtype) if record else None

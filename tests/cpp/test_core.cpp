@@ -192,6 +192,33 @@ void fft_sizes_allocation() {
   check(missed.empty(), "every FFTW plan that allocated is flagged by Fft2::may_allocate()");
 }
 
+void mirror_and_mvm_no_allocation() {
+  const int n = 48;
+  const auto p64 = fwfs::disc_pupil(n, 12);
+  std::vector<float> pupil(p64.begin(), p64.end());
+  fwfs::FriedMirror<float> dm(12, n, pupil.data());
+  const auto spec = fwfs::masks::pyramid(n, 12);
+  fwfs::ImageGeometry<float> geo(n, pupil.data(), spec.images, spec.slope_x, spec.slope_y);
+  fwfs::Mvm<float> full(n, fwfs::SignalKind::FullFrame), slopes(n, fwfs::SignalKind::Slopes, &geo);
+  const int na = dm.actuators();
+  std::vector<float> c(na, 0.1f), phase(n * n), frame(n * n, 1.0f);
+  std::vector<float> R1(static_cast<std::size_t>(na) * full.signal_length(), 1e-3f), ref1(full.signal_length());
+  std::vector<float> R2(static_cast<std::size_t>(na) * slopes.signal_length(), 1e-3f), ref2(slopes.signal_length());
+  full.set_reconstructor(R1.data(), na, ref1.data());
+  slopes.set_reconstructor(R2.data(), na, ref2.data());
+  dm.fit(phase.data(), c.data());
+  bool ok = true;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 20; ++k) {
+      dm.phase(c.data(), phase.data());
+      dm.fit(phase.data(), c.data());
+      ok = ok && full.reconstruct(frame.data(), c.data()) && slopes.reconstruct(frame.data(), c.data());
+    }
+  });
+  std::printf("  mirror phase/fit and MVM reconstruct (%d actuators): %ld allocations in 20 x 4 calls\n", na, count);
+  check(count == 0 && ok, "no allocation in FriedMirror::phase/fit and Mvm::reconstruct");
+}
+
 void counter_sees_allocations() {
   const long count = allocations_during([] {
     std::vector<double> v(1000, 1.0);
@@ -275,6 +302,7 @@ int main() {
   fft_sizes_allocation();
   nope_no_allocation<float>();
   nope_no_allocation<double>();
+  mirror_and_mvm_no_allocation();
   shared_plan_from_threads();
   concurrent_planning();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);

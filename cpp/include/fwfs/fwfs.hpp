@@ -2,12 +2,15 @@
 //
 // Data flows one way: pupil + mask catalogue (masks.hpp) -> Sensor (sensor.hpp:
 // intensity, derivative, adjoint on preallocated FFTW buffers, fft.hpp) -> image
-// geometry and slope maps (geometry.hpp).
+// geometry and slope maps (geometry.hpp) -> reconstructors: NOPE (nope.hpp), the
+// matrix-vector product (mvm.hpp) -> the Fried mirror's commands (mirror.hpp).
 #pragma once
 
 #include "fft.hpp"
 #include "geometry.hpp"
 #include "masks.hpp"
+#include "mirror.hpp"
+#include "mvm.hpp"
 #include "nope.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"

@@ -72,6 +72,8 @@ class ImageGeometry {
   int pupil_col() const noexcept { return col0_; }
   const std::vector<Corner>& corners() const noexcept { return corners_; }
   std::size_t pupil_pixels() const noexcept { return inside_.size(); }
+  /// The pupil's pixels inside the box (row-major indices into the rows() x cols() maps).
+  const std::vector<int>& box_pupil_pixels() const noexcept { return inside_; }
   bool has_slopes() const noexcept { return !slope_x_.empty(); }
 
   /// Slope maps sx, sy (rows() x cols(), row-major, 0 outside the pupil):

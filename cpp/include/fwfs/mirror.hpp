@@ -1,0 +1,164 @@
+// fwfs/mirror.hpp -- a deformable mirror in Fried geometry (SPEC section 5).
+//
+// n x n subapertures span the pupil's bounding box on an M x M grid (pitch p = box/n
+// pixels); (n+1) x (n+1) actuators sit at the subaperture corners. An actuator is
+// active when a pupil pixel lies within one pitch of it along both axes (its bilinear
+// footprint touches the pupil). Influence functions: bilinear (default),
+//     h(y, x) = max(0, 1 - |y - ya|/p) max(0, 1 - |x - xa|/p),
+// or Gaussian with coupling c (the influence at the neighbouring actuator),
+//     h = c^(((y - ya)^2 + (x - xa)^2) / p^2), cut below 1e-4.
+// phase = H c on the whole grid; fit(phase) = argmin_c sum_pupil (H c - phase)^2 +
+// eps ||c||^2, eps = regularisation * mean(diag(H^T H)), factorised once (sparse LDL^T);
+// neither call allocates.
+#pragma once
+
+#include <Eigen/Core>
+#include <Eigen/Sparse>
+#include <Eigen/SparseCholesky>
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace fwfs {
+
+enum class Influence { Bilinear, Gaussian };
+
+/// Options of a Fried mirror. All defaults live here.
+struct MirrorOptions {
+  Influence influence = Influence::Bilinear;  ///< influence-function shape
+  double coupling = 0.15;                      ///< Gaussian: influence at the neighbouring actuator, in (0, 1)
+  double regularisation = 1e-6;                ///< fit: Tikhonov weight relative to mean diag(H^T H)
+};
+
+template <class T>
+class FriedMirror {
+ public:
+  FriedMirror(int n, int grid, const T* pupil, const MirrorOptions& opt = {}) : n_(n), m_(grid) {
+    if (n < 1) throw std::invalid_argument("n: subapertures across must be >= 1, got " + std::to_string(n));
+    if (grid < 2) throw std::invalid_argument("pupil: grid must be >= 2 pixels");
+    if (opt.influence == Influence::Gaussian && !(opt.coupling > 0 && opt.coupling < 1))
+      throw std::invalid_argument("coupling: must be in (0, 1), got " + std::to_string(opt.coupling));
+    if (!(opt.regularisation >= 0) || !std::isfinite(opt.regularisation))
+      throw std::invalid_argument("regularisation: must be finite and >= 0");
+    int r0 = grid, r1 = -1, c0 = grid, c1 = -1;
+    for (int y = 0; y < grid; ++y)
+      for (int x = 0; x < grid; ++x)
+        if (pupil[static_cast<std::size_t>(y) * grid + x] > 0) {
+          r0 = std::min(r0, y), r1 = std::max(r1, y), c0 = std::min(c0, x), c1 = std::max(c1, x);
+          pupil_.push_back(static_cast<Eigen::Index>(y) * grid + x);
+        }
+    if (pupil_.empty()) throw std::invalid_argument("pupil: has no pixel > 0");
+    const double box = std::max(r1 - r0 + 1, c1 - c0 + 1);
+    pitch_ = box / n;
+    // actuator positions [grid pixels]; pixel k's centre is at k
+    const double y0 = r0 - 0.5, x0 = c0 - 0.5;
+    for (int i = 0; i <= n; ++i)
+      for (int j = 0; j <= n; ++j) {
+        const double ya = y0 + i * pitch_, xa = x0 + j * pitch_;
+        bool touches = false;
+        for (auto k : pupil_) {
+          const double y = double(k / grid), x = double(k % grid);
+          if (std::abs(y - ya) < pitch_ && std::abs(x - xa) < pitch_) {
+            touches = true;
+            break;
+          }
+        }
+        if (touches) {
+          active_.push_back(i * (n + 1) + j);
+          pos_y_.push_back(ya);
+          pos_x_.push_back(xa);
+        }
+      }
+    // influence matrix
+    const double reach = opt.influence == Influence::Bilinear
+                             ? pitch_
+                             : pitch_ * std::sqrt(std::log(1e-4) / std::log(opt.coupling));
+    std::vector<Eigen::Triplet<double>> trip;
+    for (std::size_t a = 0; a < active_.size(); ++a) {
+      const int ylo = std::max(0, int(std::floor(pos_y_[a] - reach))), yhi = std::min(grid - 1, int(std::ceil(pos_y_[a] + reach)));
+      const int xlo = std::max(0, int(std::floor(pos_x_[a] - reach))), xhi = std::min(grid - 1, int(std::ceil(pos_x_[a] + reach)));
+      for (int y = ylo; y <= yhi; ++y)
+        for (int x = xlo; x <= xhi; ++x) {
+          const double dy = (y - pos_y_[a]) / pitch_, dx = (x - pos_x_[a]) / pitch_;
+          double v;
+          if (opt.influence == Influence::Bilinear)
+            v = std::max(0.0, 1 - std::abs(dy)) * std::max(0.0, 1 - std::abs(dx));
+          else
+            v = std::pow(opt.coupling, dy * dy + dx * dx), v = v < 1e-4 ? 0.0 : v;
+          if (v > 0) trip.emplace_back(static_cast<Eigen::Index>(y) * grid + x, static_cast<Eigen::Index>(a), v);
+        }
+    }
+    const auto na = static_cast<Eigen::Index>(active_.size());
+    Eigen::SparseMatrix<double> H(static_cast<Eigen::Index>(grid) * grid, na);
+    H.setFromTriplets(trip.begin(), trip.end());
+    H_ = H.cast<T>();
+    // the fit's normal equations on the pupil's pixels
+    Eigen::SparseMatrix<double> Hp(static_cast<Eigen::Index>(pupil_.size()), na);
+    {
+      std::vector<Eigen::Index> row_of(static_cast<std::size_t>(grid) * grid, -1);
+      for (std::size_t k = 0; k < pupil_.size(); ++k) row_of[pupil_[k]] = static_cast<Eigen::Index>(k);
+      std::vector<Eigen::Triplet<double>> tp;
+      for (Eigen::Index c = 0; c < H.outerSize(); ++c)
+        for (Eigen::SparseMatrix<double>::InnerIterator it(H, c); it; ++it)
+          if (row_of[it.row()] >= 0) tp.emplace_back(row_of[it.row()], c, it.value());
+      Hp.setFromTriplets(tp.begin(), tp.end());
+    }
+    hpt_ = Hp.transpose();
+    Eigen::SparseMatrix<double> A = hpt_ * Hp;
+    const double eps = opt.regularisation * A.diagonal().mean();
+    for (Eigen::Index i = 0; i < na; ++i) A.coeffRef(i, i) += eps;
+    ldlt_.compute(A);
+    if (ldlt_.info() != Eigen::Success)
+      throw std::runtime_error("FriedMirror: the fit's normal matrix could not be factorised");
+    inv_d_ = ldlt_.vectorD().cwiseInverse();  // vectorD() returns a copy: taken once, here
+    phase_p_.resize(static_cast<Eigen::Index>(pupil_.size()));
+    rhs_.resize(na);
+    tmp_.resize(na);
+  }
+
+  int subapertures() const noexcept { return n_; }
+  int grid() const noexcept { return m_; }
+  double pitch() const noexcept { return pitch_; }  ///< [grid pixels]
+  int actuators() const noexcept { return static_cast<int>(active_.size()); }
+  /// Index i (n+1) + j on the (n+1) x (n+1) actuator grid of each active actuator.
+  const std::vector<int>& active() const noexcept { return active_; }
+  const std::vector<double>& positions_y() const noexcept { return pos_y_; }
+  const std::vector<double>& positions_x() const noexcept { return pos_x_; }
+  const Eigen::SparseMatrix<T, Eigen::RowMajor>& influence() const noexcept { return H_; }
+
+  /// Mirror phase H c on the whole grid (M*M) for commands c (actuators()).
+  void phase(const T* commands, T* out) const noexcept {
+    Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out, H_.rows());
+    o.noalias() = H_ * Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(commands, H_.cols());
+  }
+
+  /// Least-squares commands for a phase (M*M) over the pupil's pixels.
+  void fit(const T* phase, T* commands) noexcept {
+    for (std::size_t k = 0; k < pupil_.size(); ++k) phase_p_[static_cast<Eigen::Index>(k)] = phase[pupil_[k]];
+    rhs_.noalias() = hpt_ * phase_p_;
+    // x = P^T L^-T D^-1 L^-1 P b, written out so that nothing is allocated
+    const auto& perm = ldlt_.permutationP().indices();
+    for (Eigen::Index i = 0; i < rhs_.size(); ++i) tmp_[perm[i]] = rhs_[i];
+    ldlt_.matrixL().solveInPlace(tmp_);
+    tmp_.array() *= inv_d_.array();
+    ldlt_.matrixU().solveInPlace(tmp_);
+    for (Eigen::Index i = 0; i < rhs_.size(); ++i) commands[i] = static_cast<T>(tmp_[perm[i]]);
+  }
+
+ private:
+  int n_, m_;
+  double pitch_ = 1;
+  std::vector<Eigen::Index> pupil_;
+  std::vector<int> active_;
+  std::vector<double> pos_y_, pos_x_;
+  Eigen::SparseMatrix<T, Eigen::RowMajor> H_;
+  Eigen::SparseMatrix<double> hpt_;
+  Eigen::SimplicialLDLT<Eigen::SparseMatrix<double>> ldlt_;
+  Eigen::VectorXd phase_p_, rhs_, tmp_, inv_d_;
+};
+
+}  // namespace fwfs

@@ -1,0 +1,117 @@
+"""The deformable mirror in Fried geometry (SPEC section 5), from the C++ core.
+
+``n x n`` subapertures span the pupil's bounding box on its grid (pitch = box/n
+pixels); ``(n+1) x (n+1)`` actuators sit at the subaperture corners, the active ones
+being those whose bilinear footprint touches the pupil. On the detector-sampled grid
+of a sensor with a D-pixel pupil, ``n = D`` puts one actuator at every pixel corner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _core
+from ._checks import integer, out_array, real_array, real_number
+
+__all__ = ["FriedDM"]
+
+
+class FriedDM:
+    """Fried-geometry mirror.
+
+    n: subapertures across the pupil. pupil: (M, M) real array (any grid: detector-sampled
+    for a reconstructor, finer for a simulator). influence: ``"bilinear"`` (default) or
+    ``"gaussian"`` with `coupling` (influence at the neighbouring actuator, in (0, 1)).
+    regularisation: Tikhonov weight of the fit, relative to the mean of diag(H^T H).
+    Phases in [rad] per unit command.
+    """
+
+    def __init__(self, n: int, pupil, influence: str = "bilinear", coupling: float | None = None,
+                 regularisation: float = 1e-6, dtype="float64"):
+        n = integer("n", n, minimum=1)
+        p = np.asarray(pupil)
+        if p.ndim != 2 or p.shape[0] != p.shape[1] or p.shape[0] < 2:
+            raise ValueError(f"pupil: expected a square (M, M) real array, got shape {p.shape}")
+        self._dtype = np.dtype(dtype)
+        if self._dtype not in (np.float32, np.float64):
+            raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
+        pupil = real_array("pupil", p, p.shape, self._dtype)
+        if influence not in ("bilinear", "gaussian"):
+            raise ValueError(f"influence: expected 'bilinear' or 'gaussian', got {influence!r}")
+        if influence == "gaussian":
+            if coupling is None:
+                coupling = 0.15
+            coupling = real_number("coupling", coupling, minimum=0.0, maximum=1.0, strict_minimum=True)
+            if coupling >= 1.0:
+                raise ValueError(f"coupling: expected a number in (0, 1), got {coupling}")
+        elif coupling is not None:
+            raise ValueError("coupling: only the 'gaussian' influence takes a coupling")
+        regularisation = real_number("regularisation", regularisation, minimum=0.0)
+        cls = _core.FriedMirrorF32 if self._dtype == np.float32 else _core.FriedMirrorF64
+        self._core = cls(n, pupil, influence, 0.15 if coupling is None else coupling, regularisation)
+        self._n, self._M = n, p.shape[0]
+        self._pupil = pupil
+        self.influence, self.coupling = influence, coupling
+
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def actuators(self) -> int:
+        """Number of active actuators (the length of a command vector)."""
+        return self._core.actuators
+
+    @property
+    def pitch(self) -> float:
+        """Actuator pitch [grid pixels]."""
+        return self._core.pitch
+
+    @property
+    def active(self) -> np.ndarray:
+        """(n+1, n+1) boolean map of the active actuators."""
+        a = np.zeros((self._n + 1) ** 2, bool)
+        a[np.asarray(self._core.active)] = True
+        return a.reshape(self._n + 1, self._n + 1)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(actuators, 2) actuator positions (y, x) [grid pixels]."""
+        return np.stack([self._core.positions_y, self._core.positions_x], axis=1)
+
+    @property
+    def pupil(self) -> np.ndarray:
+        return self._pupil.copy()
+
+    def phase(self, commands, out=None) -> np.ndarray:
+        """Mirror phase on the whole (M, M) grid [rad] for `commands` (actuators,)."""
+        c = real_array("commands", commands, (self.actuators,), self._dtype)
+        out = np.empty((self._M, self._M), self._dtype) if out is None else \
+            out_array("out", out, (self._M, self._M), self._dtype)
+        self._core.phase(c, out)
+        return out
+
+    def fit(self, phase) -> np.ndarray:
+        """Least-squares commands for a phase (M, M) [rad] over the pupil's pixels."""
+        ph = real_array("phase", phase, (self._M, self._M), self._dtype)
+        out = np.empty(self.actuators, self._dtype)
+        self._core.fit(ph, out)
+        return out
+
+    def laplacian(self) -> np.ndarray:
+        """(actuators, actuators) discrete Laplacian on the actuator grid: 4 on the
+        diagonal, -1 for each active 4-neighbour (inactive neighbours count as 0)."""
+        idx = np.asarray(self._core.active)
+        k = self._n + 1
+        where = {int(v): i for i, v in enumerate(idx)}
+        L = 4.0 * np.eye(idx.size)
+        for i, v in enumerate(idx):
+            r, c = divmod(int(v), k)
+            for rr, cc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                j = where.get(rr * k + cc) if 0 <= rr < k and 0 <= cc < k else None
+                if j is not None:
+                    L[i, j] = -1.0
+        return L
+
+    def __repr__(self) -> str:
+        return f"FriedDM(n={self._n}, actuators={self.actuators}, influence={self.influence!r})"

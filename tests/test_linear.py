@@ -1,0 +1,163 @@
+"""The Fried mirror, the zonal MVM and NOPE seeded by it (issue 4, first part) on a
+pyramid in the linear regime: N = 64, D = 16 detector pixels, a 17 x 17 mirror."""
+
+import numpy as np
+import pytest
+
+import fwfs_rt
+from fwfs_rt.atmosphere import von_karman_phase
+from fwfs_rt.metrics import add_photon_noise, relative_rms_error
+
+from conftest import CATALOGUE, D, N
+
+
+@pytest.fixture(scope="module")
+def setup(pupil):
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    mvm = fwfs_rt.MVM(sensor, dm, regularisation=1e-2)
+    return sensor, dm, mvm
+
+
+def truth(pupil, seed):
+    return von_karman_phase(N, D, rms=0.1, seed=seed) * (pupil > 0)
+
+
+def test_fried_geometry_and_bilinear_influence(pupil):
+    dm = fwfs_rt.FriedDM(D, pupil)
+    assert dm.pitch == 1.0 and dm.active.shape == (D + 1, D + 1)
+    assert dm.actuators == dm.active.sum() and dm.active[D // 2, D // 2]
+    assert not dm.active[0, 0]                   # the disc's corner is outside
+    pos = dm.positions
+    assert np.allclose(pos % 1.0, 0.5)           # at pixel corners
+    c = np.zeros(dm.actuators)
+    j = int(np.argmin(np.sum((pos - (N / 2 - 0.5)) ** 2, axis=1)))
+    c[j] = 1.0
+    ph = dm.phase(c)
+    # bilinear at half a pitch: 1/4 on the 4 pixels around the corner, 0 elsewhere
+    assert np.isclose(ph.sum(), 1.0) and np.isclose(ph.max(), 0.25) and np.count_nonzero(ph) == 4
+
+
+def test_gaussian_influence_has_the_coupling(pupil):
+    fine = fwfs_rt.disc_pupil(80, 64)
+    dm = fwfs_rt.FriedDM(8, fine, influence="gaussian", coupling=0.2)
+    c = np.zeros(dm.actuators)
+    c[dm.actuators // 2] = 1.0
+    ph = dm.phase(c)
+    ya, xa = dm.positions[dm.actuators // 2]
+    yy, xx = np.mgrid[:80, :80]
+    expected = 0.2 ** (((yy - ya) ** 2 + (xx - xa) ** 2) / dm.pitch ** 2)
+    expected[expected < 1e-4] = 0.0
+    np.testing.assert_allclose(ph, expected, atol=1e-12)
+
+
+def test_fit_reproduces_mirror_shapes(pupil, rng):
+    dm = fwfs_rt.FriedDM(D, pupil)
+    c = rng.normal(size=dm.actuators)
+    ph = dm.phase(c)
+    on = pupil > 0
+    back = dm.phase(dm.fit(ph))
+    # the fit's Tikhonov term (1e-6 relative) biases it at the 1e-5 level at most
+    assert np.max(np.abs(back - ph)[on]) < 1e-4 * np.max(np.abs(ph))
+
+
+def test_interaction_matrix_is_the_derivative_on_the_influence_functions(setup, pupil):
+    sensor, dm, mvm = setup
+    flat = np.zeros((N, N))
+    flux = sensor.intensity(flat).sum()
+    for j in (0, dm.actuators // 3, dm.actuators // 2):
+        c = np.zeros(dm.actuators)
+        c[j] = 1.0
+        # full-frame signal s = I / sum I: for a phase mask sum I'h = 0, so ds = I'h / sum I
+        expected = sensor.derivative(flat, dm.phase(c)).ravel() / flux
+        err = np.linalg.norm(mvm.interaction[:, j] - expected) / np.linalg.norm(expected)
+        assert err < 1e-3, err   # push-pull at 0.01 rad: second-order error ~ 1e-4
+
+
+def test_mvm_noise_free_and_noise_tuned(setup, pupil):
+    sensor, dm, mvm = setup
+    on = pupil > 0
+    t = truth(pupil, 3)
+    fitting = relative_rms_error(dm.phase(dm.fit(t)), t, pupil)
+    assert fitting < 1e-3   # one actuator per pixel corner: the mirror fits almost exactly
+    # noise-free, weak regularisation: the error is the pyramid's non-linearity at
+    # 0.1 rad (second-order terms, ~rms/2 = 5 % at most), far above the fitting error
+    mvm.retune(1e-4)
+    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.05
+    # photon noise (1e4 photons per pupil pixel): tune a on one phase, judge on another;
+    # the bound adds to the noise-free error the noise propagated through R (~6 %)
+    rng = np.random.default_rng(0)
+    tune = truth(pupil, 4)
+    noisy_tune = add_photon_noise(sensor.intensity(tune), 1e4, rng)
+    grid = [1e-4, 1e-3, 1e-2, 1e-1, 1.0]
+    errors = []
+    for a in grid:
+        mvm.retune(a)
+        errors.append(relative_rms_error(mvm.phase(noisy_tune), tune, pupil))
+    best = grid[int(np.argmin(errors))]
+    mvm.retune(best)
+    noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
+    e_tuned = relative_rms_error(mvm.phase(noisy), t, pupil)
+    mvm.retune(1e-4)
+    e_untuned = relative_rms_error(mvm.phase(noisy), t, pupil)
+    mvm.retune(1e-2)
+    assert e_tuned < 0.12 and e_tuned <= e_untuned, (best, e_tuned, e_untuned)
+    assert np.all(np.isfinite(mvm.phase(noisy)))
+
+
+def test_slopes_signal_mvm(pupil):
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    mvm = fwfs_rt.MVM(sensor, dm, regularisation=1e-3, signal="slopes")
+    assert mvm.interaction.shape == (2 * int((pupil > 0).sum()), dm.actuators)
+    t = truth(pupil, 5)
+    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.05
+
+
+def test_mvm_seeded_nope(setup, pupil):
+    sensor, dm, mvm = setup
+    t = truth(pupil, 6)
+    frame = sensor.intensity(t)
+    e_mvm = relative_rms_error(mvm.phase(frame), t, pupil)
+    e_flat = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5).reconstruct(frame).phase, t, pupil)
+    seeded = fwfs_rt.Nope(sensor, iterations=5, seed=mvm, warm_start=True)
+    e_seed = relative_rms_error(seeded.reconstruct(frame).phase, t, pupil)
+    assert e_seed < 0.5 * e_mvm and e_seed < 0.5 * e_flat, (e_seed, e_mvm, e_flat)
+    assert seeded.has_warm_state
+    bad = frame.copy()
+    bad[0, 0] = np.nan     # the seed is skipped, the core reports the frame
+    assert seeded.reconstruct(bad).status == "non_finite_frame"
+
+
+def test_save_and_load(setup, tmp_path, pupil):
+    sensor, dm, mvm = setup
+    path = tmp_path / "mvm.npz"
+    mvm.save(path)
+    again = fwfs_rt.MVM.load(path, sensor, dm)
+    frame = sensor.intensity(truth(pupil, 7))
+    np.testing.assert_array_equal(again.reconstruct(frame), mvm.reconstruct(frame))
+    with pytest.raises(ValueError, match="path"):
+        fwfs_rt.MVM.load(path, sensor, fwfs_rt.FriedDM(D // 2, pupil))
+
+
+def test_bad_input(setup, pupil):
+    sensor, dm, mvm = setup
+    with pytest.raises(ValueError, match="n"):
+        fwfs_rt.FriedDM(0, pupil)
+    with pytest.raises(ValueError, match="influence"):
+        fwfs_rt.FriedDM(D, pupil, influence="zonal")
+    with pytest.raises(ValueError, match="coupling"):
+        fwfs_rt.FriedDM(D, pupil, coupling=0.2)
+    with pytest.raises(ValueError, match="coupling"):
+        fwfs_rt.FriedDM(D, pupil, influence="gaussian", coupling=1.5)
+    with pytest.raises(ValueError, match="commands"):
+        dm.phase(np.zeros(dm.actuators + 1))
+    with pytest.raises(ValueError, match="signal"):
+        fwfs_rt.MVM(sensor, dm, signal="modal")
+    flat = fwfs_rt.Sensor(pupil, CATALOGUE["flattened_pyramid"], dtype="float64")
+    with pytest.raises(ValueError, match="not separated"):
+        fwfs_rt.MVM(flat, dm, signal="slopes")
+    with pytest.raises(ValueError, match="frame"):
+        mvm.reconstruct(np.full((N, N), np.nan))
+    with pytest.raises(ValueError, match="seed"):
+        fwfs_rt.Nope(sensor, seed="mvm")
