@@ -76,7 +76,6 @@ def test_interaction_matrix_is_the_derivative_on_the_influence_functions(setup, 
 
 def test_mvm_noise_free_and_noise_tuned(setup, pupil):
     sensor, dm, mvm = setup
-    on = pupil > 0
     t = truth(pupil, 3)
     fitting = relative_rms_error(dm.phase(dm.fit(t)), t, pupil)
     assert fitting < 1e-3   # one actuator per pixel corner: the mirror fits almost exactly
@@ -161,3 +160,45 @@ def test_bad_input(setup, pupil):
         mvm.reconstruct(np.full((N, N), np.nan))
     with pytest.raises(ValueError, match="seed"):
         fwfs_rt.Nope(sensor, seed="mvm")
+
+
+def test_cured_is_exact_on_fried_differences(pupil):
+    """CuReD (both diagonal passes, domain decomposition) on exact Fried differences
+    returns the mirror's own fit: the reconstructor adds nothing to the fitting error."""
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    pc = fwfs_rt.PCuReD(sensor, dm, training=1)
+    t = truth(pupil, 8)
+    dx, dy = pc._fried_differences(t)
+    fitted = dm.phase(dm.fit(t))
+    for domains in (1, 2, 4):
+        core = fwfs_rt._core.PcuredF64(D, [int(v) for v in pc._valid.ravel()],
+                                       [int(v) for v in pc._grid_index], [1.0], [1.0], domains)
+        out = np.empty(dm.actuators)
+        core.reconstruct(np.ascontiguousarray(dx * pc._valid), np.ascontiguousarray(dy * pc._valid), out)
+        # equal to the fit up to piston and the unseen waffle (both removed by comparing
+        # piston-free phases; waffle is not in a smooth phase's fit)
+        assert relative_rms_error(dm.phase(out), fitted, pupil) < 1e-6, domains
+
+
+def test_pcured_variants_and_seeded_nope(pupil):
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    calibrated = fwfs_rt.PCuReD(sensor, dm)
+    derived = fwfs_rt.PCuReD(sensor, dm, taps="derived")
+    rng = np.random.default_rng(2)
+    t = truth(pupil, 7)
+    noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
+    e_cal = relative_rms_error(calibrated.phase(noisy), t, pupil)
+    e_der = relative_rms_error(derived.phase(noisy), t, pupil)
+    # measured: calibrated ~0.4, derived ~1.0 (the roof model misses the unmodulated
+    # pyramid's response); the calibrated taps must be clearly better
+    assert e_cal < 0.6 and e_cal < 0.7 * e_der, (e_cal, e_der)
+    e_flat = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5).reconstruct(noisy).phase, t, pupil)
+    e_seed = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5, seed=calibrated)
+                                .reconstruct(noisy).phase, t, pupil)
+    assert e_seed < e_cal and e_seed < e_flat, (e_seed, e_cal, e_flat)
+    with pytest.raises(ValueError, match="taps"):
+        fwfs_rt.PCuReD(sensor, dm, taps="learned")
+    with pytest.raises(ValueError, match="dm"):
+        fwfs_rt.PCuReD(sensor, fwfs_rt.FriedDM(D // 2, pupil))

@@ -356,6 +356,35 @@ void bind_mvm(py::module_& m, const char* name) {
 }
 
 template <class T>
+void bind_pcured(py::module_& m, const char* name) {
+  using P = fwfs::Pcured<T>;
+  py::class_<P>(m, name, "PCuReD (see fwfs/pcured.hpp); use fwfs_rt.PCuReD.")
+      .def(py::init<int, const std::vector<int>&, const std::vector<int>&, std::vector<double>, std::vector<double>,
+                    int>(),
+           py::arg("n"), py::arg("valid"), py::arg("active"), py::arg("taps_x"), py::arg("taps_y"),
+           py::arg("domains") = 1)
+      .def_property_readonly("actuators", &P::actuators)
+      .def("reconstruct",
+           [](P& p, const Arr<T>& sx, const Arr<T>& sy, Arr<T>& out) {
+             const int n = square_size(sx, "sx");
+             require_square(sy, n, "sy");
+             if (out.ndim() != 1 || out.shape(0) != p.actuators()) throw std::invalid_argument("out: wrong length");
+             const T *x = sx.data(), *y = sy.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             p.reconstruct(x, y, o);
+           },
+           py::arg("sx"), py::arg("sy"), py::arg("out"))
+      .def("time_calls",
+           [](P& p, const Arr<T>& sx, const Arr<T>& sy, int calls) {
+             std::vector<T> out(static_cast<std::size_t>(p.actuators()));
+             const T *x = sx.data(), *y = sy.data();
+             return time_calls(calls, [&] { p.reconstruct(x, y, out.data()); });
+           },
+           py::arg("sx"), py::arg("sy"), py::arg("calls"));
+}
+
+template <class T>
 void bind_fft(py::module_& m, const char* name) {
   using F = fwfs::Fft2<T>;
   using C = std::complex<T>;
@@ -467,6 +496,8 @@ PYBIND11_MODULE(_core, m) {
   bind_mirror<double>(m, "FriedMirrorF64");
   bind_mvm<float>(m, "MvmF32");
   bind_mvm<double>(m, "MvmF64");
+  bind_pcured<float>(m, "PcuredF32");
+  bind_pcured<double>(m, "PcuredF64");
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
 }

@@ -20,7 +20,7 @@ from ._checks import real_array, real_number
 from .mirror import FriedDM
 from .sensor import Sensor
 
-__all__ = ["MVM"]
+__all__ = ["MVM", "PCuReD"]
 
 SIGNALS = ("full-frame", "slopes")
 
@@ -148,3 +148,136 @@ class MVM:
         self._calib = self._make_core(np.float64)
         self._install()
         return self
+
+
+class PCuReD:
+    """PCuReD: pyramid slopes -> Shack-Hartmann-like Fried differences (row-/column-wise
+    taps) -> CuReD with domain decomposition -> mirror commands (``pcured.hpp``).
+
+    The preprocessing kernel. In the linearised roof model (the pyramid seen as two
+    crossed roofs, Shatokhina 2013), the x-slope along a pupil chord is the finite
+    Hilbert transform of the phase's x-derivative, ``sx(x) = (1/pi) p.v. int phi_x(t) /
+    (x - t) dt``; on the whole line ``H^-1 = -H``, so the derivative is ``-H sx``, whose
+    discrete kernel on the pixel grid is ``h_k = -g / (pi k)`` (k != 0, h_0 = 0), ``g``
+    the sensor's gain (our slope normalisation and sampling fix it only approximately, so
+    it is fitted: one number). ``taps="derived"`` uses that kernel truncated to
+    ``|k| <= half_length``. Its flaws for an unmodulated pyramid — the roof model drops
+    much of the pyramid's response and the chord ends, and neighbouring pupil images
+    leak into each other — are why ``taps="calibrated"`` (default) keeps the structure (a
+    row kernel for sx, a column kernel for sy, ``2 half_length + 1`` taps each) but fits
+    the taps by least squares on the sensor model: von Karman training phases of
+    `training_rms`, the frames with photon noise of `photons` per pupil pixel (None:
+    noise-free), targets the Fried differences of the mirror's fit to each phase. Longer
+    kernels capture more of the Hilbert tail (better accuracy) at 2 multiply-adds per
+    tap per subaperture; the cost stays O(n_a).
+    """
+
+    def __init__(self, sensor: Sensor, dm: FriedDM, taps: str = "calibrated",
+                 half_length: int = 4, domains: int = 1, training: int = 20,
+                 training_rms: float = 0.1, photons: float | None = 1e4, seed: int = 12345):
+        from ._checks import integer
+
+        if not isinstance(sensor, Sensor):
+            raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
+        if not isinstance(dm, FriedDM):
+            raise ValueError(f"dm: expected a fwfs_rt.FriedDM, got {type(dm).__name__}")
+        if taps not in ("calibrated", "derived"):
+            raise ValueError(f"taps: expected 'calibrated' or 'derived', got {taps!r}")
+        im = sensor.images                       # ValueError when not separated
+        rows, cols = im.shape
+        if rows != cols or dm.n != rows or dm.pupil.shape != (sensor.N, sensor.N):
+            raise ValueError(f"dm: expected a FriedDM with n = {rows} subapertures on the "
+                             f"sensor's grid (one per pupil pixel of the slope maps)")
+        self.half_length = integer("half_length", half_length, minimum=0)
+        self.domains = integer("domains", domains, minimum=1, maximum=rows)
+        self.sensor, self.dm, self.kind = sensor, dm, taps
+        self.n = rows
+        r0, c0 = im.pupil_corner
+        self._valid = (sensor.pupil[r0:r0 + rows, c0:c0 + cols] > 0)
+        self.reference = [s.astype(np.float64) for s in sensor.slopes(sensor.intensity(np.zeros((sensor.N,) * 2)))]
+        self._grid_index = np.asarray(dm._core.active)
+        rng = np.random.default_rng(seed)
+        train = self._training(integer("training", training, minimum=1),
+                               real_number("training_rms", training_rms, minimum=0.0, strict_minimum=True),
+                               photons, rng)
+        if taps == "calibrated":
+            self.taps_x = self._fit_taps(train, axis=1)
+            self.taps_y = self._fit_taps(train, axis=0)
+        else:
+            k = np.arange(-self.half_length, self.half_length + 1)
+            base = np.where(k == 0, 0.0, -1.0 / (np.pi * np.where(k == 0, 1, k)))
+            self.taps_x = base * self._gain(train, base, axis=1)
+            self.taps_y = base * self._gain(train, base, axis=0)
+        self._core = _core.PcuredF32(self.n, [int(v) for v in self._valid.ravel()],
+                                     [int(v) for v in self._grid_index], list(self.taps_x),
+                                     list(self.taps_y), self.domains)
+
+    # ---- calibration --------------------------------------------------------------
+    def _slopes(self, frame):
+        sx, sy = self.sensor.slopes(frame)
+        return sx - self.reference[0], sy - self.reference[1]
+
+    def _fried_differences(self, phase):
+        """Fried differences (dx, dy) on the subaperture grid of the mirror's fit."""
+        c = np.zeros((self.n + 1) ** 2)
+        c[self._grid_index] = self.dm.fit(phase)
+        c = c.reshape(self.n + 1, self.n + 1)
+        dx = 0.5 * ((c[:-1, 1:] - c[:-1, :-1]) + (c[1:, 1:] - c[1:, :-1]))
+        dy = 0.5 * ((c[1:, :-1] - c[:-1, :-1]) + (c[1:, 1:] - c[:-1, 1:]))
+        return dx, dy
+
+    def _training(self, count, rms, photons, rng):
+        from .atmosphere import von_karman_phase
+        from .metrics import add_photon_noise
+
+        N, D = self.sensor.N, self.n
+        pupil = self.sensor.pupil
+        out = []
+        for t in range(count):
+            phi = von_karman_phase(N, D, rms=rms, seed=int(rng.integers(1 << 31))) * (pupil > 0)
+            frame = self.sensor.intensity(phi).astype(np.float64)
+            if photons is not None:
+                frame = add_photon_noise(frame, photons, rng)
+            out.append((self._slopes(frame), self._fried_differences(phi)))
+        return out
+
+    def _design(self, slope, axis):
+        """Columns: the slope map shifted by k along `axis`, valid pixels only."""
+        L = self.half_length
+        v = self._valid
+        cols = []
+        for k in range(-L, L + 1):
+            s = np.zeros_like(slope)
+            m = np.zeros_like(v)
+            if axis == 1:
+                src = slice(max(0, k), self.n + min(0, k))
+                dst = slice(max(0, -k), self.n + min(0, -k))
+                s[:, dst], m[:, dst] = slope[:, src], v[:, src]
+            else:
+                src = slice(max(0, k), self.n + min(0, k))
+                dst = slice(max(0, -k), self.n + min(0, -k))
+                s[dst, :], m[dst, :] = slope[src, :], v[src, :]
+            cols.append((s * m)[v])
+        return np.stack(cols, axis=1)
+
+    def _fit_taps(self, train, axis):
+        A = np.concatenate([self._design(sl[1 - axis], axis) for sl, _ in train])
+        b = np.concatenate([d[1 - axis][self._valid] for _, d in train])
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+
+    def _gain(self, train, base, axis):
+        A = np.concatenate([self._design(sl[1 - axis], axis) @ base for sl, _ in train])
+        b = np.concatenate([d[1 - axis][self._valid] for _, d in train])
+        return float(A @ b / (A @ A))
+
+    # ---- application ----------------------------------------------------------------
+    def reconstruct(self, frame) -> np.ndarray:
+        """Mirror commands (float32, actuators) for a frame (N, N)."""
+        sx, sy = self._slopes(frame)
+        out = np.empty(self.dm.actuators, np.float32)
+        self._core.reconstruct(np.ascontiguousarray(sx, np.float32), np.ascontiguousarray(sy, np.float32), out)
+        return out
+
+    def phase(self, frame) -> np.ndarray:
+        """The mirror phase [rad] of the reconstructed commands, on the sensor's grid."""
+        return self.dm.phase(self.reconstruct(frame).astype(self.dm._dtype))

@@ -207,16 +207,23 @@ void mirror_and_mvm_no_allocation() {
   full.set_reconstructor(R1.data(), na, ref1.data());
   slopes.set_reconstructor(R2.data(), na, ref2.data());
   dm.fit(phase.data(), c.data());
+  std::vector<int> valid(12 * 12);
+  for (int i = 0; i < 12; ++i)
+    for (int j = 0; j < 12; ++j) valid[i * 12 + j] = pupil[(i + 18) * n + (j + 18)] > 0;
+  fwfs::Pcured<float> pcured(12, valid, dm.active(), {-0.2, 1.0, -0.2}, {-0.2, 1.0, -0.2}, 2);
+  std::vector<float> sx(144, 0.01f), sy(144, -0.02f);
   bool ok = true;
   const long count = allocations_during([&] {
     for (int k = 0; k < 20; ++k) {
       dm.phase(c.data(), phase.data());
       dm.fit(phase.data(), c.data());
       ok = ok && full.reconstruct(frame.data(), c.data()) && slopes.reconstruct(frame.data(), c.data());
+      pcured.reconstruct(sx.data(), sy.data(), c.data());
     }
   });
-  std::printf("  mirror phase/fit and MVM reconstruct (%d actuators): %ld allocations in 20 x 4 calls\n", na, count);
-  check(count == 0 && ok, "no allocation in FriedMirror::phase/fit and Mvm::reconstruct");
+  std::printf("  mirror phase/fit, MVM and PCuReD reconstruct (%d actuators): %ld allocations in 20 x 5 calls\n",
+              na, count);
+  check(count == 0 && ok, "no allocation in FriedMirror::phase/fit, Mvm::reconstruct and Pcured::reconstruct");
 }
 
 void counter_sees_allocations() {

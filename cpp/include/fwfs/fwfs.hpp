@@ -12,5 +12,6 @@
 #include "mirror.hpp"
 #include "mvm.hpp"
 #include "nope.hpp"
+#include "pcured.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"

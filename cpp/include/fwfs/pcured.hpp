@@ -1,0 +1,267 @@
+// fwfs/pcured.hpp -- PCuReD: preprocessed cumulative reconstructor with domain
+// decomposition (Shatokhina, Obereder, Ramlau 2013; SPEC section 5).
+//
+// Input: the pupils-only slope maps sx, sy of a separated-image sensor on its n x n
+// subaperture grid (one subaperture per pupil pixel of the slope maps), reference
+// subtracted. Output: commands on the active actuators of the Fried mirror whose
+// (n+1) x (n+1) corners surround those subapertures.
+//
+// 1. Preprocessing (row- and column-wise, along pupil chords): dx(i, j) = sum_k hx_k
+//    sx(i, j + k), dy(i, j) = sum_k hy_k sy(i + k, j), taps of odd length centred on
+//    k = 0, only valid subapertures counted. The taps turn pyramid slopes into
+//    Shack-Hartmann-like Fried differences dx = ((c[i][j+1] - c[i][j]) + (c[i+1][j+1] -
+//    c[i+1][j])) / 2 (and dy likewise); fwfs_rt.PCuReD derives or calibrates them.
+// 2. CuReD on each of d x d sub-domains. In Fried geometry the two diagonal
+//    combinations are exact actuator differences: a = dx + dy = c[i+1][j+1] - c[i][j] and
+//    b = dx - dy = c[i][j+1] - c[i+1][j]. First pass: cumulative sums of a along every
+//    down-right diagonal line of actuators (one segment per unbroken run), then each
+//    segment is connected to the already-placed line two steps before it (the same
+//    sub-lattice) by the mean mismatch of the b differences linking them (a second,
+//    backward sweep places segments with no link behind them). Second pass: the same
+//    with b along the down-left lines and a linking. Each pass's two sub-lattices
+//    (i + j even and odd: the unseen waffle mode separates them) get zero mean; the two
+//    passes are averaged.
+// 3. Domains share their boundary actuators: domains are placed in raster order, each
+//    shifted so that its shared actuators match, on average, those already placed;
+//    shared actuators take the mean. Piston is removed at the end.
+// Everything is O(n_a) and runs in buffers made at construction.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace fwfs {
+
+template <class T>
+class Pcured {
+ public:
+  /// n: subapertures across; valid: n*n flags (row-major); active: indices i (n+1) + j of
+  /// the mirror's active actuators (FriedMirror::active); taps: odd lengths; domains: per axis.
+  Pcured(int n, const std::vector<int>& valid, const std::vector<int>& active, std::vector<double> taps_x,
+         std::vector<double> taps_y, int domains = 1)
+      : n_(n), k_(n + 1), valid_(valid), active_(active), hx_(std::move(taps_x)), hy_(std::move(taps_y)) {
+    if (n < 2) throw std::invalid_argument("n: needs at least 2 subapertures across");
+    if (valid_.size() != static_cast<std::size_t>(n) * n) throw std::invalid_argument("valid: needs n*n flags");
+    if (hx_.size() % 2 == 0 || hy_.size() % 2 == 0) throw std::invalid_argument("taps: lengths must be odd");
+    if (domains < 1 || domains > n) throw std::invalid_argument("domains: must be in [1, n]");
+    for (int a : active_)
+      if (a < 0 || a >= k_ * k_) throw std::invalid_argument("active: index outside the actuator grid");
+    for (int d = 0; d <= domains; ++d) cuts_.push_back(d * n / domains);
+    const std::size_t nn = static_cast<std::size_t>(n) * n, kk = static_cast<std::size_t>(k_) * k_;
+    dx_.assign(nn, 0), dy_.assign(nn, 0);
+    seg_.assign(kk, 0), val_.assign(kk, 0), seg_line_.assign(kk, 0), seg_off_.assign(kk, 0);
+    seg_set_.assign(kk, 0), seg_first_.assign(kk, 0);
+    part_.assign(kk, 0), part2_.assign(kk, 0), count_.assign(kk, 0), count2_.assign(kk, 0);
+    acc_.assign(kk, 0), hits_.assign(kk, 0), placed_.assign(kk, 0);
+  }
+
+  int actuators() const noexcept { return static_cast<int>(active_.size()); }
+
+  /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference subtracted).
+  void reconstruct(const T* sx, const T* sy, T* commands) noexcept {
+    preprocess(sx, sy);
+    std::fill(acc_.begin(), acc_.end(), 0.0);
+    std::fill(hits_.begin(), hits_.end(), 0);
+    std::fill(placed_.begin(), placed_.end(), 0);
+    const int d = static_cast<int>(cuts_.size()) - 1;
+    for (int bi = 0; bi < d; ++bi)
+      for (int bj = 0; bj < d; ++bj) domain(cuts_[bi], cuts_[bi + 1], cuts_[bj], cuts_[bj + 1]);
+    double mean = 0;
+    for (std::size_t a = 0; a < active_.size(); ++a) {
+      const int g = active_[a];
+      commands[a] = static_cast<T>(hits_[g] ? acc_[g] / hits_[g] : 0.0);
+      mean += commands[a];
+    }
+    mean /= static_cast<double>(std::max<std::size_t>(1, active_.size()));
+    for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
+  }
+
+ private:
+  bool ok(int i, int j) const noexcept { return i >= 0 && j >= 0 && i < n_ && j < n_ && valid_[i * n_ + j]; }
+
+  void preprocess(const T* sx, const T* sy) noexcept {
+    const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
+    for (int i = 0; i < n_; ++i)
+      for (int j = 0; j < n_; ++j) {
+        double vx = 0, vy = 0;
+        if (ok(i, j)) {
+          for (int t = -hx; t <= hx; ++t)
+            if (ok(i, j + t)) vx += hx_[t + hx] * sx[i * n_ + j + t];
+          for (int t = -hy; t <= hy; ++t)
+            if (ok(i + t, j)) vy += hy_[t + hy] * sy[(i + t) * n_ + j];
+        }
+        dx_[i * n_ + j] = vx, dy_[i * n_ + j] = vy;
+      }
+  }
+
+  // One CuReD pass over the domain's corners (rows r0..r1, columns c0..c1). dir = +1:
+  // lines of constant j - i carry a; dir = -1: lines of constant i + j carry -b (from
+  // (i, j+1) to (i+1, j)). Writes values into part (count = 1 where placed), each
+  // sub-lattice with zero mean.
+  void pass(int dir, int r0, int r1, int c0, int c1, std::vector<double>& part, std::vector<int>& count) noexcept {
+    auto sub = [&](int i, int j) { return i >= r0 && i < r1 && j >= c0 && j < c1 && ok(i, j); };
+    auto a = [&](int i, int j) { return dx_[i * n_ + j] + dy_[i * n_ + j]; };
+    auto b = [&](int i, int j) { return dx_[i * n_ + j] - dy_[i * n_ + j]; };
+    const int lo = dir > 0 ? c0 - r1 : r0 + c0, hi = dir > 0 ? c1 - r0 : r1 + c1;
+    int segments = 0;
+    // walk every line: segments and their cumulative values
+    for (int q = lo; q <= hi; ++q)
+      for (int i = r0; i <= r1; ++i) {
+        const int j = dir > 0 ? i + q : q - i;
+        if (j < c0 || j > c1) continue;
+        const int g = i * k_ + j;
+        // the step into (i, j) from the previous point on this line
+        const int pi = i - 1, pj = dir > 0 ? j - 1 : j + 1;
+        const bool linked = pi >= r0 && (dir > 0 ? sub(pi, pj) : sub(pi, j));
+        if (linked) {
+          const int pg = pi * k_ + pj;
+          seg_[g] = seg_[pg];
+          val_[g] = val_[pg] + (dir > 0 ? a(pi, pj) : -b(pi, j));
+        } else {
+          seg_[g] = segments;
+          val_[g] = 0;
+          seg_line_[segments] = q;
+          seg_off_[segments] = 0;
+          seg_set_[segments] = 0;
+          ++segments;
+        }
+      }
+    // link each point to the line two steps before (forward) or after (backward)
+    auto link = [&](int i, int j, bool forward, double& sum, int& m) {
+      // dir > 0: Q = (i, j) and P = (i+1, j-1) with c(Q) = c(P) + b(i, j-1);
+      // dir < 0: Q = (i, j) and P = (i-1, j-1) with c(Q) = c(P) + a(i-1, j-1)
+      int pi, pj;
+      double d;
+      if (dir > 0) {
+        if (forward) pi = i + 1, pj = j - 1; else pi = i - 1, pj = j + 1;
+        const int si = forward ? i : pi, sj = forward ? j - 1 : j;  // the subaperture
+        if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
+        d = forward ? b(si, sj) : -b(si, sj);
+      } else {
+        if (forward) pi = i - 1, pj = j - 1; else pi = i + 1, pj = j + 1;
+        const int si = forward ? pi : i, sj = forward ? pj : j;
+        if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
+        d = forward ? a(si, sj) : -a(si, sj);
+      }
+      const int pg = pi * k_ + pj;
+      if (!seg_set_[seg_[pg]]) return;
+      sum += val_[pg] + seg_off_[seg_[pg]] + d - val_[i * k_ + j];
+      ++m;
+    };
+    for (int sweep = 0; sweep < 2; ++sweep) {
+      const bool forward = sweep == 0;
+      for (int qq = 0; qq <= hi - lo; ++qq) {
+        const int q = forward ? lo + qq : hi - qq;
+        // each unplaced segment of line q: mean mismatch over its links
+        for (int i = r0; i <= r1; ++i) {
+          const int j = dir > 0 ? i + q : q - i;
+          if (j < c0 || j > c1) continue;
+          const int sgm = seg_[i * k_ + j];
+          if (seg_set_[sgm] || seg_first_[sgm]) continue;
+          double sum = 0;
+          int m = 0;
+          for (int ii = r0; ii <= r1; ++ii) {  // the points of this segment
+            const int jj = dir > 0 ? ii + q : q - ii;
+            if (jj < c0 || jj > c1 || seg_[ii * k_ + jj] != sgm) continue;
+            link(ii, jj, forward, sum, m);
+          }
+          seg_first_[sgm] = 1;  // visited in this sweep
+          if (m) seg_off_[sgm] = sum / m, seg_set_[sgm] = 1;
+        }
+        // reset the visit marks of line q for the next sweep
+        for (int i = r0; i <= r1; ++i) {
+          const int j = dir > 0 ? i + q : q - i;
+          if (j >= c0 && j <= c1) seg_first_[seg_[i * k_ + j]] = 0;
+        }
+        // the first segment of each sub-lattice anchors it
+        if (forward)
+          for (int i = r0; i <= r1; ++i) {
+            const int j = dir > 0 ? i + q : q - i;
+            if (j < c0 || j > c1) continue;
+            const int sgm = seg_[i * k_ + j];
+            const int parity = ((i + j) % 2 + 2) % 2;
+            if (!seg_set_[sgm] && !anchored_[parity] && has_step(dir, i, j, r0, r1, c0, c1))
+              seg_set_[sgm] = 1, anchored_[parity] = 1;
+          }
+      }
+    }
+    anchored_[0] = anchored_[1] = 0;
+    // values, zero mean per sub-lattice; points of unplaced segments stay out
+    double mean[2] = {0, 0};
+    int m[2] = {0, 0};
+    for (int i = r0; i <= r1; ++i)
+      for (int j = c0; j <= c1; ++j) {
+        const int g = i * k_ + j;
+        if (!seg_set_[seg_[g]] || !touched(i, j, r0, r1, c0, c1)) continue;
+        part[g] = val_[g] + seg_off_[seg_[g]];
+        count[g] = 1;
+        mean[(i + j) % 2] += part[g], m[(i + j) % 2] += 1;
+      }
+    for (int p = 0; p < 2; ++p) mean[p] = m[p] ? mean[p] / m[p] : 0.0;
+    for (int i = r0; i <= r1; ++i)
+      for (int j = c0; j <= c1; ++j)
+        if (count[i * k_ + j]) part[i * k_ + j] -= mean[(i + j) % 2];
+  }
+
+  // is corner (i, j) a corner of a valid subaperture of the domain?
+  bool touched(int i, int j, int r0, int r1, int c0, int c1) const noexcept {
+    for (int di : {-1, 0})
+      for (int dj : {-1, 0}) {
+        const int si = i + di, sj = j + dj;
+        if (si >= r0 && si < r1 && sj >= c0 && sj < c1 && ok(si, sj)) return true;
+      }
+    return false;
+  }
+
+  // does the line through corner (i, j) carry a difference out of it?
+  bool has_step(int dir, int i, int j, int r0, int r1, int c0, int c1) const noexcept {
+    const int si = i, sj = dir > 0 ? j : j - 1;
+    return si >= r0 && si < r1 && sj >= c0 && sj < c1 && ok(si, sj);
+  }
+
+  void domain(int r0, int r1, int c0, int c1) noexcept {
+    // the domain's corners: rows r0..r1, columns c0..c1 of the actuator grid
+    for (int i = r0; i <= r1; ++i)
+      for (int j = c0; j <= c1; ++j) {
+        const int g = i * k_ + j;
+        part_[g] = part2_[g] = 0, count_[g] = count2_[g] = 0;
+      }
+    pass(+1, r0, r1, c0, c1, part_, count_);    // down-right lines first
+    pass(-1, r0, r1, c0, c1, part2_, count2_);  // down-left lines first
+    // average the two, then shift each sub-lattice to match what earlier domains placed
+    // on the shared actuators
+    double s[2] = {0, 0};
+    int m[2] = {0, 0};
+    for (int i = r0; i <= r1; ++i)
+      for (int j = c0; j <= c1; ++j) {
+        const int g = i * k_ + j;
+        const int c = (count_[g] ? 1 : 0) + (count2_[g] ? 1 : 0);
+        part_[g] = c ? ((count_[g] ? part_[g] : 0.0) + (count2_[g] ? part2_[g] : 0.0)) / c : 0.0;
+        count_[g] = c;
+        if (c && placed_[g]) s[(i + j) % 2] += acc_[g] / hits_[g] - part_[g], ++m[(i + j) % 2];
+      }
+    for (int i = r0; i <= r1; ++i)
+      for (int j = c0; j <= c1; ++j) {
+        const int g = i * k_ + j;
+        if (!count_[g]) continue;
+        const int p = (i + j) % 2;
+        acc_[g] += part_[g] + (m[p] ? s[p] / m[p] : 0.0);
+        hits_[g] += 1;
+        placed_[g] = 1;
+      }
+  }
+
+  int n_, k_;
+  std::vector<int> valid_, active_;
+  std::vector<double> hx_, hy_;
+  std::vector<int> cuts_;
+  std::vector<double> dx_, dy_, part_, part2_, acc_, val_, seg_off_;
+  std::vector<int> count_, count2_, hits_, placed_, seg_, seg_line_, seg_set_, seg_first_;
+  int anchored_[2] = {0, 0};
+};
+
+}  // namespace fwfs
