@@ -303,7 +303,18 @@ void bind_mirror(py::module_& m, const char* name) {
              py::gil_scoped_release release;
              dm.fit(p, o);
            },
-           py::arg("phase"), py::arg("out"));
+           py::arg("phase"), py::arg("out"))
+      .def("time_calls",
+           [](M& dm, int calls, bool fit) {
+             std::vector<T> phase(static_cast<std::size_t>(dm.grid()) * dm.grid(), T(0.1)), c(dm.actuators(), T(0));
+             return time_calls(calls, [&] {
+               if (fit)
+                 dm.fit(phase.data(), c.data());
+               else
+                 dm.phase(c.data(), phase.data());
+             });
+           },
+           py::arg("calls"), py::arg("fit"), "Per-call wall time [ns] of fit (or phase), timed in C++.");
 }
 
 template <class T>
