@@ -191,9 +191,12 @@ def test_pcured_variants_and_seeded_nope(pupil):
     noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
     e_cal = relative_rms_error(calibrated.phase(noisy), t, pupil)
     e_der = relative_rms_error(derived.phase(noisy), t, pupil)
-    # measured: calibrated ~0.4, derived ~1.0 (the roof model misses the unmodulated
-    # pyramid's response); the calibrated taps must be clearly better
-    assert e_cal < 0.6 and e_cal < 0.7 * e_der, (e_cal, e_der)
+    # measured: both ~0.42: the derived roof-model kernel is what the least squares finds
+    # (the row structure, not the taps, limits an unmodulated pyramid; see the README)
+    assert e_cal < 0.6 and e_der < 0.6, (e_cal, e_der)
+    # the dominant taps (centre and neighbours) agree; the tails differ at the 0.1 level
+    np.testing.assert_allclose((calibrated.taps_x / calibrated.taps_x[4])[3:6],
+                               (derived.taps_x / derived.taps_x[4])[3:6], atol=0.1)
     e_flat = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5).reconstruct(noisy).phase, t, pupil)
     e_seed = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5, seed=calibrated)
                                 .reconstruct(noisy).phase, t, pupil)
@@ -202,3 +205,19 @@ def test_pcured_variants_and_seeded_nope(pupil):
         fwfs_rt.PCuReD(sensor, dm, taps="learned")
     with pytest.raises(ValueError, match="dm"):
         fwfs_rt.PCuReD(sensor, fwfs_rt.FriedDM(D // 2, pupil))
+
+
+def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
+    """With modulation the roof model holds better: calibrated PCuReD comes within 2x of
+    a noise-tuned MVM (measured 1.3x at 2 lambda/D)."""
+    sensor = fwfs_rt.Sensor(pupil, fwfs_rt.masks.pyramid(N, 16, modulation=2.0, D=D),
+                            dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    mvm = fwfs_rt.MVM(sensor, dm, regularisation=1e-2)
+    pc = fwfs_rt.PCuReD(sensor, dm)
+    rng = np.random.default_rng(2)
+    t = truth(pupil, 7)
+    noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
+    e_pc = relative_rms_error(pc.phase(noisy), t, pupil)
+    e_mvm = relative_rms_error(mvm.phase(noisy), t, pupil)
+    assert e_pc <= 2 * e_mvm, (e_pc, e_mvm)

@@ -20,7 +20,7 @@ from ._checks import real_array, real_number
 from .mirror import FriedDM
 from .sensor import Sensor
 
-__all__ = ["MVM", "PCuReD"]
+__all__ = ["MVM", "PCuReD", "derived_taps"]
 
 SIGNALS = ("full-frame", "slopes")
 
@@ -150,26 +150,64 @@ class MVM:
         return self
 
 
+def derived_taps(half_length: int, D: float, modulation: float = 0.0, grid: int = 4096) -> np.ndarray:
+    """The roof-model preprocessing kernel (see :class:`PCuReD`), up to its gain.
+
+    In the frequency domain along a chord (f in cycles per pixel), the roof's slope is
+    ``sx^ = m(f) phi^`` with ``m(f) = sign(f)`` unmodulated and, for a circular
+    modulation of radius r lambda/D (f_m = r/D cycles per pixel),
+    ``m(f) = sign(f) (2/pi) arcsin(min(1, |f|/f_m))``; the Fried difference is
+    ``2i sin(pi f) phi^``. The kernel is the inverse transform of ``2 sin(pi f) / m(f)``
+    sampled at integer offsets (computed on a long grid), truncated to
+    ``|t| <= half_length``. Unmodulated it is ``-(4/pi) / (1 - 4 t^2)`` (up to sign),
+    the closed form in the class docstring.
+    """
+    f = np.fft.fftfreq(grid)
+    if modulation > 0:
+        fm = modulation / D
+        m = np.sign(f) * (2 / np.pi) * np.arcsin(np.minimum(1.0, np.abs(f) / fm))
+    else:
+        m = np.sign(f)
+    H = np.zeros(grid)
+    nz = m != 0
+    H[nz] = 2 * np.sin(np.pi * f[nz]) / m[nz]
+    if modulation > 0:
+        H[0] = np.pi ** 2 * (modulation / D)       # the limit of 2 sin(pi f)/m(f) at f = 0
+    h = np.real(np.fft.ifft(H))
+    t = np.arange(-half_length, half_length + 1)
+    return h[t % grid]
+
+
 class PCuReD:
     """PCuReD: pyramid slopes -> Shack-Hartmann-like Fried differences (row-/column-wise
     taps) -> CuReD with domain decomposition -> mirror commands (``pcured.hpp``).
 
     The preprocessing kernel. In the linearised roof model (the pyramid seen as two
-    crossed roofs, Shatokhina 2013), the x-slope along a pupil chord is the finite
-    Hilbert transform of the phase's x-derivative, ``sx(x) = (1/pi) p.v. int phi_x(t) /
-    (x - t) dt``; on the whole line ``H^-1 = -H``, so the derivative is ``-H sx``, whose
-    discrete kernel on the pixel grid is ``h_k = -g / (pi k)`` (k != 0, h_0 = 0), ``g``
-    the sensor's gain (our slope normalisation and sampling fix it only approximately, so
-    it is fitted: one number). ``taps="derived"`` uses that kernel truncated to
-    ``|k| <= half_length``. Its flaws for an unmodulated pyramid — the roof model drops
-    much of the pyramid's response and the chord ends, and neighbouring pupil images
-    leak into each other — are why ``taps="calibrated"`` (default) keeps the structure (a
-    row kernel for sx, a column kernel for sy, ``2 half_length + 1`` taps each) but fits
-    the taps by least squares on the sensor model: von Karman training phases of
-    `training_rms`, the frames with photon noise of `photons` per pupil pixel (None:
-    noise-free), targets the Fried differences of the mirror's fit to each phase. Longer
-    kernels capture more of the Hilbert tail (better accuracy) at 2 multiply-adds per
-    tap per subaperture; the cost stays O(n_a).
+    crossed roofs, each a Foucault knife edge; Shatokhina 2013), a small phase gives the
+    unmodulated x-slope ``sx = g H_x[phi]`` along each pupil chord, ``H_x`` the Hilbert
+    transform along x and ``g`` a gain. On the whole line ``H^-1 = -H``, so ``phi = -H sx /
+    g``, and the Fried difference at subaperture j, ``phi(j + 1/2) - phi(j - 1/2)`` between
+    the corner positions, is ``sum_t h_t sx(j + t)`` with the Hilbert kernel between pixel
+    centres and corners, ``1 / (pi (t +- 1/2))``:
+
+        h_t = -(1/(g pi)) (1/(1/2 - t) + 1/(1/2 + t)) = -1 / (g pi (1/4 - t^2)),
+
+    a centre tap of one sign flanked by taps of the other, decaying as 1/t^2. With a
+    circular modulation the Hilbert transfer function ``sign(f)`` becomes
+    ``sign(f) (2/pi) arcsin(min(1, |f| / f_m))`` (linear below the modulation frequency
+    f_m, like a Shack-Hartmann there); :func:`derived_taps` inverts either numerically.
+    ``taps="derived"`` uses that kernel truncated to ``|t| <= half_length``, its gain
+    ``1/g`` (our slope normalisation fixes it only approximately) fitted as one number. The model
+    ignores what the four-sided pyramid adds to two roofs (its cross terms between the
+    axes), the chord ends and the leakage between neighbouring pupil images; hence
+    ``taps="calibrated"`` (default) keeps the structure — a row kernel for sx, a column
+    kernel for sy, ``2 half_length + 1`` taps each — but fits the taps by least squares on
+    the sensor model: von Karman training phases of `training_rms`, frames with photon
+    noise of `photons` per pupil pixel (None: noise-free), targets the Fried differences
+    of the mirror's fit to each phase. With modulation the response tends to the
+    gradient itself (a one-tap kernel); the calibration finds that too. Longer kernels
+    capture more of the 1/t^2 tail at 2 multiply-adds per tap per subaperture; the cost
+    stays O(n_a).
     """
 
     def __init__(self, sensor: Sensor, dm: FriedDM, taps: str = "calibrated",
@@ -204,8 +242,8 @@ class PCuReD:
             self.taps_x = self._fit_taps(train, axis=1)
             self.taps_y = self._fit_taps(train, axis=0)
         else:
-            k = np.arange(-self.half_length, self.half_length + 1)
-            base = np.where(k == 0, 0.0, -1.0 / (np.pi * np.where(k == 0, 1, k)))
+            base = derived_taps(self.half_length, self.n,
+                                float(sensor.mask_set.parameters.get("modulation", 0.0)))
             self.taps_x = base * self._gain(train, base, axis=1)
             self.taps_y = base * self._gain(train, base, axis=0)
         self._core = _core.PcuredF32(self.n, [int(v) for v in self._valid.ravel()],
