@@ -98,6 +98,12 @@ class Pcured {
       }
   }
 
+  // The rows i of line q (dir > 0: j = i + q; dir < 0: j = q - i) inside the corner box.
+  static void line_rows(int dir, int q, int r0, int r1, int c0, int c1, int& lo, int& hi) noexcept {
+    lo = std::max(r0, dir > 0 ? c0 - q : q - c1);
+    hi = std::min(r1, dir > 0 ? c1 - q : q - c0);
+  }
+
   // One CuReD pass over the domain's corners (rows r0..r1, columns c0..c1). dir = +1:
   // lines of constant j - i carry a; dir = -1: lines of constant i + j carry -b (from
   // (i, j+1) to (i+1, j)). Writes values into part (count = 1 where placed), each
@@ -109,10 +115,11 @@ class Pcured {
     const int lo = dir > 0 ? c0 - r1 : r0 + c0, hi = dir > 0 ? c1 - r0 : r1 + c1;
     int segments = 0;
     // walk every line: segments and their cumulative values
-    for (int q = lo; q <= hi; ++q)
-      for (int i = r0; i <= r1; ++i) {
+    for (int q = lo; q <= hi; ++q) {
+      int ilo, ihi;
+      line_rows(dir, q, r0, r1, c0, c1, ilo, ihi);
+      for (int i = ilo; i <= ihi; ++i) {
         const int j = dir > 0 ? i + q : q - i;
-        if (j < c0 || j > c1) continue;
         const int g = i * k_ + j;
         // the step into (i, j) from the previous point on this line
         const int pi = i - 1, pj = dir > 0 ? j - 1 : j + 1;
@@ -130,6 +137,7 @@ class Pcured {
           ++segments;
         }
       }
+    }
     // link each point to the line two steps before (forward) or after (backward)
     auto link = [&](int i, int j, bool forward, double& sum, int& m) {
       // dir > 0: Q = (i, j) and P = (i+1, j-1) with c(Q) = c(P) + b(i, j-1);
@@ -156,32 +164,29 @@ class Pcured {
       const bool forward = sweep == 0;
       for (int qq = 0; qq <= hi - lo; ++qq) {
         const int q = forward ? lo + qq : hi - qq;
+        int ilo, ihi;
+        line_rows(dir, q, r0, r1, c0, c1, ilo, ihi);
         // each unplaced segment of line q: mean mismatch over its links
-        for (int i = r0; i <= r1; ++i) {
+        for (int i = ilo; i <= ihi; ++i) {
           const int j = dir > 0 ? i + q : q - i;
-          if (j < c0 || j > c1) continue;
           const int sgm = seg_[i * k_ + j];
           if (seg_set_[sgm] || seg_first_[sgm]) continue;
           double sum = 0;
           int m = 0;
-          for (int ii = r0; ii <= r1; ++ii) {  // the points of this segment
+          for (int ii = i; ii <= ihi; ++ii) {  // the segment's points: a run from i on
             const int jj = dir > 0 ? ii + q : q - ii;
-            if (jj < c0 || jj > c1 || seg_[ii * k_ + jj] != sgm) continue;
+            if (seg_[ii * k_ + jj] != sgm) break;
             link(ii, jj, forward, sum, m);
           }
           seg_first_[sgm] = 1;  // visited in this sweep
           if (m) seg_off_[sgm] = sum / m, seg_set_[sgm] = 1;
         }
         // reset the visit marks of line q for the next sweep
-        for (int i = r0; i <= r1; ++i) {
-          const int j = dir > 0 ? i + q : q - i;
-          if (j >= c0 && j <= c1) seg_first_[seg_[i * k_ + j]] = 0;
-        }
+        for (int i = ilo; i <= ihi; ++i) seg_first_[seg_[i * k_ + (dir > 0 ? i + q : q - i)]] = 0;
         // the first segment of each sub-lattice anchors it
         if (forward)
-          for (int i = r0; i <= r1; ++i) {
+          for (int i = ilo; i <= ihi; ++i) {
             const int j = dir > 0 ? i + q : q - i;
-            if (j < c0 || j > c1) continue;
             const int sgm = seg_[i * k_ + j];
             const int parity = ((i + j) % 2 + 2) % 2;
             if (!seg_set_[sgm] && !anchored_[parity] && has_step(dir, i, j, r0, r1, c0, c1))
