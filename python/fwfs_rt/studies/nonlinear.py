@@ -22,7 +22,7 @@ from ..metrics import relative_rms_error
 from ..nope import Nope
 from ..pupil import disc_pupil
 from ..sensor import Sensor
-from ._io import write_csv
+from ._common import write_csv
 from .unseen_modes import piston_free_basis
 
 __all__ = ["Regime", "LinearReconstructor", "nonlinear_regime", "write_outputs", "table"]

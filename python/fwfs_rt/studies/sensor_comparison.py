@@ -15,13 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import masks as masks_mod
 from ..atmosphere import von_karman_phase
 from ..metrics import add_photon_noise, relative_rms_error
 from ..nope import Nope
-from ..pupil import disc_pupil
 from ..sensor import Sensor
-from ._io import write_csv
+from ._common import pick_sensors, write_csv
 
 __all__ = ["SensorComparison", "compare_sensors"]
 
@@ -57,12 +55,7 @@ def compare_sensors(N: int = 128, D: float = 32, rms: float = 0.2, seed: int = 1
                     progress=True) -> SensorComparison:
     """Run the comparison. `rms` [rad] over the pupil sets the linear regime; `photons`
     per pupil pixel sets the photon noise; `names` picks catalogue sensors (default all)."""
-    pupil = disc_pupil(N, D)
-    catalogue = masks_mod.catalogue(N, D)
-    names = list(catalogue) if names is None else list(names)
-    unknown = [n for n in names if n not in catalogue]
-    if unknown:
-        raise ValueError(f"names: unknown sensors {unknown}; expected some of {list(catalogue)}")
+    pupil, catalogue, names = pick_sensors(N, D, names)
     truth = von_karman_phase(N, D, rms=rms, seed=seed) * (pupil > 0)
     res = SensorComparison(N, D, rms, photons, iterations, truth, pupil)
     rng = np.random.default_rng(seed)

@@ -20,11 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import masks as masks_mod
 from ..modes import NOLL_NAMES, name_mode, zernike_basis
-from ..pupil import disc_pupil
 from ..sensor import Sensor
-from ._io import write_csv
+from ._common import pick_sensors, write_csv
 
 __all__ = ["UnseenModes", "unseen_modes", "write_outputs", "table"]
 
@@ -66,12 +64,7 @@ def piston_free_basis(n: int) -> np.ndarray:
 
 def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
                  progress=True) -> UnseenModes:
-    pupil = disc_pupil(N, D)
-    catalogue = masks_mod.catalogue(N, D)
-    names = list(catalogue) if names is None else list(names)
-    unknown = [n for n in names if n not in catalogue]
-    if unknown:
-        raise ValueError(f"names: unknown sensors {unknown}; expected some of {list(catalogue)}")
+    pupil, catalogue, names = pick_sensors(N, D, names)
     on = pupil > 0
     zb = zernike_basis(pupil)
     res = UnseenModes(N, D, count, pupil)
