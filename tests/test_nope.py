@@ -192,3 +192,15 @@ def test_bad_arguments(pupil):
         solver.reconstruct(np.zeros((N, N)), phi0=np.full((N, N), np.inf))
     with pytest.raises(ValueError, match="sensor"):
         fwfs_rt.Nope("pyramid")
+
+
+def test_normalise_scales_a_frame_to_model_units(pupil, truth):
+    s = _sensor("pyramid", pupil)
+    frame = s.intensity(truth)
+    nope = fwfs_rt.Nope(s, iterations=10)
+    scaled = nope.normalise(37.0 * frame)
+    np.testing.assert_allclose(scaled.sum(), s.intensity(np.zeros_like(truth)).sum(), rtol=1e-12)
+    np.testing.assert_allclose(nope.reconstruct(scaled).phase, nope.reconstruct(frame).phase,
+                               rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="frame"):
+        nope.normalise(np.zeros_like(frame))
