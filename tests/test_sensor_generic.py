@@ -28,10 +28,11 @@ def numpy_intensity(pupil, phi, mask_set):
 _SENSORS = {}
 
 
-def sensor(name, dtype, pupil):
-    key = (name, dtype)
+def sensor(name, dtype, pupil, backend="cpp"):
+    key = (name, dtype, backend)
     if key not in _SENSORS:
-        _SENSORS[key] = fwfs_rt.Sensor(pupil, CATALOGUE[name], dtype=dtype, planner="estimate")
+        _SENSORS[key] = fwfs_rt.Sensor(pupil, CATALOGUE[name], dtype=dtype, planner="estimate",
+                                       backend=backend)
     return _SENSORS[key]
 
 
@@ -45,6 +46,12 @@ def dtype(request):
     return request.param
 
 
+@pytest.fixture(params=["cpp", "taichi"])
+def backend(request):
+    """The suite runs on the C++ core and on the Taichi prototype."""
+    return request.param
+
+
 def test_catalogue_is_complete():
     expected = {"pyramid", "flattened_pyramid", "three_sided_pyramid", "five_sided_pyramid",
                 "x_roof", "y_roof", "two_roofs", "cone", "zernike", "iquad", "bio_edge_sharp",
@@ -52,26 +59,26 @@ def test_catalogue_is_complete():
     assert expected <= set(CATALOGUE)
 
 
-def test_intensity_matches_numpy(name, dtype, pupil):
+def test_intensity_matches_numpy(name, dtype, pupil, backend):
     phi = smooth_phase(pupil, 1.0, seed=1)
-    got = sensor(name, dtype, pupil).intensity(phi)
+    got = sensor(name, dtype, pupil, backend).intensity(phi)
     assert got.dtype == np.dtype(dtype) and got.shape == pupil.shape
     ref = numpy_intensity(pupil, phi.astype(dtype).astype(np.float64), CATALOGUE[name])
     err = np.max(np.abs(got - ref)) / np.max(ref)
     assert err <= RTOL[dtype], f"{name} {dtype}: intensity differs from NumPy by {err:.2e}"
 
 
-def test_flux_conserved_for_lossless_masks(name, dtype, pupil):
+def test_flux_conserved_for_lossless_masks(name, dtype, pupil, backend):
     ms = CATALOGUE[name]
     if not ms.lossless():
         pytest.skip(f"{name} absorbs light (sum_c w_c |M_c|^2 != 1)")
     phi = smooth_phase(pupil, 2.0, seed=2)
-    flux = sensor(name, dtype, pupil).intensity(phi).astype(np.float64).sum()
+    flux = sensor(name, dtype, pupil, backend).intensity(phi).astype(np.float64).sum()
     assert abs(flux - np.sum(pupil ** 2)) <= RTOL[dtype] * np.sum(pupil ** 2), name
 
 
-def test_adjoint_identity(name, dtype, pupil, rng):
-    s = sensor(name, dtype, pupil)
+def test_adjoint_identity(name, dtype, pupil, backend, rng):
+    s = sensor(name, dtype, pupil, backend)
     phi = smooth_phase(pupil, 1.0, seed=3)
     h = rng.normal(size=pupil.shape) * pupil
     r = rng.normal(size=pupil.shape)
@@ -97,8 +104,8 @@ def test_adjoint_identity_with_pixel_weights(pupil, rng):
     np.testing.assert_allclose(adj, plain, rtol=0, atol=1e-12 * np.abs(plain).max())
 
 
-def test_derivative_matches_finite_differences(name, pupil, rng):
-    s = sensor(name, "float64", pupil)
+def test_derivative_matches_finite_differences(name, pupil, backend, rng):
+    s = sensor(name, "float64", pupil, backend)
     phi = smooth_phase(pupil, 1.0, seed=5)
     h = smooth_phase(pupil, 1.0, seed=6)
     eps = 1e-5  # central difference: truncation ~eps^2 = 1e-10, rounding ~1e-16/eps = 1e-11
@@ -119,8 +126,8 @@ def test_float32_derivative_and_adjoint_match_float64(name, pupil, rng):
         assert err < 1e-5, f"{name} {op}: float32 vs float64 {err:.2e}"
 
 
-def test_bitwise_identical_on_repeat(name, dtype, pupil, rng):
-    s = sensor(name, dtype, pupil)
+def test_bitwise_identical_on_repeat(name, dtype, pupil, backend, rng):
+    s = sensor(name, dtype, pupil, backend)
     phi = smooth_phase(pupil, 1.0, seed=8)
     other = smooth_phase(pupil, 3.0, seed=9)
     h = rng.normal(size=pupil.shape) * pupil

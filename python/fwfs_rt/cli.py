@@ -62,6 +62,8 @@ def _add_compare(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=100, help="NOPE iterations (default: %(default)s)")
     p.add_argument("--photons", type=float, default=1e4,
                    help="photons per pupil pixel for the noisy case (default: %(default)g)")
+    p.add_argument("--backend", choices=("cpp", "taichi"), default="cpp",
+                   help="the C++ core or the Taichi prototype (default: %(default)s)")
     p.set_defaults(func=_cmd_compare, parser=p)
 
 
@@ -187,7 +189,8 @@ def _cmd_compare(args, parser) -> int:
         parser.error(str(e))
     from .studies import sensor_comparison as sc
 
-    res = sc.compare_sensors(N, D, rms=rms, seed=args.seed, iterations=iterations, photons=photons)
+    res = sc.compare_sensors(N, D, rms=rms, seed=args.seed, iterations=iterations, photons=photons,
+                             backend=args.backend)
     return _report(sc.table(res), sc.write_outputs(res, args.output))
 
 

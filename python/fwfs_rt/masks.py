@@ -138,7 +138,7 @@ def _finish(spec, N: int, modulation: float, modulation_points, D, parameters: d
             modulation_points = default_modulation_points(N, D, modulation)
         points = integer("modulation_points", modulation_points, minimum=1)
         radius_px = modulation * N / D
-        parameters = dict(parameters, modulation=modulation, modulation_points=points)
+        parameters = dict(parameters, modulation=modulation, modulation_points=points, D=D)
     arrays, weights = _core.sample(spec, N, radius_px, points)
     images = spec.images
     return MaskSet(
@@ -305,7 +305,8 @@ def deep_pyramid(N: int, offset: float, d, *, modulation: float = 0.0,
     d = np.ascontiguousarray(d, dtype=np.complex128)
     if not np.isfinite(d).all():
         raise ValueError("d: must be finite")
-    return _finish(_core.deep_pyramid(N, a, d), N, modulation, modulation_points, D, {"offset": a})
+    return _finish(_core.deep_pyramid(N, a, d), N, modulation, modulation_points, D,
+                   {"offset": a, "d": d})
 
 
 def custom(masks, weights=None, *, images=None, slope_x=None, slope_y=None,

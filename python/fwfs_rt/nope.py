@@ -122,7 +122,10 @@ class Nope:
         if seed is not None and not callable(getattr(seed, "phase", None)):
             raise ValueError("seed: expected a linear reconstructor with a phase(frame) method")
         self._seed = seed
-        cls = _core.NopeF32 if sensor.dtype == np.float32 else _core.NopeF64
+        if sensor.backend == "taichi":
+            from taichi_kernels.nope import TaichiNopeCore as cls
+        else:
+            cls = _core.NopeF32 if sensor.dtype == np.float32 else _core.NopeF64
         self._core = cls(sensor._core, self._iterations, alpha, rule, fixed, t, d,
                          bool(warm_start), core_bands)
         self._params = dict(iterations=self._iterations, alpha=alpha, step=step, tau=tau,

@@ -64,6 +64,8 @@ class Sensor:
     planner: FFTW planning effort, ``"estimate"``, ``"measure"`` (default),
         ``"patient"`` or ``"exhaustive"``. wisdom_file: FFTW wisdom read before and
         written after planning.
+    backend: ``"cpp"`` (the real-time C++ core) or ``"taichi"`` (the Taichi prototype in
+        ``taichi_kernels``, FFTs by numpy; planner, wisdom_file and prune do not apply).
     prune: transform pupil-supported fields with pruned FFTs (only the pupil's columns
         in the first pass; only its rows in the adjoint's last pass). Same results to
         rounding; off gives the plain full transforms.
@@ -71,7 +73,7 @@ class Sensor:
 
     def __init__(self, pupil, masks, weights=None, dtype="float32", threads: int = 1,
                  pixel_weights=None, planner: str = "measure", wisdom_file: str | None = None,
-                 prune: bool = True):
+                 prune: bool = True, backend: str = "cpp"):
         if dtype not in _DTYPES and np.dtype(dtype).name not in _DTYPES:
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         self._dtype = np.dtype(_DTYPES.get(dtype, dtype))
@@ -104,9 +106,18 @@ class Sensor:
             if np.any(pw < 0):
                 raise ValueError("pixel_weights: expected weights >= 0")
         self._pixel_weights = pw
-        cls = _core.SensorF32 if self._dtype == np.float32 else _core.SensorF64
-        self._core = cls(self._pupil, mask_set.fft_order(), list(mask_set.weights), pw,
-                         threads, planner, wisdom_file or "", bool(prune))
+        if backend == "cpp":
+            cls = _core.SensorF32 if self._dtype == np.float32 else _core.SensorF64
+            self._core = cls(self._pupil, mask_set.fft_order(), list(mask_set.weights), pw,
+                             threads, planner, wisdom_file or "", bool(prune))
+        elif backend == "taichi":
+            from taichi_kernels.sensor import TaichiSensorCore
+
+            self._core = TaichiSensorCore(self._pupil, mask_set.fft_order(), mask_set.weights, pw,
+                                          self._dtype, threads)
+        else:
+            raise ValueError(f"backend: expected 'cpp' or 'taichi', got {backend!r}")
+        self._backend = backend
         self._N = N
         self._threads = threads
         self._geometry = None
@@ -124,6 +135,11 @@ class Sensor:
     @property
     def channels(self) -> int:
         return self._masks.channels
+
+    @property
+    def backend(self) -> str:
+        """``"cpp"`` or ``"taichi"``."""
+        return self._backend
 
     @property
     def threads(self) -> int:

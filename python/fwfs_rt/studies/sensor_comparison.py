@@ -52,9 +52,10 @@ class SensorComparison:
 
 def compare_sensors(N: int = 128, D: float = 32, rms: float = 0.2, seed: int = 1,
                     iterations: int = 100, photons: float = 1e4, names=None,
-                    progress=True) -> SensorComparison:
+                    progress=True, backend: str = "cpp") -> SensorComparison:
     """Run the comparison. `rms` [rad] over the pupil sets the linear regime; `photons`
-    per pupil pixel sets the photon noise; `names` picks catalogue sensors (default all)."""
+    per pupil pixel sets the photon noise; `names` picks catalogue sensors (default all);
+    `backend` is the sensor's (``"cpp"`` or ``"taichi"``)."""
     pupil, catalogue, names = pick_sensors(N, D, names)
     truth = von_karman_phase(N, D, rms=rms, seed=seed) * (pupil > 0)
     res = SensorComparison(N, D, rms, photons, iterations, truth, pupil)
@@ -63,7 +64,7 @@ def compare_sensors(N: int = 128, D: float = 32, rms: float = 0.2, seed: int = 1
         res.errors[noise], res.residuals[noise], res.seconds[noise] = {}, {}, {}
     for i, name in enumerate(names):
         t0 = time.perf_counter()
-        sensor = Sensor(pupil, catalogue[name], dtype="float64")
+        sensor = Sensor(pupil, catalogue[name], dtype="float64", backend=backend)
         clean = sensor.intensity(truth)
         frames = {"noise-free": clean, "photon noise": add_photon_noise(clean, photons, rng)}
         for noise, frame in frames.items():
