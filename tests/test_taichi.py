@@ -92,3 +92,36 @@ def test_compare_sensors_runs_on_the_taichi_backend():
     for noise in a.errors:
         for name in a.errors[noise]:
             np.testing.assert_allclose(b.errors[noise][name], a.errors[noise][name], rtol=1e-6)
+
+
+@pytest.mark.parametrize("domains", [1, 2])
+def test_pcured_agrees_between_backends(pupil, domains):
+    from taichi_kernels.pcured import TaichiPcured
+
+    from conftest import D
+
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    pc = fwfs_rt.PCuReD(sensor, dm, training=3, domains=domains)
+    frame = sensor.intensity(smooth_phase(pupil, 0.2, seed=34))
+    sx, sy = (np.ascontiguousarray(s, np.float64) for s in pc._slopes(frame))
+    args = (D, [int(v) for v in pc._valid.ravel()], [int(v) for v in pc._grid_index],
+            list(pc.taps_x), list(pc.taps_y), domains)
+    cpp, tai = np.empty(dm.actuators), np.empty(dm.actuators)
+    fwfs_rt._core.PcuredF64(*args).reconstruct(sx, sy, cpp)
+    TaichiPcured(*args).reconstruct(sx, sy, tai)
+    err = np.max(np.abs(cpp - tai)) / np.max(np.abs(cpp))
+    assert err < 1e-12, f"PCuReD commands differ by {err:.1e} (domains={domains})"
+
+
+def test_pcured_class_follows_the_sensor_backend(pupil):
+    from conftest import D
+
+    phase = smooth_phase(pupil, 0.2, seed=35)
+    out = []
+    for backend in ("cpp", "taichi"):
+        s = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", backend=backend)
+        pc = fwfs_rt.PCuReD(s, fwfs_rt.FriedDM(D, pupil), training=3)
+        out.append(pc.reconstruct(s.intensity(phase)))
+    # float32 sensors on two backends (1e-5 apart), then the same taps and CuReD
+    np.testing.assert_allclose(out[1], out[0], rtol=0, atol=1e-3 * np.max(np.abs(out[0])))

@@ -246,9 +246,13 @@ class PCuReD:
                                 float(sensor.mask_set.parameters.get("modulation", 0.0)))
             self.taps_x = base * self._gain(train, base, axis=1)
             self.taps_y = base * self._gain(train, base, axis=0)
-        self._core = _core.PcuredF32(self.n, [int(v) for v in self._valid.ravel()],
-                                     [int(v) for v in self._grid_index], list(self.taps_x),
-                                     list(self.taps_y), self.domains)
+        if sensor.backend == "taichi":
+            from taichi_kernels.pcured import TaichiPcured as core_cls
+        else:
+            core_cls = _core.PcuredF32
+        self._core = core_cls(self.n, [int(v) for v in self._valid.ravel()],
+                              [int(v) for v in self._grid_index], list(self.taps_x),
+                              list(self.taps_y), self.domains)
 
     # ---- calibration --------------------------------------------------------------
     def _slopes(self, frame):
