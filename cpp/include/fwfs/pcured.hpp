@@ -53,7 +53,7 @@ class Pcured {
     for (int d = 0; d <= domains; ++d) cuts_.push_back(d * n / domains);
     const std::size_t nn = static_cast<std::size_t>(n) * n, kk = static_cast<std::size_t>(k_) * k_;
     dx_.assign(nn, 0), dy_.assign(nn, 0);
-    seg_.assign(kk, 0), val_.assign(kk, 0), seg_line_.assign(kk, 0), seg_off_.assign(kk, 0);
+    seg_.assign(kk, 0), val_.assign(kk, 0), seg_off_.assign(kk, 0);
     seg_set_.assign(kk, 0), seg_first_.assign(kk, 0);
     part_.assign(kk, 0), part2_.assign(kk, 0), count_.assign(kk, 0), count2_.assign(kk, 0);
     acc_.assign(kk, 0), hits_.assign(kk, 0), placed_.assign(kk, 0);
@@ -131,7 +131,6 @@ class Pcured {
         } else {
           seg_[g] = segments;
           val_[g] = 0;
-          seg_line_[segments] = q;
           seg_off_[segments] = 0;
           seg_set_[segments] = 0;
           ++segments;
@@ -265,7 +264,7 @@ class Pcured {
   std::vector<double> hx_, hy_;
   std::vector<int> cuts_;
   std::vector<double> dx_, dy_, part_, part2_, acc_, val_, seg_off_;
-  std::vector<int> count_, count2_, hits_, placed_, seg_, seg_line_, seg_set_, seg_first_;
+  std::vector<int> count_, count2_, hits_, placed_, seg_, seg_set_, seg_first_;
   int anchored_[2] = {0, 0};
 };
 
