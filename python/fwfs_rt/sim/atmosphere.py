@@ -1,0 +1,117 @@
+"""Multi-layer von Karman atmosphere with frozen flow (SPEC section 6).
+
+Each layer is an infinite phase screen from aotools (``PhaseScreenKolmogorov``, whose
+statistics follow the von Karman structure function with outer scale L0; SPEC section
+6 measured it within -7..+12 % of theory) generated at 500 nm with the layer's Fried
+parameter ``r0_i = r0 f_i^(-3/5)`` (the fractions f_i of the turbulence add up in
+r0^(-5/3)). A layer moving at speed v [m/s] in direction theta [deg, counter-clockwise
+from +x, x = columns, y = rows] is sampled in a frame rotated so that its motion runs
+along the screen's own axis: whole pixels of motion are new screen rows (aotools'
+``add_row``), the remaining fraction a bilinear sub-pixel shift (scipy's
+``map_coordinates``). Phases are returned [rad] at the requested wavelength, scaled by
+500 nm / lambda.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._checks import integer, real_number
+
+__all__ = ["Layer", "FrozenFlowAtmosphere", "von_karman_structure_function"]
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One turbulent layer: fraction of the turbulence (of r0^(-5/3)), wind speed [m/s],
+    wind direction [deg]."""
+
+    fraction: float = 1.0
+    speed: float = 10.0
+    direction: float = 0.0
+
+
+def von_karman_structure_function(r, r0: float, L0: float) -> np.ndarray:
+    """Phase structure function of von Karman turbulence [rad^2] at separations r [m]:
+    ``D(r) = A (L0/r0)^(5/3) [2^(-1/6) Gamma(5/6) - z^(5/6) K_(5/6)(z)]``, z = 2 pi r/L0,
+    A fixed so that D -> 6.88 (r/r0)^(5/3) for r << L0 (Kolmogorov)."""
+    from scipy.special import gamma, kv
+
+    r = np.asarray(r, dtype=np.float64)
+    nu = 5.0 / 6.0
+    small = 2 ** (-nu - 1) * abs(gamma(-nu)) * (2 * np.pi) ** (5 / 3)   # bracket ~ small * (r/L0)^(5/3)
+    A = 6.883877 / small
+    z = 2 * np.pi * np.maximum(r, 1e-12) / L0
+    bracket = 2 ** (nu - 1) * gamma(nu) - z ** nu * kv(nu, z)
+    return np.where(r > 0, A * (L0 / r0) ** (5 / 3) * bracket, 0.0)
+
+
+class FrozenFlowAtmosphere:
+    """Frozen-flow layers over an M x M grid of `pixel_scale` [m/pixel].
+
+    r0: Fried parameter at 500 nm [m]; L0: outer scale [m]; layers: :class:`Layer` list
+    (fractions normalised to 1); dt: time step [s]; seed: the layers' seeds derive from it.
+    ``phase(wavelength)`` the current phase [rad]; ``step()`` advances dt.
+    """
+
+    def __init__(self, M: int, pixel_scale: float, r0: float, L0: float = 25.0, layers=None,
+                 dt: float = 1e-3, seed: int = 0):
+        from aotools.turbulence.infinitephasescreen import PhaseScreenKolmogorov
+
+        self.M = integer("M", M, minimum=2)
+        self.pixel_scale = real_number("pixel_scale", pixel_scale, minimum=0.0, strict_minimum=True)
+        self.r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
+        self.L0 = real_number("L0", L0, minimum=0.0, strict_minimum=True)
+        self.dt = real_number("dt", dt, minimum=0.0, strict_minimum=True)
+        layers = [Layer()] if layers is None else list(layers)
+        if not layers or not all(isinstance(la, Layer) for la in layers):
+            raise ValueError("layers: expected a non-empty list of fwfs_rt.sim.atmosphere.Layer")
+        total = sum(real_number("layers: fraction", la.fraction, minimum=0.0, strict_minimum=True)
+                    for la in layers)
+        for la in layers:
+            real_number("layers: speed", la.speed, minimum=0.0)
+            real_number("layers: direction", la.direction)
+        self.layers = [Layer(la.fraction / total, la.speed, la.direction) for la in layers]
+        self.size = int(math.ceil(self.M * math.sqrt(2))) + 6   # covers the rotated grid
+        rng = np.random.default_rng(integer("seed", seed, minimum=0))
+        self._screens, self._shift, self._coords = [], [], []
+        c = (self.M - 1) / 2
+        yy, xx = np.mgrid[:self.M, :self.M] - c
+        for la in self.layers:
+            r0_i = self.r0 * la.fraction ** (-3 / 5)
+            self._screens.append(PhaseScreenKolmogorov(self.size, self.pixel_scale, r0_i, self.L0,
+                                                       random_seed=int(rng.integers(2 ** 31))))
+            t = math.radians(la.direction)
+            d, e = (math.cos(t), math.sin(t)), (-math.sin(t), math.cos(t))
+            # screen centre with the grid centre's fraction: an unrotated layer then reads
+            # whole screen pixels (no interpolation) until it moves by a fraction
+            cs = (self.size - 1) // 2 + (c - math.floor(c))
+            u = cs + xx * d[0] + yy * d[1]      # along the motion: the screen's rows
+            v = cs + xx * e[0] + yy * e[1]
+            self._coords.append((u, v))
+            self._shift.append(0.0)
+        self.time = 0.0
+
+    def step(self) -> None:
+        """Advance the layers by dt (whole pixels as new screen rows, the rest sub-pixel)."""
+        for i, la in enumerate(self.layers):
+            s = self._shift[i] + la.speed * self.dt / self.pixel_scale
+            while s >= 1.0:
+                self._screens[i].add_row()
+                s -= 1.0
+            self._shift[i] = s
+        self.time += self.dt
+
+    def phase(self, wavelength: float = 500e-9) -> np.ndarray:
+        """The phase [rad] at `wavelength` [m] on the M x M grid, all layers summed."""
+        from scipy.ndimage import map_coordinates
+
+        lam = real_number("wavelength", wavelength, minimum=0.0, strict_minimum=True)
+        out = np.zeros((self.M, self.M))
+        for screen, (u, v), s in zip(self._screens, self._coords, self._shift):
+            # content moves +u by one row per add_row: the sub-pixel part reads at u - s
+            out += map_coordinates(screen.scrn, [u - s, v], order=1, mode="nearest")
+        return out * (500e-9 / lam)
