@@ -264,7 +264,7 @@ void bind_mirror(py::module_& m, const char* name) {
   using M = fwfs::FriedMirror<T>;
   py::class_<M>(m, name, "Fried-geometry deformable mirror (see fwfs/mirror.hpp); use fwfs_rt.FriedDM.")
       .def(py::init([](int n, const Arr<T>& pupil, const std::string& influence, double coupling,
-                       double regularisation) {
+                       double regularisation, const std::vector<int>& active) {
              const int g = square_size(pupil, "pupil");
              fwfs::MirrorOptions o;
              if (influence == "bilinear")
@@ -275,10 +275,12 @@ void bind_mirror(py::module_& m, const char* name) {
                throw std::invalid_argument("influence: expected 'bilinear' or 'gaussian', got '" + influence + "'");
              o.coupling = coupling;
              o.regularisation = regularisation;
+             o.active = active;
              py::gil_scoped_release release;
              return new M(n, g, pupil.data(), o);
            }),
-           py::arg("n"), py::arg("pupil"), py::arg("influence"), py::arg("coupling"), py::arg("regularisation"))
+           py::arg("n"), py::arg("pupil"), py::arg("influence"), py::arg("coupling"), py::arg("regularisation"),
+           py::arg("active") = std::vector<int>{})
       .def_property_readonly("actuators", &M::actuators)
       .def_property_readonly("pitch", &M::pitch)
       .def_property_readonly("active", &M::active)

@@ -23,11 +23,14 @@ class FriedDM:
     for a reconstructor, finer for a simulator). influence: ``"bilinear"`` (default) or
     ``"gaussian"`` with `coupling` (influence at the neighbouring actuator, in (0, 1)).
     regularisation: Tikhonov weight of the fit, relative to the mean of diag(H^T H).
+    active: an (n+1, n+1) boolean map forcing the active actuators (e.g. another
+    mirror's ``.active``, so that a fine-grid simulator mirror and the reconstructor's
+    take the same commands); default: those whose footprint touches the pupil.
     Phases in [rad] per unit command.
     """
 
     def __init__(self, n: int, pupil, influence: str = "bilinear", coupling: float | None = None,
-                 regularisation: float = 1e-6, dtype="float64"):
+                 regularisation: float = 1e-6, dtype="float64", active=None):
         n = integer("n", n, minimum=1)
         p = np.asarray(pupil)
         if p.ndim != 2 or p.shape[0] != p.shape[1] or p.shape[0] < 2:
@@ -47,8 +50,16 @@ class FriedDM:
         elif coupling is not None:
             raise ValueError("coupling: only the 'gaussian' influence takes a coupling")
         regularisation = real_number("regularisation", regularisation, minimum=0.0)
+        act = []
+        if active is not None:
+            a = np.asarray(active, dtype=bool)
+            if a.shape != (n + 1, n + 1):
+                raise ValueError(f"active: expected a boolean ({n + 1}, {n + 1}) map, got shape {a.shape}")
+            act = [int(v) for v in np.flatnonzero(a.ravel())]
+            if not act:
+                raise ValueError("active: needs at least one active actuator")
         cls = _core.FriedMirrorF32 if self._dtype == np.float32 else _core.FriedMirrorF64
-        self._core = cls(n, pupil, influence, 0.15 if coupling is None else coupling, regularisation)
+        self._core = cls(n, pupil, influence, 0.15 if coupling is None else coupling, regularisation, act)
         self._n, self._M = n, p.shape[0]
         self._pupil = pupil
         self.influence, self.coupling = influence, coupling

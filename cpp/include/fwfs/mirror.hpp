@@ -32,6 +32,7 @@ struct MirrorOptions {
   Influence influence = Influence::Bilinear;  ///< influence-function shape
   double coupling = 0.15;                      ///< Gaussian: influence at the neighbouring actuator, in (0, 1)
   double regularisation = 1e-6;                ///< fit: Tikhonov weight relative to mean diag(H^T H)
+  std::vector<int> active;                     ///< indices i (n+1) + j of the active actuators; empty = from the pupil
 };
 
 template <class T>
@@ -52,6 +53,8 @@ class FriedMirror {
           pupil_.push_back(static_cast<Eigen::Index>(y) * grid + x);
         }
     if (pupil_.empty()) throw std::invalid_argument("pupil: has no pixel > 0");
+    for (int a : opt.active)
+      if (a < 0 || a >= (n + 1) * (n + 1)) throw std::invalid_argument("active: index outside the actuator grid");
     const double box = std::max(r1 - r0 + 1, c1 - c0 + 1);
     pitch_ = box / n;
     // actuator positions [grid pixels]; pixel k's centre is at k
@@ -61,12 +64,15 @@ class FriedMirror {
         const double ya = y0 + i * pitch_, xa = x0 + j * pitch_;
         bool touches = false;
         for (auto k : pupil_) {
+          if (!opt.active.empty()) break;
           const double y = double(k / grid), x = double(k % grid);
           if (std::abs(y - ya) < pitch_ && std::abs(x - xa) < pitch_) {
             touches = true;
             break;
           }
         }
+        if (!opt.active.empty())
+          touches = std::find(opt.active.begin(), opt.active.end(), i * (n + 1) + j) != opt.active.end();
         if (touches) {
           active_.push_back(i * (n + 1) + j);
           pos_y_.push_back(ya);
