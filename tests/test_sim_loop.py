@@ -2,6 +2,7 @@
 Marechal estimate where both are valid."""
 
 import numpy as np
+import pytest
 
 import fwfs_rt
 from fwfs_rt.sim.loop import closed_loop
@@ -24,3 +25,27 @@ def test_fine_mirror_takes_the_reconstructors_actuators(pupil):
     fine = fwfs_rt.FriedDM(16, fwfs_rt.disc_pupil(256, 64), active=coarse.active)
     assert fine.actuators == coarse.actuators
     assert np.array_equal(fine.active, coarse.active)
+
+
+def test_loop_command_writes_json_and_plot(tmp_path, capsys):
+    import json
+
+    import fwfs_rt.cli
+
+    config = tmp_path / "loop.json"
+    config.write_text(json.dumps({"subapertures": 8, "diameter": 4.0, "steps": 30, "settle": 10}))
+    assert fwfs_rt.cli.main(["loop", "--config", str(config), "--reconstructor", "pcured",
+                             "--output", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "long-exposure Strehl" in out
+    data = json.loads((tmp_path / "out" / "loop.json").read_text())
+    assert data["parameters"]["reconstructor"] == "pcured" and data["parameters"]["subapertures"] == 8
+    assert 0 < data["strehl"] <= 1 and len(data["residual_rms_rad"]) == 30
+    assert (tmp_path / "out" / "loop.png").stat().st_size > 1000
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"colour": "blue"}))
+    with pytest.raises(SystemExit) as exc:
+        fwfs_rt.cli.main(["loop", "--config", str(bad), "--output", str(tmp_path)])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        fwfs_rt.cli.main(["loop", "--steps", "1", "--output", str(tmp_path)])

@@ -93,6 +93,36 @@ def _add_nonlinear(subparsers) -> None:
     p.set_defaults(func=_cmd_nonlinear, parser=p)
 
 
+BANDS = {"K": 2.2e-6, "R": 0.7e-6}
+
+
+def _add_loop(subparsers) -> None:
+    p = subparsers.add_parser(
+        "loop", help="one closed AO loop (pyramid, MVM or PCuReD) with Strehl and plots",
+        description="A closed loop on a scaled telescope: frozen-flow von Karman atmosphere, "
+                    "the truth sensor on an os-times finer grid, the reconstructor on the "
+                    "detector model, integrator with 2-frame delay at 1 kHz. Prints the "
+                    "long-exposure K-band Strehl; writes <output>/loop.json and loop.png. "
+                    "Options may come from --config FILE.json (keys = option names).")
+    p.add_argument("--config", type=pathlib.Path, help="JSON file of options (command-line options win)")
+    p.add_argument("--diameter", type=float, default=8.0, help="telescope diameter [m] (default: %(default)g)")
+    p.add_argument("--subapertures", type=int, default=16, help="sensing pixels across (default: %(default)s)")
+    p.add_argument("--os", type=int, default=4, help="truth-sensor oversampling (default: %(default)s)")
+    p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
+    p.add_argument("--r0", type=float, default=0.15, help="Fried parameter at 500 nm [m] (default: %(default)g)")
+    p.add_argument("--reconstructor", choices=("mvm", "pcured"), default="mvm",
+                   help="linear reconstructor (default: %(default)s; NOPE combinations not yet)")
+    p.add_argument("--gain", type=float, default=0.4, help="integrator gain (default: %(default)g)")
+    p.add_argument("--steps", type=int, default=200, help="time steps [ms] (default: %(default)s)")
+    p.add_argument("--settle", type=int, default=50, help="steps before the long exposure (default: %(default)s)")
+    p.add_argument("--photons", type=float, default=1e4, help="photons per pupil pixel and frame (default: %(default)g)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the atmosphere and noise (default: %(default)s)")
+    p.add_argument("--json", type=pathlib.Path, help="where to write the JSON (default: <output>/loop.json)")
+    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
+                   help="output folder (default: %(default)s)")
+    p.set_defaults(func=_cmd_loop, parser=p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``fwfs-rt`` parser with its subcommands."""
     from . import __version__
@@ -105,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(subparsers)
     _add_unseen(subparsers)
     _add_nonlinear(subparsers)
+    _add_loop(subparsers)
     return parser
 
 
@@ -221,6 +252,55 @@ def _cmd_nonlinear(args, parser) -> int:
 
     res = nl.nonlinear_regime(N, D, rms_values=rms, iterations=iterations, seed=args.seed)
     return _report(nl.table(res), nl.write_outputs(res, args.output))
+
+
+def _cmd_loop(args, parser) -> int:
+    import json
+
+    from ._checks import integer, real_number
+
+    if args.config is not None:
+        try:
+            config = json.loads(args.config.read_text())
+        except (OSError, ValueError) as e:
+            parser.error(f"--config: cannot read {str(args.config)!r} as JSON: {e}")
+        defaults = parser.parse_args([])
+        for key, value in config.items():
+            if not hasattr(defaults, key) or key in ("config", "func", "parser"):
+                parser.error(f"--config: unknown option {key!r}")
+            if getattr(args, key) == getattr(defaults, key):   # the command line wins
+                setattr(args, key, value)
+    try:
+        kw = dict(diameter=real_number("--diameter", args.diameter, minimum=0.0, strict_minimum=True),
+                  subapertures=integer("--subapertures", args.subapertures, minimum=4, maximum=128),
+                  os=integer("--os", args.os, minimum=1, maximum=16),
+                  r0=real_number("--r0", args.r0, minimum=0.0, strict_minimum=True),
+                  gain=real_number("--gain", args.gain, minimum=0.0, maximum=2.0),
+                  steps=integer("--steps", args.steps, minimum=2),
+                  photons=real_number("--photons", args.photons, minimum=0.0, strict_minimum=True),
+                  seed=integer("--seed", args.seed, minimum=0))
+        kw["settle"] = integer("--settle", args.settle, minimum=0, maximum=kw["steps"] - 1)
+        if args.band not in BANDS:
+            raise ValueError(f"--band: expected one of {sorted(BANDS)}, got {args.band!r}")
+        if args.reconstructor not in ("mvm", "pcured"):
+            raise ValueError(f"--reconstructor: expected 'mvm' or 'pcured', got {args.reconstructor!r}")
+    except ValueError as e:
+        parser.error(str(e))
+    from .plots import loop_figure
+    from .sim.loop import closed_loop
+
+    res = closed_loop(sensing=BANDS[args.band], reconstructor=args.reconstructor, progress=True, **kw)
+    args.output.mkdir(parents=True, exist_ok=True)
+    json_path = args.json or args.output / "loop.json"
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res.to_json(), indent=1))
+    png = loop_figure(res, args.output / "loop.png",
+                      f"{kw['diameter']:g} m, {kw['subapertures']} x {kw['subapertures']}, {args.band}-band "
+                      f"sensing, r0 = {kw['r0']:g} m, {args.reconstructor}, gain {kw['gain']:g}")
+    print(f"long-exposure Strehl (K band) {res.strehl:.4f} (Marechal {res.marechal:.4f})")
+    print(f"wrote {json_path}")
+    print(f"wrote {png}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

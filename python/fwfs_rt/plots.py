@@ -17,7 +17,8 @@ from ._checks import integer, real_number
 from .masks import MaskSet
 from .sensor import Sensor
 
-__all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot", "label"]
+__all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot",
+           "loop_figure", "label"]
 
 _UNIMODULAR_TOL = 1e-9
 _INPUT = object()  # the leading "input" column
@@ -339,5 +340,41 @@ def regime_plot(rms_values, curves: Mapping[str, np.ndarray], path, title: str) 
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def loop_figure(result, path, title: str) -> pathlib.Path:
+    """Closed-loop summary: residual and open-loop rms and short-exposure Strehl against
+    time, the long-exposure PSF (log scale, central region), the last residual map."""
+    fig = Figure(figsize=(14, 3.8))
+    a1, a2, a3, a4 = fig.subplots(1, 4)
+    t = np.arange(1, len(result.residual_rms) + 1)
+    a1.semilogy(t, result.open_loop_rms, label="open loop")
+    a1.semilogy(t, result.residual_rms, label="closed loop")
+    a1.set_xlabel("step [ms]")
+    a1.set_ylabel("rms phase, science [rad]")
+    a1.legend(fontsize=8)
+    a1.grid(True, which="both", alpha=0.3)
+    a2.plot(t, result.short_strehl)
+    a2.set_xlabel("step [ms]")
+    a2.set_ylabel("short-exposure Strehl")
+    a2.set_title(f"long-exposure Strehl {result.strehl:.3f} (Marechal {result.marechal:.3f})", fontsize=9)
+    a2.grid(True, alpha=0.3)
+    psf = result.long_psf
+    c, w = psf.shape[0] // 2, psf.shape[0] // 8
+    im = a3.imshow(np.log10(np.maximum(psf[c - w:c + w, c - w:c + w], 1e-6)), cmap="inferno")
+    a3.set_title("long-exposure PSF, log10 (peak = Strehl)", fontsize=9)
+    a3.set_xticks([])
+    a3.set_yticks([])
+    fig.colorbar(im, ax=a3, fraction=0.046)
+    m = result.residual_map
+    v = np.nanmax(np.abs(m)) or 1.0
+    im = a4.imshow(m, cmap="RdBu_r", vmin=-v, vmax=v, origin="lower")
+    a4.set_title("last residual phase [rad]", fontsize=9)
+    a4.set_xticks([])
+    a4.set_yticks([])
+    fig.colorbar(im, ax=a4, fraction=0.046)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

@@ -39,21 +39,38 @@ __all__ = ["LoopResult", "closed_loop"]
 
 @dataclass
 class LoopResult:
+    parameters: dict                   # the run's arguments
     strehl: float                      # long-exposure Strehl at the science wavelength
     marechal: float                    # exp(-mean residual variance) at the science wavelength
     residual_rms: np.ndarray           # per step [rad at the science wavelength]
     open_loop_rms: np.ndarray          # per step, the atmosphere alone [rad]
     short_strehl: np.ndarray           # per step
     seconds: dict = field(default_factory=dict)   # time per step of each part [s]
+    long_psf: np.ndarray | None = None            # mean PSF / diffraction-limited peak
+    residual_map: np.ndarray | None = None        # last residual phase [rad, science], pupil
+
+    def to_json(self) -> dict:
+        return {"parameters": self.parameters, "strehl": self.strehl, "marechal": self.marechal,
+                "residual_rms_rad": self.residual_rms.tolist(),
+                "open_loop_rms_rad": self.open_loop_rms.tolist(),
+                "short_exposure_strehl": self.short_strehl.tolist(),
+                "seconds_per_step": self.seconds}
 
 
 def closed_loop(diameter: float = 8.0, subapertures: int = 16, os: int = 4, r0: float = 0.15,
                 L0: float = 25.0, layers=None, sensing: float = 2.2e-6, science: float = 2.2e-6,
                 gain: float = 0.4, leak: float = 0.0, steps: int = 200, settle: int = 50,
                 photons: float | None = 1e4, read_noise: float = 1.0, background: float = 0.000321,
-                regularisation: float = 1e-2, seed: int = 0, progress: bool = False) -> LoopResult:
-    """One closed loop of a 4-sided pyramid with an MVM, on a scaled telescope (the paper's
-    ~0.5 m pitch by default: 8 m, 16 x 16 sensing pixels, a 17 x 17 mirror)."""
+                regularisation: float = 1e-2, seed: int = 0, progress: bool = False,
+                reconstructor: str = "mvm") -> LoopResult:
+    """One closed loop of a 4-sided pyramid with an MVM or PCuReD (`reconstructor`), on a
+    scaled telescope (the paper's ~0.5 m pitch by default: 8 m, 16 x 16 sensing pixels, a
+    17 x 17 mirror)."""
+    params = {k: v for k, v in locals().items() if k not in ("progress",)}
+    params["layers"] = [vars(la) if hasattr(la, "__dict__") else la.__repr__() for la in (layers or [])]
+    if reconstructor not in ("mvm", "pcured"):
+        raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {reconstructor!r} "
+                         f"(the NOPE combinations are not in the loop yet)")
     n = integer("subapertures", subapertures, minimum=4)
     os = integer("os", os, minimum=1)
     steps = integer("steps", steps, minimum=1)
@@ -64,7 +81,12 @@ def closed_loop(diameter: float = 8.0, subapertures: int = 16, os: int = 4, r0: 
     make = lambda NN, DD: masks_mod.pyramid(NN, NN // 4)   # noqa: E731
     model = Sensor(pupil, make(N, n), dtype="float64")
     dm_model = FriedDM(n, pupil)
-    recon = MVM(model, dm_model, regularisation=regularisation)
+    if reconstructor == "mvm":
+        recon = MVM(model, dm_model, regularisation=regularisation)
+    else:
+        from ..reconstructors import PCuReD
+
+        recon = PCuReD(model, dm_model)
     truth = TruthSensor(make, N, n, os=os, photons=photons, read_noise=read_noise,
                         background=background, seed=seed)
     fine_pupil = truth.fine_pupil
@@ -119,7 +141,10 @@ def closed_loop(diameter: float = 8.0, subapertures: int = 16, os: int = 4, r0: 
             print(f"step {t + 1}/{steps}: residual {res_rms[-1]:.3f} rad, short-exposure Strehl "
                   f"{short[-1]:.3f}", file=sys.stderr)
     long_psf /= max(1, steps - settle)
-    return LoopResult(strehl=float(long_psf.max() / peak0), marechal=float(np.exp(-var_sum / max(1, var_n))),
+    return LoopResult(parameters=params, strehl=float(long_psf.max() / peak0),
+                      marechal=float(np.exp(-var_sum / max(1, var_n))),
                       residual_rms=np.array(res_rms), open_loop_rms=np.array(open_rms),
                       short_strehl=np.array(short),
-                      seconds={k: v / steps for k, v in t_parts.items()})
+                      seconds={k: v / steps for k, v in t_parts.items()},
+                      long_psf=np.fft.fftshift(long_psf) / peak0,
+                      residual_map=np.where(on, phi_sci - phi_sci[on].mean(), np.nan))
