@@ -58,9 +58,7 @@ def main(argv=None) -> int:
         full = _core.MvmF32(N, "full-frame")
         full.set_reconstructor(rng.normal(size=(na, full.signal_length)).astype(np.float32),
                                np.zeros(full.signal_length, np.float32))
-        ms = sensor.mask_set
-        geo = _core.GeometryF32(sensor.pupil, [tuple(o) for o in ms.images], list(ms.slope_x),
-                                list(ms.slope_y))
+        geo = sensor.geometry_core()
         slopes = _core.MvmF32(N, "slopes", geo)
         slopes.set_reconstructor(rng.normal(size=(na, slopes.signal_length)).astype(np.float32),
                                  np.zeros(slopes.signal_length, np.float32))

@@ -89,12 +89,7 @@ class MVM:
 
     def _make_core(self, dtype):
         """The C++ signal/MVM object in `dtype`, with the sensor's image geometry."""
-        geometry = None
-        if self.signal_kind == "slopes":
-            ms = self.sensor.mask_set
-            g = _core.GeometryF32 if dtype == np.float32 else _core.GeometryF64
-            geometry = g(self.sensor.pupil.astype(dtype), [tuple(o) for o in ms.images],
-                         list(ms.slope_x), list(ms.slope_y))
+        geometry = self.sensor.geometry_core(dtype) if self.signal_kind == "slopes" else None
         cls = _core.MvmF32 if dtype == np.float32 else _core.MvmF64
         return cls(self.sensor.N, self.signal_kind, geometry)
 

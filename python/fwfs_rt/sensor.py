@@ -225,16 +225,22 @@ class Sensor:
         return J, index
 
     # ---- image geometry and slopes ----------------------------------------------
+    def geometry_core(self, dtype=None):
+        """The C++ image geometry (``_core.GeometryF32/F64``) of this sensor's pupil images
+        in `dtype` (default: the sensor's); ValueError when the images are not separated."""
+        dtype = self._dtype if dtype is None else np.dtype(dtype)
+        ms = self._masks
+        if ms.images is None:
+            raise ValueError(f"{ms.name}: its pupil images are not separated; pupils-only "
+                             f"signals need a sensor with separated images")
+        cls = _core.GeometryF32 if dtype == np.float32 else _core.GeometryF64
+        sx = [] if ms.slope_x is None else list(ms.slope_x)
+        sy = [] if ms.slope_y is None else list(ms.slope_y)
+        return cls(self._pupil.astype(dtype), [tuple(o) for o in ms.images], sx, sy)
+
     def _geom(self):
         if self._geometry is None:
-            ms = self._masks
-            if ms.images is None:
-                raise ValueError(f"{ms.name}: its pupil images are not separated; pupils-only "
-                                 f"signals need a sensor with separated images")
-            cls = _core.GeometryF32 if self._dtype == np.float32 else _core.GeometryF64
-            sx = [] if ms.slope_x is None else list(ms.slope_x)
-            sy = [] if ms.slope_y is None else list(ms.slope_y)
-            self._geometry = cls(self._pupil, [tuple(o) for o in ms.images], sx, sy)
+            self._geometry = self.geometry_core()
         return self._geometry
 
     @property
