@@ -59,6 +59,40 @@ def test_sub_pixel_motion_moves_smoothly():
     np.testing.assert_allclose(b[:, 1:], 0.5 * (a[:, 1:] + a[:, :-1]), atol=1e-12)
 
 
+def test_rotated_layers_interpolate_bilinearly():
+    # the precomputed gathers equal scipy's order-1 map_coordinates at the same points
+    from scipy.ndimage import map_coordinates
+
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(0.7, 3.3, 27.0), Layer(0.3, 7.1, 200.0)],
+                               seed=6)
+    c = (M - 1) / 2
+    yy, xx = np.mgrid[:M, :M] - c
+    for _ in range(7):
+        atm.step()
+        ref = np.zeros((M, M))
+        for la, screen, s in zip(atm.layers, atm._screens, atm._shift):
+            t = np.radians(la.direction)
+            cs = (atm.size - 1) // 2 + (c - np.floor(c))
+            u = cs + xx * np.cos(t) + yy * np.sin(t)
+            v = cs - xx * np.sin(t) + yy * np.cos(t)
+            ref += map_coordinates(screen.scrn, [u - s, v], order=1)
+        np.testing.assert_allclose(atm.phase(), ref, atol=1e-12)
+
+
+def test_copy_at_another_r0_scales_the_same_realisation():
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, 5.0, 30.0)], seed=8)
+    atm.step()
+    weak = atm.copy(2 * R0)
+    np.testing.assert_allclose(weak.phase(), atm.phase() * 2 ** (-5 / 6), rtol=1e-12)
+    weak.step()                     # independent: stepping the copy leaves the original alone
+    twin = atm.copy()
+    twin.step()
+    atm.step()
+    np.testing.assert_allclose(twin.phase(), atm.phase(), rtol=1e-12)
+    np.testing.assert_allclose(weak.phase(), atm.phase() * 2 ** (-5 / 6), rtol=1e-12)
+    assert weak.r0 == 2 * R0
+
+
 def test_wavelength_scaling():
     atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, seed=5)
     np.testing.assert_allclose(atm.phase(2.2e-6), atm.phase(500e-9) * 500 / 2200, rtol=1e-12)

@@ -97,22 +97,36 @@ BANDS = {"K": 2.2e-6, "R": 0.7e-6}
 
 
 def _add_loop(subparsers) -> None:
+    from .sim.loop import RECONSTRUCTORS
+
     p = subparsers.add_parser(
-        "loop", help="one closed AO loop (pyramid, MVM or PCuReD) with Strehl and plots",
+        "loop", help="one closed AO loop (pyramid; MVM, PCuReD, or NOPE seeded by either)",
         description="A closed loop on a scaled telescope: frozen-flow von Karman atmosphere, "
                     "the truth sensor on an os-times finer grid, the reconstructor on the "
                     "detector model, integrator with 2-frame delay at 1 kHz. Prints the "
                     "long-exposure K-band Strehl; writes <output>/loop.json and loop.png. "
                     "Options may come from --config FILE.json (keys = option names).")
     p.add_argument("--config", type=pathlib.Path, help="JSON file of options (command-line options win)")
+    p.add_argument("--elt", action="store_true",
+                   help="the paper's scale: 37 m, 74 x 74, 75 x 75 mirror, 160^2 detector, os 5 "
+                        "(overrides --diameter, --subapertures, --os, --grid)")
     p.add_argument("--diameter", type=float, default=8.0, help="telescope diameter [m] (default: %(default)g)")
     p.add_argument("--subapertures", type=int, default=16, help="sensing pixels across (default: %(default)s)")
-    p.add_argument("--os", type=int, default=4, help="truth-sensor oversampling (default: %(default)s)")
+    p.add_argument("--os", type=int, default=8, help="truth-sensor oversampling (default: %(default)s)")
+    p.add_argument("--grid", type=int, default=None,
+                   help="detector grid N (default: the FFT-friendly size >= 2 x subapertures)")
     p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
     p.add_argument("--r0", type=float, default=0.15, help="Fried parameter at 500 nm [m] (default: %(default)g)")
-    p.add_argument("--reconstructor", choices=("mvm", "pcured"), default="mvm",
-                   help="linear reconstructor (default: %(default)s; NOPE combinations not yet)")
-    p.add_argument("--gain", type=float, default=0.4, help="integrator gain (default: %(default)g)")
+    p.add_argument("--layers", type=int, default=3,
+                   help="frozen-flow layers: 1 (ground only) to 3 (default: %(default)s)")
+    p.add_argument("--reconstructor", choices=RECONSTRUCTORS, default="mvm",
+                   help="reconstructor (default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=5, help="NOPE iterations per frame (default: %(default)s)")
+    p.add_argument("--prior", type=float, default=0.3,
+                   help="weight of the Laplacian prior of NOPE's commands fit (default: %(default)g)")
+    p.add_argument("--regularisation", type=float, default=1e-2,
+                   help="MVM's Laplacian regularisation (default: %(default)g)")
+    p.add_argument("--gain", type=float, default=0.2, help="integrator gain (default: %(default)g)")
     p.add_argument("--steps", type=int, default=200, help="time steps [ms] (default: %(default)s)")
     p.add_argument("--settle", type=int, default=50, help="steps before the long exposure (default: %(default)s)")
     p.add_argument("--photons", type=float, default=1e4, help="photons per pupil pixel and frame (default: %(default)g)")
@@ -121,6 +135,24 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.set_defaults(func=_cmd_loop, parser=p)
+
+
+def _add_e2e(subparsers) -> None:
+    p = subparsers.add_parser(
+        "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, 4 reconstructors",
+        description="Tunes every reconstructor's gain (and regularisation or NOPE prior) on a "
+                    "tuning seed, retunes the MVM's gain at each r0, then runs the table: "
+                    "r0 = 23.4, 17.8, 15.7, 13.9, 9.7 cm, K and R sensing, MVM, PCuReD, "
+                    "PCuReD+NOPE, MVM+NOPE, on seeds shared by all. Writes e2e.csv, "
+                    "e2e_table.md, e2e.json and e2e.png; prints the table.")
+    p.add_argument("--seeds", type=int, default=3, help="table seeds 1..S (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=400, help="steps per table loop (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    p.add_argument("--quick", action="store_true",
+                   help="a small, fast run (4 m, 8 x 8, os 4, short loops): a smoke test")
+    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
+                   help="output folder (default: %(default)s)")
+    p.set_defaults(func=_cmd_e2e, parser=p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -136,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_unseen(subparsers)
     _add_nonlinear(subparsers)
     _add_loop(subparsers)
+    _add_e2e(subparsers)
     return parser
 
 
@@ -270,36 +303,86 @@ def _cmd_loop(args, parser) -> int:
                 parser.error(f"--config: unknown option {key!r}")
             if getattr(args, key) == getattr(defaults, key):   # the command line wins
                 setattr(args, key, value)
+    from .sim.loop import DEFAULT_LAYERS, RECONSTRUCTORS, Telescope
+
     try:
-        kw = dict(diameter=real_number("--diameter", args.diameter, minimum=0.0, strict_minimum=True),
-                  subapertures=integer("--subapertures", args.subapertures, minimum=4, maximum=128),
-                  os=integer("--os", args.os, minimum=1, maximum=16),
-                  r0=real_number("--r0", args.r0, minimum=0.0, strict_minimum=True),
+        if args.elt:
+            telescope = Telescope.elt()
+        else:
+            telescope = Telescope(
+                diameter=real_number("--diameter", args.diameter, minimum=0.0, strict_minimum=True),
+                subapertures=integer("--subapertures", args.subapertures, minimum=4, maximum=128),
+                os=integer("--os", args.os, minimum=1, maximum=16),
+                grid=None if args.grid is None else integer("--grid", args.grid, minimum=2 * args.subapertures))
+        kw = dict(r0=real_number("--r0", args.r0, minimum=0.0, strict_minimum=True),
                   gain=real_number("--gain", args.gain, minimum=0.0, maximum=2.0),
                   steps=integer("--steps", args.steps, minimum=2),
                   photons=real_number("--photons", args.photons, minimum=0.0, strict_minimum=True),
+                  iterations=integer("--iterations", args.iterations, minimum=1),
+                  prior=real_number("--prior", args.prior, minimum=0.0),
+                  regularisation=real_number("--regularisation", args.regularisation, minimum=0.0),
                   seed=integer("--seed", args.seed, minimum=0))
         kw["settle"] = integer("--settle", args.settle, minimum=0, maximum=kw["steps"] - 1)
+        n_layers = integer("--layers", args.layers, minimum=1, maximum=len(DEFAULT_LAYERS))
         if args.band not in BANDS:
             raise ValueError(f"--band: expected one of {sorted(BANDS)}, got {args.band!r}")
-        if args.reconstructor not in ("mvm", "pcured"):
-            raise ValueError(f"--reconstructor: expected 'mvm' or 'pcured', got {args.reconstructor!r}")
+        if args.reconstructor not in RECONSTRUCTORS:
+            raise ValueError(f"--reconstructor: expected one of {RECONSTRUCTORS}, got {args.reconstructor!r}")
     except ValueError as e:
         parser.error(str(e))
     from .plots import loop_figure
-    from .sim.loop import closed_loop
+    from .sim.loop import LoopSystem, closed_loop
 
-    res = closed_loop(sensing=BANDS[args.band], reconstructor=args.reconstructor, progress=True, **kw)
+    print(f"{PROG} loop: calibrating the {args.reconstructor} on {telescope.subapertures} x "
+          f"{telescope.subapertures} ...", file=sys.stderr)
+    system = LoopSystem(telescope)
+    res = closed_loop(system, args.reconstructor, sensing=BANDS[args.band],
+                      layers=DEFAULT_LAYERS[:n_layers], progress=True, **kw)
     args.output.mkdir(parents=True, exist_ok=True)
     json_path = args.json or args.output / "loop.json"
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(res.to_json(), indent=1))
     png = loop_figure(res, args.output / "loop.png",
-                      f"{kw['diameter']:g} m, {kw['subapertures']} x {kw['subapertures']}, {args.band}-band "
-                      f"sensing, r0 = {kw['r0']:g} m, {args.reconstructor}, gain {kw['gain']:g}")
+                      f"{telescope.diameter:g} m, {telescope.subapertures} x {telescope.subapertures}, "
+                      f"{args.band}-band sensing, r0 = {kw['r0']:g} m, {args.reconstructor}, "
+                      f"gain {kw['gain']:g}")
     print(f"long-exposure Strehl (K band) {res.strehl:.4f} (Marechal {res.marechal:.4f})")
+    print("time per step [ms]: " + ", ".join(f"{k} {v * 1e3:.2f}" for k, v in res.seconds.items()))
+    if res.nope is not None:
+        print("  of which NOPE [ms]: " + ", ".join(f"{k} {v * 1e3:.2f}"
+                                                   for k, v in res.nope["seconds_per_step"].items()))
     print(f"wrote {json_path}")
     print(f"wrote {png}")
+    return 0
+
+
+def _cmd_e2e(args, parser) -> int:
+    import json
+
+    from ._checks import integer
+    from .sim.e2e import E2EConfig, quick_config, run_e2e, write_outputs
+
+    try:
+        seeds = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
+        steps = integer("--steps", args.steps, minimum=20)
+        workers = integer("--workers", args.workers, minimum=1, maximum=64)
+        if args.quick:
+            config = quick_config(seeds=seeds, workers=workers)
+        else:
+            config = E2EConfig(seeds=seeds, steps=steps, settle=min(100, steps // 4), workers=workers)
+    except ValueError as e:
+        parser.error(str(e))
+    if args.output.exists() and not args.output.is_dir():
+        parser.error(f"--output: {str(args.output)!r} exists and is not a folder")
+    result = run_e2e(config, progress=True)
+    paths = write_outputs(result, args.output)
+    print(result.table())
+    print("tuned: " + json.dumps(result.tuned))
+    print("time per step [ms]: " + "; ".join(
+        f"{name}: " + ", ".join(f"{k} {v * 1e3:.2f}" for k, v in parts.items())
+        for name, parts in result.seconds["per step"].items()))
+    for p in paths:
+        print(f"wrote {p}")
     return 0
 
 

@@ -122,6 +122,7 @@ class Nope:
         if seed is not None and not callable(getattr(seed, "phase", None)):
             raise ValueError("seed: expected a linear reconstructor with a phase(frame) method")
         self._seed = seed
+        self._ref_flux = None
         if sensor.backend == "taichi":
             from taichi_kernels.nope import TaichiNopeCore as cls
         else:
@@ -157,14 +158,14 @@ class Nope:
         flux of the flat-wavefront model frame, over the pixels with non-zero weight."""
         s = self._sensor
         f = real_array("frame", frame, (s.N, s.N), np.float64)
-        ref = s.intensity(np.zeros((s.N, s.N)))
         w = s.pixel_weights
-        wf = f if w is None else f * (w > 0)
-        wr = ref if w is None else ref * (w > 0)
-        total = wf.sum()
+        if self._ref_flux is None:                          # the model's flux, computed once
+            ref = s.intensity(np.zeros((s.N, s.N)))
+            self._ref_flux = float((ref if w is None else ref * (w > 0)).sum())
+        total = (f if w is None else f * (w > 0)).sum()
         if not total > 0:
             raise ValueError("frame: has no positive flux to normalise")
-        return (f * (wr.sum() / total)).astype(s.dtype)
+        return (f * (self._ref_flux / total)).astype(s.dtype)
 
     def reconstruct(self, frame, phi0=None, out=None, record: bool = False) -> NopeResult:
         """Reconstruct the phase [rad] from a frame (N, N) in model units.

@@ -378,3 +378,31 @@ def loop_figure(result, path, title: str) -> pathlib.Path:
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def e2e_figure(result, path) -> pathlib.Path:
+    """The paper's figure: long-exposure K-band Strehl against r0, one panel per sensing
+    band, one line per reconstructor (mean over seeds, the bar spanning min to max)."""
+    rows = result.rows()
+    bands = list(result.config.bands)
+    fig = Figure(figsize=(5.2 * len(bands), 4.0))
+    axes = np.atleast_1d(fig.subplots(1, len(bands), sharey=True))
+    for ax, band in zip(axes, bands):
+        for i, name in enumerate(result.names):
+            mine = sorted((r for r in rows if r["band"] == band and r["reconstructor"] == name),
+                          key=lambda r: r["r0"])
+            r0 = np.array([r["r0"] for r in mine]) * 100
+            mean = np.array([r["mean"] for r in mine])
+            err = np.array([[r["mean"] - r["min"] for r in mine], [r["max"] - r["mean"] for r in mine]])
+            ax.errorbar(r0 * (1 + 0.006 * (i - 2)), mean, yerr=err, marker="o", ms=4, capsize=3,
+                        label=name, ls="--" if "per-r0" in name else "-")
+        ax.set_xlabel("r0 at 500 nm [cm]")
+        ax.set_title(f"{band}-band sensing", fontsize=10)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("long-exposure Strehl, K band")
+    axes[0].legend(fontsize=8)
+    tel = result.config.telescope
+    fig.suptitle(f"{tel.diameter:g} m, {tel.subapertures} x {tel.subapertures} pyramid, "
+                 f"{len(result.config.seeds)} seeds (mean, min-max)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

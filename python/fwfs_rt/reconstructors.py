@@ -20,7 +20,7 @@ from ._checks import real_array, real_number
 from .mirror import FriedDM
 from .sensor import Sensor
 
-__all__ = ["MVM", "PCuReD", "derived_taps"]
+__all__ = ["MVM", "PCuReD", "NopeReconstructor", "derived_taps"]
 
 SIGNALS = ("full-frame", "slopes")
 
@@ -103,6 +103,14 @@ class MVM:
         self.regularisation = real_number("regularisation", regularisation, minimum=0.0)
         self.R = self._solve(self.interaction, self.regularisation)
         self._install()
+
+    def retuned(self, regularisation: float) -> "MVM":
+        """A new MVM with another regularisation, sharing this one's interaction matrix."""
+        import copy
+
+        new = copy.copy(self)
+        new.retune(regularisation)
+        return new
 
     # ---- application ----------------------------------------------------------------
     def reconstruct(self, frame) -> np.ndarray:
@@ -318,3 +326,104 @@ class PCuReD:
     def phase(self, frame) -> np.ndarray:
         """The mirror phase [rad] of the reconstructed commands, on the sensor's grid."""
         return self.dm.phase(self.reconstruct(frame).astype(self.dm._dtype))
+
+
+class NopeReconstructor:
+    """NOPE seeded by a linear reconstructor, with commands out ("MVM-NOPE",
+    "PCuReD-NOPE"; SPEC section 6): frame in, mirror commands out, like the linear ones.
+
+    Per frame: the seed's commands ``c0 = seed.reconstruct(frame)`` give the start phase
+    ``phi0 = H c0`` (H the mirror's influence on the model grid); `iterations` NOPE
+    iterations from ``phi0`` on the normalised frame give ``phi``; the commands are the
+    fit of ``phi`` regularised by a Laplacian prior centred on the seed's commands,
+
+        c = argmin ||H c - phi||^2_P + mu' ||L (c - c0)||^2
+          = c0 + (H^T P H + mu' L^T L)^-1 H^T P (phi - phi0),
+
+    P the pupil's pixels, ``mu' = prior trace(H^T P H) / trace(L^T L)``. The prior keeps
+    the modes that the detector-sampled model gets wrong (where it differs from the real
+    optics) near the linear estimate instead of amplifying them; ``prior = 0`` is the
+    plain least-squares fit. The system matrix is sparse and factorised once (SuperLU).
+    When NOPE stops on a guard (non-finite step, non-finite frame) the seed's commands
+    are returned unchanged; :attr:`last_status` tells which.
+
+    seed: an :class:`MVM` or :class:`PCuReD`; NOPE runs on its sensor model and mirror.
+    background: subtracted from frames before NOPE's flux normalisation (the seed sees
+    the frame as given). Other arguments as :class:`fwfs_rt.Nope`.
+    """
+
+    def __init__(self, seed, iterations: int = 5, prior: float = 1e-2, alpha: float = 3.0,
+                 step="steepest", bands=None, background: float = 0.0):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import factorized
+
+        from .nope import Nope
+
+        if not isinstance(seed, (MVM, PCuReD)):
+            raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
+        self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
+        self.prior = real_number("prior", prior, minimum=0.0)
+        self.background = real_number("background", background, minimum=0.0)
+        self.nope = Nope(self.sensor, iterations=iterations, alpha=alpha, step=step, bands=bands)
+        self._on = self.sensor.pupil > 0
+        H = self._influence(sp)
+        HtH = (H.T @ H).tocsc()
+        L = sp.csr_matrix(self.dm.laplacian())
+        LtL = (L.T @ L).tocsc()
+        mu = self.prior * HtH.diagonal().sum() / LtL.diagonal().sum()
+        self._H = H
+        self._solve = factorized((HtH + mu * LtL).tocsc())
+        self.last_status = None
+        self.last_iterations = 0
+        self.reset_timings()
+
+    def reset_timings(self) -> None:
+        """Zero :attr:`timings`: the seconds spent so far in the seed, NOPE and the fit."""
+        self.timings = {"seed": 0.0, "nope": 0.0, "fit": 0.0}
+
+    def _influence(self, sp):
+        """Sparse H: pupil pixels x actuators, from the mirror's own phase of unit commands."""
+        n = self.dm.actuators
+        rows, cols, vals = [], [], []
+        c = np.zeros(n)
+        for j in range(n):
+            c[j] = 1.0
+            col = self.dm.phase(c)[self._on]
+            c[j] = 0.0
+            nz = np.flatnonzero(col)
+            rows.append(nz)
+            cols.append(np.full(nz.size, j))
+            vals.append(col[nz])
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(int(self._on.sum()), n))
+
+    @property
+    def iterations(self) -> int:
+        return self.nope.iterations
+
+    def reconstruct(self, frame) -> np.ndarray:
+        """Mirror commands (float64, actuators) for a frame (N, N)."""
+        t0 = time.perf_counter()
+        c0 = self.seed.reconstruct(frame).astype(np.float64)
+        phi0 = self.dm.phase(c0)
+        t1 = time.perf_counter()
+        f = np.asarray(frame, dtype=np.float64) - self.background
+        res = self.nope.reconstruct(self.nope.normalise(f), phi0=phi0)
+        self.last_status, self.last_iterations = res.status, res.iterations
+        t2 = time.perf_counter()
+        if res.ok:
+            delta = (res.phase.astype(np.float64) - phi0)[self._on]
+            delta -= delta.mean()                   # piston: not sensed, not commanded
+            c0 = c0 + self._solve(self._H.T @ delta)
+        t3 = time.perf_counter()
+        for k, dt in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2)):
+            self.timings[k] += dt
+        return c0
+
+    def phase(self, frame) -> np.ndarray:
+        """The mirror phase [rad] of the commands, on the sensor's grid."""
+        return self.dm.phase(self.reconstruct(frame).astype(self.dm._dtype))
+
+    def __repr__(self) -> str:
+        return (f"NopeReconstructor(seed={type(self.seed).__name__}, iterations={self.iterations}, "
+                f"prior={self.prior:g})")

@@ -7,8 +7,8 @@ parameter ``r0_i = r0 f_i^(-3/5)`` (the fractions f_i of the turbulence add up i
 r0^(-5/3)). A layer moving at speed v [m/s] in direction theta [deg, counter-clockwise
 from +x, x = columns, y = rows] is sampled in a frame rotated so that its motion runs
 along the screen's own axis: whole pixels of motion are new screen rows (aotools'
-``add_row``), the remaining fraction a bilinear sub-pixel shift (scipy's
-``map_coordinates``). Phases are returned [rad] at the requested wavelength, scaled by
+``add_row``), the remaining fraction a bilinear sub-pixel shift (gathers at indices
+fixed at construction: only the fraction along the motion changes with time). Phases are returned [rad] at the requested wavelength, scaled by
 500 nm / lambda.
 """
 
@@ -91,9 +91,29 @@ class FrozenFlowAtmosphere:
             cs = (self.size - 1) // 2 + (c - math.floor(c))
             u = cs + xx * d[0] + yy * d[1]      # along the motion: the screen's rows
             v = cs + xx * e[0] + yy * e[1]
-            self._coords.append((u, v))
+            # bilinear sampling at (u - s, v), s in [0, 1): the integer and fractional
+            # parts of u and v are fixed; the shift only moves u's fraction (see phase())
+            iu, iv = np.floor(u).astype(np.intp), np.floor(v).astype(np.intp)
+            if iu.min() < 1 or iv.min() < 0 or iu.max() + 1 >= self.size or iv.max() + 1 >= self.size:
+                raise AssertionError("rotated grid outside the screen")   # size covers it
+            self._coords.append((iu * self.size + iv, u - iu, v - iv))
             self._shift.append(0.0)
         self.time = 0.0
+        self._strength = 1.0
+
+    def copy(self, r0: float | None = None) -> "FrozenFlowAtmosphere":
+        """An independent copy in the same state; with `r0` [m at 500 nm], the same
+        realisation at that turbulence strength: at fixed L0 the von Karman covariance is
+        proportional to r0^(-5/3), so the phase scales by (r0_self / r0)^(5/6) exactly.
+        (Paired runs at several r0 then share one set of screens, made once.)"""
+        import copy
+
+        new = copy.deepcopy(self)
+        if r0 is not None:
+            r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
+            new._strength = self._strength * (self.r0 / r0) ** (5 / 6)
+            new.r0 = r0
+        return new
 
     def step(self) -> None:
         """Advance the layers by dt (whole pixels as new screen rows, the rest sub-pixel)."""
@@ -107,11 +127,18 @@ class FrozenFlowAtmosphere:
 
     def phase(self, wavelength: float = 500e-9) -> np.ndarray:
         """The phase [rad] at `wavelength` [m] on the M x M grid, all layers summed."""
-        from scipy.ndimage import map_coordinates
-
         lam = real_number("wavelength", wavelength, minimum=0.0, strict_minimum=True)
         out = np.zeros((self.M, self.M))
-        for screen, (u, v), s in zip(self._screens, self._coords, self._shift):
-            # content moves +u by one row per add_row: the sub-pixel part reads at u - s
-            out += map_coordinates(screen.scrn, [u - s, v], order=1, mode="nearest")
-        return out * (500e-9 / lam)
+        n = self.size
+        for screen, (flat, fu, fv), s in zip(self._screens, self._coords, self._shift):
+            # content moves +u by one row per add_row: the sub-pixel part reads at u - s,
+            # i.e. row iu - 1 + (fu - s + 1) where fu < s, else row iu + (fu - s)
+            x = fu - s
+            back = x < 0
+            x = x + back
+            base = flat - back * n
+            scr = np.ascontiguousarray(screen.scrn).ravel()
+            top = (1 - fv) * scr.take(base) + fv * scr.take(base + 1)
+            bottom = (1 - fv) * scr.take(base + n) + fv * scr.take(base + n + 1)
+            out += (1 - x) * top + x * bottom
+        return out * (self._strength * 500e-9 / lam)

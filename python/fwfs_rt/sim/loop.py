@@ -1,26 +1,30 @@
-"""A closed AO loop (SPEC section 6), first version: frozen-flow atmosphere, the truth
-sensor on a finer grid, a reconstructor on the detector-sampled model, a Fried mirror,
-an integrator with a 2-frame delay at 1 kHz, and the science metrics.
+"""The closed AO loop (SPEC section 6): frozen-flow atmosphere, the truth sensor on a finer
+grid, a reconstructor on the detector-sampled model, a Fried mirror, an integrator with a
+2-frame delay at 1 kHz, and the science metrics.
 
 Units: the mirror and the atmosphere are kept as optical path [m], so that sensing and
 science wavelengths differ freely: the residual phase at a wavelength lambda is
-``2 pi / lambda (opd_atmosphere - opd_mirror)``. The reconstructor returns commands in
+``2 pi / lambda (opd_atmosphere - opd_mirror)``. A reconstructor returns commands in
 [rad at the sensing wavelength] (the phase of the detector-sampled mirror); they become
 path by ``lambda_s / (2 pi)`` and drive the same Fried geometry on the fine grid.
 
 Control law (integrator, gain g, leak l, delay of 2 frames):
 ``c_{t+1} = (1 - l) c_t + g r_t`` with ``r_t`` the reconstruction of frame t, applied to
 the mirror two frames later. Science: short-exposure PSFs ``|F(chi e^{i phi})|^2`` of the
-residual at the science wavelength (zero-padded by 2), summed after a settling period;
-long-exposure Strehl = peak of the mean PSF / peak of the diffraction-limited one, beside
-the Marechal estimate ``exp(-sigma^2)`` of the mean residual variance.
+residual at the science wavelength (the pupil's bounding box zero-padded to at least
+twice its size: Nyquist sampling), summed after a settling period; long-exposure Strehl =
+peak of the mean PSF / peak of the diffraction-limited one, beside the Marechal estimate
+``exp(-sigma^2)`` of the mean residual variance.
+
+:class:`LoopSystem` holds what does not depend on the atmosphere or the seed (the
+detector model, the mirrors, the truth optics with its FFTW plans, the calibrated
+reconstructors), so that many loops (:mod:`fwfs_rt.sim.e2e`) share one calibration.
 """
 
 from __future__ import annotations
 
-import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -29,12 +33,151 @@ from .._checks import integer, real_number
 from ..metrics import piston_free
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
-from ..reconstructors import MVM
+from ..reconstructors import MVM, NopeReconstructor, PCuReD
 from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
 
-__all__ = ["LoopResult", "closed_loop"]
+__all__ = ["BANDS", "RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopSystem", "LoopResult",
+           "closed_loop", "fft_size"]
+
+#: Sensing bands [m].
+BANDS = {"K": 2.2e-6, "R": 0.7e-6}
+#: The reconstructors a loop can run (paper sec. 4.2).
+RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope")
+#: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
+#: ground layer carrying most of the turbulence and two faster ones aloft.
+DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
+
+
+def fft_size(n: int) -> int:
+    """The smallest integer >= n whose only prime factors are 2, 3, 5 and 7 (FFT-friendly
+    sizes: SPEC section 7 measured a 740^2 FFT at ~10 ms, a 768^2 one at a fraction)."""
+    m = max(1, int(n))
+    while True:
+        k = m
+        for p in (2, 3, 5, 7):
+            while k % p == 0:
+                k //= p
+        if k == 1:
+            return m
+        m += 1
+
+
+@dataclass(frozen=True)
+class Telescope:
+    """The telescope and its sampling: `diameter` [m], `subapertures` across (= detector
+    pupil pixels, = mirror subapertures: a (n+1) x (n+1) Fried mirror), truth
+    oversampling `os`, detector grid `grid` (default: the FFT-friendly size >= 2 n that
+    separates the four pupil images)."""
+
+    diameter: float = 8.0
+    subapertures: int = 16
+    os: int = 8
+    grid: int | None = None
+
+    def __post_init__(self):
+        real_number("diameter", self.diameter, minimum=0.0, strict_minimum=True)
+        n = integer("subapertures", self.subapertures, minimum=4)
+        integer("os", self.os, minimum=1)
+        if self.grid is not None:
+            integer("grid", self.grid, minimum=2 * n)
+
+    @property
+    def N(self) -> int:
+        return self.grid if self.grid is not None else fft_size(2 * self.subapertures)
+
+    @property
+    def pitch(self) -> float:
+        """Subaperture pitch [m]."""
+        return self.diameter / self.subapertures
+
+    @classmethod
+    def elt(cls) -> "Telescope":
+        """The paper's scale: 37 m, 74 x 74 sensing pixels, 75 x 75 mirror; detector grid
+        160 and truth oversampling 5 (an 800^2 fine grid: FFT-friendly)."""
+        return cls(diameter=37.0, subapertures=74, os=5, grid=160)
+
+
+def _pyramid(N: int, D: float):
+    return masks_mod.pyramid(N, N // 4)
+
+
+class LoopSystem:
+    """The parts of a loop that outlive one run: a 4-sided unmodulated pyramid's
+    detector-sampled model with its Fried mirror (the reconstructors' side), the truth
+    sensor and the same mirror on the fine grid (the simulator's side), and the
+    calibrated reconstructors, made on first use and cached."""
+
+    def __init__(self, telescope: Telescope | None = None, threads: int = 1):
+        self.telescope = tel = telescope or Telescope()
+        n, N, os = tel.subapertures, tel.N, tel.os
+        pupil = disc_pupil(N, n)
+        self.model = Sensor(pupil, _pyramid(N, n), dtype="float64", threads=threads)
+        self.dm = FriedDM(n, pupil)
+        self.truth = TruthSensor(_pyramid, N, n, os=os, threads=threads)
+        self.fine_pupil = self.truth.fine_pupil
+        self.dm_fine = FriedDM(n, self.fine_pupil, active=self.dm.active)   # the same actuators
+        self.pixel_scale = tel.diameter / (os * n)                          # [m / fine pixel]
+        self.on = self.fine_pupil > 0
+        rows = np.flatnonzero(self.on.any(axis=1))
+        cols = np.flatnonzero(self.on.any(axis=0))
+        lo, hi = min(rows[0], cols[0]), max(rows[-1], cols[-1]) + 1
+        self._box = slice(lo, hi)
+        self._pad = fft_size(2 * (hi - lo))
+        self._box_pupil = self.fine_pupil[self._box, self._box]
+        self.peak0 = float(self._psf(np.zeros_like(self._box_pupil)).max())
+        self._linear: dict = {}
+
+    # ---- science ------------------------------------------------------------------------
+    def _psf(self, phase_box) -> np.ndarray:
+        f = np.zeros((self._pad, self._pad), complex)
+        m = self._box_pupil.shape[0]
+        f[:m, :m] = self._box_pupil * np.exp(1j * phase_box)
+        return np.abs(np.fft.fft2(f)) ** 2
+
+    def psf(self, phase) -> np.ndarray:
+        """Short-exposure PSF of a fine-grid phase [rad], in units of the
+        diffraction-limited peak (so its maximum is the short-exposure Strehl)."""
+        return self._psf(np.asarray(phase)[self._box, self._box]) / self.peak0
+
+    # ---- the atmosphere -----------------------------------------------------------------
+    def atmosphere(self, r0: float, L0: float = 25.0, layers=None, seed: int = 0) -> FrozenFlowAtmosphere:
+        """Frozen-flow layers over the fine grid (default :data:`DEFAULT_LAYERS`)."""
+        return FrozenFlowAtmosphere(self.fine_pupil.shape[0], self.pixel_scale, r0, L0,
+                                    layers=list(layers or DEFAULT_LAYERS), seed=seed)
+
+    # ---- reconstructors -----------------------------------------------------------------
+    def linear(self, kind: str, regularisation: float = 1e-2, photons: float | None = 1e4):
+        """The calibrated MVM (one interaction matrix, retuned per regularisation) or
+        PCuReD (taps calibrated at `photons`), cached."""
+        if kind == "mvm":
+            base = self._linear.get("mvm")
+            if base is None:
+                base = self._linear["mvm"] = MVM(self.model, self.dm, regularisation=regularisation)
+            key = ("mvm", float(regularisation))
+            if key not in self._linear:
+                self._linear[key] = base if base.regularisation == regularisation else \
+                    base.retuned(regularisation)
+            return self._linear[key]
+        if kind == "pcured":
+            key = ("pcured", photons)
+            if key not in self._linear:
+                self._linear[key] = PCuReD(self.model, self.dm, photons=photons)
+            return self._linear[key]
+        raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
+
+    def reconstructor(self, kind: str, regularisation: float = 1e-2, iterations: int = 5,
+                      prior: float = 1e-2, photons: float | None = 1e4):
+        """One of :data:`RECONSTRUCTORS` (frame in, commands out). The NOPE ones run
+        `iterations` per frame from the linear seed's phase, their fit regularised by
+        `prior` (:class:`fwfs_rt.NopeReconstructor`)."""
+        if kind not in RECONSTRUCTORS:
+            raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
+        linear = self.linear(kind.split("+")[0], regularisation, photons)
+        if not kind.endswith("+nope"):
+            return linear
+        return NopeReconstructor(linear, iterations=iterations, prior=prior)
 
 
 @dataclass
@@ -46,6 +189,7 @@ class LoopResult:
     open_loop_rms: np.ndarray          # per step, the atmosphere alone [rad]
     short_strehl: np.ndarray           # per step
     seconds: dict = field(default_factory=dict)   # time per step of each part [s]
+    nope: dict | None = None                      # NOPE's iterations and statuses, if it ran
     long_psf: np.ndarray | None = None            # mean PSF / diffraction-limited peak
     residual_map: np.ndarray | None = None        # last residual phase [rad, science], pupil
 
@@ -54,97 +198,120 @@ class LoopResult:
                 "residual_rms_rad": self.residual_rms.tolist(),
                 "open_loop_rms_rad": self.open_loop_rms.tolist(),
                 "short_exposure_strehl": self.short_strehl.tolist(),
-                "seconds_per_step": self.seconds}
+                "seconds_per_step": self.seconds, "nope": self.nope}
 
 
-def closed_loop(diameter: float = 8.0, subapertures: int = 16, os: int = 4, r0: float = 0.15,
-                L0: float = 25.0, layers=None, sensing: float = 2.2e-6, science: float = 2.2e-6,
-                gain: float = 0.4, leak: float = 0.0, steps: int = 200, settle: int = 50,
+def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
+                telescope: Telescope | None = None, r0: float = 0.15, L0: float = 25.0,
+                layers=None, atmosphere: FrozenFlowAtmosphere | None = None,
+                sensing: float = 2.2e-6, science: float = 2.2e-6, gain: float = 0.3,
+                leak: float = 0.0, steps: int = 200, settle: int = 50,
                 photons: float | None = 1e4, read_noise: float = 1.0, background: float = 0.000321,
-                regularisation: float = 1e-2, seed: int = 0, progress: bool = False,
-                reconstructor: str = "mvm") -> LoopResult:
-    """One closed loop of a 4-sided pyramid with an MVM or PCuReD (`reconstructor`), on a
-    scaled telescope (the paper's ~0.5 m pitch by default: 8 m, 16 x 16 sensing pixels, a
-    17 x 17 mirror)."""
-    params = {k: v for k, v in locals().items() if k not in ("progress",)}
-    params["layers"] = [vars(la) if hasattr(la, "__dict__") else la.__repr__() for la in (layers or [])]
-    if reconstructor not in ("mvm", "pcured"):
-        raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {reconstructor!r} "
-                         f"(the NOPE combinations are not in the loop yet)")
-    n = integer("subapertures", subapertures, minimum=4)
-    os = integer("os", os, minimum=1)
+                regularisation: float = 1e-2, iterations: int = 5, prior: float = 1e-2,
+                seed: int = 0, progress: bool = False) -> LoopResult:
+    """One closed loop of a 4-sided unmodulated pyramid.
+
+    system: a :class:`LoopSystem` to reuse (default: one made for `telescope`, default the
+    scaled 8 m telescope). reconstructor: one of :data:`RECONSTRUCTORS` (with
+    `regularisation`, `iterations`, `prior`) or any object with ``reconstruct(frame) ->
+    commands``. atmosphere: a ready :class:`FrozenFlowAtmosphere` on the fine grid (it is
+    stepped; pass a ``copy()``), else one from `r0` [m at 500 nm], `L0`, `layers` and
+    `seed`. The seed also seeds the detector noise (an independent stream), so runs with
+    the same seed are paired: same turbulence, same noise draws.
+    """
+    system = system or LoopSystem(telescope)
     steps = integer("steps", steps, minimum=1)
     settle = integer("settle", settle, minimum=0, maximum=steps - 1)
     gain = real_number("gain", gain, minimum=0.0)
-    N = 2 * n                                  # detector: separated pupil images need N >= 2 D
-    pupil = disc_pupil(N, n)
-    make = lambda NN, DD: masks_mod.pyramid(NN, NN // 4)   # noqa: E731
-    model = Sensor(pupil, make(N, n), dtype="float64")
-    dm_model = FriedDM(n, pupil)
-    if reconstructor == "mvm":
-        recon = MVM(model, dm_model, regularisation=regularisation)
+    leak = real_number("leak", leak, minimum=0.0, maximum=1.0)
+    sensing = real_number("sensing", sensing, minimum=0.0, strict_minimum=True)
+    science = real_number("science", science, minimum=0.0, strict_minimum=True)
+    seed = integer("seed", seed, minimum=0)
+    atm_seq, noise_seq = np.random.SeedSequence(seed).spawn(2)
+    if isinstance(reconstructor, str):
+        kind = reconstructor
+        recon = system.reconstructor(kind, regularisation=regularisation, iterations=iterations,
+                                     prior=prior, photons=photons)
+    elif callable(getattr(reconstructor, "reconstruct", None)):
+        kind, recon = type(reconstructor).__name__, reconstructor
     else:
-        from ..reconstructors import PCuReD
-
-        recon = PCuReD(model, dm_model)
-    truth = TruthSensor(make, N, n, os=os, photons=photons, read_noise=read_noise,
-                        background=background, seed=seed)
-    fine_pupil = truth.fine_pupil
-    dm_fine = FriedDM(n, fine_pupil, active=dm_model.active)   # the same actuators
-    scale = diameter / (os * n)                # [m / fine pixel]
-    atm = FrozenFlowAtmosphere(os * N, scale, r0, L0, layers=layers or [Layer(1.0, 10.0, 0.0)],
-                               seed=seed)
-    on = fine_pupil > 0
-    # science PSFs on a 2x zero-padded grid
-    pad = 2 * os * N
-    def psf(phase):
-        field_ = np.zeros((pad, pad), complex)
-        field_[:os * N, :os * N] = fine_pupil * np.exp(1j * phase)
-        return np.abs(np.fft.fft2(field_)) ** 2
-    peak0 = psf(np.zeros((os * N, os * N))).max()
-    commands = np.zeros(dm_model.actuators)
+        raise ValueError("reconstructor: expected a name from RECONSTRUCTORS or an object with "
+                         "reconstruct(frame)")
+    if atmosphere is None:
+        atmosphere = system.atmosphere(r0, L0, layers,
+                                       seed=int(atm_seq.generate_state(1)[0]))
+    elif atmosphere.M != system.fine_pupil.shape[0]:
+        raise ValueError(f"atmosphere: expected one on the fine grid ({system.fine_pupil.shape[0]} "
+                         f"pixels), got {atmosphere.M}")
+    truth = system.truth
+    truth.set_noise(photons, read_noise, background, noise_seq)
+    params = dict(telescope=asdict(system.telescope), reconstructor=kind, r0=atmosphere.r0,
+                  L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
+                  sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
+                  settle=settle, photons=photons, read_noise=read_noise, background=background,
+                  regularisation=regularisation, seed=seed)
+    is_nope = isinstance(recon, NopeReconstructor)
+    if is_nope:
+        params.update(iterations=recon.iterations, prior=recon.prior)
+        recon.reset_timings()
+    on, dm_fine = system.on, system.dm_fine
+    commands = np.zeros(system.dm.actuators)
     pipeline = [np.zeros_like(commands), np.zeros_like(commands)]   # 2-frame delay
-    long_psf = np.zeros((pad, pad))
-    res_rms, open_rms, short = [], [], []
-    var_sum, var_n = 0.0, 0
-    t_parts = {"atmosphere": 0.0, "truth sensor": 0.0, "reconstruction": 0.0, "mirror": 0.0,
-               "science": 0.0}
+    long_psf = 0.0
+    res_rms, open_rms, short = np.empty(steps), np.empty(steps), np.empty(steps)
+    var_sum = 0.0
+    parts = ("atmosphere", "mirror", "truth sensor", "reconstruction", "science")
+    t_parts = dict.fromkeys(parts, 0.0)
+    nope_iters, nope_status = [], {}
     to_path = sensing / (2 * np.pi)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=f"loop {kind} r0={atmosphere.r0 * 100:.1f} cm", unit="step",
+                   leave=False)
     for t in range(steps):
-        t0 = time.perf_counter()
-        atm.step()
-        opd_atm = atm.phase(500e-9) * 500e-9 / (2 * np.pi)
-        t1 = time.perf_counter()
-        applied = pipeline.pop(0)
-        opd_dm = dm_fine.phase(applied) * to_path
-        residual_opd = opd_atm - opd_dm
-        t2 = time.perf_counter()
-        frame = truth.frame(2 * np.pi / sensing * residual_opd)
-        t3 = time.perf_counter()
+        tick = [time.perf_counter()]
+        atmosphere.step()
+        opd_atm = atmosphere.phase(500e-9) * (500e-9 / (2 * np.pi))
+        tick.append(time.perf_counter())
+        residual_opd = opd_atm - dm_fine.phase(pipeline.pop(0)) * to_path
+        tick.append(time.perf_counter())
+        frame = truth.frame(residual_opd * (2 * np.pi / sensing))
+        tick.append(time.perf_counter())
         commands = (1 - leak) * commands + gain * recon.reconstruct(frame).astype(np.float64)
         pipeline.append(commands.copy())
-        t4 = time.perf_counter()
-        phi_sci = 2 * np.pi / science * residual_opd
+        if is_nope:
+            nope_iters.append(recon.last_iterations)
+            nope_status[recon.last_status] = nope_status.get(recon.last_status, 0) + 1
+        tick.append(time.perf_counter())
+        phi_sci = residual_opd * (2 * np.pi / science)
         r = piston_free(phi_sci, on)
-        res_rms.append(float(np.sqrt(np.mean(r ** 2))))
-        open_rms.append(float(np.sqrt(np.mean(piston_free(2 * np.pi / science * opd_atm, on) ** 2))))
-        p = psf(phi_sci * on)
-        short.append(float(p.max() / peak0))
+        res_rms[t] = np.sqrt(np.mean(r ** 2))
+        open_rms[t] = np.sqrt(np.mean(piston_free(opd_atm * (2 * np.pi / science), on) ** 2))
+        p = system.psf(phi_sci)
+        short[t] = p.max()
         if t >= settle:
-            long_psf += p
-            var_sum += float(np.mean(r ** 2))
-            var_n += 1
-        t5 = time.perf_counter()
-        for k, dt in zip(t_parts, (t1 - t0, t3 - t2, t4 - t3, t2 - t1, t5 - t4)):
-            t_parts[k] += dt
-        if progress and (t + 1) % max(1, steps // 10) == 0:
-            print(f"step {t + 1}/{steps}: residual {res_rms[-1]:.3f} rad, short-exposure Strehl "
-                  f"{short[-1]:.3f}", file=sys.stderr)
-    long_psf /= max(1, steps - settle)
-    return LoopResult(parameters=params, strehl=float(long_psf.max() / peak0),
-                      marechal=float(np.exp(-var_sum / max(1, var_n))),
-                      residual_rms=np.array(res_rms), open_loop_rms=np.array(open_rms),
-                      short_strehl=np.array(short),
-                      seconds={k: v / steps for k, v in t_parts.items()},
-                      long_psf=np.fft.fftshift(long_psf) / peak0,
-                      residual_map=np.where(on, phi_sci - phi_sci[on].mean(), np.nan))
+            long_psf = long_psf + p
+            var_sum += res_rms[t] ** 2
+        tick.append(time.perf_counter())
+        for k, a, b in zip(parts, tick[:-1], tick[1:]):
+            t_parts[k] += b - a
+        if bar is not None:
+            bar.update()
+            bar.set_postfix(residual=f"{res_rms[t]:.2f} rad", strehl=f"{short[t]:.2f}", refresh=False)
+    if bar is not None:
+        bar.close()
+    long_psf = long_psf / (steps - settle)
+    residual_map = np.full(on.shape, np.nan)
+    residual_map[on] = r
+    nope = None
+    if is_nope:
+        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status,
+                "seconds_per_step": {k: v / steps for k, v in recon.timings.items()}}
+    return LoopResult(parameters=params, strehl=float(np.max(long_psf)),
+                      marechal=float(np.exp(-var_sum / (steps - settle))),
+                      residual_rms=res_rms, open_loop_rms=open_rms, short_strehl=short,
+                      seconds={k: v / steps for k, v in t_parts.items()}, nope=nope,
+                      long_psf=np.fft.fftshift(long_psf),
+                      residual_map=residual_map)

@@ -50,11 +50,19 @@ class TruthSensor:
         if not isinstance(ms, MaskSet):
             raise ValueError("masks: expected a factory returning a fwfs_rt.MaskSet")
         self.sensor = Sensor(self.fine_pupil, ms, dtype="float64", threads=threads)
+        self.set_noise(photons, read_noise, background, seed)
+
+    def set_noise(self, photons: float | None = None, read_noise: float = 0.0,
+                  background: float = 0.0, seed=0) -> None:
+        """New noise parameters and a fresh noise generator (`seed`: an int or a numpy
+        SeedSequence), keeping the optics (its FFTW plans) for the next run."""
         self.photons = None if photons is None else real_number("photons", photons, minimum=0.0,
                                                                  strict_minimum=True)
         self.read_noise = real_number("read_noise", read_noise, minimum=0.0)
         self.background = real_number("background", background, minimum=0.0)
-        self.rng = np.random.default_rng(integer("seed", seed, minimum=0))
+        if not isinstance(seed, np.random.SeedSequence):
+            seed = integer("seed", seed, minimum=0)
+        self.rng = np.random.default_rng(seed)
 
     @property
     def fine_N(self) -> int:

@@ -1,0 +1,345 @@
+"""The paper's end-to-end experiment (sec. 4.2, SPEC section 6): long-exposure K-band
+Strehl against r0 for K- and R-band sensing, with the MVM, PCuReD, PCuReD+NOPE and
+MVM+NOPE, several seeds shared by all reconstructors, and a tuning procedure run on a
+seed that the table does not use.
+
+Tuning (per sensing band, at the tuning r0, on the tuning seed, `tuning_steps` long):
+
+1. Linear reconstructors. MVM: every (gain, regularisation) of ``gains x
+   regularisations``; PCuReD: every gain. The best long-exposure Strehl wins.
+2. NOPE reconstructors, seeded by the tuned linear ones: every (gain, prior) of ``gains
+   x priors``. The MVM's gain is also retuned at every r0 (its regularisation kept): the
+   row "mvm (per-r0 gain)" of the table, so that a NOPE gain is not a gain over a
+   mistuned linear loop.
+
+The table then runs every (band, r0, reconstructor) on every seed with the tuned
+parameters. Paired differences: the same seed's Strehl minus the MVM's, seed by seed
+(same turbulence, same noise draws), summarised by mean and range.
+
+Loops run in `workers` processes; each process builds one :class:`LoopSystem` (one
+calibration) and one atmosphere per seed (scaled to each r0: the same realisation).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from .loop import BANDS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
+
+__all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0"]
+
+#: The paper's r0 values [m at 500 nm].
+R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
+#: The table's name of the MVM retuned at each r0.
+MVM_PER_R0 = "mvm (per-r0 gain)"
+
+
+@dataclass(frozen=True)
+class E2EConfig:
+    """Everything the experiment depends on (the defaults: the scaled 8 m telescope,
+    ~0.5 m pitch as in the paper; about 15 minutes on 2 cores)."""
+
+    telescope: Telescope = field(default_factory=Telescope)
+    r0s: tuple = R0S
+    bands: tuple = ("K", "R")
+    reconstructors: tuple = RECONSTRUCTORS
+    seeds: tuple = (1, 2, 3)
+    tuning_seed: int = 0
+    tuning_r0: float = 0.157
+    steps: int = 400
+    settle: int = 100
+    tuning_steps: int = 250
+    tuning_settle: int = 80
+    gains: tuple = (0.2, 0.3, 0.45)
+    regularisations: tuple = (3e-3, 1e-2, 3e-2)
+    priors: tuple = (0.1, 0.3, 1.0)
+    iterations: dict = field(default_factory=lambda: {"K": 5, "R": 20})
+    photons: float = 1e4
+    read_noise: float = 1.0
+    background: float = 0.000321
+    workers: int = 2
+
+    def __post_init__(self):
+        for b in self.bands:
+            if b not in BANDS:
+                raise ValueError(f"bands: expected names from {sorted(BANDS)}, got {b!r}")
+            if b not in self.iterations:
+                raise ValueError(f"iterations: expected a NOPE iteration count for band {b!r}")
+        for k in self.reconstructors:
+            if k not in RECONSTRUCTORS:
+                raise ValueError(f"reconstructors: expected names from {RECONSTRUCTORS}, got {k!r}")
+        if "mvm+nope" in self.reconstructors and "mvm" not in self.reconstructors or \
+                "pcured+nope" in self.reconstructors and "pcured" not in self.reconstructors:
+            raise ValueError("reconstructors: a NOPE reconstructor needs its linear seed in the list")
+        if self.tuning_seed in self.seeds:
+            raise ValueError(f"tuning_seed: {self.tuning_seed} is also a table seed; expected "
+                             f"a seed outside {self.seeds}")
+        if not self.seeds or not self.r0s or not self.gains:
+            raise ValueError("seeds, r0s, gains: expected at least one value each")
+        if not 0 <= self.settle < self.steps or not 0 <= self.tuning_settle < self.tuning_steps:
+            raise ValueError("settle: expected 0 <= settle < steps (and the same for tuning)")
+        if self.workers < 1:
+            raise ValueError(f"workers: expected at least 1, got {self.workers}")
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["telescope"] = asdict(self.telescope)
+        return d
+
+
+@dataclass
+class E2EResult:
+    config: E2EConfig
+    tuned: dict            # band -> reconstructor -> {"gain": ..., ("regularisation"|"prior"): ...}
+    mvm_gain_per_r0: dict  # band -> {r0: gain}
+    runs: list             # one dict per table loop: band, r0, reconstructor, seed, strehl, marechal
+    seconds: dict          # wall time of each stage; time per step of each part, per reconstructor
+    tuning_runs: list = field(default_factory=list)
+
+    def strehl(self, band: str, r0: float, reconstructor: str) -> np.ndarray:
+        """The table's Strehls, ordered as ``config.seeds``."""
+        by_seed = {r["seed"]: r["strehl"] for r in self.runs
+                   if r["band"] == band and r["r0"] == r0 and r["reconstructor"] == reconstructor}
+        return np.array([by_seed[s] for s in self.config.seeds])
+
+    def rows(self) -> list[dict]:
+        """Summary rows: mean, min, max over seeds, and the paired difference to the MVM."""
+        out = []
+        for band in self.config.bands:
+            for r0 in self.config.r0s:
+                base = self.strehl(band, r0, "mvm") if "mvm" in self.config.reconstructors else None
+                for name in self.names:
+                    s = self.strehl(band, r0, name)
+                    row = dict(band=band, r0=r0, reconstructor=name, mean=s.mean(), min=s.min(),
+                               max=s.max())
+                    if base is not None and name != "mvm":
+                        d = s - base
+                        row.update(diff_mean=d.mean(), diff_min=d.min(), diff_max=d.max())
+                    out.append(row)
+        return out
+
+    @property
+    def names(self) -> list[str]:
+        names = list(self.config.reconstructors)
+        if "mvm" in names:
+            names.insert(names.index("mvm") + 1, MVM_PER_R0)
+        return names
+
+    def table(self) -> str:
+        """The summary as a Markdown table."""
+        lines = ["| band | r0 [cm] | reconstructor | Strehl mean | min - max | "
+                 "paired diff. to MVM: mean | min - max |",
+                 "|---|---|---|---|---|---|---|"]
+        for r in self.rows():
+            diff = (f"{r['diff_mean']:+.3f} | {r['diff_min']:+.3f} - {r['diff_max']:+.3f}"
+                    if "diff_mean" in r else " | ")
+            lines.append(f"| {r['band']} | {r['r0'] * 100:.1f} | {r['reconstructor']} | "
+                         f"{r['mean']:.3f} | {r['min']:.3f} - {r['max']:.3f} | {diff} |")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return {"config": self.config.to_json(), "tuned": self.tuned,
+                "mvm_gain_per_r0": {b: {str(k): v for k, v in d.items()}
+                                    for b, d in self.mvm_gain_per_r0.items()},
+                "rows": self.rows(), "runs": self.runs, "tuning_runs": self.tuning_runs,
+                "seconds": self.seconds}
+
+
+# ---- worker side -----------------------------------------------------------------------
+_SYSTEM: LoopSystem | None = None
+_ATMOSPHERES: dict = {}
+
+
+def _init_worker(telescope: Telescope) -> None:
+    global _SYSTEM
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _SYSTEM = LoopSystem(telescope)
+    _ATMOSPHERES.clear()
+
+
+def _run(task: dict) -> dict:
+    """One loop in a worker: the seed's atmosphere (made once per process) at the task's r0."""
+    seed, r0 = task["seed"], task["r0"]
+    if seed not in _ATMOSPHERES:
+        _ATMOSPHERES[seed] = _SYSTEM.atmosphere(R0S[0], seed=seed)
+    kw = {k: task[k] for k in ("gain", "steps", "settle", "photons", "read_noise", "background",
+                               "regularisation", "iterations", "prior")}
+    res = closed_loop(_SYSTEM, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
+                      sensing=BANDS[task["band"]], seed=seed, **kw)
+    tail = res.residual_rms[task["settle"]:]
+    return dict(task, strehl=res.strehl, marechal=res.marechal,
+                residual_rms=float(np.sqrt(np.mean(tail ** 2))),
+                open_loop_rms=float(np.sqrt(np.mean(res.open_loop_rms ** 2))),
+                seconds=res.seconds, nope=res.nope)
+
+
+def _map(tasks, config, progress, label, executor):
+    if not tasks:
+        return []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=label, unit="loop")
+    out = []
+    if executor is None:
+        for t in tasks:
+            out.append(_run(t))
+            if bar is not None:
+                bar.update()
+    else:
+        futures = [executor.submit(_run, t) for t in tasks]
+        for f in futures:                       # in submission order: reproducible lists
+            out.append(f.result())
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def _best(runs, key):
+    """The run with the best Strehl (ties: the first, i.e. the smaller parameters)."""
+    return max(runs, key=lambda r: (r["strehl"], -runs.index(r)))[key] if key else \
+        max(runs, key=lambda r: r["strehl"])
+
+
+def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResult:
+    """Tune, then run the table (see the module docstring)."""
+    cfg = config or E2EConfig()
+    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background,
+                regularisation=1e-2, iterations=5, prior=0.1)
+    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
+    seconds, tuning_runs = {}, []
+    executor = None
+    if cfg.workers > 1:
+        executor = ProcessPoolExecutor(cfg.workers, initializer=_init_worker,
+                                       initargs=(cfg.telescope,))
+    else:
+        _init_worker(cfg.telescope)
+    try:
+        # 1. linear reconstructors at the tuning r0
+        t0 = time.perf_counter()
+        tasks = []
+        for band in cfg.bands:
+            it = cfg.iterations[band]
+            for g in cfg.gains:
+                if "mvm" in cfg.reconstructors:
+                    tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor="mvm", gain=g,
+                                   regularisation=a, iterations=it) for a in cfg.regularisations]
+                if "pcured" in cfg.reconstructors:
+                    tasks.append(dict(tune, band=band, r0=cfg.tuning_r0, reconstructor="pcured",
+                                      gain=g, iterations=it))
+        runs = _map(tasks, cfg, progress, "tuning linear", executor)
+        tuning_runs += runs
+        tuned = {b: {} for b in cfg.bands}
+        for band in cfg.bands:
+            for kind in ("mvm", "pcured"):
+                mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
+                if mine:
+                    best = _best(mine, None)
+                    tuned[band][kind] = {"gain": best["gain"]}
+                    if kind == "mvm":
+                        tuned[band][kind]["regularisation"] = best["regularisation"]
+        seconds["tuning linear"] = time.perf_counter() - t0
+
+        # 2. NOPE reconstructors on the tuned seeds; the MVM's gain at every r0
+        t0 = time.perf_counter()
+        tasks = []
+        for band in cfg.bands:
+            it = cfg.iterations[band]
+            for kind in ("mvm+nope", "pcured+nope"):
+                if kind not in cfg.reconstructors:
+                    continue
+                seed_reg = tuned[band][kind.split("+")[0]].get("regularisation", base["regularisation"])
+                tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, gain=g,
+                               prior=p, regularisation=seed_reg, iterations=it)
+                          for g in cfg.gains for p in cfg.priors]
+            if "mvm" in cfg.reconstructors:
+                a = tuned[band]["mvm"]["regularisation"]
+                tasks += [dict(tune, band=band, r0=r0, reconstructor="mvm", gain=g, regularisation=a,
+                               iterations=it, per_r0=True) for r0 in cfg.r0s for g in cfg.gains]
+        runs = _map(tasks, cfg, progress, "tuning NOPE, MVM per r0", executor)
+        tuning_runs += runs
+        mvm_per_r0 = {b: {} for b in cfg.bands}
+        for band in cfg.bands:
+            for kind in ("mvm+nope", "pcured+nope"):
+                mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
+                if mine:
+                    best = _best(mine, None)
+                    tuned[band][kind] = {"gain": best["gain"], "prior": best["prior"],
+                                         "iterations": best["iterations"]}
+                    if kind == "mvm+nope":
+                        tuned[band][kind]["regularisation"] = best["regularisation"]
+            for r0 in cfg.r0s:
+                mine = [r for r in runs if r["band"] == band and r.get("per_r0") and r["r0"] == r0]
+                if mine:
+                    mvm_per_r0[band][r0] = _best(mine, "gain")
+        seconds["tuning NOPE, MVM per r0"] = time.perf_counter() - t0
+
+        # 3. the table
+        t0 = time.perf_counter()
+        table = dict(base, steps=cfg.steps, settle=cfg.settle)
+        tasks = []
+        for band in cfg.bands:
+            for r0 in cfg.r0s:
+                for seed in cfg.seeds:
+                    for kind in cfg.reconstructors:
+                        p = dict(tuned[band][kind])
+                        tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
+                                          name=kind, **p))
+                        if kind == "mvm":
+                            tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor="mvm",
+                                              name=MVM_PER_R0, **dict(p, gain=mvm_per_r0[band][r0])))
+        runs = _map(tasks, cfg, progress, "table", executor)
+        seconds["table"] = time.perf_counter() - t0
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    for r in runs:
+        r["reconstructor"] = r.pop("name")
+    per_step = {}
+    for name in {r["reconstructor"] for r in runs}:
+        mine = [r["seconds"] for r in runs if r["reconstructor"] == name]
+        per_step[name] = {k: float(np.mean([m[k] for m in mine])) for k in mine[0]}
+    seconds["per step"] = per_step
+    return E2EResult(config=cfg, tuned=tuned, mvm_gain_per_r0=mvm_per_r0, runs=runs,
+                     seconds=seconds, tuning_runs=tuning_runs)
+
+
+def write_outputs(result: E2EResult, out_dir) -> list:
+    """e2e.csv (every loop), e2e_table.md, e2e.json and the figure e2e.png."""
+    import pathlib
+
+    from ..plots import e2e_figure
+
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = out_dir / "e2e.csv"
+    keys = ["band", "r0", "reconstructor", "seed", "gain", "regularisation", "prior", "iterations",
+            "strehl", "marechal", "residual_rms", "open_loop_rms"]
+    with open(csv_path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(result.runs)
+    md = out_dir / "e2e_table.md"
+    md.write_text(result.table() + "\n")
+    js = out_dir / "e2e.json"
+    js.write_text(json.dumps(result.to_json(), indent=1, default=float))
+    fig = e2e_figure(result, out_dir / "e2e.png")
+    return [csv_path, md, js, fig]
+
+
+def quick_config(**changes) -> E2EConfig:
+    """A small, fast configuration (tests, smoke runs): 4 m, 8 x 8, os = 4, short loops."""
+    small = E2EConfig(telescope=Telescope(diameter=4.0, subapertures=8, os=4), seeds=(1, 2),
+                      steps=120, settle=40, tuning_steps=80, tuning_settle=30, gains=(0.2, 0.4),
+                      regularisations=(1e-2,), priors=(0.3,), iterations={"K": 3, "R": 10})
+    return replace(small, **changes)
