@@ -221,3 +221,38 @@ def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
     e_pc = relative_rms_error(pc.phase(noisy), t, pupil)
     e_mvm = relative_rms_error(mvm.phase(noisy), t, pupil)
     assert e_pc <= 2 * e_mvm, (e_pc, e_mvm)
+
+
+def test_nope_reconstructor_beats_its_seed_in_the_non_linear_regime(setup, pupil):
+    # a 1 rad rms phase the mirror can make: the MVM (linear about flat) is far off; 30
+    # NOPE iterations from its phase, fitted without a prior, land close to the truth
+    sensor, dm, mvm = setup
+    t = dm.phase(dm.fit(von_karman_phase(N, D, rms=1.0, seed=21) * (pupil > 0)))
+    frame = sensor.intensity(t)
+    nr = fwfs_rt.NopeReconstructor(mvm, iterations=30, prior=0.0)
+    e_mvm = relative_rms_error(mvm.phase(frame), t, pupil)
+    e_nope = relative_rms_error(dm.phase(nr.reconstruct(frame)), t, pupil)
+    assert e_nope < 0.2 * e_mvm, (e_nope, e_mvm)
+    assert nr.last_status == "completed" and nr.last_iterations == 30
+    assert set(nr.timings) == {"seed", "nope", "fit"} and nr.timings["nope"] > 0
+
+
+def test_nope_reconstructor_prior_pulls_to_the_seed(setup, pupil):
+    sensor, dm, mvm = setup
+    frame = sensor.intensity(truth(pupil, 22) * 5)
+    c_mvm = mvm.reconstruct(frame).astype(np.float64)
+    strong = fwfs_rt.NopeReconstructor(mvm, iterations=10, prior=1e8).reconstruct(frame)
+    free = fwfs_rt.NopeReconstructor(mvm, iterations=10, prior=0.0).reconstruct(frame)
+    # the prior's weight dwarfs the data term: the fit moves by ~1/prior of its free step
+    assert np.linalg.norm(strong - c_mvm) < 1e-5 * np.linalg.norm(free - c_mvm)
+    assert np.all(np.isfinite(free))
+
+
+def test_nope_reconstructor_bad_input(setup):
+    sensor, dm, mvm = setup
+    with pytest.raises(ValueError, match="seed"):
+        fwfs_rt.NopeReconstructor(fwfs_rt.Nope(sensor))
+    with pytest.raises(ValueError, match="prior"):
+        fwfs_rt.NopeReconstructor(mvm, prior=-1.0)
+    with pytest.raises(ValueError, match="iterations"):
+        fwfs_rt.NopeReconstructor(mvm, iterations=0)

@@ -1,15 +1,19 @@
-"""A short, small closed loop: it converges, and its long-exposure Strehl agrees with the
-Marechal estimate where both are valid."""
+"""Short, small closed loops: they converge, the long-exposure Strehl agrees with the
+Marechal estimate where both are valid, the paper's claims (sec. 4.2) hold in shape on
+paired seeds, and the commands write their outputs."""
 
 import numpy as np
 import pytest
 
 import fwfs_rt
-from fwfs_rt.sim.loop import closed_loop
+from fwfs_rt.sim.e2e import MVM_PER_R0, quick_config, run_e2e, write_outputs
+from fwfs_rt.sim.loop import LoopSystem, Telescope, closed_loop, fft_size
+
+SMALL = Telescope(diameter=4.0, subapertures=8, os=4)
 
 
 def test_short_loop_converges_and_strehl_matches_marechal():
-    res = closed_loop(subapertures=8, os=4, diameter=4.0, steps=80, settle=30, seed=2)
+    res = closed_loop(telescope=SMALL, steps=80, settle=30, seed=2)
     tail = res.residual_rms[-30:].mean()
     assert tail < 0.5 * res.open_loop_rms[-30:].mean(), (tail, res.open_loop_rms.mean())
     # residual variance below ~1 rad^2: the Marechal approximation holds; the long
@@ -18,6 +22,90 @@ def test_short_loop_converges_and_strehl_matches_marechal():
     assert abs(res.strehl - res.marechal) < 0.1, (res.strehl, res.marechal)
     assert set(res.seconds) == {"atmosphere", "truth sensor", "reconstruction", "mirror", "science"}
     assert np.all(np.isfinite(res.short_strehl)) and res.short_strehl.max() <= 1.0 + 1e-9
+    assert res.nope is None
+
+
+def test_paired_runs_repeat_and_nope_reports_its_work():
+    system = LoopSystem(SMALL)
+    atm = system.atmosphere(0.15, seed=4)
+    kw = dict(steps=30, settle=10, seed=4, sensing=0.7e-6)
+    a = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), iterations=4, **kw)
+    b = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), iterations=4, **kw)
+    # same seed, same atmosphere copy: the same turbulence and noise draws, bit for bit
+    np.testing.assert_array_equal(a.residual_rms, b.residual_rms)
+    assert a.nope["iterations_mean"] == 4 and a.nope["statuses"] == {"completed": 30}
+    assert set(a.nope["seconds_per_step"]) == {"seed", "nope", "fit"}
+    c = closed_loop(system, "mvm", atmosphere=atm.copy(), **kw)
+    np.testing.assert_array_equal(a.open_loop_rms, c.open_loop_rms)
+    with pytest.raises(ValueError, match="reconstructor"):
+        closed_loop(system, "lqg", steps=2, settle=0)
+    with pytest.raises(ValueError, match="atmosphere"):
+        closed_loop(system, atmosphere=fwfs_rt.sim.atmosphere.FrozenFlowAtmosphere(16, 0.1, 0.15),
+                    steps=2, settle=0)
+
+
+def test_telescope_presets_and_fft_sizes():
+    assert [fft_size(n) for n in (1, 11, 16, 37, 74, 148, 740)] == [1, 12, 16, 40, 75, 150, 750]
+    elt = Telescope.elt()
+    assert (elt.diameter, elt.subapertures, elt.N, elt.os) == (37.0, 74, 160, 5)
+    assert fft_size(elt.N * elt.os) == elt.N * elt.os            # an FFT-friendly fine grid
+    default = Telescope()
+    assert default.N == 32 and abs(default.pitch - 0.5) < 1e-12   # the paper's ~0.5 m pitch
+    with pytest.raises(ValueError, match="grid"):
+        Telescope(subapertures=16, grid=20)
+
+
+@pytest.fixture(scope="module")
+def e2e():
+    # two r0 of the paper, both bands, 2 seeds, 4 m / 8 x 8 / os = 4, 120-step loops
+    return run_e2e(quick_config(r0s=(0.234, 0.097), workers=1))
+
+
+def test_e2e_loops_converge(e2e):
+    # every loop closes where the pyramid stays near its linear range (K sensing, or the
+    # weakest turbulence); R sensing at 9.7 cm is the regime where the linear loops do not
+    # (paper sec. 4.2), checked by the claims test below
+    for r in e2e.runs:
+        if r["band"] == "K" or r["r0"] > 0.2:
+            assert r["residual_rms"] < 0.5 * r["open_loop_rms"], r
+    assert {r["reconstructor"] for r in e2e.runs} == {"mvm", MVM_PER_R0, "pcured", "pcured+nope", "mvm+nope"}
+    assert len(e2e.runs) == 2 * 2 * 2 * 5
+
+
+def test_e2e_shows_the_papers_claims(e2e):
+    # R band, 9.7 cm: NOPE seeded by either linear reconstructor beats it on every seed
+    for seed_kind in ("mvm", "pcured"):
+        gain = e2e.strehl("R", 0.097, seed_kind + "+nope") - e2e.strehl("R", 0.097, seed_kind)
+        assert np.all(gain > 0), (seed_kind, gain)
+    # ... and beats the MVM with its gain retuned at that r0
+    assert np.all(e2e.strehl("R", 0.097, "mvm+nope") > e2e.strehl("R", 0.097, MVM_PER_R0))
+    # the gain grows as r0 falls
+    def mean_gain(r0):
+        return np.mean(e2e.strehl("R", r0, "mvm+nope") - e2e.strehl("R", r0, "mvm"))
+    assert mean_gain(0.097) > mean_gain(0.234)
+    # K band: the MVM is good, NOPE adds next to nothing: within 0.04 in Strehl of the
+    # MVM (the spread of one reconstructor over these two seeds is up to ~0.08 at R band),
+    # against a gain of several tenths at R band and 9.7 cm
+    for r0 in (0.234, 0.097):
+        d = e2e.strehl("K", r0, "mvm+nope") - e2e.strehl("K", r0, "mvm")
+        assert np.all(np.abs(d) < 0.04), (r0, d)
+
+
+def test_e2e_outputs(e2e, tmp_path):
+    paths = write_outputs(e2e, tmp_path)
+    names = {p.name for p in paths}
+    assert names == {"e2e.csv", "e2e_table.md", "e2e.json", "e2e.png"}
+    import csv
+    import json
+
+    with open(tmp_path / "e2e.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(e2e.runs) and {"band", "r0", "seed", "strehl"} <= set(rows[0])
+    data = json.loads((tmp_path / "e2e.json").read_text())
+    assert set(data["tuned"]) == {"K", "R"} and "gain" in data["tuned"]["R"]["mvm+nope"]
+    table = (tmp_path / "e2e_table.md").read_text()
+    assert table.count("\n") == 2 + 2 * 2 * 5 and "paired diff" in table
+    assert (tmp_path / "e2e.png").stat().st_size > 10000
 
 
 def test_fine_mirror_takes_the_reconstructors_actuators(pupil):
@@ -33,13 +121,13 @@ def test_loop_command_writes_json_and_plot(tmp_path, capsys):
     import fwfs_rt.cli
 
     config = tmp_path / "loop.json"
-    config.write_text(json.dumps({"subapertures": 8, "diameter": 4.0, "steps": 30, "settle": 10}))
+    config.write_text(json.dumps({"subapertures": 8, "diameter": 4.0, "os": 4, "steps": 30, "settle": 10}))
     assert fwfs_rt.cli.main(["loop", "--config", str(config), "--reconstructor", "pcured",
                              "--output", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "long-exposure Strehl" in out
     data = json.loads((tmp_path / "out" / "loop.json").read_text())
-    assert data["parameters"]["reconstructor"] == "pcured" and data["parameters"]["subapertures"] == 8
+    assert data["parameters"]["reconstructor"] == "pcured" and data["parameters"]["telescope"]["subapertures"] == 8
     assert 0 < data["strehl"] <= 1 and len(data["residual_rms_rad"]) == 30
     assert (tmp_path / "out" / "loop.png").stat().st_size > 1000
     bad = tmp_path / "bad.json"
@@ -49,3 +137,49 @@ def test_loop_command_writes_json_and_plot(tmp_path, capsys):
     assert exc.value.code == 2
     with pytest.raises(SystemExit):
         fwfs_rt.cli.main(["loop", "--steps", "1", "--output", str(tmp_path)])
+
+
+def test_loop_command_runs_nope_and_checks_its_options(tmp_path, capsys):
+    import fwfs_rt.cli
+
+    out = tmp_path / "nope"
+    assert fwfs_rt.cli.main(["loop", "--subapertures", "8", "--diameter", "4", "--os", "2", "--steps", "20",
+                             "--settle", "5", "--band", "R", "--reconstructor", "pcured+nope",
+                             "--iterations", "3", "--layers", "1", "--output", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "of which NOPE" in text and "time per step" in text
+    for bad in (["--layers", "4"], ["--iterations", "0"], ["--prior", "-1"], ["--grid", "10"]):
+        with pytest.raises(SystemExit) as exc:
+            fwfs_rt.cli.main(["loop", "--output", str(tmp_path), *bad])
+        assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        fwfs_rt.cli.main(["e2e", "--seeds", "0", "--output", str(tmp_path)])
+
+
+def test_oversampled_nope_removes_the_model_mismatch():
+    # frames of the truth optics (noise-free) for a 1 rad rms mirror shape: NOPE on the
+    # detector-sampled model is limited by its mismatch (measured ~0.41 relative error
+    # with the prior, 0.46 without), NOPE in command space on the truth's own
+    # oversampling converges towards the truth (measured 0.07 after 30 iterations)
+    from fwfs_rt.atmosphere import von_karman_phase
+    from fwfs_rt.sim.loop import _pyramid
+    from fwfs_rt.sim.oversampled import OversampledNope
+
+    system = LoopSystem(SMALL)
+    mvm = system.linear("mvm")
+    on, dm = system.on, system.dm_fine
+    c_true = dm.fit(von_karman_phase(on.shape[0], 32, rms=1.0, seed=3) * on)
+    frame = system.truth.clean_frame(dm.phase(c_true))
+
+    def error(c):
+        return np.std(dm.phase(c - c_true)[on]) / np.std(dm.phase(c_true)[on])
+
+    fine = OversampledNope(mvm, _pyramid, m=SMALL.os, iterations=30)
+    e_fine = error(fine.reconstruct(frame))
+    e_model = error(fwfs_rt.NopeReconstructor(mvm, iterations=30, prior=0.3).reconstruct(frame))
+    assert fine.last_status == "completed" and fine.last_iterations == 30
+    assert e_fine < 0.15 and e_fine < 0.3 * e_model, (e_fine, e_model)
+    bad = frame.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="frame"):     # the MVM seed rejects it first
+        fine.reconstruct(bad)

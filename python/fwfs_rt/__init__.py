@@ -10,9 +10,9 @@ from .masks import MaskSet
 from .mirror import FriedDM
 from .nope import Nope, NopeResult
 from .pupil import disc_pupil
-from .reconstructors import MVM, PCuReD
+from .reconstructors import MVM, NopeReconstructor, PCuReD
 from .sensor import Sensor, SensorImages
 
 __version__ = "0.1.0"
 
-__all__ = ["Sensor", "SensorImages", "MaskSet", "Nope", "NopeResult", "FriedDM", "MVM", "PCuReD", "disc_pupil", "masks", "__version__"]
+__all__ = ["Sensor", "SensorImages", "MaskSet", "Nope", "NopeResult", "FriedDM", "MVM", "PCuReD", "NopeReconstructor", "disc_pupil", "masks", "__version__"]

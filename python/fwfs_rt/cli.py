@@ -148,6 +148,13 @@ def _add_e2e(subparsers) -> None:
     p.add_argument("--seeds", type=int, default=3, help="table seeds 1..S (default: %(default)s)")
     p.add_argument("--steps", type=int, default=400, help="steps per table loop (default: %(default)s)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    p.add_argument("--bands", nargs="+", choices=sorted(BANDS), default=["K", "R"],
+                   help="sensing bands (default: K R)")
+    p.add_argument("--r0s", nargs="+", type=float, default=None, metavar="R0",
+                   help="r0 values [m at 500 nm] (default: the paper's 0.234 0.178 0.157 0.139 0.097)")
+    p.add_argument("--fine-model", action="store_true",
+                   help="add NOPE in command space on the truth's oversampled model, seeded by "
+                        "the MVM (beyond the paper; ~0.1 s per step in R band)")
     p.add_argument("--quick", action="store_true",
                    help="a small, fast run (4 m, 8 x 8, os 4, short loops): a smoke test")
     p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
@@ -359,17 +366,25 @@ def _cmd_loop(args, parser) -> int:
 def _cmd_e2e(args, parser) -> int:
     import json
 
-    from ._checks import integer
+    from ._checks import integer, real_number
     from .sim.e2e import E2EConfig, quick_config, run_e2e, write_outputs
+    from .sim.loop import PAPER_RECONSTRUCTORS
 
     try:
         seeds = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
         steps = integer("--steps", args.steps, minimum=20)
         workers = integer("--workers", args.workers, minimum=1, maximum=64)
+        extra = dict(bands=tuple(args.bands), workers=workers, seeds=seeds)
+        if args.r0s:
+            for r0 in args.r0s:
+                real_number("--r0s", r0, minimum=0.01, maximum=2.0)
+            extra["r0s"] = tuple(args.r0s)
+        if args.fine_model:
+            extra["reconstructors"] = PAPER_RECONSTRUCTORS + ("mvm+nope-fine",)
         if args.quick:
-            config = quick_config(seeds=seeds, workers=workers)
+            config = quick_config(**extra)
         else:
-            config = E2EConfig(seeds=seeds, steps=steps, settle=min(100, steps // 4), workers=workers)
+            config = E2EConfig(steps=steps, settle=min(100, steps // 4), **extra)
     except ValueError as e:
         parser.error(str(e))
     if args.output.exists() and not args.output.is_dir():

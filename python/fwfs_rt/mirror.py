@@ -61,6 +61,7 @@ class FriedDM:
         cls = _core.FriedMirrorF32 if self._dtype == np.float32 else _core.FriedMirrorF64
         self._core = cls(n, pupil, influence, 0.15 if coupling is None else coupling, regularisation, act)
         self._n, self._M = n, p.shape[0]
+        self.regularisation = regularisation
         self._pupil = pupil
         self.influence, self.coupling = influence, coupling
 

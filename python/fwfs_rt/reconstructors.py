@@ -340,7 +340,9 @@ class NopeReconstructor:
         c = argmin ||H c - phi||^2_P + mu' ||L (c - c0)||^2
           = c0 + (H^T P H + mu' L^T L)^-1 H^T P (phi - phi0),
 
-    P the pupil's pixels, ``mu' = prior trace(H^T P H) / trace(L^T L)``. The prior keeps
+    P the pupil's pixels, ``mu' = prior trace(H^T P H) / trace(L^T L)`` (plus the mirror's
+    own Tikhonov floor, as in :meth:`FriedDM.fit`: with an actuator at every pixel corner
+    the waffle mode is invisible at pixel centres). The prior keeps
     the modes that the detector-sampled model gets wrong (where it differs from the real
     optics) near the linear estimate instead of amplifying them; ``prior = 0`` is the
     plain least-squares fit. The system matrix is sparse and factorised once (SuperLU).
@@ -371,8 +373,11 @@ class NopeReconstructor:
         L = sp.csr_matrix(self.dm.laplacian())
         LtL = (L.T @ L).tocsc()
         mu = self.prior * HtH.diagonal().sum() / LtL.diagonal().sum()
+        # + the mirror's own Tikhonov floor: with an actuator at every pixel corner the
+        # waffle mode is invisible at pixel centres, so H^T P H alone is singular
+        eps = max(self.dm.regularisation, 1e-9) * HtH.diagonal().mean()
         self._H = H
-        self._solve = factorized((HtH + mu * LtL).tocsc())
+        self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
         self.last_status = None
         self.last_iterations = 0
         self.reset_timings()

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from .loop import BANDS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
+from .loop import BANDS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
 
 __all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0"]
 
@@ -39,6 +39,7 @@ __all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0"]
 R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
 #: The table's name of the MVM retuned at each r0.
 MVM_PER_R0 = "mvm (per-r0 gain)"
+NOPE_KINDS = tuple(k for k in RECONSTRUCTORS if "+nope" in k)
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ class E2EConfig:
     telescope: Telescope = field(default_factory=Telescope)
     r0s: tuple = R0S
     bands: tuple = ("K", "R")
-    reconstructors: tuple = RECONSTRUCTORS
+    reconstructors: tuple = PAPER_RECONSTRUCTORS
     seeds: tuple = (1, 2, 3)
     tuning_seed: int = 0
     tuning_r0: float = 0.157
@@ -60,6 +61,7 @@ class E2EConfig:
     gains: tuple = (0.2, 0.3, 0.45)
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
+    fine_priors: tuple = (0.0,)     # "mvm+nope-fine": no model error left to regularise
     iterations: dict = field(default_factory=lambda: {"K": 5, "R": 20})
     photons: float = 1e4
     read_noise: float = 1.0
@@ -75,8 +77,8 @@ class E2EConfig:
         for k in self.reconstructors:
             if k not in RECONSTRUCTORS:
                 raise ValueError(f"reconstructors: expected names from {RECONSTRUCTORS}, got {k!r}")
-        if "mvm+nope" in self.reconstructors and "mvm" not in self.reconstructors or \
-                "pcured+nope" in self.reconstructors and "pcured" not in self.reconstructors:
+        if any(k.endswith(("+nope", "+nope-fine")) and k.split("+")[0] not in self.reconstructors
+               for k in self.reconstructors):
             raise ValueError("reconstructors: a NOPE reconstructor needs its linear seed in the list")
         if self.tuning_seed in self.seeds:
             raise ValueError(f"tuning_seed: {self.tuning_seed} is also a table seed; expected "
@@ -110,18 +112,23 @@ class E2EResult:
         return np.array([by_seed[s] for s in self.config.seeds])
 
     def rows(self) -> list[dict]:
-        """Summary rows: mean, min, max over seeds, and the paired difference to the MVM."""
+        """Summary rows: mean, min, max over seeds, and the paired differences to the MVM
+        (``diff_*``) and to the MVM with its gain retuned at that r0 (``diff_r0_*``)."""
         out = []
         for band in self.config.bands:
             for r0 in self.config.r0s:
-                base = self.strehl(band, r0, "mvm") if "mvm" in self.config.reconstructors else None
+                has_mvm = "mvm" in self.config.reconstructors
+                refs = {"diff": self.strehl(band, r0, "mvm"),
+                        "diff_r0": self.strehl(band, r0, MVM_PER_R0)} if has_mvm else {}
                 for name in self.names:
                     s = self.strehl(band, r0, name)
                     row = dict(band=band, r0=r0, reconstructor=name, mean=s.mean(), min=s.min(),
                                max=s.max())
-                    if base is not None and name != "mvm":
-                        d = s - base
-                        row.update(diff_mean=d.mean(), diff_min=d.min(), diff_max=d.max())
+                    if not name.startswith("mvm") or "nope" in name:
+                        for key, ref in refs.items():
+                            d = s - ref
+                            row.update({f"{key}_mean": d.mean(), f"{key}_min": d.min(),
+                                        f"{key}_max": d.max()})
                     out.append(row)
         return out
 
@@ -135,13 +142,15 @@ class E2EResult:
     def table(self) -> str:
         """The summary as a Markdown table."""
         lines = ["| band | r0 [cm] | reconstructor | Strehl mean | min - max | "
-                 "paired diff. to MVM: mean | min - max |",
-                 "|---|---|---|---|---|---|---|"]
+                 "paired diff. to MVM: mean | min - max | to MVM (per-r0 gain): mean | min - max |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for r in self.rows():
-            diff = (f"{r['diff_mean']:+.3f} | {r['diff_min']:+.3f} - {r['diff_max']:+.3f}"
-                    if "diff_mean" in r else " | ")
+            cells = []
+            for key in ("diff", "diff_r0"):
+                cells.append(f"{r[key + '_mean']:+.3f} | {r[key + '_min']:+.3f} - {r[key + '_max']:+.3f}"
+                             if key + "_mean" in r else " | ")
             lines.append(f"| {r['band']} | {r['r0'] * 100:.1f} | {r['reconstructor']} | "
-                         f"{r['mean']:.3f} | {r['min']:.3f} - {r['max']:.3f} | {diff} |")
+                         f"{r['mean']:.3f} | {r['min']:.3f} - {r['max']:.3f} | {cells[0]} | {cells[1]} |")
         return "\n".join(lines)
 
     def to_json(self) -> dict:
@@ -159,7 +168,6 @@ _ATMOSPHERES: dict = {}
 
 def _init_worker(telescope: Telescope) -> None:
     global _SYSTEM
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     _SYSTEM = LoopSystem(telescope)
     _ATMOSPHERES.clear()
 
@@ -220,8 +228,14 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
     seconds, tuning_runs = {}, []
     executor = None
     if cfg.workers > 1:
-        executor = ProcessPoolExecutor(cfg.workers, initializer=_init_worker,
-                                       initargs=(cfg.telescope,))
+        # fresh interpreters with single-threaded BLAS: one loop per core, no
+        # oversubscription (the variables must be set before numpy is imported)
+        import multiprocessing
+
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        executor = ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_init_worker, initargs=(cfg.telescope,))
     else:
         _init_worker(cfg.telescope)
     try:
@@ -255,13 +269,14 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
         tasks = []
         for band in cfg.bands:
             it = cfg.iterations[band]
-            for kind in ("mvm+nope", "pcured+nope"):
+            for kind in NOPE_KINDS:
                 if kind not in cfg.reconstructors:
                     continue
                 seed_reg = tuned[band][kind.split("+")[0]].get("regularisation", base["regularisation"])
+                priors = cfg.fine_priors if kind.endswith("-fine") else cfg.priors
                 tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, gain=g,
                                prior=p, regularisation=seed_reg, iterations=it)
-                          for g in cfg.gains for p in cfg.priors]
+                          for g in cfg.gains for p in priors]
             if "mvm" in cfg.reconstructors:
                 a = tuned[band]["mvm"]["regularisation"]
                 tasks += [dict(tune, band=band, r0=r0, reconstructor="mvm", gain=g, regularisation=a,
@@ -270,13 +285,13 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
         tuning_runs += runs
         mvm_per_r0 = {b: {} for b in cfg.bands}
         for band in cfg.bands:
-            for kind in ("mvm+nope", "pcured+nope"):
+            for kind in NOPE_KINDS:
                 mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
                 if mine:
                     best = _best(mine, None)
                     tuned[band][kind] = {"gain": best["gain"], "prior": best["prior"],
                                          "iterations": best["iterations"]}
-                    if kind == "mvm+nope":
+                    if kind.startswith("mvm"):
                         tuned[band][kind]["regularisation"] = best["regularisation"]
             for r0 in cfg.r0s:
                 mine = [r for r in runs if r["band"] == band and r.get("per_r0") and r["r0"] == r0]

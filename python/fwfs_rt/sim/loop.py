@@ -38,13 +38,16 @@ from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
 
-__all__ = ["BANDS", "RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopSystem", "LoopResult",
+__all__ = ["BANDS", "RECONSTRUCTORS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopSystem", "LoopResult",
            "closed_loop", "fft_size"]
 
 #: Sensing bands [m].
 BANDS = {"K": 2.2e-6, "R": 0.7e-6}
-#: The reconstructors a loop can run (paper sec. 4.2).
-RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope")
+#: The reconstructors a loop can run: the paper's four (sec. 4.2), and NOPE in command
+#: space on the oversampled model (:class:`fwfs_rt.sim.oversampled.OversampledNope`,
+#: seeded by the MVM; beyond the paper).
+RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine")
+PAPER_RECONSTRUCTORS = RECONSTRUCTORS[:4]
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -171,13 +174,20 @@ class LoopSystem:
                       prior: float = 1e-2, photons: float | None = 1e4):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The NOPE ones run
         `iterations` per frame from the linear seed's phase, their fit regularised by
-        `prior` (:class:`fwfs_rt.NopeReconstructor`)."""
+        `prior` (:class:`fwfs_rt.NopeReconstructor`); ``"mvm+nope-fine"`` runs them in
+        command space on the truth's own oversampling (``m = os``), `prior` centred on the
+        MVM's commands."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         linear = self.linear(kind.split("+")[0], regularisation, photons)
-        if not kind.endswith("+nope"):
-            return linear
-        return NopeReconstructor(linear, iterations=iterations, prior=prior)
+        if kind.endswith("+nope"):
+            return NopeReconstructor(linear, iterations=iterations, prior=prior)
+        if kind.endswith("+nope-fine"):
+            from .oversampled import OversampledNope
+
+            return OversampledNope(linear, _pyramid, m=self.telescope.os, iterations=iterations,
+                                   prior=prior)
+        return linear
 
 
 @dataclass
@@ -250,7 +260,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                   sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
                   settle=settle, photons=photons, read_noise=read_noise, background=background,
                   regularisation=regularisation, seed=seed)
-    is_nope = isinstance(recon, NopeReconstructor)
+    # iterative reconstructors (NopeReconstructor, OversampledNope) report their work
+    is_nope = hasattr(recon, "last_status") and hasattr(recon, "reset_timings")
     if is_nope:
         params.update(iterations=recon.iterations, prior=recon.prior)
         recon.reset_timings()
