@@ -223,6 +223,16 @@ def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
     assert e_pc <= 2 * e_mvm, (e_pc, e_mvm)
 
 
+def test_influence_matrix_is_the_mirror_phase(setup, pupil, rng):
+    sensor, dm, mvm = setup
+    H = dm.influence_matrix()
+    c = rng.normal(size=dm.actuators)
+    assert H.shape == (int((pupil > 0).sum()), dm.actuators)
+    np.testing.assert_allclose(H @ c, dm.phase(c)[pupil > 0], rtol=1e-12, atol=1e-12)
+    # bilinear influence: each actuator reaches at most its 2 x 2 neighbouring pixels
+    assert np.diff(H.tocsc().indptr).max() <= 4
+
+
 def test_nope_reconstructor_beats_its_seed_in_the_non_linear_regime(setup, pupil):
     # a 1 rad rms phase the mirror can make: the MVM (linear about flat) is far off; 30
     # NOPE iterations from its phase, fitted without a prior, land close to the truth

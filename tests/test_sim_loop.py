@@ -44,6 +44,17 @@ def test_paired_runs_repeat_and_nope_reports_its_work():
                     steps=2, settle=0)
 
 
+def test_other_catalogue_sensors_close_the_loop():
+    # the MVM takes any sensor: a cone (full-frame signal) closes the loop like the pyramid
+    res = closed_loop(LoopSystem(SMALL, sensor="cone"), "mvm", steps=60, settle=20, seed=3)
+    assert res.residual_rms[-20:].mean() < 0.5 * res.open_loop_rms[-20:].mean()
+    assert res.parameters["sensor"] == "cone"
+    with pytest.raises(ValueError, match="sensor"):
+        LoopSystem(SMALL, sensor="shack_hartmann")
+    with pytest.raises(ValueError):            # PCuReD needs separated pupil images
+        LoopSystem(SMALL, sensor="cone").reconstructor("pcured")
+
+
 def test_telescope_presets_and_fft_sizes():
     assert [fft_size(n) for n in (1, 11, 16, 37, 74, 148, 740)] == [1, 12, 16, 40, 75, 150, 750]
     elt = Telescope.elt()
@@ -162,7 +173,6 @@ def test_oversampled_nope_removes_the_model_mismatch():
     # with the prior, 0.46 without), NOPE in command space on the truth's own
     # oversampling converges towards the truth (measured 0.07 after 30 iterations)
     from fwfs_rt.atmosphere import von_karman_phase
-    from fwfs_rt.sim.loop import _pyramid
     from fwfs_rt.sim.oversampled import OversampledNope
 
     system = LoopSystem(SMALL)
@@ -174,7 +184,7 @@ def test_oversampled_nope_removes_the_model_mismatch():
     def error(c):
         return np.std(dm.phase(c - c_true)[on]) / np.std(dm.phase(c_true)[on])
 
-    fine = OversampledNope(mvm, _pyramid, m=SMALL.os, iterations=30)
+    fine = OversampledNope(mvm, system.masks, m=SMALL.os, iterations=30)
     e_fine = error(fine.reconstruct(frame))
     e_model = error(fwfs_rt.NopeReconstructor(mvm, iterations=30, prior=0.3).reconstruct(frame))
     assert fine.last_status == "completed" and fine.last_iterations == 30

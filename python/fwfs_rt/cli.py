@@ -33,9 +33,13 @@ def _add_demo(subparsers) -> None:
                    help="phase rms over the pupil [rad], >= 0 (default: %(default)g)")
     p.add_argument("--seed", type=int, default=1,
                    help="seed of the phase screen, >= 0 (default: %(default)s)")
+    _add_output(p)
+    p.set_defaults(func=_cmd_demo, parser=p)
+
+
+def _add_output(p) -> None:
     p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"),
                    metavar="DIR", help="output folder, created if missing (default: %(default)s)")
-    p.set_defaults(func=_cmd_demo, parser=p)
 
 
 def _add_grid(p, N: int, D: float, seed: bool = True) -> None:
@@ -45,8 +49,7 @@ def _add_grid(p, N: int, D: float, seed: bool = True) -> None:
                         "sensor N >= 4 D (default: %(default)g)")
     if seed:
         p.add_argument("--seed", type=int, default=1, help="seed of the phase screen (default: %(default)s)")
-    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"),
-                   metavar="DIR", help="output folder, created if missing (default: %(default)s)")
+    _add_output(p)
 
 
 def _add_compare(subparsers) -> None:
@@ -115,6 +118,9 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--os", type=int, default=8, help="truth-sensor oversampling (default: %(default)s)")
     p.add_argument("--grid", type=int, default=None,
                    help="detector grid N (default: the FFT-friendly size >= 2 x subapertures)")
+    p.add_argument("--sensor", default="pyramid",
+                   help="catalogue sensor of the loop (default: %(default)s; PCuReD needs "
+                        "separated pupil images)")
     p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
     p.add_argument("--r0", type=float, default=0.15, help="Fried parameter at 500 nm [m] (default: %(default)g)")
     p.add_argument("--layers", type=int, default=3,
@@ -132,8 +138,7 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--photons", type=float, default=1e4, help="photons per pupil pixel and frame (default: %(default)g)")
     p.add_argument("--seed", type=int, default=0, help="seed of the atmosphere and noise (default: %(default)s)")
     p.add_argument("--json", type=pathlib.Path, help="where to write the JSON (default: <output>/loop.json)")
-    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
-                   help="output folder (default: %(default)s)")
+    _add_output(p)
     p.set_defaults(func=_cmd_loop, parser=p)
 
 
@@ -157,8 +162,7 @@ def _add_e2e(subparsers) -> None:
                         "the MVM (beyond the paper; ~0.1 s per step in R band)")
     p.add_argument("--quick", action="store_true",
                    help="a small, fast run (4 m, 8 x 8, os 4, short loops): a smoke test")
-    p.add_argument("--output", type=pathlib.Path, default=pathlib.Path("fwfs_rt_out"), metavar="DIR",
-                   help="output folder (default: %(default)s)")
+    _add_output(p)
     p.set_defaults(func=_cmd_e2e, parser=p)
 
 
@@ -340,18 +344,21 @@ def _cmd_loop(args, parser) -> int:
     from .plots import loop_figure
     from .sim.loop import LoopSystem, closed_loop
 
-    print(f"{PROG} loop: calibrating the {args.reconstructor} on {telescope.subapertures} x "
-          f"{telescope.subapertures} ...", file=sys.stderr)
-    system = LoopSystem(telescope)
-    res = closed_loop(system, args.reconstructor, sensing=BANDS[args.band],
-                      layers=DEFAULT_LAYERS[:n_layers], progress=True, **kw)
+    print(f"{PROG} loop: calibrating the {args.reconstructor} on a {telescope.subapertures} x "
+          f"{telescope.subapertures} {args.sensor} ...", file=sys.stderr)
+    try:
+        system = LoopSystem(telescope, sensor=args.sensor)
+        res = closed_loop(system, args.reconstructor, sensing=BANDS[args.band],
+                          layers=DEFAULT_LAYERS[:n_layers], progress=True, **kw)
+    except ValueError as e:     # a sensor that the reconstructor cannot take, found late
+        parser.error(f"--sensor {args.sensor} --reconstructor {args.reconstructor}: {e}")
     args.output.mkdir(parents=True, exist_ok=True)
     json_path = args.json or args.output / "loop.json"
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(res.to_json(), indent=1))
     png = loop_figure(res, args.output / "loop.png",
                       f"{telescope.diameter:g} m, {telescope.subapertures} x {telescope.subapertures}, "
-                      f"{args.band}-band sensing, r0 = {kw['r0']:g} m, {args.reconstructor}, "
+                      f"{args.sensor}, {args.band}-band sensing, r0 = {kw['r0']:g} m, {args.reconstructor}, "
                       f"gain {kw['gain']:g}")
     print(f"long-exposure Strehl (K band) {res.strehl:.4f} (Marechal {res.marechal:.4f})")
     print("time per step [ms]: " + ", ".join(f"{k} {v * 1e3:.2f}" for k, v in res.seconds.items()))

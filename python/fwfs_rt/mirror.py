@@ -110,6 +110,25 @@ class FriedDM:
         self._core.fit(ph, out)
         return out
 
+    def influence_matrix(self):
+        """Sparse (pupil pixels x actuators) matrix H of the mirror's phase per unit
+        command on the pupil's pixels (``pupil > 0``, row-major), from :meth:`phase`."""
+        import scipy.sparse as sp
+
+        on = self._pupil > 0
+        c = np.zeros(self.actuators, self._dtype)
+        rows, cols, vals = [], [], []
+        for j in range(self.actuators):
+            c[j] = 1.0
+            col = self.phase(c)[on]
+            c[j] = 0.0
+            nz = np.flatnonzero(col)
+            rows.append(nz)
+            cols.append(np.full(nz.size, j))
+            vals.append(col[nz].astype(np.float64))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(int(on.sum()), self.actuators))
+
     def laplacian(self) -> np.ndarray:
         """(actuators, actuators) discrete Laplacian on the actuator grid: 4 on the
         diagonal, -1 for each active 4-neighbour (inactive neighbours count as 0)."""

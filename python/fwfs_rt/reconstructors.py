@@ -367,8 +367,8 @@ class NopeReconstructor:
         self.prior = real_number("prior", prior, minimum=0.0)
         self.background = real_number("background", background, minimum=0.0)
         self.nope = Nope(self.sensor, iterations=iterations, alpha=alpha, step=step, bands=bands)
-        self._on = self.sensor.pupil > 0
-        H = self._influence(sp)
+        self._on = self.dm.pupil > 0             # the rows of the influence matrix
+        H = self.dm.influence_matrix()
         HtH = (H.T @ H).tocsc()
         L = sp.csr_matrix(self.dm.laplacian())
         LtL = (L.T @ L).tocsc()
@@ -385,22 +385,6 @@ class NopeReconstructor:
     def reset_timings(self) -> None:
         """Zero :attr:`timings`: the seconds spent so far in the seed, NOPE and the fit."""
         self.timings = {"seed": 0.0, "nope": 0.0, "fit": 0.0}
-
-    def _influence(self, sp):
-        """Sparse H: pupil pixels x actuators, from the mirror's own phase of unit commands."""
-        n = self.dm.actuators
-        rows, cols, vals = [], [], []
-        c = np.zeros(n)
-        for j in range(n):
-            c[j] = 1.0
-            col = self.dm.phase(c)[self._on]
-            c[j] = 0.0
-            nz = np.flatnonzero(col)
-            rows.append(nz)
-            cols.append(np.full(nz.size, j))
-            vals.append(col[nz])
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(int(self._on.sum()), n))
 
     @property
     def iterations(self) -> int:

@@ -8,9 +8,10 @@ Tuning (per sensing band, at the tuning r0, on the tuning seed, `tuning_steps` l
 1. Linear reconstructors. MVM: every (gain, regularisation) of ``gains x
    regularisations``; PCuReD: every gain. The best long-exposure Strehl wins.
 2. NOPE reconstructors, seeded by the tuned linear ones: every (gain, prior) of ``gains
-   x priors``. The MVM's gain is also retuned at every r0 (its regularisation kept): the
-   row "mvm (per-r0 gain)" of the table, so that a NOPE gain is not a gain over a
-   mistuned linear loop.
+   x priors``. The MVM's gain is also retuned at every r0 over the wider ``r0_gains``
+   (its regularisation kept): the row "mvm (per-r0 gain)" of the table, so that a NOPE
+   gain is not a gain over a mistuned linear loop (in R band the pyramid's optical gain
+   falls with r0, which a larger loop gain may make up for).
 
 The table then runs every (band, r0, reconstructor) on every seed with the tuned
 parameters. Paired differences: the same seed's Strehl minus the MVM's, seed by seed
@@ -59,6 +60,7 @@ class E2EConfig:
     tuning_steps: int = 250
     tuning_settle: int = 80
     gains: tuple = (0.2, 0.3, 0.45)
+    r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8)   # the MVM's per-r0 retune: a wider range
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
     fine_priors: tuple = (0.0,)     # "mvm+nope-fine": no model error left to regularise
@@ -83,8 +85,8 @@ class E2EConfig:
         if self.tuning_seed in self.seeds:
             raise ValueError(f"tuning_seed: {self.tuning_seed} is also a table seed; expected "
                              f"a seed outside {self.seeds}")
-        if not self.seeds or not self.r0s or not self.gains:
-            raise ValueError("seeds, r0s, gains: expected at least one value each")
+        if not self.seeds or not self.r0s or not self.gains or not self.r0_gains:
+            raise ValueError("seeds, r0s, gains, r0_gains: expected at least one value each")
         if not 0 <= self.settle < self.steps or not 0 <= self.tuning_settle < self.tuning_steps:
             raise ValueError("settle: expected 0 <= settle < steps (and the same for tuning)")
         if self.workers < 1:
@@ -280,7 +282,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
             if "mvm" in cfg.reconstructors:
                 a = tuned[band]["mvm"]["regularisation"]
                 tasks += [dict(tune, band=band, r0=r0, reconstructor="mvm", gain=g, regularisation=a,
-                               iterations=it, per_r0=True) for r0 in cfg.r0s for g in cfg.gains]
+                               iterations=it, per_r0=True) for r0 in cfg.r0s for g in cfg.r0_gains]
         runs = _map(tasks, cfg, progress, "tuning NOPE, MVM per r0", executor)
         tuning_runs += runs
         mvm_per_r0 = {b: {} for b in cfg.bands}
@@ -356,5 +358,6 @@ def quick_config(**changes) -> E2EConfig:
     """A small, fast configuration (tests, smoke runs): 4 m, 8 x 8, os = 4, short loops."""
     small = E2EConfig(telescope=Telescope(diameter=4.0, subapertures=8, os=4), seeds=(1, 2),
                       steps=120, settle=40, tuning_steps=80, tuning_settle=30, gains=(0.2, 0.4),
+                      r0_gains=(0.2, 0.4, 0.6),
                       regularisations=(1e-2,), priors=(0.3,), iterations={"K": 3, "R": 10})
     return replace(small, **changes)

@@ -106,19 +106,35 @@ def _pyramid(N: int, D: float):
     return masks_mod.pyramid(N, N // 4)
 
 
-class LoopSystem:
-    """The parts of a loop that outlive one run: a 4-sided unmodulated pyramid's
-    detector-sampled model with its Fried mirror (the reconstructors' side), the truth
-    sensor and the same mirror on the fine grid (the simulator's side), and the
-    calibrated reconstructors, made on first use and cached."""
+def _from_catalogue(name: str):
+    def masks(N: int, D: float):
+        return masks_mod.catalogue(N, D)[name]
+    return masks
 
-    def __init__(self, telescope: Telescope | None = None, threads: int = 1):
+
+class LoopSystem:
+    """The parts of a loop that outlive one run: the sensor's detector-sampled model with
+    its Fried mirror (the reconstructors' side), the truth sensor and the same mirror on
+    the fine grid (the simulator's side), and the calibrated reconstructors, made on
+    first use and cached.
+
+    sensor: a catalogue name (:func:`fwfs_rt.masks.catalogue`, built for each grid with
+    its default parameters); default the 4-sided unmodulated pyramid of the paper.
+    PCuReD needs a sensor with separated pupil images; the MVM and NOPE take any."""
+
+    def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid", threads: int = 1):
         self.telescope = tel = telescope or Telescope()
         n, N, os = tel.subapertures, tel.N, tel.os
+        names = sorted(masks_mod.catalogue(N, n))
+        if sensor not in names:
+            raise ValueError(f"sensor: expected a catalogue name from {names} (for N = {N}, "
+                             f"D = {n}), got {sensor!r}")
+        self.sensor_name = sensor
+        self.masks = _pyramid if sensor == "pyramid" else _from_catalogue(sensor)
         pupil = disc_pupil(N, n)
-        self.model = Sensor(pupil, _pyramid(N, n), dtype="float64", threads=threads)
+        self.model = Sensor(pupil, self.masks(N, n), dtype="float64", threads=threads)
         self.dm = FriedDM(n, pupil)
-        self.truth = TruthSensor(_pyramid, N, n, os=os, threads=threads)
+        self.truth = TruthSensor(self.masks, N, n, os=os, threads=threads)
         self.fine_pupil = self.truth.fine_pupil
         self.dm_fine = FriedDM(n, self.fine_pupil, active=self.dm.active)   # the same actuators
         self.pixel_scale = tel.diameter / (os * n)                          # [m / fine pixel]
@@ -185,7 +201,7 @@ class LoopSystem:
         if kind.endswith("+nope-fine"):
             from .oversampled import OversampledNope
 
-            return OversampledNope(linear, _pyramid, m=self.telescope.os, iterations=iterations,
+            return OversampledNope(linear, self.masks, m=self.telescope.os, iterations=iterations,
                                    prior=prior)
         return linear
 
@@ -219,7 +235,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                 photons: float | None = 1e4, read_noise: float = 1.0, background: float = 0.000321,
                 regularisation: float = 1e-2, iterations: int = 5, prior: float = 1e-2,
                 seed: int = 0, progress: bool = False) -> LoopResult:
-    """One closed loop of a 4-sided unmodulated pyramid.
+    """One closed loop (the system's sensor: by default the 4-sided unmodulated pyramid).
 
     system: a :class:`LoopSystem` to reuse (default: one made for `telescope`, default the
     scaled 8 m telescope). reconstructor: one of :data:`RECONSTRUCTORS` (with
@@ -255,7 +271,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                          f"pixels), got {atmosphere.M}")
     truth = system.truth
     truth.set_noise(photons, read_noise, background, noise_seq)
-    params = dict(telescope=asdict(system.telescope), reconstructor=kind, r0=atmosphere.r0,
+    params = dict(telescope=asdict(system.telescope), sensor=system.sensor_name,
+                  reconstructor=kind, r0=atmosphere.r0,
                   L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
                   sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
                   settle=settle, photons=photons, read_noise=read_noise, background=background,

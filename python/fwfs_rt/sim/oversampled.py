@@ -61,13 +61,7 @@ class OversampledNope:
         self.fine_dm = FriedDM(D, fine, active=self.dm.active)
         self._on = fine > 0
         n_act = self.dm.actuators
-        cols = []
-        c = np.zeros(n_act)
-        for j in range(n_act):
-            c[j] = 1.0
-            cols.append(sp.csr_matrix(self.fine_dm.phase(c)[self._on][:, None]))
-            c[j] = 0.0
-        self._H = sp.hstack(cols).tocsr()
+        self._H = self.fine_dm.influence_matrix()
         L = sp.csr_matrix(self.dm.laplacian())
         self._LtL = (L.T @ L).tocsr()
         HtH_trace = float(self._H.multiply(self._H).sum())
