@@ -45,6 +45,8 @@ def run(label, telescope, cases, steps, layers):
         nope = "-" if res.nope is None else ", ".join(
             f"{v * 1e3:.2f}" for v in res.nope["seconds_per_step"].values())
         name = kind if res.nope is None else f"{kind} ({iterations} it.)"
+        if res.nope is not None and "fine" in kind:
+            nope = nope + " (no fit)"
         print(f"| {name} | {band} | {t_cal:.1f} | " + " | ".join(f"{v:.2f}" for v in ms)
               + f" | {sum(ms):.2f} | {nope} |", flush=True)
 
@@ -55,7 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--elt-steps", type=int, default=20, help="steps per ELT loop")
     ap.add_argument("--no-elt", action="store_true", help="skip the ELT preset")
     args = ap.parse_args(argv)
-    cases = [("mvm", "K", 0), ("pcured", "K", 0), ("mvm+nope", "K", 5), ("pcured+nope", "R", 20)]
+    cases = [("mvm", "K", 0), ("pcured", "K", 0), ("mvm+nope", "K", 5), ("pcured+nope", "R", 20),
+             ("mvm+nope-fine", "R", 20)]
     run("default", Telescope(), cases, args.steps, DEFAULT_LAYERS)
     if not args.no_elt:
         run("--elt", Telescope.elt(), [("mvm", "K", 0), ("mvm+nope", "K", 5)], args.elt_steps,
