@@ -193,3 +193,26 @@ def test_oversampled_nope_removes_the_model_mismatch():
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="frame"):     # the MVM seed rejects it first
         fine.reconstruct(bad)
+
+
+def test_warm_restart_follows_the_mirror():
+    # a frozen atmosphere (no wind), noise-free: from the 5th frame NOPE starts from the
+    # previous estimate moved by the mirror, and the loop ends where the seeded one does
+    from fwfs_rt.sim.atmosphere import Layer
+
+    system = LoopSystem(SMALL)
+    atm = system.atmosphere(0.5, layers=[Layer(1.0, 0.0, 0.0)], seed=5)
+    kw = dict(steps=40, settle=20, seed=5, photons=None, iterations=5, prior=0.3, gain=0.3)
+    seeded = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), **kw)
+    recon = system.reconstructor("mvm+nope", iterations=5, prior=0.3, warm_after=5)
+    warm = closed_loop(system, recon, atmosphere=atm.copy(), **kw)
+    assert recon.last_start == "warm" and warm.parameters["warm_after"] == 5
+    assert abs(warm.strehl - seeded.strehl) < 0.01, (warm.strehl, seeded.strehl)
+    assert warm.residual_rms[-10:].mean() < 0.3 * warm.open_loop_rms[-10:].mean()
+    recon.reset()
+    assert recon.last_start is None
+    with pytest.raises(ValueError, match="delta_commands"):
+        recon._warm = np.zeros((system.model.N,) * 2)
+        recon.mirror_moved(np.zeros(3))
+    with pytest.raises(ValueError, match="warm_after"):
+        system.reconstructor("mvm+nope", warm_after=0)

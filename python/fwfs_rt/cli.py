@@ -130,6 +130,9 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=5, help="NOPE iterations per frame (default: %(default)s)")
     p.add_argument("--prior", type=float, default=0.3,
                    help="weight of the Laplacian prior of NOPE's commands fit (default: %(default)g)")
+    p.add_argument("--warm-after", type=int, default=None, metavar="K",
+                   help="NOPE reconstructors: warm restart from frame K on (default: the seed "
+                        "starts every frame; see the README for when a warm restart diverges)")
     p.add_argument("--regularisation", type=float, default=1e-2,
                    help="MVM's Laplacian regularisation (default: %(default)g)")
     p.add_argument("--gain", type=float, default=0.2, help="integrator gain (default: %(default)g)")
@@ -332,6 +335,7 @@ def _cmd_loop(args, parser) -> int:
                   iterations=integer("--iterations", args.iterations, minimum=1),
                   prior=real_number("--prior", args.prior, minimum=0.0),
                   regularisation=real_number("--regularisation", args.regularisation, minimum=0.0),
+                  warm_after=None if args.warm_after is None else integer("--warm-after", args.warm_after, minimum=1),
                   seed=integer("--seed", args.seed, minimum=0))
         kw["settle"] = integer("--settle", args.settle, minimum=0, maximum=kw["steps"] - 1)
         n_layers = integer("--layers", args.layers, minimum=1, maximum=len(DEFAULT_LAYERS))

@@ -349,13 +349,25 @@ class NopeReconstructor:
     When NOPE stops on a guard (non-finite step, non-finite frame) the seed's commands
     are returned unchanged; :attr:`last_status` tells which.
 
+    Warm restart (`warm_after` = k, paper sec. 3): from the k-th frame after construction
+    or :meth:`reset` on, NOPE starts from the previous frame's estimate moved by what the
+    mirror did since, ``phi0 = phi_prev - H dc`` (the caller reports each change dc of
+    the applied commands with :meth:`mirror_moved`; :func:`fwfs_rt.sim.loop.closed_loop`
+    does). The loop-closing transient keeps the seed's start: measured, a warm state
+    taken from the first frames of a loop closing on a large residual sits in a wrong
+    basin of the non-linear model and carries it on, and the loop diverges (K band, r0 =
+    15.7 cm: 3 -> 50 rad in 200 steps), while from a closed loop it is stable. The prior
+    stays centred on each frame's seed; a guard drops the warm state. None: never.
+
     seed: an :class:`MVM` or :class:`PCuReD`; NOPE runs on its sensor model and mirror.
     background: subtracted from frames before NOPE's flux normalisation (the seed sees
     the frame as given). Other arguments as :class:`fwfs_rt.Nope`.
     """
 
     def __init__(self, seed, iterations: int = 5, prior: float = 1e-2, alpha: float = 3.0,
-                 step="steepest", bands=None, background: float = 0.0):
+                 step="steepest", bands=None, background: float = 0.0, warm_after: int | None = None):
+        from ._checks import integer
+
         import scipy.sparse as sp
         from scipy.sparse.linalg import factorized
 
@@ -380,7 +392,20 @@ class NopeReconstructor:
         self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
         self.last_status = None
         self.last_iterations = 0
+        self.warm_after = None if warm_after is None else integer("warm_after", warm_after, minimum=1)
+        self.reset()
         self.reset_timings()
+
+    def reset(self) -> None:
+        """Forget the warm state and restart the frame count (a new loop closing)."""
+        self._warm, self._frames, self.last_start = None, 0, None
+
+    def mirror_moved(self, delta_commands) -> None:
+        """The applied commands changed by `delta_commands` since the last frame: move the
+        warm state by the mirror's phase of that change."""
+        if self._warm is not None:
+            d = real_array("delta_commands", delta_commands, (self.dm.actuators,), self.dm._dtype)
+            self._warm -= self.dm.phase(d)
 
     def reset_timings(self) -> None:
         """Zero :attr:`timings`: the seconds spent so far in the seed, NOPE and the fit."""
@@ -394,14 +419,21 @@ class NopeReconstructor:
         """Mirror commands (float64, actuators) for a frame (N, N)."""
         t0 = time.perf_counter()
         c0 = self.seed.reconstruct(frame).astype(np.float64)
-        phi0 = self.dm.phase(c0)
+        phi_seed = self.dm.phase(c0)
         t1 = time.perf_counter()
+        self._frames += 1
+        warm = self.warm_after is not None and self._warm is not None and self._frames > self.warm_after
+        self.last_start = "warm" if warm else "seed"
         f = np.asarray(frame, dtype=np.float64) - self.background
-        res = self.nope.reconstruct(self.nope.normalise(f), phi0=phi0)
+        res = self.nope.reconstruct(self.nope.normalise(f), phi0=self._warm if warm else phi_seed)
         self.last_status, self.last_iterations = res.status, res.iterations
         t2 = time.perf_counter()
+        self._warm = None
         if res.ok:
-            delta = (res.phase.astype(np.float64) - phi0)[self._on]
+            phi = res.phase.astype(np.float64)
+            if self.warm_after is not None:
+                self._warm = phi.copy()
+            delta = (phi - phi_seed)[self._on]
             delta -= delta.mean()                   # piston: not sensed, not commanded
             c0 = c0 + self._solve(self._H.T @ delta)
         t3 = time.perf_counter()
@@ -415,4 +447,4 @@ class NopeReconstructor:
 
     def __repr__(self) -> str:
         return (f"NopeReconstructor(seed={type(self.seed).__name__}, iterations={self.iterations}, "
-                f"prior={self.prior:g})")
+                f"prior={self.prior:g}, warm_after={self.warm_after})")

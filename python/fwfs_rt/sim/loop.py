@@ -187,22 +187,23 @@ class LoopSystem:
         raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
 
     def reconstructor(self, kind: str, regularisation: float = 1e-2, iterations: int = 5,
-                      prior: float = 1e-2, photons: float | None = 1e4):
+                      prior: float = 1e-2, photons: float | None = 1e4, warm_after: int | None = None):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The NOPE ones run
         `iterations` per frame from the linear seed's phase, their fit regularised by
-        `prior` (:class:`fwfs_rt.NopeReconstructor`); ``"mvm+nope-fine"`` runs them in
+        `prior` (:class:`fwfs_rt.NopeReconstructor`, warm-restarted from frame
+        `warm_after` on if given); ``"mvm+nope-fine"`` runs them in
         command space on the truth's own oversampling (``m = os``), `prior` centred on the
         MVM's commands."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         linear = self.linear(kind.split("+")[0], regularisation, photons)
         if kind.endswith("+nope"):
-            return NopeReconstructor(linear, iterations=iterations, prior=prior)
+            return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after)
         if kind.endswith("+nope-fine"):
             from .oversampled import OversampledNope
 
             return OversampledNope(linear, self.masks, m=self.telescope.os, iterations=iterations,
-                                   prior=prior)
+                                   prior=prior, warm_after=warm_after)
         return linear
 
 
@@ -234,7 +235,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                 leak: float = 0.0, steps: int = 200, settle: int = 50,
                 photons: float | None = 1e4, read_noise: float = 1.0, background: float = 0.000321,
                 regularisation: float = 1e-2, iterations: int = 5, prior: float = 1e-2,
-                seed: int = 0, progress: bool = False) -> LoopResult:
+                warm_after: int | None = None, seed: int = 0, progress: bool = False) -> LoopResult:
     """One closed loop (the system's sensor: by default the 4-sided unmodulated pyramid).
 
     system: a :class:`LoopSystem` to reuse (default: one made for `telescope`, default the
@@ -257,7 +258,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     if isinstance(reconstructor, str):
         kind = reconstructor
         recon = system.reconstructor(kind, regularisation=regularisation, iterations=iterations,
-                                     prior=prior, photons=photons)
+                                     prior=prior, photons=photons, warm_after=warm_after)
     elif callable(getattr(reconstructor, "reconstruct", None)):
         kind, recon = type(reconstructor).__name__, reconstructor
     else:
@@ -280,7 +281,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     # iterative reconstructors (NopeReconstructor, OversampledNope) report their work
     is_nope = hasattr(recon, "last_status") and hasattr(recon, "reset_timings")
     if is_nope:
-        params.update(iterations=recon.iterations, prior=recon.prior)
+        params.update(iterations=recon.iterations, prior=recon.prior,
+                      warm_after=getattr(recon, "warm_after", None))
         recon.reset_timings()
     on, dm_fine = system.on, system.dm_fine
     commands = np.zeros(system.dm.actuators)
@@ -292,6 +294,10 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     t_parts = dict.fromkeys(parts, 0.0)
     nope_iters, nope_status = [], {}
     to_path = sensing / (2 * np.pi)
+    moved = getattr(recon, "mirror_moved", None)
+    if moved is not None:
+        recon.reset()                           # a new loop closing: no warm state
+    last_applied = np.zeros_like(commands)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -303,10 +309,14 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         atmosphere.step()
         opd_atm = atmosphere.phase(500e-9) * (500e-9 / (2 * np.pi))
         tick.append(time.perf_counter())
-        residual_opd = opd_atm - dm_fine.phase(pipeline.pop(0)) * to_path
+        applied = pipeline.pop(0)
+        residual_opd = opd_atm - dm_fine.phase(applied) * to_path
         tick.append(time.perf_counter())
         frame = truth.frame(residual_opd * (2 * np.pi / sensing))
         tick.append(time.perf_counter())
+        if moved is not None:                   # a warm restart follows the mirror
+            moved(applied - last_applied)
+        last_applied = applied
         commands = (1 - leak) * commands + gain * recon.reconstruct(frame).astype(np.float64)
         pipeline.append(commands.copy())
         if is_nope:

@@ -42,10 +42,13 @@ class OversampledNope:
     """NOPE in command space on an `m`-times oversampled pyramid model (see the module
     docstring). seed: an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD` on the detector
     model; masks: the factory ``masks(N, D) -> MaskSet`` of the optics (called with the
-    fine sizes); iterations per frame; prior: see above."""
+    fine sizes); iterations per frame; prior: see above. warm_after: from that frame on,
+    start from the previous frame's commands moved by the mirror's change (reported with
+    :meth:`mirror_moved`), as :class:`fwfs_rt.NopeReconstructor` does; without model
+    error the accumulated iterations do not drift (measured below)."""
 
     def __init__(self, seed, masks, m: int = 4, iterations: int = 10, prior: float = 0.0,
-                 alpha: float = 3.0):
+                 alpha: float = 3.0, warm_after: int | None = None):
         import scipy.sparse as sp
 
         if not isinstance(seed, (MVM, PCuReD)):
@@ -68,7 +71,19 @@ class OversampledNope:
         self._mu = self.prior * HtH_trace / float(self._LtL.diagonal().sum())
         self._flux = float(self._F(np.zeros(n_act)).sum())
         self.last_status, self.last_iterations = None, 0
+        self.warm_after = None if warm_after is None else integer("warm_after", warm_after, minimum=1)
+        self.reset()
         self.reset_timings()
+
+    def reset(self) -> None:
+        """Forget the warm state and restart the frame count (a new loop closing)."""
+        self._warm, self._frames, self.last_start = None, 0, None
+
+    def mirror_moved(self, delta_commands) -> None:
+        """The applied commands changed by `delta_commands`: the residual's commands move by
+        minus that (the warm state is a command vector: no phase to move)."""
+        if self._warm is not None:
+            self._warm -= np.asarray(delta_commands, dtype=np.float64)
 
     def reset_timings(self) -> None:
         self.timings = {"seed": 0.0, "nope": 0.0}
@@ -94,7 +109,10 @@ class OversampledNope:
             return c0
         s = s * (self._flux / total)
         m2 = self.m ** 2
-        c_prev = c = c0.copy()
+        self._frames += 1
+        warm = self.warm_after is not None and self._warm is not None and self._frames > self.warm_after
+        self.last_start = "warm" if warm else "seed"
+        c_prev = c = (self._warm if warm else c0).copy()
         status, k = "completed", 0
         for k in range(1, self.iterations + 1):
             psi = c + (k - 1) / (k + self.alpha - 1) * (c - c_prev)
@@ -117,6 +135,7 @@ class OversampledNope:
                 break
             c_prev, c = c, psi + (num / den) * g
         self.last_status, self.last_iterations = status, k
+        self._warm = c.copy() if self.warm_after is not None and status == "completed" else None
         self.timings["seed"] += t1 - t0
         self.timings["nope"] += time.perf_counter() - t1
         return c
