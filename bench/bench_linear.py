@@ -1,14 +1,14 @@
 """Time per call of the linear reconstructors and the mirror (issue 4), in one run.
 
-For a 4-sided pyramid with n = 16, 32 and 74 subapertures across (pupil of n detector
-pixels, N = 48, 80, 160), float32, each call timed in C++ (median and p99 over
+For a 4-sided pyramid with n = 16, 32, 48 and 74 subapertures across (pupil of n
+detector pixels, N = 48, 80, 112, 160), float32, each call timed in C++ (median and p99 over
 `--calls` calls):
 
 * MVM application, full-frame signal (actuators x N^2) and slopes signal
   (actuators x 2 n_pupil): one float gemv (its time does not depend on the matrix'
   values, so a random matrix of the calibrated shape is used: calibrating a 4300-actuator
   full-frame MVM would take ~1 GB);
-* PCuReD (preprocessing + CuReD, calibrated taps, 2 x 2 domains at n = 74);
+* PCuReD (preprocessing + CuReD, calibrated taps, 2 x 2 domains at every size);
 * the mirror's projection (least-squares fit of a phase to commands);
 * at n = 74 (ELT-like sampling), PCuReD + k NOPE iterations per frame (k = 1, 3, 5),
   1 and 2 FFTW threads: the sum of PCuReD, the seed's mirror phase and NOPE.
@@ -29,7 +29,7 @@ import numpy as np
 import fwfs_rt
 from fwfs_rt import _core
 
-CASES = [(16, 48), (32, 80), (74, 160)]
+CASES = [(16, 48), (32, 80), (48, 112), (74, 160)]
 
 
 def stats(ns):
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         pupil = fwfs_rt.disc_pupil(N, n)
         sensor = fwfs_rt.Sensor(pupil, fwfs_rt.masks.pyramid(N, N // 4), dtype="float32")
         dm = fwfs_rt.FriedDM(n, pupil, dtype="float32")
-        pc = fwfs_rt.PCuReD(sensor, dm, domains=2 if n >= 64 else 1, training=10)
+        pc = fwfs_rt.PCuReD(sensor, dm, domains=2, training=10)   # the same 2 x 2 split at every size
         frame = sensor.intensity(0.1 * rng.normal(size=(N, N)) * pupil)
         sx, sy = (np.ascontiguousarray(s, np.float32) for s in pc._slopes(frame))
         na = dm.actuators
@@ -75,11 +75,11 @@ def main(argv=None) -> int:
             elt = (sensor, dm, pc, frame, pupil, row)
     print("## Linear reconstructors and mirror, float32, times per call [us] (median / p99), "
           "timed in C++\n")
-    print("| subapertures | N | actuators | MVM full-frame | MVM slopes | PCuReD | mirror fit |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| subapertures | N | actuators | MVM full-frame | MVM slopes | PCuReD | mirror fit | PCuReD per actuator [ns] |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         cells = " | ".join(f"{r[k][0]:.0f} / {r[k][1]:.0f}" for k in ("mvm_full", "mvm_slopes", "pcured", "fit"))
-        print(f"| {r['n']} | {r['N']} | {r['actuators']} | {cells} |")
+        print(f"| {r['n']} | {r['N']} | {r['actuators']} | {cells} | {r['pcured'][0] * 1e3 / r['actuators']:.0f} |")
     print(f"\nPCuReD time growth 16 -> 74: {pcured_us[-1] / pcured_us[0]:.1f}x for "
           f"{actuators[-1] / actuators[0]:.1f}x the actuators (O(n_a): equal ratios)\n")
     sensor, dm, pc, frame, pupil, row = elt
