@@ -328,7 +328,48 @@ class PCuReD:
         return self.dm.phase(self.reconstruct(frame).astype(self.dm._dtype))
 
 
-class NopeReconstructor:
+def laplacian_prior(dm: FriedDM, HtH_trace: float, prior: float):
+    """``(L^T L, mu')`` of the Laplacian prior of a commands fit on `dm`: the sparse L^T L
+    and its weight ``mu' = prior trace(H^T H) / trace(L^T L)``."""
+    import scipy.sparse as sp
+
+    L = sp.csr_matrix(dm.laplacian())
+    LtL = (L.T @ L).tocsc()
+    return LtL, prior * HtH_trace / float(LtL.diagonal().sum())
+
+
+class WarmRestart:
+    """Frame bookkeeping shared by the iterative reconstructors: the warm state, the frame
+    count since :meth:`reset`, which start the last frame took, and the timings of the
+    parts named in ``PARTS``."""
+
+    PARTS: tuple = ()
+
+    def _init_frames(self, warm_after) -> None:
+        from ._checks import integer
+
+        self.warm_after = None if warm_after is None else integer("warm_after", warm_after, minimum=1)
+        self.last_status, self.last_iterations = None, 0
+        self.reset()
+        self.reset_timings()
+
+    def reset(self) -> None:
+        """Forget the warm state and restart the frame count (a new loop closing)."""
+        self._warm, self._frames, self.last_start = None, 0, None
+
+    def reset_timings(self) -> None:
+        """Zero :attr:`timings`: the seconds spent so far in each part."""
+        self.timings = dict.fromkeys(self.PARTS, 0.0)
+
+    def _next_frame_is_warm(self) -> bool:
+        """Count the frame; True when it starts from the warm state."""
+        self._frames += 1
+        warm = self.warm_after is not None and self._warm is not None and self._frames > self.warm_after
+        self.last_start = "warm" if warm else "seed"
+        return warm
+
+
+class NopeReconstructor(WarmRestart):
     """NOPE seeded by a linear reconstructor, with commands out ("MVM-NOPE",
     "PCuReD-NOPE"; SPEC section 6): frame in, mirror commands out, like the linear ones.
 
@@ -364,6 +405,8 @@ class NopeReconstructor:
     the frame as given). Other arguments as :class:`fwfs_rt.Nope`.
     """
 
+    PARTS = ("seed", "nope", "fit")
+
     def __init__(self, seed, iterations: int = 5, prior: float = 1e-2, alpha: float = 3.0,
                  step="steepest", bands=None, background: float = 0.0, warm_after: int | None = None):
         from ._checks import integer
@@ -382,23 +425,13 @@ class NopeReconstructor:
         self._on = self.dm.pupil > 0             # the rows of the influence matrix
         H = self.dm.influence_matrix()
         HtH = (H.T @ H).tocsc()
-        L = sp.csr_matrix(self.dm.laplacian())
-        LtL = (L.T @ L).tocsc()
-        mu = self.prior * HtH.diagonal().sum() / LtL.diagonal().sum()
+        LtL, mu = laplacian_prior(self.dm, float(HtH.diagonal().sum()), self.prior)
         # + the mirror's own Tikhonov floor: with an actuator at every pixel corner the
         # waffle mode is invisible at pixel centres, so H^T P H alone is singular
         eps = max(self.dm.regularisation, 1e-9) * HtH.diagonal().mean()
         self._H = H
         self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
-        self.last_status = None
-        self.last_iterations = 0
-        self.warm_after = None if warm_after is None else integer("warm_after", warm_after, minimum=1)
-        self.reset()
-        self.reset_timings()
-
-    def reset(self) -> None:
-        """Forget the warm state and restart the frame count (a new loop closing)."""
-        self._warm, self._frames, self.last_start = None, 0, None
+        self._init_frames(warm_after)
 
     def mirror_moved(self, delta_commands) -> None:
         """The applied commands changed by `delta_commands` since the last frame: move the
@@ -407,9 +440,6 @@ class NopeReconstructor:
             d = real_array("delta_commands", delta_commands, (self.dm.actuators,), self.dm._dtype)
             self._warm -= self.dm.phase(d)
 
-    def reset_timings(self) -> None:
-        """Zero :attr:`timings`: the seconds spent so far in the seed, NOPE and the fit."""
-        self.timings = {"seed": 0.0, "nope": 0.0, "fit": 0.0}
 
     @property
     def iterations(self) -> int:
@@ -421,9 +451,7 @@ class NopeReconstructor:
         c0 = self.seed.reconstruct(frame).astype(np.float64)
         phi_seed = self.dm.phase(c0)
         t1 = time.perf_counter()
-        self._frames += 1
-        warm = self.warm_after is not None and self._warm is not None and self._frames > self.warm_after
-        self.last_start = "warm" if warm else "seed"
+        warm = self._next_frame_is_warm()
         f = np.asarray(frame, dtype=np.float64) - self.background
         res = self.nope.reconstruct(self.nope.normalise(f), phi0=self._warm if warm else phi_seed)
         self.last_status, self.last_iterations = res.status, res.iterations

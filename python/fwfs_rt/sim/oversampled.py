@@ -31,26 +31,27 @@ import numpy as np
 from .._checks import integer, real_number
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
-from ..reconstructors import MVM, PCuReD
+from ..reconstructors import MVM, PCuReD, WarmRestart, laplacian_prior
 from ..sensor import Sensor
 from .truth import bin_frame
 
 __all__ = ["OversampledNope"]
 
 
-class OversampledNope:
+class OversampledNope(WarmRestart):
     """NOPE in command space on an `m`-times oversampled pyramid model (see the module
     docstring). seed: an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD` on the detector
     model; masks: the factory ``masks(N, D) -> MaskSet`` of the optics (called with the
     fine sizes); iterations per frame; prior: see above. warm_after: from that frame on,
     start from the previous frame's commands moved by the mirror's change (reported with
-    :meth:`mirror_moved`), as :class:`fwfs_rt.NopeReconstructor` does; without model
-    error the accumulated iterations do not drift (measured below)."""
+    :meth:`mirror_moved`), as :class:`fwfs_rt.NopeReconstructor` does. Measured in R
+    band, it loses to the seeded start even here (15.7 cm: 0.46 against 0.88): the
+    iterations accumulated over frames lose the regularisation of stopping early."""
+
+    PARTS = ("seed", "nope")
 
     def __init__(self, seed, masks, m: int = 4, iterations: int = 10, prior: float = 0.0,
                  alpha: float = 3.0, warm_after: int | None = None):
-        import scipy.sparse as sp
-
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.dm = seed, seed.dm
@@ -63,21 +64,10 @@ class OversampledNope:
         self.sensor = Sensor(fine, masks(self.m * N, self.m * D), dtype="float64")
         self.fine_dm = FriedDM(D, fine, active=self.dm.active)
         self._on = fine > 0
-        n_act = self.dm.actuators
         self._H = self.fine_dm.influence_matrix()
-        L = sp.csr_matrix(self.dm.laplacian())
-        self._LtL = (L.T @ L).tocsr()
-        HtH_trace = float(self._H.multiply(self._H).sum())
-        self._mu = self.prior * HtH_trace / float(self._LtL.diagonal().sum())
-        self._flux = float(self._F(np.zeros(n_act)).sum())
-        self.last_status, self.last_iterations = None, 0
-        self.warm_after = None if warm_after is None else integer("warm_after", warm_after, minimum=1)
-        self.reset()
-        self.reset_timings()
-
-    def reset(self) -> None:
-        """Forget the warm state and restart the frame count (a new loop closing)."""
-        self._warm, self._frames, self.last_start = None, 0, None
+        self._LtL, self._mu = laplacian_prior(self.dm, float(self._H.multiply(self._H).sum()), self.prior)
+        self._flux = float(self._F(np.zeros(self.dm.actuators)).sum())
+        self._init_frames(warm_after)
 
     def mirror_moved(self, delta_commands) -> None:
         """The applied commands changed by `delta_commands`: the residual's commands move by
@@ -85,8 +75,6 @@ class OversampledNope:
         if self._warm is not None:
             self._warm -= np.asarray(delta_commands, dtype=np.float64)
 
-    def reset_timings(self) -> None:
-        self.timings = {"seed": 0.0, "nope": 0.0}
 
     def _phase(self, c):
         phi = np.zeros(self._on.shape)
@@ -109,9 +97,7 @@ class OversampledNope:
             return c0
         s = s * (self._flux / total)
         m2 = self.m ** 2
-        self._frames += 1
-        warm = self.warm_after is not None and self._warm is not None and self._frames > self.warm_after
-        self.last_start = "warm" if warm else "seed"
+        warm = self._next_frame_is_warm()
         c_prev = c = (self._warm if warm else c0).copy()
         status, k = "completed", 0
         for k in range(1, self.iterations + 1):
