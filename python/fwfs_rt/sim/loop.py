@@ -33,7 +33,7 @@ from .._checks import integer, real_number
 from ..metrics import piston_free
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
-from ..reconstructors import MVM, NopeReconstructor, PCuReD
+from ..reconstructors import MVM, NopeReconstructor, PCuReD, WarmRestart
 from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
@@ -278,11 +278,12 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                   sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
                   settle=settle, photons=photons, read_noise=read_noise, background=background,
                   regularisation=regularisation, seed=seed)
-    # iterative reconstructors (NopeReconstructor, OversampledNope) report their work
-    is_nope = hasattr(recon, "last_status") and hasattr(recon, "reset_timings")
+    # the iterative reconstructors (NopeReconstructor, OversampledNope) report their work
+    # and follow the mirror for their warm restarts; a new loop starts them afresh
+    is_nope = isinstance(recon, WarmRestart)
     if is_nope:
-        params.update(iterations=recon.iterations, prior=recon.prior,
-                      warm_after=getattr(recon, "warm_after", None))
+        params.update(iterations=recon.iterations, prior=recon.prior, warm_after=recon.warm_after)
+        recon.reset()
         recon.reset_timings()
     on, dm_fine = system.on, system.dm_fine
     commands = np.zeros(system.dm.actuators)
@@ -294,9 +295,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     t_parts = dict.fromkeys(parts, 0.0)
     nope_iters, nope_status = [], {}
     to_path = sensing / (2 * np.pi)
-    moved = getattr(recon, "mirror_moved", None)
-    if moved is not None:
-        recon.reset()                           # a new loop closing: no warm state
+    moved = recon.mirror_moved if is_nope else None
     last_applied = np.zeros_like(commands)
     bar = None
     if progress:
