@@ -33,7 +33,7 @@ def run(label, telescope, cases, steps, layers):
     print(f"\n{label}: {telescope.diameter:g} m, {telescope.subapertures} x {telescope.subapertures}, "
           f"detector {telescope.N}^2, fine grid {telescope.N * telescope.os}^2, {len(layers)} layer(s); "
           f"set-up {t_system:.1f} s, screens {t_atm:.1f} s; {steps} steps, r0 = 15.7 cm")
-    print(f"| reconstructor | band | calibration [s] | " + " | ".join(PARTS) + " | total [ms/step] | NOPE: seed, iterations, fit [ms] |")
+    print("| reconstructor | band | calibration [s] | " + " | ".join(PARTS) + " | total [ms/step] | NOPE: seed, iterations, fit [ms] |")
     print("|---|---|---|" + "---|" * (len(PARTS) + 2))
     for kind, band, iterations in cases:
         t0 = time.perf_counter()

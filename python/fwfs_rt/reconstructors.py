@@ -409,8 +409,6 @@ class NopeReconstructor(WarmRestart):
 
     def __init__(self, seed, iterations: int = 5, prior: float = 1e-2, alpha: float = 3.0,
                  step="steepest", bands=None, background: float = 0.0, warm_after: int | None = None):
-        from ._checks import integer
-
         import scipy.sparse as sp
         from scipy.sparse.linalg import factorized
 
