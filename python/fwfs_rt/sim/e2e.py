@@ -46,7 +46,7 @@ NOPE_KINDS = tuple(k for k in RECONSTRUCTORS if "+nope" in k)
 @dataclass(frozen=True)
 class E2EConfig:
     """Everything the experiment depends on (the defaults: the scaled 8 m telescope,
-    ~0.5 m pitch as in the paper; about 15 minutes on 2 cores)."""
+    ~0.5 m pitch as in the paper; about 8 minutes on 2 cores)."""
 
     telescope: Telescope = field(default_factory=Telescope)
     r0s: tuple = R0S
@@ -59,7 +59,7 @@ class E2EConfig:
     settle: int = 100
     tuning_steps: int = 250
     tuning_settle: int = 80
-    gains: tuple = (0.2, 0.3, 0.45)
+    gains: tuple = (0.15, 0.2, 0.3, 0.45, 0.6)
     r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8)   # the MVM's per-r0 retune: a wider range
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
