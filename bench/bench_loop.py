@@ -23,16 +23,17 @@ from fwfs_rt.sim.loop import BANDS, DEFAULT_LAYERS, LoopSystem, Telescope, close
 PARTS = ("atmosphere", "mirror", "truth sensor", "reconstruction", "science")
 
 
-def run(label, telescope, cases, steps, layers):
+def run(label, telescope, cases, steps, layers, signal="full-frame"):
     t0 = time.perf_counter()
-    system = LoopSystem(telescope)
+    system = LoopSystem(telescope, mvm_signal=signal)
     t_system = time.perf_counter() - t0
     t0 = time.perf_counter()
     atm = system.atmosphere(0.157, layers=layers, seed=1)
     t_atm = time.perf_counter() - t0
     print(f"\n{label}: {telescope.diameter:g} m, {telescope.subapertures} x {telescope.subapertures}, "
           f"detector {telescope.N}^2, fine grid {telescope.N * telescope.os}^2, {len(layers)} layer(s); "
-          f"set-up {t_system:.1f} s, screens {t_atm:.1f} s; {steps} steps, r0 = 15.7 cm")
+          f"set-up {t_system:.1f} s, screens {t_atm:.1f} s; {steps} steps, r0 = 15.7 cm; "
+          f"MVM signal {signal}")
     print("| reconstructor | band | calibration [s] | " + " | ".join(PARTS) + " | total [ms/step] | NOPE: seed, iterations, fit [ms] |")
     print("|---|---|---|" + "---|" * (len(PARTS) + 2))
     for kind, band, iterations in cases:
@@ -61,8 +62,9 @@ def main(argv=None) -> int:
              ("mvm+nope-fine", "R", 20)]
     run("default", Telescope(), cases, args.steps, DEFAULT_LAYERS)
     if not args.no_elt:
+        run("--elt", Telescope.elt(), [("mvm", "K", 0)], args.elt_steps, DEFAULT_LAYERS[:1])
         run("--elt", Telescope.elt(), [("mvm", "K", 0), ("mvm+nope", "K", 5)], args.elt_steps,
-            DEFAULT_LAYERS[:1])
+            DEFAULT_LAYERS[:1], signal="slopes")
     return 0
 
 

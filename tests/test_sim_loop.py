@@ -51,6 +51,11 @@ def test_other_catalogue_sensors_close_the_loop():
     assert res.parameters["sensor"] == "cone"
     with pytest.raises(ValueError, match="sensor"):
         LoopSystem(SMALL, sensor="shack_hartmann")
+    slopes = closed_loop(LoopSystem(SMALL, mvm_signal="slopes"), "mvm", steps=60, settle=20, seed=3)
+    assert slopes.residual_rms[-20:].mean() < 0.5 * slopes.open_loop_rms[-20:].mean()
+    assert slopes.parameters["mvm_signal"] == "slopes"
+    with pytest.raises(ValueError, match="mvm_signal"):
+        LoopSystem(SMALL, mvm_signal="pixels")
     with pytest.raises(ValueError):            # PCuReD needs separated pupil images
         LoopSystem(SMALL, sensor="cone").reconstructor("pcured")
 

@@ -121,6 +121,8 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--sensor", default="pyramid",
                    help="catalogue sensor of the loop (default: %(default)s; PCuReD needs "
                         "separated pupil images)")
+    p.add_argument("--signal", choices=("full-frame", "slopes"), default="full-frame",
+                   help="the MVM's signal (default: %(default)s)")
     p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
     p.add_argument("--r0", type=float, default=0.15, help="Fried parameter at 500 nm [m] (default: %(default)g)")
     p.add_argument("--layers", type=int, default=3,
@@ -351,7 +353,7 @@ def _cmd_loop(args, parser) -> int:
     print(f"{PROG} loop: calibrating the {args.reconstructor} on a {telescope.subapertures} x "
           f"{telescope.subapertures} {args.sensor} ...", file=sys.stderr)
     try:
-        system = LoopSystem(telescope, sensor=args.sensor)
+        system = LoopSystem(telescope, sensor=args.sensor, mvm_signal=args.signal)
         res = closed_loop(system, args.reconstructor, sensing=BANDS[args.band],
                           layers=DEFAULT_LAYERS[:n_layers], progress=True, **kw)
     except ValueError as e:     # a sensor that the reconstructor cannot take, found late

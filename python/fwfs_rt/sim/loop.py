@@ -120,9 +120,12 @@ class LoopSystem:
 
     sensor: a catalogue name (:func:`fwfs_rt.masks.catalogue`, built for each grid with
     its default parameters); default the 4-sided unmodulated pyramid of the paper.
-    PCuReD needs a sensor with separated pupil images; the MVM and NOPE take any."""
+    PCuReD needs a sensor with separated pupil images; the MVM and NOPE take any.
+    mvm_signal: the MVM's signal, ``"full-frame"`` or ``"slopes"`` (pupils-only slopes,
+    separated-image sensors: a third of the full-frame matrix at the ELT scale)."""
 
-    def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid", threads: int = 1):
+    def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid",
+                 mvm_signal: str = "full-frame", threads: int = 1):
         self.telescope = tel = telescope or Telescope()
         n, N, os = tel.subapertures, tel.N, tel.os
         names = sorted(masks_mod.catalogue(N, n))
@@ -130,6 +133,11 @@ class LoopSystem:
             raise ValueError(f"sensor: expected a catalogue name from {names} (for N = {N}, "
                              f"D = {n}), got {sensor!r}")
         self.sensor_name = sensor
+        from ..reconstructors import SIGNALS
+
+        if mvm_signal not in SIGNALS:
+            raise ValueError(f"mvm_signal: expected one of {SIGNALS}, got {mvm_signal!r}")
+        self.mvm_signal = mvm_signal
         self.masks = _pyramid if sensor == "pyramid" else _from_catalogue(sensor)
         pupil = disc_pupil(N, n)
         self.model = Sensor(pupil, self.masks(N, n), dtype="float64", threads=threads)
@@ -173,7 +181,8 @@ class LoopSystem:
         if kind == "mvm":
             base = self._linear.get("mvm")
             if base is None:
-                base = self._linear["mvm"] = MVM(self.model, self.dm, regularisation=regularisation)
+                base = self._linear["mvm"] = MVM(self.model, self.dm, regularisation=regularisation,
+                                                 signal=self.mvm_signal)
             key = ("mvm", float(regularisation))
             if key not in self._linear:
                 self._linear[key] = base if base.regularisation == regularisation else \
@@ -273,6 +282,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     truth = system.truth
     truth.set_noise(photons, read_noise, background, noise_seq)
     params = dict(telescope=asdict(system.telescope), sensor=system.sensor_name,
+                  mvm_signal=system.mvm_signal,
                   reconstructor=kind, r0=atmosphere.r0,
                   L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
                   sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
