@@ -190,7 +190,7 @@ def _run(task: dict) -> dict:
                 seconds=res.seconds, nope=res.nope)
 
 
-def _map(tasks, config, progress, label, executor):
+def _map(tasks, progress, label, executor):
     if not tasks:
         return []
     bar = None
@@ -216,9 +216,10 @@ def _map(tasks, config, progress, label, executor):
 
 
 def _best(runs, key):
-    """The run with the best Strehl (ties: the first, i.e. the smaller parameters)."""
-    return max(runs, key=lambda r: (r["strehl"], -runs.index(r)))[key] if key else \
-        max(runs, key=lambda r: r["strehl"])
+    """The run with the best Strehl (ties: the first, i.e. the smaller parameters), or its
+    value of `key`."""
+    best = max(runs, key=lambda r: r["strehl"])     # max keeps the first of equals
+    return best[key] if key else best
 
 
 def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResult:
@@ -253,7 +254,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                 if "pcured" in cfg.reconstructors:
                     tasks.append(dict(tune, band=band, r0=cfg.tuning_r0, reconstructor="pcured",
                                       gain=g, iterations=it))
-        runs = _map(tasks, cfg, progress, "tuning linear", executor)
+        runs = _map(tasks, progress, "tuning linear", executor)
         tuning_runs += runs
         tuned = {b: {} for b in cfg.bands}
         for band in cfg.bands:
@@ -283,7 +284,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                 a = tuned[band]["mvm"]["regularisation"]
                 tasks += [dict(tune, band=band, r0=r0, reconstructor="mvm", gain=g, regularisation=a,
                                iterations=it, per_r0=True) for r0 in cfg.r0s for g in cfg.r0_gains]
-        runs = _map(tasks, cfg, progress, "tuning NOPE, MVM per r0", executor)
+        runs = _map(tasks, progress, "tuning NOPE, MVM per r0", executor)
         tuning_runs += runs
         mvm_per_r0 = {b: {} for b in cfg.bands}
         for band in cfg.bands:
@@ -315,7 +316,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                         if kind == "mvm":
                             tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor="mvm",
                                               name=MVM_PER_R0, **dict(p, gain=mvm_per_r0[band][r0])))
-        runs = _map(tasks, cfg, progress, "table", executor)
+        runs = _map(tasks, progress, "table", executor)
         seconds["table"] = time.perf_counter() - t0
     finally:
         if executor is not None:
