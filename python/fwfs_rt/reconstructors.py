@@ -438,7 +438,6 @@ class NopeReconstructor(WarmRestart):
             d = real_array("delta_commands", delta_commands, (self.dm.actuators,), self.dm._dtype)
             self._warm -= self.dm.phase(d)
 
-
     @property
     def iterations(self) -> int:
         return self.nope.iterations
