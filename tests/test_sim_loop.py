@@ -221,3 +221,17 @@ def test_warm_restart_follows_the_mirror():
         recon.mirror_moved(np.zeros(3))
     with pytest.raises(ValueError, match="warm_after"):
         system.reconstructor("mvm+nope", warm_after=0)
+
+
+def test_e2e_command_writes_its_outputs(tmp_path, capsys):
+    import fwfs_rt.cli
+
+    out = tmp_path / "e2e"
+    assert fwfs_rt.cli.main(["e2e", "--quick", "--seeds", "1", "--bands", "R", "--r0s", "0.097",
+                             "--workers", "1", "--output", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| R | 9.7 | mvm+nope |" in text and "tuned:" in text
+    assert sorted(p.name for p in out.iterdir()) == ["e2e.csv", "e2e.json", "e2e.png", "e2e_table.md"]
+    with pytest.raises(SystemExit) as exc:
+        fwfs_rt.cli.main(["e2e", "--r0s", "5", "--output", str(tmp_path)])
+    assert exc.value.code == 2
