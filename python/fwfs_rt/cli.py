@@ -165,6 +165,8 @@ def _add_e2e(subparsers) -> None:
     p.add_argument("--fine-model", action="store_true",
                    help="add NOPE in command space on the truth's oversampled model, seeded by "
                         "the MVM (beyond the paper; ~0.1 s per step in R band)")
+    p.add_argument("--retune-nope", action="store_true",
+                   help="also retune the NOPE reconstructors' gain at every r0 (extra rows)")
     p.add_argument("--quick", action="store_true",
                    help="a small, fast run (4 m, 8 x 8, os 4, short loops): a smoke test")
     _add_output(p)
@@ -394,6 +396,8 @@ def _cmd_e2e(args, parser) -> int:
             extra["r0s"] = tuple(args.r0s)
         if args.fine_model:
             extra["reconstructors"] = PAPER_RECONSTRUCTORS + ("mvm+nope-fine",)
+        if args.retune_nope:
+            extra["retune_per_r0"] = ("mvm", "mvm+nope", "pcured+nope")
         if args.quick:
             config = quick_config(**extra)
         else:

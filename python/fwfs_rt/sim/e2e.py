@@ -11,7 +11,9 @@ Tuning (per sensing band, at the tuning r0, on the tuning seed, `tuning_steps` l
    x priors``. The MVM's gain is also retuned at every r0 over the wider ``r0_gains``
    (its regularisation kept): the row "mvm (per-r0 gain)" of the table, so that a NOPE
    gain is not a gain over a mistuned linear loop (in R band the pyramid's optical gain
-   falls with r0, which a larger loop gain may make up for).
+   falls with r0, which a larger loop gain may make up for). With ``retune_per_r0``
+   naming NOPE reconstructors too (``fwfs-rt e2e --retune-nope``), their gain is then
+   retuned at every r0 the same way (their prior kept): rows "... (per-r0 gain)".
 
 The table then runs every (band, r0, reconstructor) on every seed with the tuned
 parameters. Paired differences: the same seed's Strehl minus the MVM's, seed by seed
@@ -34,12 +36,17 @@ import numpy as np
 
 from .loop import BANDS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
 
-__all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0"]
+__all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0"]
 
 #: The paper's r0 values [m at 500 nm].
 R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
+def per_r0(kind: str) -> str:
+    """The table's name of a reconstructor whose gain is retuned at each r0."""
+    return f"{kind} (per-r0 gain)"
+
+
 #: The table's name of the MVM retuned at each r0.
-MVM_PER_R0 = "mvm (per-r0 gain)"
+MVM_PER_R0 = per_r0("mvm")
 NOPE_KINDS = tuple(k for k in RECONSTRUCTORS if "+nope" in k)
 
 
@@ -60,7 +67,8 @@ class E2EConfig:
     tuning_steps: int = 250
     tuning_settle: int = 80
     gains: tuple = (0.15, 0.2, 0.3, 0.45, 0.6)
-    r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8)   # the MVM's per-r0 retune: a wider range
+    r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8)   # the per-r0 retunes: a wider range
+    retune_per_r0: tuple = ("mvm",)   # reconstructors that also get a row with a per-r0 gain
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
     fine_priors: tuple = (0.0,)     # "mvm+nope-fine": no model error left to regularise
@@ -89,6 +97,9 @@ class E2EConfig:
             raise ValueError("seeds, r0s, gains, r0_gains: expected at least one value each")
         if not 0 <= self.settle < self.steps or not 0 <= self.tuning_settle < self.tuning_steps:
             raise ValueError("settle: expected 0 <= settle < steps (and the same for tuning)")
+        for k in self.retune_per_r0:
+            if k not in self.reconstructors:
+                raise ValueError(f"retune_per_r0: {k!r} is not among the reconstructors")
         if self.workers < 1:
             raise ValueError(f"workers: expected at least 1, got {self.workers}")
 
@@ -102,7 +113,7 @@ class E2EConfig:
 class E2EResult:
     config: E2EConfig
     tuned: dict            # band -> reconstructor -> {"gain": ..., ("regularisation"|"prior"): ...}
-    mvm_gain_per_r0: dict  # band -> {r0: gain}
+    gain_per_r0: dict      # reconstructor -> band -> {r0: gain}
     runs: list             # one dict per table loop: band, r0, reconstructor, seed, strehl, marechal
     seconds: dict          # wall time of each stage; time per step of each part, per reconstructor
     tuning_runs: list = field(default_factory=list)
@@ -136,9 +147,9 @@ class E2EResult:
 
     @property
     def names(self) -> list[str]:
-        names = list(self.config.reconstructors)
-        if "mvm" in names:
-            names.insert(names.index("mvm") + 1, MVM_PER_R0)
+        names = []
+        for k in self.config.reconstructors:
+            names += [k, per_r0(k)] if k in self.config.retune_per_r0 else [k]
         return names
 
     def table(self) -> str:
@@ -157,8 +168,8 @@ class E2EResult:
 
     def to_json(self) -> dict:
         return {"config": self.config.to_json(), "tuned": self.tuned,
-                "mvm_gain_per_r0": {b: {str(k): v for k, v in d.items()}
-                                    for b, d in self.mvm_gain_per_r0.items()},
+                "gain_per_r0": {kind: {b: {str(k): v for k, v in d.items()} for b, d in bands.items()}
+                                for kind, bands in self.gain_per_r0.items()},
                 "rows": self.rows(), "runs": self.runs, "tuning_runs": self.tuning_runs,
                 "seconds": self.seconds}
 
@@ -222,6 +233,17 @@ def _best(runs, key):
     return best[key] if key else best
 
 
+def _pick_per_r0(runs, gain_per_r0) -> None:
+    """The best gain of each (reconstructor, band, r0) among per-r0 tuning runs."""
+    for kind, bands in gain_per_r0.items():
+        for band, by_r0 in bands.items():
+            for r0 in {r["r0"] for r in runs}:
+                mine = [r for r in runs if r.get("per_r0") and r["reconstructor"] == kind
+                        and r["band"] == band and r["r0"] == r0]
+                if mine:
+                    by_r0[r0] = _best(mine, "gain")
+
+
 def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResult:
     """Tune, then run the table (see the module docstring)."""
     cfg = config or E2EConfig()
@@ -280,13 +302,14 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                 tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, gain=g,
                                prior=p, regularisation=seed_reg, iterations=it)
                           for g in cfg.gains for p in priors]
-            if "mvm" in cfg.reconstructors:
-                a = tuned[band]["mvm"]["regularisation"]
-                tasks += [dict(tune, band=band, r0=r0, reconstructor="mvm", gain=g, regularisation=a,
-                               iterations=it, per_r0=True) for r0 in cfg.r0s for g in cfg.r0_gains]
-        runs = _map(tasks, progress, "tuning NOPE, MVM per r0", executor)
+            for kind in ("mvm", "pcured"):
+                if kind in cfg.retune_per_r0:
+                    tasks += [dict(tune, band=band, r0=r0, reconstructor=kind, iterations=it,
+                                   per_r0=True, **dict(tuned[band][kind], gain=g))
+                              for r0 in cfg.r0s for g in cfg.r0_gains]
+        runs = _map(tasks, progress, "tuning NOPE, linear per r0", executor)
         tuning_runs += runs
-        mvm_per_r0 = {b: {} for b in cfg.bands}
+        gain_per_r0 = {k: {b: {} for b in cfg.bands} for k in cfg.retune_per_r0}
         for band in cfg.bands:
             for kind in NOPE_KINDS:
                 mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
@@ -296,11 +319,20 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                                          "iterations": best["iterations"]}
                     if kind.startswith("mvm"):
                         tuned[band][kind]["regularisation"] = best["regularisation"]
-            for r0 in cfg.r0s:
-                mine = [r for r in runs if r["band"] == band and r.get("per_r0") and r["r0"] == r0]
-                if mine:
-                    mvm_per_r0[band][r0] = _best(mine, "gain")
-        seconds["tuning NOPE, MVM per r0"] = time.perf_counter() - t0
+        _pick_per_r0(runs, gain_per_r0)
+        seconds["tuning NOPE, linear per r0"] = time.perf_counter() - t0
+
+        # 2b. the NOPE reconstructors' gain at every r0 (their prior kept), if asked
+        t0 = time.perf_counter()
+        tasks = [dict(tune, band=band, r0=r0, reconstructor=kind, per_r0=True,
+                      **dict(tuned[band][kind], gain=g))
+                 for kind in cfg.retune_per_r0 if "+nope" in kind
+                 for band in cfg.bands for r0 in cfg.r0s for g in cfg.r0_gains]
+        runs = _map(tasks, progress, "tuning NOPE per r0", executor)
+        tuning_runs += runs
+        _pick_per_r0(runs, gain_per_r0)
+        if tasks:
+            seconds["tuning NOPE per r0"] = time.perf_counter() - t0
 
         # 3. the table
         t0 = time.perf_counter()
@@ -313,9 +345,10 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                         p = dict(tuned[band][kind])
                         tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
                                           name=kind, **p))
-                        if kind == "mvm":
-                            tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor="mvm",
-                                              name=MVM_PER_R0, **dict(p, gain=mvm_per_r0[band][r0])))
+                        if kind in cfg.retune_per_r0:
+                            tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
+                                              name=per_r0(kind),
+                                              **dict(p, gain=gain_per_r0[kind][band][r0])))
         runs = _map(tasks, progress, "table", executor)
         seconds["table"] = time.perf_counter() - t0
     finally:
@@ -328,7 +361,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
         mine = [r["seconds"] for r in runs if r["reconstructor"] == name]
         per_step[name] = {k: float(np.mean([m[k] for m in mine])) for k in mine[0]}
     seconds["per step"] = per_step
-    return E2EResult(config=cfg, tuned=tuned, mvm_gain_per_r0=mvm_per_r0, runs=runs,
+    return E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=runs,
                      seconds=seconds, tuning_runs=tuning_runs)
 
 
