@@ -223,6 +223,19 @@ def test_warm_restart_follows_the_mirror():
         system.reconstructor("mvm+nope", warm_after=0)
 
 
+def test_e2e_config_checks():
+    from fwfs_rt.sim.e2e import E2EConfig
+
+    with pytest.raises(ValueError, match="retune_per_r0"):
+        E2EConfig(reconstructors=("mvm",), retune_per_r0=("mvm+nope",))
+    with pytest.raises(ValueError, match="tuning_seed"):
+        E2EConfig(seeds=(0, 1), tuning_seed=0)
+    with pytest.raises(ValueError, match="reconstructors"):
+        E2EConfig(reconstructors=("mvm+nope",))          # without its linear seed
+    with pytest.raises(ValueError, match="bands"):
+        E2EConfig(bands=("J",))
+
+
 def test_e2e_command_writes_its_outputs(tmp_path, capsys):
     import fwfs_rt.cli
 
