@@ -67,7 +67,7 @@ class E2EConfig:
     tuning_steps: int = 250
     tuning_settle: int = 80
     gains: tuple = (0.15, 0.2, 0.3, 0.45, 0.6)
-    r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8)   # the per-r0 retunes: a wider range
+    r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)   # the per-r0 retunes: wider
     retune_per_r0: tuple = ("mvm",)   # reconstructors that also get a row with a per-r0 gain
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
