@@ -37,17 +37,6 @@ def complex_product(mr: nd, mi: nd, xr: nd, xi: nd, outr: nd, outi: nd, conj: ti
 
 
 @ti.kernel
-def add_intensity(ar: nd, ai: nd, w: nd, out: nd, first: ti.i32):
-    """out (+)= w |a|^2."""
-    for i, j in ar:
-        v = w[0] * (ar[i, j] * ar[i, j] + ai[i, j] * ai[i, j])
-        if first:
-            out[i, j] = v
-        else:
-            out[i, j] += v
-
-
-@ti.kernel
 def add_real_conj_product(ar: nd, ai: nd, br: nd, bi: nd, w: nd, out: nd, first: ti.i32):
     """out (+)= w Re(conj(a) b)."""
     for i, j in ar:

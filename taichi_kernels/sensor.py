@@ -55,7 +55,9 @@ class TaichiSensorCore:
 
     def _intensity(self, out):
         for c, ((ar, ai), w) in enumerate(zip(self.fields, self.weights)):
-            timed_first_call("add_intensity", ops.add_intensity, ar, ai, self.scalar(w), out, int(c == 0))
+            # w |a|^2 = w Re(conj(a) a)
+            timed_first_call("add_real_conj_product", ops.add_real_conj_product,
+                             ar, ai, ar, ai, self.scalar(w), out, int(c == 0))
 
     def intensity(self, phi, out):
         self.set_phase(phi)

@@ -39,6 +39,8 @@ def test_paired_runs_repeat_and_nope_reports_its_work():
     np.testing.assert_array_equal(a.open_loop_rms, c.open_loop_rms)
     with pytest.raises(ValueError, match="reconstructor"):
         closed_loop(system, "lqg", steps=2, settle=0)
+    with pytest.raises(ValueError, match="telescope"):
+        closed_loop(system, telescope=SMALL, steps=2, settle=0)
     with pytest.raises(ValueError, match="atmosphere"):
         closed_loop(system, atmosphere=fwfs_rt.sim.atmosphere.FrozenFlowAtmosphere(16, 0.1, 0.15),
                     steps=2, settle=0)

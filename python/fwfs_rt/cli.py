@@ -96,11 +96,8 @@ def _add_nonlinear(subparsers) -> None:
     p.set_defaults(func=_cmd_nonlinear, parser=p)
 
 
-BANDS = {"K": 2.2e-6, "R": 0.7e-6}
-
-
 def _add_loop(subparsers) -> None:
-    from .sim.loop import RECONSTRUCTORS
+    from .sim.loop import BANDS, RECONSTRUCTORS
 
     p = subparsers.add_parser(
         "loop", help="one closed AO loop (pyramid; MVM, PCuReD, or NOPE seeded by either)",
@@ -148,6 +145,8 @@ def _add_loop(subparsers) -> None:
 
 
 def _add_e2e(subparsers) -> None:
+    from .sim.loop import BANDS
+
     p = subparsers.add_parser(
         "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, 4 reconstructors",
         description="Tunes every reconstructor's gain (and regularisation or NOPE prior) on a "
@@ -168,7 +167,8 @@ def _add_e2e(subparsers) -> None:
     p.add_argument("--retune-nope", action="store_true",
                    help="also retune the NOPE reconstructors' gain at every r0 (extra rows)")
     p.add_argument("--quick", action="store_true",
-                   help="a small, fast run (4 m, 8 x 8, os 4, short loops): a smoke test")
+                   help="a small, fast run (4 m, 8 x 8, os 4, its own short loops: --steps "
+                        "does not apply): a smoke test")
     _add_output(p)
     p.set_defaults(func=_cmd_e2e, parser=p)
 
@@ -321,7 +321,7 @@ def _cmd_loop(args, parser) -> int:
                 parser.error(f"--config: unknown option {key!r}")
             if getattr(args, key) == getattr(defaults, key):   # the command line wins
                 setattr(args, key, value)
-    from .sim.loop import DEFAULT_LAYERS, RECONSTRUCTORS, Telescope
+    from .sim.loop import BANDS, DEFAULT_LAYERS, RECONSTRUCTORS, Telescope
 
     try:
         if args.elt:

@@ -255,6 +255,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     `seed`. The seed also seeds the detector noise (an independent stream), so runs with
     the same seed are paired: same turbulence, same noise draws.
     """
+    if system is not None and telescope is not None:
+        raise ValueError("telescope: give a telescope or a system (which has one), not both")
     system = system or LoopSystem(telescope)
     steps = integer("steps", steps, minimum=1)
     settle = integer("settle", settle, minimum=0, maximum=steps - 1)
