@@ -55,11 +55,11 @@ def main(argv=None) -> int:
         frame = sensor.intensity(0.1 * rng.normal(size=(N, N)) * pupil)
         sx, sy = (np.ascontiguousarray(s, np.float32) for s in pc._slopes(frame))
         na = dm.actuators
-        full = _core.MvmF32(N, "full-frame")
+        full = _core.MVMF32(N, "full-frame")
         full.set_reconstructor(rng.normal(size=(na, full.signal_length)).astype(np.float32),
                                np.zeros(full.signal_length, np.float32))
         geo = sensor.geometry_core()
-        slopes = _core.MvmF32(N, "slopes", geo)
+        slopes = _core.MVMF32(N, "slopes", geo)
         slopes.set_reconstructor(rng.normal(size=(na, slopes.signal_length)).astype(np.float32),
                                  np.zeros(slopes.signal_length, np.float32))
         f32 = np.ascontiguousarray(frame, np.float32)

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 import fwfs_rt
-from fwfs_rt.atmosphere import von_karman_phase
+from fwfs_rt.sim.atmosphere import von_karman_phase
 
 CASES = [(160, 74, 40), (128, 56, 32)]
 ITERATIONS = [1, 3, 5, 10]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import fwfs_rt
-from fwfs_rt.atmosphere import von_karman_phase
+from fwfs_rt.sim.atmosphere import von_karman_phase
 
 
 def _run(*args, cwd):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import fwfs_rt
-from fwfs_rt.atmosphere import von_karman_phase
+from fwfs_rt.sim.atmosphere import von_karman_phase
 from fwfs_rt.metrics import add_photon_noise, relative_rms_error
 
 from conftest import CATALOGUE, D, N
@@ -172,7 +172,7 @@ def test_cured_is_exact_on_fried_differences(pupil):
     dx, dy = pc._fried_differences(t)
     fitted = dm.phase(dm.fit(t))
     for domains in (1, 2, 4):
-        core = fwfs_rt._core.PcuredF64(D, [int(v) for v in pc._valid.ravel()],
+        core = fwfs_rt._core.PCuReDF64(D, [int(v) for v in pc._valid.ravel()],
                                        [int(v) for v in pc._grid_index], [1.0], [1.0], domains)
         out = np.empty(dm.actuators)
         core.reconstruct(np.ascontiguousarray(dx * pc._valid), np.ascontiguousarray(dy * pc._valid), out)
@@ -244,7 +244,7 @@ def test_nope_reconstructor_beats_its_seed_in_the_non_linear_regime(setup, pupil
     e_nope = relative_rms_error(dm.phase(nr.reconstruct(frame)), t, pupil)
     assert e_nope < 0.2 * e_mvm, (e_nope, e_mvm)
     assert nr.last_status == "completed" and nr.last_iterations == 30
-    assert set(nr.timings) == {"seed", "nope", "fit"} and nr.timings["nope"] > 0
+    assert set(nr.last_timings) == {"seed", "nope", "fit"} and nr.last_timings["nope"] > 0
 
 
 def test_nope_reconstructor_prior_pulls_to_the_seed(setup, pupil):

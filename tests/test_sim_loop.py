@@ -179,8 +179,8 @@ def test_oversampled_nope_removes_the_model_mismatch():
     # detector-sampled model is limited by its mismatch (measured ~0.41 relative error
     # with the prior, 0.46 without), NOPE in command space on the truth's own
     # oversampling converges towards the truth (measured 0.07 after 30 iterations)
-    from fwfs_rt.atmosphere import von_karman_phase
-    from fwfs_rt.sim.oversampled import OversampledNope
+    from fwfs_rt.sim.atmosphere import von_karman_phase
+    from fwfs_rt.reconstructors import OversampledNope
 
     system = LoopSystem(SMALL)
     mvm = system.linear("mvm")
@@ -206,23 +206,30 @@ def test_warm_restart_follows_the_mirror():
     # a frozen atmosphere (no wind), noise-free: from the 5th frame NOPE starts from the
     # previous estimate moved by the mirror, and the loop ends where the seeded one does
     from fwfs_rt.sim.atmosphere import Layer
+    from fwfs_rt.sim.loop import WarmRestart
 
     system = LoopSystem(SMALL)
     atm = system.atmosphere(0.5, layers=[Layer(1.0, 0.0, 0.0)], seed=5)
     kw = dict(steps=40, settle=20, seed=5, photons=None, iterations=5, prior=0.3, gain=0.3)
     seeded = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), **kw)
-    recon = system.reconstructor("mvm+nope", iterations=5, prior=0.3, warm_after=5)
-    warm = closed_loop(system, recon, atmosphere=atm.copy(), **kw)
-    assert recon.last_start == "warm" and warm.parameters["warm_after"] == 5
+    warm = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), warm_after=5, **kw)
+    assert seeded.nope["starts"] == {"seed": 40}
+    assert warm.nope["starts"] == {"seed": 5, "warm": 35} and warm.parameters["warm_after"] == 5
     assert abs(warm.strehl - seeded.strehl) < 0.01, (warm.strehl, seeded.strehl)
     assert warm.residual_rms[-10:].mean() < 0.3 * warm.open_loop_rms[-10:].mean()
-    recon.reset()
-    assert recon.last_start is None
+    # the former form, a reconstructor carrying warm_after, still works and warns
+    with pytest.warns(DeprecationWarning, match="warm_after"):
+        recon = system.reconstructor("mvm+nope", iterations=5, prior=0.3, warm_after=5)
+    again = closed_loop(system, recon, atmosphere=atm.copy(), **kw)
+    assert again.nope["starts"] == warm.nope["starts"] and again.strehl == warm.strehl
+    w = WarmRestart(recon, 1)
+    w.state = np.zeros((system.model.N,) * 2)
     with pytest.raises(ValueError, match="delta_commands"):
-        recon._warm = np.zeros((system.model.N,) * 2)
-        recon.mirror_moved(np.zeros(3))
+        w.mirror_moved(np.zeros(3))
     with pytest.raises(ValueError, match="warm_after"):
-        system.reconstructor("mvm+nope", warm_after=0)
+        closed_loop(system, "mvm+nope", warm_after=0)
+    with pytest.raises(ValueError, match="gains: not a loop parameter"):
+        closed_loop(system, "mvm", gains=0.3)
 
 
 def test_e2e_config_checks():

@@ -14,5 +14,6 @@ def test_stub_matches_the_extension():
     tree = ast.parse(stub.read_text())
     declared = {n.name for n in tree.body if isinstance(n, (ast.ClassDef, ast.FunctionDef))
                 and not n.name.startswith("_")}
+    declared |= {n.target.id for n in tree.body if isinstance(n, ast.AnnAssign)}   # constants
     exported = {n for n in dir(_core) if not n.startswith("_")}
     assert declared == exported, (sorted(exported - declared), sorted(declared - exported))

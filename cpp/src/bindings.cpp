@@ -50,6 +50,16 @@ void require_square(const py::array& a, int n, const char* name) {
                                 std::to_string(n) + ")");
 }
 
+void require_shape(const py::array& a, const std::vector<py::ssize_t>& shape, const char* name) {
+  bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
+  for (std::size_t i = 0; ok && i < shape.size(); ++i) ok = a.shape(static_cast<py::ssize_t>(i)) == shape[i];
+  if (!ok) {
+    std::string s = "(";
+    for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + std::to_string(shape[i]);
+    throw std::invalid_argument(std::string(name) + ": expected shape " + s + (shape.size() == 1 ? ",)" : ")"));
+  }
+}
+
 int square_size(const py::array& a, const char* name) {
   if (a.ndim() != 2 || a.shape(0) != a.shape(1) || a.shape(0) < 2)
     throw std::invalid_argument(std::string(name) + ": expected a square 2-D array of size >= 2");
@@ -69,8 +79,8 @@ fwfs::Planner planner_from(const std::string& s) {
   throw std::invalid_argument("planner: expected 'estimate', 'measure', 'patient' or 'exhaustive', got '" + s + "'");
 }
 
-py::tuple sample_py(const fwfs::MaskSet& set, int n, double radius, int points) {
-  fwfs::SampledMasks s;
+py::tuple sample_py(const fwfs::MaskSpec& set, int n, double radius, int points) {
+  fwfs::MaskSet s;
   {
     py::gil_scoped_release release;
     s = fwfs::sample(set, n, radius, points);
@@ -92,7 +102,7 @@ void bind_sensor(py::module_& m, const char* name) {
                        const std::optional<Arr<T>>& pixel_weights, int threads, const std::string& planner,
                        const std::string& wisdom_file, bool prune) {
              const int n = square_size(pupil, "pupil");
-             fwfs::SampledMasks sm;
+             fwfs::MaskSet sm;
              sm.n = n;
              for (const auto& a : masks) sm.masks.push_back(to_vector(a, n, "masks"));
              sm.weights = weights;
@@ -195,75 +205,153 @@ void bind_geometry(py::module_& m, const char* name) {
            py::arg("frame"), py::arg("sx"), py::arg("sy"));
 }
 
-template <class T>
-void bind_nope(py::module_& m, const char* name) {
-  using N = fwfs::Nope<T>;
-  py::class_<N>(m, name, "NOPE solver (see fwfs/nope.hpp); use fwfs_rt.Nope.")
-      .def(py::init([](fwfs::Sensor<T>& sensor, int iterations, double alpha, const std::string& step,
-                       double fixed_step, double tau, double delta, bool warm_start,
-                       const std::vector<std::pair<Arr<double>, double>>& bands) {
-             fwfs::NopeOptions o;
-             o.iterations = iterations;
-             o.alpha = alpha;
-             if (step == "steepest")
-               o.step = fwfs::StepRule::SteepestDescent;
-             else if (step == "fixed")
-               o.step = fwfs::StepRule::Fixed;
-             else
-               throw std::invalid_argument("step: expected 'steepest' or 'fixed', got '" + step + "'");
-             o.fixed_step = fixed_step;
-             o.tau = tau;
-             o.delta = delta;
-             o.warm_start = warm_start;
-             for (const auto& [filter, weight] : bands) {
-               require_square(filter, sensor.n(), "bands");
-               o.bands.push_back({{filter.data(), filter.data() + filter.size()}, weight});
-             }
-             return new N(sensor, std::move(o));
-           }),
-           py::arg("sensor"), py::arg("iterations"), py::arg("alpha"), py::arg("step"), py::arg("fixed_step"),
-           py::arg("tau"), py::arg("delta"), py::arg("warm_start"), py::arg("bands"), py::keep_alive<1, 2>())
-      .def_property_readonly("has_warm_state", &N::has_warm_state)
-      .def("reset", &N::reset)
+fwfs::NopeOptions nope_options(int iterations, double alpha, const std::string& step, double fixed_step, double tau,
+                               double delta, bool warm_start) {
+  fwfs::NopeOptions o;
+  o.iterations = iterations;
+  o.alpha = alpha;
+  if (step == "steepest")
+    o.step = fwfs::StepRule::SteepestDescent;
+  else if (step == "fixed")
+    o.step = fwfs::StepRule::Fixed;
+  else
+    throw std::invalid_argument("step: expected 'steepest' or 'fixed', got '" + step + "'");
+  o.fixed_step = fixed_step;
+  o.tau = tau;
+  o.delta = delta;
+  o.warm_start = warm_start;
+  return o;
+}
+
+/// reconstruct() and time_calls() of a NOPE solver on any model, for py::class_ `cls`:
+/// `solver(self)` gives the fwfs::Nope<Model>; frames have the model's data size and
+/// starts, results and the history (iterations, unknowns) its unknowns, given as arrays
+/// of the shapes `data_shape` and `x_shape` return.
+template <class Cls, class Solver, class DataShape, class XShape>
+void def_nope_calls(Cls& cls, Solver solver, DataShape data_shape, XShape x_shape) {
+  using Self = typename Cls::type;
+  using N = std::remove_reference_t<decltype(solver(std::declval<Self&>()))>;
+  using T = typename N::T;
+  cls.def_property_readonly("has_warm_state", [solver](Self& self) { return solver(self).has_warm_state(); })
+      .def("reset", [solver](Self& self) { solver(self).reset(); })
       .def("reconstruct",
-           [](N& solver, const Arr<T>& frame, const std::optional<Arr<T>>& phi0, Arr<T>& out,
-              std::optional<Arr<T>> history) {
-             const int n = square_size(frame, "frame");
-             require_square(out, n, "out");
-             if (phi0) require_square(*phi0, n, "phi0");
-             const int iters = solver.options().iterations;
-             if (history && (history->ndim() != 3 || history->shape(0) != iters || history->shape(1) != n ||
-                             history->shape(2) != n))
-               throw std::invalid_argument("history: expected shape (iterations, N, N)");
+           [solver, data_shape, x_shape](Self& self, const Arr<T>& frame, const std::optional<Arr<T>>& x0,
+                                         Arr<T>& out, std::optional<Arr<T>> history) {
+             N& nope = solver(self);
+             require_shape(frame, data_shape(self), "frame");
+             require_shape(out, x_shape(self), "out");
+             if (x0) require_shape(*x0, x_shape(self), "phi0");
+             if (history) {
+               std::vector<py::ssize_t> h{nope.options().iterations};
+               for (auto d : x_shape(self)) h.push_back(d);
+               require_shape(*history, h, "history");
+             }
              const T* f = frame.data();
-             const T* p0 = phi0 ? phi0->data() : nullptr;
+             const T* p0 = x0 ? x0->data() : nullptr;
              T* o = out.mutable_data();
              T* h = history ? history->mutable_data() : nullptr;
-             fwfs::NopeReport<T> rep;
+             fwfs::NopeReport rep;
              {
                py::gil_scoped_release release;
-               rep = solver.reconstruct(f, p0, o, h);
+               rep = nope.reconstruct(f, p0, o, h);
              }
              std::vector<double> res(rep.residual_norms, rep.residual_norms + rep.residuals);
              return py::make_tuple(rep.iterations, std::string(fwfs::to_string(rep.status)), res);
            },
            py::arg("frame"), py::arg("phi0"), py::arg("out"), py::arg("history") = py::none())
       .def("time_calls",
-           [](N& solver, const Arr<T>& frame, int calls) {
-             const int n = square_size(frame, "frame");
-             std::vector<T> out(static_cast<std::size_t>(n) * n);
+           [solver, data_shape](Self& self, const Arr<T>& frame, int calls) {
+             N& nope = solver(self);
+             require_shape(frame, data_shape(self), "frame");
+             std::vector<T> out(nope.model().unknowns());
              const T* f = frame.data();
-             return time_calls(calls, [&] { solver.reconstruct(f, nullptr, out.data()); });
+             return time_calls(calls, [&] { nope.reconstruct(f, nullptr, out.data()); });
            },
            py::arg("frame"), py::arg("calls"),
            "Per-call wall time [ns] of reconstruct(frame) (start as configured), timed in C++.");
 }
 
 template <class T>
+void bind_nope(py::module_& m, const char* name) {
+  using S = fwfs::Sensor<T>;
+  using N = fwfs::Nope<S>;
+  py::class_<N> cls(m, name, "NOPE on the phase-space sensor model (see fwfs/nope.hpp); use fwfs_rt.Nope.");
+  cls.def(py::init([](S& sensor, int iterations, double alpha, const std::string& step, double fixed_step,
+                      double tau, double delta, bool warm_start,
+                      const std::vector<std::pair<Arr<double>, double>>& bands) {
+            auto o = nope_options(iterations, alpha, step, fixed_step, tau, delta, warm_start);
+            for (const auto& [filter, weight] : bands) {
+              require_square(filter, sensor.n(), "bands");
+              o.bands.push_back({{filter.data(), filter.data() + filter.size()}, weight});
+            }
+            return new N(sensor, std::move(o));
+          }),
+          py::arg("sensor"), py::arg("iterations"), py::arg("alpha"), py::arg("step"), py::arg("fixed_step"),
+          py::arg("tau"), py::arg("delta"), py::arg("warm_start"), py::arg("bands"), py::keep_alive<1, 2>());
+  auto square = [](N& n) {
+    const auto k = static_cast<py::ssize_t>(n.model().n());
+    return std::vector<py::ssize_t>{k, k};
+  };
+  def_nope_calls(cls, [](N& n) -> N& { return n; }, square, square);
+}
+
+/// NOPE on the command-space oversampled model: the model and its solver in one object.
+template <class T>
+struct CommandNope {
+  fwfs::CommandModel<T> model;
+  fwfs::Nope<fwfs::CommandModel<T>> nope;
+  CommandNope(const fwfs::FriedDM<T>& dm, fwfs::Sensor<T>& sensor, int bin, double prior, fwfs::NopeOptions o)
+      : model(dm, sensor, bin, prior), nope(model, std::move(o)) {}
+};
+
+template <class T>
+void bind_command_nope(py::module_& m, const char* name) {
+  using C = CommandNope<T>;
+  py::class_<C> cls(m, name,
+                    "NOPE on the command-space oversampled model (see fwfs/command_model.hpp); use "
+                    "fwfs_rt.reconstructors.OversampledNope.");
+  cls.def(py::init([](const fwfs::FriedDM<T>& dm, fwfs::Sensor<T>& sensor, int bin, double prior, int iterations,
+                      double alpha, const std::string& step, double fixed_step, bool warm_start) {
+            auto o = nope_options(iterations, alpha, step, fixed_step, 0.0, 0.0, warm_start);
+            py::gil_scoped_release release;
+            return new C(dm, sensor, bin, prior, std::move(o));
+          }),
+          py::arg("mirror"), py::arg("sensor"), py::arg("bin"), py::arg("prior"), py::arg("iterations"),
+          py::arg("alpha") = 3.0, py::arg("step") = "steepest", py::arg("fixed_step") = 1.0,
+          py::arg("warm_start") = false, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
+      .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
+      .def("set_prior_centre",
+           [](C& c, const Arr<T>& c0) {
+             require_shape(c0, {static_cast<py::ssize_t>(c.model.unknowns())}, "c0");
+             c.model.set_prior_centre(c0.data());
+           },
+           py::arg("c0"))
+      .def("frame",
+           [](C& c, const Arr<T>& commands, Arr<T>& out) {
+             const auto n = static_cast<py::ssize_t>(c.model.n());
+             require_shape(commands, {static_cast<py::ssize_t>(c.model.unknowns())}, "commands");
+             require_shape(out, {n, n}, "out");
+             const T* x = commands.data();
+             T* o = out.mutable_data();
+             py::gil_scoped_release release;
+             c.model.set_point(x);
+             c.model.frame(o);
+           },
+           py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).");
+  def_nope_calls(
+      cls, [](C& c) -> fwfs::Nope<fwfs::CommandModel<T>>& { return c.nope; },
+      [](C& c) {
+        const auto n = static_cast<py::ssize_t>(c.model.n());
+        return std::vector<py::ssize_t>{n, n};
+      },
+      [](C& c) { return std::vector<py::ssize_t>{static_cast<py::ssize_t>(c.model.unknowns())}; });
+}
+
+template <class T>
 void bind_mirror(py::module_& m, const char* name) {
-  using M = fwfs::FriedMirror<T>;
+  using M = fwfs::FriedDM<T>;
   py::class_<M>(m, name, "Fried-geometry deformable mirror (see fwfs/mirror.hpp); use fwfs_rt.FriedDM.")
-      .def(py::init([](int n, const Arr<T>& pupil, const std::string& influence, double coupling,
+      .def(py::init([](int n, const Arr<T>& pupil, const std::string& influence, std::optional<double> coupling,
                        double regularisation, const std::vector<int>& active) {
              const int g = square_size(pupil, "pupil");
              fwfs::MirrorOptions o;
@@ -273,7 +361,7 @@ void bind_mirror(py::module_& m, const char* name) {
                o.influence = fwfs::Influence::Gaussian;
              else
                throw std::invalid_argument("influence: expected 'bilinear' or 'gaussian', got '" + influence + "'");
-             o.coupling = coupling;
+             if (coupling) o.coupling = *coupling;  // else the one default, MirrorOptions::coupling
              o.regularisation = regularisation;
              o.active = active;
              py::gil_scoped_release release;
@@ -286,6 +374,21 @@ void bind_mirror(py::module_& m, const char* name) {
       .def_property_readonly("active", &M::active)
       .def_property_readonly("positions_y", &M::positions_y)
       .def_property_readonly("positions_x", &M::positions_x)
+      .def_property_readonly("pupil_influence_norm2", &M::pupil_influence_norm2)
+      .def("laplacian_triplets",
+           [](const M& dm) {
+             const auto L = dm.laplacian();
+             std::vector<int> rows, cols;
+             std::vector<double> vals;
+             for (Eigen::Index c = 0; c < L.outerSize(); ++c)
+               for (Eigen::SparseMatrix<double>::InnerIterator it(L, c); it; ++it) {
+                 rows.push_back(static_cast<int>(it.row()));
+                 cols.push_back(static_cast<int>(it.col()));
+                 vals.push_back(it.value());
+               }
+             return py::make_tuple(rows, cols, vals);
+           },
+           "The actuator Laplacian L as (rows, cols, values) (see FriedDM::laplacian).")
       .def("phase",
            [](const M& dm, const Arr<T>& c, Arr<T>& out) {
              if (c.ndim() != 1 || c.shape(0) != dm.actuators()) throw std::invalid_argument("commands: wrong length");
@@ -321,7 +424,7 @@ void bind_mirror(py::module_& m, const char* name) {
 
 template <class T>
 void bind_mvm(py::module_& m, const char* name) {
-  using V = fwfs::Mvm<T>;
+  using V = fwfs::MVM<T>;
   py::class_<V>(m, name, "Matrix-vector reconstructor (see fwfs/mvm.hpp); use fwfs_rt.MVM.")
       .def(py::init([](int n, const std::string& kind, const fwfs::ImageGeometry<T>* geometry) {
              if (kind == "full-frame") return new V(n, fwfs::SignalKind::FullFrame, nullptr);
@@ -370,7 +473,7 @@ void bind_mvm(py::module_& m, const char* name) {
 
 template <class T>
 void bind_pcured(py::module_& m, const char* name) {
-  using P = fwfs::Pcured<T>;
+  using P = fwfs::PCuReD<T>;
   py::class_<P>(m, name, "PCuReD (see fwfs/pcured.hpp); use fwfs_rt.PCuReD.")
       .def(py::init<int, const std::vector<int>&, const std::vector<int>&, std::vector<double>, std::vector<double>,
                     int>(),
@@ -454,22 +557,22 @@ PYBIND11_MODULE(_core, m) {
         },
         py::arg("n"), py::arg("d"), py::arg("obstruction") = 0.0);
 
-  py::class_<fwfs::MaskSet>(m, "MaskSetSpec", "A catalogue mask set as analytic functions (see fwfs/masks.hpp).")
-      .def_readonly("name", &fwfs::MaskSet::name)
+  py::class_<fwfs::MaskSpec>(m, "MaskSpec", "A catalogue mask set as analytic functions (see fwfs/masks.hpp).")
+      .def_readonly("name", &fwfs::MaskSpec::name)
       .def_property_readonly("weights",
-                             [](const fwfs::MaskSet& s) {
+                             [](const fwfs::MaskSpec& s) {
                                std::vector<double> w;
                                for (const auto& c : s.channels) w.push_back(c.weight);
                                return w;
                              })
       .def_property_readonly("images",
-                             [](const fwfs::MaskSet& s) {
+                             [](const fwfs::MaskSpec& s) {
                                std::vector<std::pair<double, double>> v;
                                for (auto o : s.images) v.emplace_back(o.dy, o.dx);
                                return v;
                              })
-      .def_readonly("slope_x", &fwfs::MaskSet::slope_x)
-      .def_readonly("slope_y", &fwfs::MaskSet::slope_y);
+      .def_readonly("slope_x", &fwfs::MaskSpec::slope_x)
+      .def_readonly("slope_y", &fwfs::MaskSpec::slope_y);
 
   m.def("sample", &sample_py, py::arg("spec"), py::arg("n"), py::arg("modulation_radius") = 0.0,
         py::arg("modulation_points") = 0,
@@ -505,12 +608,16 @@ PYBIND11_MODULE(_core, m) {
   bind_geometry<double>(m, "GeometryF64");
   bind_nope<float>(m, "NopeF32");
   bind_nope<double>(m, "NopeF64");
-  bind_mirror<float>(m, "FriedMirrorF32");
-  bind_mirror<double>(m, "FriedMirrorF64");
-  bind_mvm<float>(m, "MvmF32");
-  bind_mvm<double>(m, "MvmF64");
-  bind_pcured<float>(m, "PcuredF32");
-  bind_pcured<double>(m, "PcuredF64");
+  bind_command_nope<float>(m, "CommandNopeF32");
+  bind_command_nope<double>(m, "CommandNopeF64");
+  bind_mirror<float>(m, "FriedDMF32");
+  bind_mirror<double>(m, "FriedDMF64");
+  bind_mvm<float>(m, "MVMF32");
+  bind_mvm<double>(m, "MVMF64");
+  bind_pcured<float>(m, "PCuReDF32");
+  bind_pcured<double>(m, "PCuReDF64");
+  m.attr("DEFAULT_COUPLING") = fwfs::MirrorOptions{}.coupling;
+  m.attr("PcuredF64") = m.attr("PCuReDF64");  // TEMPORARY: old name, until tests/test_taichi.py is updated
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
 }

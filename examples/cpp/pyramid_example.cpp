@@ -15,7 +15,7 @@ int main() {
 
   const std::vector<double> pupil64 = fwfs::disc_pupil(n, d);
   const std::vector<float> pupil(pupil64.begin(), pupil64.end());
-  const fwfs::SampledMasks masks = fwfs::sample(fwfs::masks::pyramid(n, a), n);
+  const fwfs::MaskSet masks = fwfs::sample(fwfs::masks::pyramid(n, a), n);
   fwfs::FftOptions fft;   // 1 thread, FFTW_MEASURE
   fwfs::Sensor<float> sensor(n, pupil.data(), masks, nullptr, fft);
 

@@ -205,7 +205,7 @@ def _cmd_demo(args, parser: argparse.ArgumentParser) -> int:
         parser.error(f"--output: {str(out_dir)!r} exists and is not a folder")
 
     from . import masks
-    from .atmosphere import von_karman_phase
+    from .sim.atmosphere import von_karman_phase
     from .plots import sensor_gallery
     from .pupil import disc_pupil
 

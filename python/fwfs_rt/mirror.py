@@ -21,7 +21,8 @@ class FriedDM:
 
     n: subapertures across the pupil. pupil: (M, M) real array (any grid: detector-sampled
     for a reconstructor, finer for a simulator). influence: ``"bilinear"`` (default) or
-    ``"gaussian"`` with `coupling` (influence at the neighbouring actuator, in (0, 1)).
+    ``"gaussian"`` with `coupling` (influence at the neighbouring actuator, in (0, 1);
+    default the core's ``MirrorOptions::coupling``, 0.15).
     regularisation: Tikhonov weight of the fit, relative to the mean of diag(H^T H).
     active: an (n+1, n+1) boolean map forcing the active actuators (e.g. another
     mirror's ``.active``, so that a fine-grid simulator mirror and the reconstructor's
@@ -43,7 +44,7 @@ class FriedDM:
             raise ValueError(f"influence: expected 'bilinear' or 'gaussian', got {influence!r}")
         if influence == "gaussian":
             if coupling is None:
-                coupling = 0.15
+                coupling = _core.DEFAULT_COUPLING        # the core's one default
             coupling = real_number("coupling", coupling, minimum=0.0, maximum=1.0, strict_minimum=True)
             if coupling >= 1.0:
                 raise ValueError(f"coupling: expected a number in (0, 1), got {coupling}")
@@ -58,8 +59,8 @@ class FriedDM:
             act = [int(v) for v in np.flatnonzero(a.ravel())]
             if not act:
                 raise ValueError("active: needs at least one active actuator")
-        cls = _core.FriedMirrorF32 if self._dtype == np.float32 else _core.FriedMirrorF64
-        self._core = cls(n, pupil, influence, 0.15 if coupling is None else coupling, regularisation, act)
+        cls = _core.FriedDMF32 if self._dtype == np.float32 else _core.FriedDMF64
+        self._core = cls(n, pupil, influence, coupling, regularisation, act)
         self._n, self._M = n, p.shape[0]
         self.regularisation = regularisation
         self._pupil = pupil
@@ -95,6 +96,11 @@ class FriedDM:
     def pupil(self) -> np.ndarray:
         return self._pupil.copy()
 
+    @property
+    def dtype(self) -> np.dtype:
+        """The dtype of commands and phases."""
+        return self._dtype
+
     def phase(self, commands, out=None) -> np.ndarray:
         """Mirror phase on the whole (M, M) grid [rad] for `commands` (actuators,)."""
         c = real_array("commands", commands, (self.actuators,), self._dtype)
@@ -129,20 +135,18 @@ class FriedDM:
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(int(on.sum()), self.actuators))
 
+    def laplacian_sparse(self):
+        """The discrete Laplacian L on the actuator grid as a scipy CSR matrix
+        (actuators x actuators): 4 on the diagonal, -1 for each active 4-neighbour
+        (inactive neighbours count as 0); built by the core (``FriedDM::laplacian``)."""
+        import scipy.sparse as sp
+
+        rows, cols, vals = self._core.laplacian_triplets()
+        return sp.csr_matrix((vals, (rows, cols)), shape=(self.actuators, self.actuators))
+
     def laplacian(self) -> np.ndarray:
-        """(actuators, actuators) discrete Laplacian on the actuator grid: 4 on the
-        diagonal, -1 for each active 4-neighbour (inactive neighbours count as 0)."""
-        idx = np.asarray(self._core.active)
-        k = self._n + 1
-        where = {int(v): i for i, v in enumerate(idx)}
-        L = 4.0 * np.eye(idx.size)
-        for i, v in enumerate(idx):
-            r, c = divmod(int(v), k)
-            for rr, cc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
-                j = where.get(rr * k + cc) if 0 <= rr < k and 0 <= cc < k else None
-                if j is not None:
-                    L[i, j] = -1.0
-        return L
+        """:meth:`laplacian_sparse` as a dense (actuators, actuators) array."""
+        return self.laplacian_sparse().toarray()
 
     def __repr__(self) -> str:
         return f"FriedDM(n={self._n}, actuators={self.actuators}, influence={self.influence!r})"

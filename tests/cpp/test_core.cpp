@@ -134,7 +134,7 @@ void nope_no_allocation() {
       high[y * n + x] = 1.0 - low[y * n + x];
     }
   no.bands = {{low, 1.0}, {high, 0.5}};
-  fwfs::Nope<T> solver(s, no);
+  fwfs::Nope<fwfs::Sensor<T>> solver(s, no);
   std::vector<T> truth(n * n), frame(n * n), out(n * n), hist(5 * n * n);
   for (int i = 0; i < n * n; ++i) truth[i] = T(0.2 * std::sin(0.05 * i) * pupil[i]);
   s.intensity(truth.data(), frame.data());
@@ -145,7 +145,41 @@ void nope_no_allocation() {
   });
   std::printf("  NOPE %s: %ld allocations in 20 calls (%d iterations)\n", sizeof(T) == 4 ? "float" : "double", count,
               iterations);
-  check((count == 0 || solver.fft_may_allocate()) && iterations == 100, "no allocation in Nope::reconstruct");
+  check((count == 0 || s.fft_may_allocate()) && iterations == 100, "no allocation in Nope<Sensor>::reconstruct");
+}
+
+// NOPE on the command-space oversampled model (mirror commands as the unknowns, the
+// optics on a 2x finer grid binned to the detector, with the Laplacian prior)
+template <class T>
+void command_nope_no_allocation() {
+  const int n = 24, m = 2, d = 8;
+  const auto fine64 = fwfs::disc_pupil(m * n, m * d);
+  std::vector<T> fine(fine64.begin(), fine64.end());
+  fwfs::FftOptions opt;
+  opt.planner = fwfs::Planner::Estimate;
+  fwfs::Sensor<T> s(m * n, fine.data(), fwfs::sample(fwfs::masks::pyramid(m * n, m * 6), m * n), nullptr, opt);
+  fwfs::FriedDM<T> dm(d, m * n, fine.data());
+  fwfs::CommandModel<T> model(dm, s, m, 0.3);
+  fwfs::NopeOptions no;
+  no.iterations = 5;
+  fwfs::Nope<fwfs::CommandModel<T>> solver(model, no);
+  const int na = dm.actuators();
+  std::vector<T> c0(na), truth(na), frame(n * n), out(na);
+  for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
+  model.set_point(truth.data());
+  model.frame(frame.data());
+  model.set_prior_centre(c0.data());
+  solver.reconstruct(frame.data(), c0.data(), out.data());
+  int iterations = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 20; ++k) {
+      model.set_prior_centre(c0.data());
+      iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
+    }
+  });
+  std::printf("  command-space NOPE %s: %ld allocations in 20 calls (%d iterations)\n",
+              sizeof(T) == 4 ? "float" : "double", count, iterations);
+  check((count == 0 || s.fft_may_allocate()) && iterations == 100, "no allocation in Nope<CommandModel>::reconstruct");
 }
 
 // FFTW's solvers for some sizes (buffered, generic/Rader for large prime factors)
@@ -196,10 +230,10 @@ void mirror_and_mvm_no_allocation() {
   const int n = 48;
   const auto p64 = fwfs::disc_pupil(n, 12);
   std::vector<float> pupil(p64.begin(), p64.end());
-  fwfs::FriedMirror<float> dm(12, n, pupil.data());
+  fwfs::FriedDM<float> dm(12, n, pupil.data());
   const auto spec = fwfs::masks::pyramid(n, 12);
   fwfs::ImageGeometry<float> geo(n, pupil.data(), spec.images, spec.slope_x, spec.slope_y);
-  fwfs::Mvm<float> full(n, fwfs::SignalKind::FullFrame), slopes(n, fwfs::SignalKind::Slopes, &geo);
+  fwfs::MVM<float> full(n, fwfs::SignalKind::FullFrame), slopes(n, fwfs::SignalKind::Slopes, &geo);
   const int na = dm.actuators();
   std::vector<float> c(na, 0.1f), phase(n * n), frame(n * n, 1.0f);
   std::vector<float> R1(static_cast<std::size_t>(na) * full.signal_length(), 1e-3f), ref1(full.signal_length());
@@ -210,20 +244,21 @@ void mirror_and_mvm_no_allocation() {
   std::vector<int> valid(12 * 12);
   for (int i = 0; i < 12; ++i)
     for (int j = 0; j < 12; ++j) valid[i * 12 + j] = pupil[(i + 18) * n + (j + 18)] > 0;
-  fwfs::Pcured<float> pcured(12, valid, dm.active(), {-0.2, 1.0, -0.2}, {-0.2, 1.0, -0.2}, 2);
+  fwfs::PCuReD<float> pcured(12, valid, dm.active(), {-0.2, 1.0, -0.2}, {-0.2, 1.0, -0.2}, 2);
   std::vector<float> sx(144, 0.01f), sy(144, -0.02f);
   bool ok = true;
   const long count = allocations_during([&] {
     for (int k = 0; k < 20; ++k) {
       dm.phase(c.data(), phase.data());
       dm.fit(phase.data(), c.data());
+      dm.phase_adjoint(phase.data(), c.data());
       ok = ok && full.reconstruct(frame.data(), c.data()) && slopes.reconstruct(frame.data(), c.data());
       pcured.reconstruct(sx.data(), sy.data(), c.data());
     }
   });
   std::printf("  mirror phase/fit, MVM and PCuReD reconstruct (%d actuators): %ld allocations in 20 x 5 calls\n",
               na, count);
-  check(count == 0 && ok, "no allocation in FriedMirror::phase/fit, Mvm::reconstruct and Pcured::reconstruct");
+  check(count == 0 && ok, "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct");
 }
 
 void counter_sees_allocations() {
@@ -309,6 +344,8 @@ int main() {
   fft_sizes_allocation();
   nope_no_allocation<float>();
   nope_no_allocation<double>();
+  command_nope_no_allocation<float>();
+  command_nope_no_allocation<double>();
   mirror_and_mvm_no_allocation();
   shared_plan_from_threads();
   concurrent_planning();

@@ -2,10 +2,13 @@
 //
 // Data flows one way: pupil + mask catalogue (masks.hpp) -> Sensor (sensor.hpp:
 // intensity, derivative, adjoint on preallocated FFTW buffers, fft.hpp) -> image
-// geometry and slope maps (geometry.hpp) -> reconstructors: NOPE (nope.hpp), the
-// matrix-vector product (mvm.hpp) -> the Fried mirror's commands (mirror.hpp).
+// geometry and slope maps (geometry.hpp) -> reconstructors: the matrix-vector product
+// (mvm.hpp), PCuReD (pcured.hpp) and NOPE (nope.hpp) over a forward model (the sensor
+// itself, or the command-space model of command_model.hpp) -> the Fried mirror's
+// commands (mirror.hpp).
 #pragma once
 
+#include "command_model.hpp"
 #include "fft.hpp"
 #include "geometry.hpp"
 #include "masks.hpp"

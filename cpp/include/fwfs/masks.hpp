@@ -3,14 +3,16 @@
 // A mask is a complex transmission M(kx, ky) evaluated at a focal-plane frequency
 // (kx, ky) [focal pixels]; on the N x N grid the integer frequencies are numpy's
 // fftfreq(N) * N, and one focal pixel is D/N lambda/D for a pupil of D pixels.
-// A catalogue entry is a MaskSet: one or more channels (mask, weight) whose
-// intensities add on one detector frame, I = sum_c w_c |F^-1(M_c . F(u))|^2, plus the
-// pupil-image geometry of sensors with separated images.
+// A catalogue entry is a MaskSpec, the analytic form: one or more channels (mask,
+// weight) whose intensities add on one detector frame,
+// I = sum_c w_c |F^-1(M_c . F(u))|^2, plus the pupil-image geometry of sensors with
+// separated images. A MaskSet is the same set sampled on a grid (what a Sensor takes;
+// Python's fwfs_rt.MaskSet is the same concept, in centred order).
 //
 // Masks are kept as functions of continuous frequency so that modulation (SPEC
-// section 1) can evaluate M(k + k_m) at non-integer shifts: sample() turns a MaskSet
-// into arrays on the grid, expanding a circular modulation of radius r [focal pixels]
-// and n_m points into n_m copies of every channel with weight w_c / n_m.
+// section 1) can evaluate M(k + k_m) at non-integer shifts: sample() turns a MaskSpec
+// into a MaskSet on the grid, expanding a circular modulation of radius r [focal
+// pixels] and n_m points into n_m copies of every channel with weight w_c / n_m.
 //
 // Image placement: a factor exp(-2 pi i (dx kx + dy ky) / N) in a mask moves its pupil
 // image by (dy, dx) [pixels]; so a facet psi = 2 pi/N g.k puts its image at -g.
@@ -41,8 +43,9 @@ struct MaskChannel {
   double weight = 1.0;  ///< weight w_c of this channel's intensity [dimensionless]
 };
 
-/// A catalogue entry: channels plus the geometry of separated pupil images.
-struct MaskSet {
+/// A catalogue entry in analytic form: channels plus the geometry of separated pupil
+/// images.
+struct MaskSpec {
   std::string name;
   std::vector<MaskChannel> channels;
   /// One entry per separated pupil image; empty when the images overlap or are not
@@ -53,20 +56,27 @@ struct MaskSet {
   std::vector<double> slope_x, slope_y;
 };
 
-/// Masks sampled on the N x N grid in FFT order (zero frequency at index 0).
-struct SampledMasks {
+/// A mask set sampled on the N x N grid in FFT order (zero frequency at index 0), with
+/// the name and image geometry of the MaskSpec it came from (empty for raw arrays).
+struct MaskSet {
   int n = 0;
   std::vector<std::vector<std::complex<double>>> masks;  ///< one n*n row-major array per channel
   std::vector<double> weights;                            ///< one per channel
+  std::string name;                                       ///< catalogue name
+  std::vector<ImageOffset> images;                        ///< as MaskSpec::images
+  std::vector<double> slope_x, slope_y;                   ///< as MaskSpec::slope_x, slope_y
 };
+
+/// Former names, kept for source compatibility.
+using SampledMasks [[deprecated("renamed fwfs::MaskSet")]] = MaskSet;
 
 /// Integer frequency of FFT-order index i on an n-point axis (numpy fftfreq(n) * n).
 inline int fft_frequency(int i, int n) { return i < (n + 1) / 2 ? i : i - n; }
 
 /// Evaluates every channel on the grid; modulation_radius [focal pixels] with
 /// modulation_points >= 1 points expands each channel into points channels.
-inline SampledMasks sample(const MaskSet& set, int n, double modulation_radius = 0.0,
-                           int modulation_points = 0) {
+inline MaskSet sample(const MaskSpec& set, int n, double modulation_radius = 0.0,
+                      int modulation_points = 0) {
   if (n < 2) throw std::invalid_argument("sample: N must be >= 2, got " + std::to_string(n));
   if (set.channels.empty()) throw std::invalid_argument("sample: mask set '" + set.name + "' has no channel");
   if (!(modulation_radius >= 0.0) || !std::isfinite(modulation_radius))
@@ -76,8 +86,12 @@ inline SampledMasks sample(const MaskSet& set, int n, double modulation_radius =
     throw std::invalid_argument("sample: a modulation radius > 0 needs modulation_points >= 1, got " +
                                 std::to_string(modulation_points));
   const int points = modulated ? modulation_points : 1;
-  SampledMasks out;
+  MaskSet out;
   out.n = n;
+  out.name = set.name;
+  out.images = set.images;
+  out.slope_x = set.slope_x;
+  out.slope_y = set.slope_y;
   for (int j = 0; j < points; ++j) {
     const double angle = 2.0 * pi * j / points;
     const double sx = modulated ? modulation_radius * std::cos(angle) : 0.0;
@@ -156,7 +170,7 @@ inline CentredArray centred(int n, std::vector<std::complex<double>> values, con
 
 /// The four facets of the 4-sided pyramid psi = 2 pi a/N (|kx| + |ky|), as images and
 /// slope coefficients: facet (sy, sx) images at (-a sy, -a sx); sx = right - left.
-inline void pyramid_geometry(MaskSet& s, double a) {
+inline void pyramid_geometry(MaskSpec& s, double a) {
   for (int sy : {-1, 1})
     for (int sx : {-1, 1}) {
       s.images.push_back({-a * sy, -a * sx});
@@ -168,10 +182,10 @@ inline void pyramid_geometry(MaskSet& s, double a) {
 }  // namespace detail
 
 /// 4-sided pyramid, psi = 2 pi a/N (|kx| + |ky|); images at (+-a, +-a) [pixels].
-inline MaskSet pyramid(int n, double a) {
+inline MaskSpec pyramid(int n, double a) {
   detail::require_n(n, "pyramid");
   detail::require_pos(a, "pyramid", "offset");
-  MaskSet s;
+  MaskSpec s;
   s.name = "pyramid";
   s.channels.push_back({[n, a](double kx, double ky) {
                           return detail::phase(2.0 * pi * a / n * (std::abs(kx) + std::abs(ky)));
@@ -182,8 +196,8 @@ inline MaskSet pyramid(int n, double a) {
 }
 
 /// Flattened pyramid: the pyramid formula with a < D/2, so the four images overlap.
-inline MaskSet flattened_pyramid(int n, double a) {
-  MaskSet s = pyramid(n, a);
+inline MaskSpec flattened_pyramid(int n, double a) {
+  MaskSpec s = pyramid(n, a);
   s.name = "flattened_pyramid";
   s.images.clear();
   s.slope_x.clear();
@@ -193,12 +207,12 @@ inline MaskSet flattened_pyramid(int n, double a) {
 
 /// n-sided pyramid, psi = 2 pi R/N max_j t(theta0 + 2 pi j/sides) . k; images at radius
 /// R [pixels]. sides = 4, theta0 = 45 deg, R = a sqrt(2) is the 4-sided pyramid.
-inline MaskSet n_sided_pyramid(int n, int sides, double radius, double theta0) {
+inline MaskSpec n_sided_pyramid(int n, int sides, double radius, double theta0) {
   detail::require_n(n, "n_sided_pyramid");
   detail::require(sides >= 2, "n_sided_pyramid: sides must be >= 2, got " + std::to_string(sides));
   detail::require_pos(radius, "n_sided_pyramid", "radius");
   detail::require(std::isfinite(theta0), "n_sided_pyramid: theta0 must be finite");
-  MaskSet s;
+  MaskSpec s;
   s.name = sides == 3 ? "three_sided_pyramid" : "n_sided_pyramid";
   std::vector<double> cx(sides), cy(sides);
   for (int j = 0; j < sides; ++j) {
@@ -218,7 +232,7 @@ inline MaskSet n_sided_pyramid(int n, int sides, double radius, double theta0) {
 
 /// 3-sided pyramid (paper table 1: the max of three planes); theta0 = 60 deg puts one
 /// facet along -x as in the paper's piecewise form.
-inline MaskSet three_sided_pyramid(int n, double radius, double theta0 = pi / 3) {
+inline MaskSpec three_sided_pyramid(int n, double radius, double theta0 = pi / 3) {
   return n_sided_pyramid(n, 3, radius, theta0);
 }
 
@@ -232,10 +246,10 @@ inline MaskChannel roof_channel(int n, double a, bool along_x, double weight) {
 }  // namespace detail
 
 /// x-roof, psi = 2 pi a/N |kx|: two images at (0, +-a); its unseen mode is a tilt.
-inline MaskSet x_roof(int n, double a) {
+inline MaskSpec x_roof(int n, double a) {
   detail::require_n(n, "x_roof");
   detail::require_pos(a, "x_roof", "offset");
-  MaskSet s;
+  MaskSpec s;
   s.name = "x_roof";
   s.channels.push_back(detail::roof_channel(n, a, true, 1.0));
   s.images = {{0, a}, {0, -a}};
@@ -243,10 +257,10 @@ inline MaskSet x_roof(int n, double a) {
 }
 
 /// y-roof, psi = 2 pi a/N |ky|: two images at (+-a, 0).
-inline MaskSet y_roof(int n, double a) {
+inline MaskSpec y_roof(int n, double a) {
   detail::require_n(n, "y_roof");
   detail::require_pos(a, "y_roof", "offset");
-  MaskSet s;
+  MaskSpec s;
   s.name = "y_roof";
   s.channels.push_back(detail::roof_channel(n, a, false, 1.0));
   s.images = {{a, 0}, {-a, 0}};
@@ -254,10 +268,10 @@ inline MaskSet y_roof(int n, double a) {
 }
 
 /// Two orthogonal roofs behind a beam splitter: x-roof and y-roof, weight 1/2 each.
-inline MaskSet two_roofs(int n, double a) {
+inline MaskSpec two_roofs(int n, double a) {
   detail::require_n(n, "two_roofs");
   detail::require_pos(a, "two_roofs", "offset");
-  MaskSet s;
+  MaskSpec s;
   s.name = "two_roofs";
   s.channels.push_back(detail::roof_channel(n, a, true, 0.5));
   s.channels.push_back(detail::roof_channel(n, a, false, 0.5));
@@ -269,10 +283,10 @@ inline MaskSet two_roofs(int n, double a) {
 }
 
 /// Cone, psi = 2 pi R/N |k|: ring-shaped images of radius R [pixels].
-inline MaskSet cone(int n, double radius) {
+inline MaskSpec cone(int n, double radius) {
   detail::require_n(n, "cone");
   detail::require_pos(radius, "cone", "radius");
-  MaskSet s;
+  MaskSpec s;
   s.name = "cone";
   s.channels.push_back({[n, radius](double kx, double ky) {
                           return detail::phase(2.0 * pi * radius / n * std::hypot(kx, ky));
@@ -287,7 +301,7 @@ inline MaskSet cone(int n, double radius) {
 /// the mask stays a pure phase mask (flux is conserved) and moves smoothly with
 /// modulation. This still samples the dot coarsely; the catalogue therefore asks for
 /// N >= 4 D (at least 4 focal pixels per lambda/D, a dot >= 4 pixels across).
-inline MaskSet zernike(int n, double d, double delta = pi / 2, double diameter = 1.06) {
+inline MaskSpec zernike(int n, double d, double delta = pi / 2, double diameter = 1.06) {
   detail::require_n(n, "zernike");
   detail::require_pos(d, "zernike", "D");
   detail::require(n >= 4 * d, "zernike: needs N >= 4*D (>= 4 focal pixels per lambda/D) to resolve the dot; got N=" +
@@ -295,7 +309,7 @@ inline MaskSet zernike(int n, double d, double delta = pi / 2, double diameter =
   detail::require(std::isfinite(delta), "zernike: delta must be finite");
   detail::require_pos(diameter, "zernike", "diameter");
   const double r = 0.5 * diameter * n / d;  // dot radius [focal pixels]
-  MaskSet s;
+  MaskSpec s;
   s.name = "zernike";
   s.channels.push_back({[r, delta](double kx, double ky) {
                           const double c = std::hypot(kx, ky);
@@ -315,9 +329,9 @@ inline MaskSet zernike(int n, double d, double delta = pi / 2, double diameter =
 }
 
 /// iQuad, psi = pi/2 where kx ky < 0, else 0: one overlapping image (full frame only).
-inline MaskSet iquad(int n) {
+inline MaskSpec iquad(int n) {
   detail::require_n(n, "iquad");
-  MaskSet s;
+  MaskSpec s;
   s.name = "iquad";
   s.channels.push_back({[](double kx, double ky) { return detail::phase(kx * ky < 0 ? pi / 2 : 0.0); }, 1.0});
   return s;
@@ -328,7 +342,7 @@ inline MaskSet iquad(int n) {
 /// [lambda/D]. Four amplitude channels sqrt(T(kx)), sqrt(1-T(kx)), sqrt(T(ky)),
 /// sqrt(1-T(ky)), weight 1/2 each, with pupil images at (-a,+a), (-a,-a), (+a,+a),
 /// (+a,-a) [pixels]; sx = I_1 - I_2, sy = I_3 - I_4 (over the norm).
-inline MaskSet bio_edge(int n, double d, double a, double width = 0.0) {
+inline MaskSpec bio_edge(int n, double d, double a, double width = 0.0) {
   detail::require_n(n, "bio_edge");
   detail::require_pos(d, "bio_edge", "D");
   detail::require_pos(a, "bio_edge", "offset");
@@ -338,7 +352,7 @@ inline MaskSet bio_edge(int n, double d, double a, double width = 0.0) {
     if (width == 0.0) return xi < 0 ? 1.0 : (xi > 0 ? 0.0 : 0.5);
     return std::clamp((width - xi) / (2.0 * width), 0.0, 1.0);
   };
-  MaskSet s;
+  MaskSpec s;
   s.name = width == 0.0 ? "bio_edge_sharp" : "bio_edge_grey";
   s.images = {{-a, a}, {-a, -a}, {a, a}, {a, -a}};
   s.slope_x = {1, -1, 0, 0};
@@ -357,8 +371,8 @@ inline MaskSet bio_edge(int n, double d, double a, double width = 0.0) {
 
 /// Deep (learned) pyramid, M = exp(i psi_pyr + d(k)), d an N x N complex array in
 /// centred order (real part: log-amplitude, imaginary part: extra phase [rad]).
-inline MaskSet deep_pyramid(int n, double a, std::vector<std::complex<double>> d_centred) {
-  MaskSet s = pyramid(n, a);
+inline MaskSpec deep_pyramid(int n, double a, std::vector<std::complex<double>> d_centred) {
+  MaskSpec s = pyramid(n, a);
   s.name = "deep_pyramid";
   auto d = detail::centred(n, std::move(d_centred), "deep_pyramid");
   s.channels[0].transmission = [n, a, d](double kx, double ky) {
@@ -370,11 +384,11 @@ inline MaskSet deep_pyramid(int n, double a, std::vector<std::complex<double>> d
 /// Custom masks: N x N complex arrays in centred order with weights (a measured or
 /// manufactured element, an SLM pattern). Between grid points (modulation) the arrays
 /// are read by bilinear interpolation.
-inline MaskSet custom(int n, std::vector<std::vector<std::complex<double>>> arrays, std::vector<double> weights) {
+inline MaskSpec custom(int n, std::vector<std::vector<std::complex<double>>> arrays, std::vector<double> weights) {
   detail::require_n(n, "custom");
   detail::require(!arrays.empty(), "custom: needs at least one mask array");
   detail::require(weights.size() == arrays.size(), "custom: needs one weight per mask array");
-  MaskSet s;
+  MaskSpec s;
   s.name = "custom";
   for (std::size_t c = 0; c < arrays.size(); ++c) {
     detail::require(std::isfinite(weights[c]), "custom: weights must be finite");

@@ -9,7 +9,9 @@
 //     h = c^(((y - ya)^2 + (x - xa)^2) / p^2), cut below 1e-4.
 // phase = H c on the whole grid; fit(phase) = argmin_c sum_pupil (H c - phase)^2 +
 // eps ||c||^2, eps = regularisation * mean(diag(H^T H)), factorised once (sparse LDL^T);
-// neither call allocates.
+// phase_adjoint(phase) = H^T phase; laplacian() the discrete Laplacian on the actuator
+// grid (the prior of the MVM and of the commands fits). No call but laplacian()
+// allocates.
 #pragma once
 
 #include <Eigen/Core>
@@ -36,9 +38,9 @@ struct MirrorOptions {
 };
 
 template <class T>
-class FriedMirror {
+class FriedDM {
  public:
-  FriedMirror(int n, int grid, const T* pupil, const MirrorOptions& opt = {}) : n_(n), m_(grid) {
+  FriedDM(int n, int grid, const T* pupil, const MirrorOptions& opt = {}) : n_(n), m_(grid) {
     if (n < 1) throw std::invalid_argument("n: subapertures across must be >= 1, got " + std::to_string(n));
     if (grid < 2) throw std::invalid_argument("pupil: grid must be >= 2 pixels");
     if (opt.influence == Influence::Gaussian && !(opt.coupling > 0 && opt.coupling < 1))
@@ -114,12 +116,13 @@ class FriedMirror {
       Hp.setFromTriplets(tp.begin(), tp.end());
     }
     hpt_ = Hp.transpose();
+    pupil_influence_norm2_ = Hp.squaredNorm();
     Eigen::SparseMatrix<double> A = hpt_ * Hp;
     const double eps = opt.regularisation * A.diagonal().mean();
     for (Eigen::Index i = 0; i < na; ++i) A.coeffRef(i, i) += eps;
     ldlt_.compute(A);
     if (ldlt_.info() != Eigen::Success)
-      throw std::runtime_error("FriedMirror: the fit's normal matrix could not be factorised");
+      throw std::runtime_error("FriedDM: the fit's normal matrix could not be factorised");
     inv_d_ = ldlt_.vectorD().cwiseInverse();  // vectorD() returns a copy: taken once, here
     phase_p_.resize(static_cast<Eigen::Index>(pupil_.size()));
     rhs_.resize(na);
@@ -140,6 +143,39 @@ class FriedMirror {
   void phase(const T* commands, T* out) const noexcept {
     Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out, H_.rows());
     o.noalias() = H_ * Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(commands, H_.cols());
+  }
+
+  /// commands = H^T phase over the whole grid (M*M values in, actuators() out).
+  void phase_adjoint(const T* phase, T* commands) const noexcept {
+    Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> c(commands, H_.cols());
+    c.noalias() = H_.transpose() * Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(phase, H_.rows());
+  }
+
+  /// trace(H_P^T H_P) = sum of squared influences over the pupil's pixels (the scale
+  /// against which the priors of the commands fits are weighted).
+  double pupil_influence_norm2() const noexcept { return pupil_influence_norm2_; }
+
+  /// The discrete Laplacian L on the (n+1) x (n+1) actuator grid, restricted to the
+  /// active actuators (actuators() x actuators()): 4 on the diagonal, -1 for each
+  /// active 4-neighbour (inactive neighbours count as 0). Allocates (construction-time use).
+  Eigen::SparseMatrix<double> laplacian() const {
+    const int k = n_ + 1;
+    std::vector<int> where(static_cast<std::size_t>(k) * k, -1);
+    for (std::size_t a = 0; a < active_.size(); ++a) where[static_cast<std::size_t>(active_[a])] = static_cast<int>(a);
+    std::vector<Eigen::Triplet<double>> t;
+    for (std::size_t a = 0; a < active_.size(); ++a) {
+      const int r = active_[a] / k, c = active_[a] % k;
+      t.emplace_back(static_cast<Eigen::Index>(a), static_cast<Eigen::Index>(a), 4.0);
+      const int nb[4][2] = {{r - 1, c}, {r + 1, c}, {r, c - 1}, {r, c + 1}};
+      for (const auto& q : nb)
+        if (q[0] >= 0 && q[0] < k && q[1] >= 0 && q[1] < k) {
+          const int j = where[static_cast<std::size_t>(q[0]) * k + q[1]];
+          if (j >= 0) t.emplace_back(static_cast<Eigen::Index>(a), j, -1.0);
+        }
+    }
+    Eigen::SparseMatrix<double> L(actuators(), actuators());
+    L.setFromTriplets(t.begin(), t.end());
+    return L;
   }
 
   /// Least-squares commands for a phase (M*M) over the pupil's pixels.
@@ -163,8 +199,13 @@ class FriedMirror {
   std::vector<double> pos_y_, pos_x_;
   Eigen::SparseMatrix<T, Eigen::RowMajor> H_;
   Eigen::SparseMatrix<double> hpt_;
+  double pupil_influence_norm2_ = 0;
   Eigen::SimplicialLDLT<Eigen::SparseMatrix<double>> ldlt_;
   Eigen::VectorXd phase_p_, rhs_, tmp_, inv_d_;
 };
+
+/// Former name, kept for source compatibility.
+template <class T>
+using FriedMirror [[deprecated("renamed fwfs::FriedDM")]] = FriedDM<T>;
 
 }  // namespace fwfs

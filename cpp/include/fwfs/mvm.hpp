@@ -25,13 +25,13 @@ namespace fwfs {
 enum class SignalKind { FullFrame, Slopes };
 
 template <class T>
-class Mvm {
+class MVM {
  public:
   using Matrix = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
   using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
 
   /// n: grid; kind: the signal; geometry: needed (and copied) for slopes.
-  Mvm(int n, SignalKind kind, const ImageGeometry<T>* geometry = nullptr) : n_(n), kind_(kind) {
+  MVM(int n, SignalKind kind, const ImageGeometry<T>* geometry = nullptr) : n_(n), kind_(kind) {
     if (n < 2) throw std::invalid_argument("N: must be >= 2");
     if (kind == SignalKind::Slopes) {
       if (!geometry || !geometry->has_slopes())
@@ -94,5 +94,9 @@ class Mvm {
   Vector sx_, sy_, signal_, reference_;
   Matrix R_;
 };
+
+/// Former name, kept for source compatibility.
+template <class T>
+using Mvm [[deprecated("renamed fwfs::MVM")]] = MVM<T>;
 
 }  // namespace fwfs

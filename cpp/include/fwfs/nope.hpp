@@ -1,24 +1,43 @@
 // fwfs/nope.hpp -- NOPE, the non-linear reconstructor: non-linear Landweber iteration
-// with Nesterov acceleration and a steepest-descent step (paper eq. n2, SPEC section 4).
+// with Nesterov acceleration and a steepest-descent step (paper eq. n2, SPEC section 4),
+// written once for any forward model F.
 //
-// Start phi_0 = phi_{-1} (flat, a given phase, or the previous call's result). For
+// Start x_0 = x_{-1} (flat, a given start, or the previous call's result). For
 // k = 0, 1, ...:
-//     psi_k   = phi_k + (k-1)/(k+alpha-1) (phi_k - phi_{k-1})        alpha >= 3
-//     r_k     = s - I(psi_k)
-//     g_k     = I'(psi_k)^* r_k            (band variant: g_k <- w_b P_b g_k, b = k mod B)
-//     omega_k = ||g_k||^2 / ||I'(psi_k) g_k||_W^2                   (or a fixed step)
-//     phi_k+1 = psi_k + omega_k g_k
-// Norms on the detector are weighted by the sensor's pixel weights W. Stopping: a fixed
+//     psi_k   = x_k + (k-1)/(k+alpha-1) (x_k - x_{k-1})              alpha >= 3
+//     r_k     = s - F(psi_k)
+//     g_k     = F'(psi_k)^* W r_k          (band variant: g_k <- w_b P_b g_k, b = k mod B)
+//     omega_k = ||g_k||^2 / ||F'(psi_k) g_k||_W^2                   (or a fixed step)
+//     x_k+1   = psi_k + omega_k g_k
+// Norms on the data are weighted by the model's pixel weights W. Stopping: a fixed
 // count, or the discrepancy principle ||r_k||_W <= tau delta (tau > 1) with the count as
 // a cap; then psi_k, the point whose residual met the bound, is returned.
+//
+// The model (SPEC section 4, "NOPE over any forward model"). Nope<Model> needs:
+//     using Real = T;                                     // float or double
+//     std::size_t unknowns() const;                       // length of x
+//     std::size_t data_size() const;                      // length of a frame s
+//     const std::vector<Eigen::Index>& support() const;   // entries of x that are updated
+//     void set_point(const T* x);                         // evaluate F, F' at x from now on
+//     double residual(const T* s, T* rw);                 // rw = W (s - F(x)); returns ||s - F(x)||_W^2
+//     void adjoint_on_support(const T* rw, T* g);         // g = F'(x)^* rw on the support (rest untouched)
+//     double derivative(const T* h, T* out);              // out = F'(x) h; returns ||F'(x) h||_W^2
+// Only the support's entries of x and h are read by the model. A model may fold a
+// quadratic prior into the three terms (its residual rows, its gradient, its curvature):
+// the iteration is then the regularised one, unchanged. Models in the core: the
+// phase-space sensor model Sensor<T> (sensor.hpp; unknowns: the phase on the N x N grid,
+// support: the pupil's pixels) and the command-space oversampled model
+// CommandModel<T> (command_model.hpp; unknowns: the mirror commands). The band variant
+// needs a phase on a grid: a model with fft() (an Fft2 of its grid), i.e. Sensor<T>.
 //
 // Guards: a non-finite frame ends the call before any iteration; a zero or non-finite
 // step denominator, a non-finite step or a non-finite new iterate ends it with the
 // last finite iterate. The result is always finite and the warm-start state is only
 // replaced by a finite result.
 //
-// Cost per iteration: 3 + 3 n_c FFTs (set_phase 1 + n_c, adjoint n_c + 1, derivative
-// 1 + n_c), plus 2 per iteration with bands. No allocation in reconstruct().
+// Cost per iteration: one set_point, residual, adjoint and derivative of the model (for
+// the sensor model 3 + 3 n_c FFTs), plus 2 FFTs with bands. No allocation in
+// reconstruct().
 #pragma once
 
 #include <algorithm>
@@ -26,11 +45,13 @@
 #include <cstddef>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
+#include <Eigen/Core>
+
 #include "fft.hpp"
-#include "sensor.hpp"
 
 namespace fwfs {
 
@@ -77,9 +98,8 @@ struct NopeOptions {
   std::vector<NopeBand> bands;                  ///< frequency-dependent variant, cyclic; empty = off
 };
 
-/// Per-call report. residual_norms points to `residuals` values ||s - I(psi_k)||_W, one
+/// Per-call report. residual_norms points to `residuals` values ||s - F(psi_k)||_W, one
 /// per evaluated residual, held by the solver until its next call.
-template <class T>
 struct NopeReport {
   int iterations = 0;  ///< updates applied
   int residuals = 0;   ///< residual norms evaluated (iterations, +1 when a guard or the discrepancy stopped)
@@ -87,24 +107,33 @@ struct NopeReport {
   const double* residual_norms = nullptr;
 };
 
-template <class T>
+namespace detail {
+/// Does the model carry an FFT of its phase grid (needed by the band variant)?
+template <class M, class = void>
+struct has_grid_fft : std::false_type {};
+template <class M>
+struct has_grid_fft<M, std::void_t<decltype(std::declval<const M&>().fft())>> : std::true_type {};
+}  // namespace detail
+
+template <class Model>
 class Nope {
  public:
+  using T = typename Model::Real;
   using Complex = std::complex<T>;
 
-  /// The sensor is used (not copied) and must outlive the solver.
-  Nope(Sensor<T>& sensor, NopeOptions opt = {})
-      : sensor_(sensor),
+  /// The model is used (not copied) and must outlive the solver.
+  Nope(Model& model, NopeOptions opt = {})
+      : model_(model),
         opt_(std::move(opt)),
-        n_(sensor.n()),
-        nn_(static_cast<std::size_t>(n_) * n_),
-        phi_(nn_),
-        prev_(nn_),
-        psi_(nn_),
-        r_(nn_),
-        g_(nn_),
-        dg_(nn_),
-        warm_(nn_),
+        nx_(model.unknowns()),
+        nd_(model.data_size()),
+        phi_(nx_),
+        prev_(nx_),
+        psi_(nx_),
+        g_(nx_),
+        warm_(nx_),
+        r_(nd_),
+        dg_(nd_),
         residuals_(static_cast<std::size_t>(std::max(opt_.iterations, 0)), 0.0) {
     if (opt_.iterations < 1)
       throw std::invalid_argument("iterations: must be >= 1, got " + std::to_string(opt_.iterations));
@@ -116,49 +145,56 @@ class Nope {
       throw std::invalid_argument("tau: the discrepancy principle needs tau > 1, got " + std::to_string(opt_.tau));
     if (opt_.tau != 0.0 && !(std::isfinite(opt_.delta) && opt_.delta >= 0.0))
       throw std::invalid_argument("delta: the noise level must be finite and >= 0");
-    const T* p = sensor.pupil();
-    for (std::size_t i = 0; i < nn_; ++i) support_.push_back(p[i] != T(0) ? T(1) : T(0));
+    for (auto i : model.support())
+      if (i < 0 || static_cast<std::size_t>(i) >= nx_)
+        throw std::invalid_argument("model: its support has an index outside its unknowns");
     if (!opt_.bands.empty()) {
-      band_work_ = AlignedBuffer<Complex>(nn_);
-      for (std::size_t b = 0; b < opt_.bands.size(); ++b) {
-        const auto& band = opt_.bands[b];
-        if (band.filter.size() != nn_)
-          throw std::invalid_argument("bands: band " + std::to_string(b) + " filter must have N*N values");
-        if (!std::isfinite(band.weight)) throw std::invalid_argument("bands: weights must be finite");
-        AlignedBuffer<T> f(nn_);
-        for (std::size_t i = 0; i < nn_; ++i) {
-          if (!std::isfinite(band.filter[i])) throw std::invalid_argument("bands: filters must be finite");
-          f[i] = static_cast<T>(band.filter[i] * band.weight / static_cast<double>(nn_));
+      if constexpr (detail::has_grid_fft<Model>::value) {
+        if (model.fft().rows() * static_cast<std::size_t>(model.fft().cols()) != nx_)
+          throw std::invalid_argument("bands: the model's FFT grid does not hold its unknowns");
+        band_work_ = AlignedBuffer<Complex>(nx_);
+        for (std::size_t b = 0; b < opt_.bands.size(); ++b) {
+          const auto& band = opt_.bands[b];
+          if (band.filter.size() != nx_)
+            throw std::invalid_argument("bands: band " + std::to_string(b) + " filter must have N*N values");
+          if (!std::isfinite(band.weight)) throw std::invalid_argument("bands: weights must be finite");
+          AlignedBuffer<T> f(nx_);
+          for (std::size_t i = 0; i < nx_; ++i) {
+            if (!std::isfinite(band.filter[i])) throw std::invalid_argument("bands: filters must be finite");
+            f[i] = static_cast<T>(band.filter[i] * band.weight / static_cast<double>(nx_));
+          }
+          band_filters_.push_back(std::move(f));
         }
-        band_filters_.push_back(std::move(f));
+      } else {
+        throw std::invalid_argument("bands: the frequency-dependent variant needs a model of the phase on a grid");
       }
     }
   }
 
   const NopeOptions& options() const noexcept { return opt_; }
-  /// True when an FFT plan of the solver or its sensor may allocate at execution.
-  bool fft_may_allocate() const { return sensor_.fft_may_allocate(); }
+  const Model& model() const noexcept { return model_; }
   bool has_warm_state() const noexcept { return has_warm_; }
-  /// Forgets the warm-start state: the next call starts flat (or from phi0).
+  /// Forgets the warm-start state: the next call starts flat (or from x0).
   void reset() noexcept { has_warm_ = false; }
 
-  /// Reconstructs the phase [rad] from a frame s (n*n, model units: background
-  /// subtracted and scaled to the model's flux). phi0 (n*n) overrides the start; else
-  /// the warm state when warm_start is set, else flat. Writes the result to out (n*n;
-  /// may alias phi0); `history`, when given, receives iteration k's iterate phi_{k+1}
-  /// at history + k*n*n (iterations * n*n values).
-  NopeReport<T> reconstruct(const T* frame, const T* phi0, T* out, T* history = nullptr) noexcept {
-    NopeReport<T> rep;
+  /// Reconstructs the unknowns (for the sensor model: the phase [rad]) from a frame s
+  /// (data_size(), model units: background subtracted and scaled to the model's flux).
+  /// x0 (unknowns()) overrides the start; else the warm state when warm_start is set,
+  /// else 0. Writes the result to out (unknowns(); may alias x0); `history`, when given,
+  /// receives iteration k's iterate x_{k+1} at history + k*unknowns() (iterations *
+  /// unknowns() values).
+  NopeReport reconstruct(const T* frame, const T* x0, T* out, T* history = nullptr) noexcept {
+    NopeReport rep;
     rep.residual_norms = residuals_.data();
     // the start
-    if (phi0)
-      copy(phi0, phi_.data());
+    if (x0)
+      copy(x0, phi_.data());
     else if (opt_.warm_start && has_warm_)
       copy(warm_.data(), phi_.data());
     else
-      fill(phi_.data(), T(0));
+      std::fill(phi_.data(), phi_.data() + nx_, T(0));
     copy(phi_.data(), prev_.data());
-    for (std::size_t i = 0; i < nn_; ++i)
+    for (std::size_t i = 0; i < nd_; ++i)
       if (!std::isfinite(frame[i])) {
         rep.status = NopeStatus::NonFiniteFrame;
         finish(out, /*store=*/false);
@@ -166,7 +202,7 @@ class Nope {
       }
     const bool discrepancy = opt_.tau > 0.0;
     const double bound = opt_.tau * opt_.delta;
-    const auto& sup = sensor_.support();  // the phase lives on the pupil's pixels
+    const auto& sup = model_.support();  // the unknowns the iteration updates
     const std::size_t ns = sup.size();
     for (int k = 0; k < opt_.iterations; ++k) {
       const T beta = static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0));
@@ -175,21 +211,22 @@ class Nope {
         const auto i = sup[j];
         psi[i] = phi[i] + beta * (phi[i] - prev[i]);
       }
-      sensor_.set_phase(psi);
-      residuals_[k] = std::sqrt(sensor_.residual(frame, r_.data()));  // r_ = W (s - I(psi))
+      model_.set_point(psi);
+      residuals_[k] = std::sqrt(model_.residual(frame, r_.data()));  // r_ = W (s - F(psi))
       rep.residuals = k + 1;
       if (discrepancy && residuals_[k] <= bound) {
         for (std::size_t j = 0; j < ns; ++j) phi[sup[j]] = psi[sup[j]];
         rep.status = NopeStatus::Discrepancy;
         break;
       }
-      sensor_.adjoint_on_pupil(r_.data(), g);  // g = I'(psi)^* r; zero off the pupil
-      if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
+      model_.adjoint_on_support(r_.data(), g);  // g = F'(psi)^* r on the support
+      if constexpr (detail::has_grid_fft<Model>::value)
+        if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
       double omega = opt_.fixed_step;
       if (opt_.step == StepRule::SteepestDescent) {
         double num = 0;
         for (std::size_t j = 0; j < ns; ++j) num += double(g[sup[j]]) * g[sup[j]];
-        const double den = sensor_.derivative(g, dg_.data());  // ||I'(psi) g||_W^2
+        const double den = model_.derivative(g, dg_.data());  // ||F'(psi) g||_W^2
         if (!std::isfinite(num) || !std::isfinite(den)) {
           rep.status = NopeStatus::NonFiniteStep;
           break;
@@ -200,22 +237,22 @@ class Nope {
         }
         omega = num / den;
       }
-      // phi_{k+1} = psi + omega g, written over phi_{k-1} (no longer needed), then swapped
+      // x_{k+1} = psi + omega g, written over x_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
-      double bad = 0;  // sum of (x - x): 0 while every x is finite, NaN otherwise
+      double bad = 0;  // sum of (v - v): 0 while every v is finite, NaN otherwise
       for (std::size_t j = 0; j < ns; ++j) {
         const auto i = sup[j];
         prev[i] = psi[i] + om * g[i];
         bad += double(prev[i] - prev[i]);
       }
       if (!std::isfinite(om) || bad != 0.0) {
-        // only phi_{k-1} was overwritten: the call ends with phi_k, intact
+        // only x_{k-1} was overwritten: the call ends with x_k, intact
         rep.status = NopeStatus::NonFiniteStep;
         break;
       }
       std::swap(phi_, prev_);
       rep.iterations = k + 1;
-      if (history) copy(phi_.data(), history + static_cast<std::size_t>(k) * nn_);
+      if (history) copy(phi_.data(), history + static_cast<std::size_t>(k) * nx_);
     }
     finish(out, /*store=*/true);
     return rep;
@@ -223,9 +260,8 @@ class Nope {
 
  private:
   void copy(const T* from, T* to) const noexcept {
-    if (from != to) std::copy(from, from + nn_, to);
+    if (from != to) std::copy(from, from + nx_, to);
   }
-  void fill(T* to, T v) const noexcept { std::fill(to, to + nn_, v); }
 
   void finish(T* out, bool store) noexcept {
     copy(phi_.data(), out);
@@ -237,21 +273,22 @@ class Nope {
 
   // g <- support . F^-1(H_b F(g)) (the weight and 1/N^2 are folded into H_b)
   void filter_band(std::size_t b) noexcept {
-    for (std::size_t i = 0; i < nn_; ++i) band_work_[i] = Complex(g_[i], 0);
-    sensor_.fft().forward(band_work_.data());
-    const T* h = band_filters_[b].data();
-    for (std::size_t i = 0; i < nn_; ++i) band_work_[i] *= h[i];
-    sensor_.fft().backward(band_work_.data());
-    for (std::size_t i = 0; i < nn_; ++i) g_[i] = band_work_[i].real() * support_[i];
+    if constexpr (detail::has_grid_fft<Model>::value) {
+      for (std::size_t i = 0; i < nx_; ++i) band_work_[i] = Complex(g_[i], 0);
+      model_.fft().forward(band_work_.data());
+      const T* h = band_filters_[b].data();
+      for (std::size_t i = 0; i < nx_; ++i) band_work_[i] *= h[i];
+      model_.fft().backward(band_work_.data());
+      // the update lives on the support: off it g stays as it was (0 from the model)
+      for (auto i : model_.support()) g_[i] = band_work_[i].real();
+    }
   }
 
-  Sensor<T>& sensor_;
+  Model& model_;
   NopeOptions opt_;
-  int n_;
-  std::size_t nn_;
-  AlignedBuffer<T> phi_, prev_, psi_, r_, g_, dg_, warm_;
+  std::size_t nx_, nd_;
+  AlignedBuffer<T> phi_, prev_, psi_, g_, warm_, r_, dg_;
   std::vector<double> residuals_;
-  std::vector<T> support_;
   bool has_warm_ = false;
   AlignedBuffer<Complex> band_work_;
   std::vector<AlignedBuffer<T>> band_filters_;

@@ -37,11 +37,11 @@
 namespace fwfs {
 
 template <class T>
-class Pcured {
+class PCuReD {
  public:
   /// n: subapertures across; valid: n*n flags (row-major); active: indices i (n+1) + j of
-  /// the mirror's active actuators (FriedMirror::active); taps: odd lengths; domains: per axis.
-  Pcured(int n, const std::vector<int>& valid, const std::vector<int>& active, std::vector<double> taps_x,
+  /// the mirror's active actuators (FriedDM::active); taps: odd lengths; domains: per axis.
+  PCuReD(int n, const std::vector<int>& valid, const std::vector<int>& active, std::vector<double> taps_x,
          std::vector<double> taps_y, int domains = 1)
       : n_(n), k_(n + 1), valid_(valid), active_(active), hx_(std::move(taps_x)), hy_(std::move(taps_y)) {
     if (n < 2) throw std::invalid_argument("n: needs at least 2 subapertures across");
@@ -267,5 +267,9 @@ class Pcured {
   std::vector<int> count_, count2_, hits_, placed_, seg_, seg_set_, seg_first_;
   int anchored_[2] = {0, 0};
 };
+
+/// Former name, kept for source compatibility.
+template <class T>
+using Pcured [[deprecated("renamed fwfs::PCuReD")]] = PCuReD<T>;
 
 }  // namespace fwfs

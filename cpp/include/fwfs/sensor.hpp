@@ -15,6 +15,10 @@
 // summed in the frequency domain) then work at that phase. Every buffer and plan is
 // made in the constructor: none of these calls allocates. A Sensor is not re-entrant
 // (its scratch buffers are shared): use one per thread; its plans may be shared.
+//
+// A Sensor is also NOPE's phase-space forward model (the Model of nope.hpp): unknowns
+// the phase on the n x n grid, support the pupil's pixels, set_point = set_phase,
+// residual, adjoint_on_support and derivative below.
 #pragma once
 
 #include <Eigen/Core>
@@ -96,7 +100,7 @@ class Sensor {
 
   /// n: grid size; pupil: n*n real amplitude chi (row-major); masks: sampled channels in
   /// FFT order (fwfs::sample); pixel_weights: n*n weights W >= 0 or nullptr.
-  Sensor(int n, const T* pupil, const SampledMasks& masks, const T* pixel_weights = nullptr,
+  Sensor(int n, const T* pupil, const MaskSet& masks, const T* pixel_weights = nullptr,
          const FftOptions& fft = {})
       : n_(check_n(n)),
         nn_(static_cast<std::size_t>(n) * n),
@@ -252,13 +256,18 @@ class Sensor {
 
   /// I'(phi)^* applied to an already weighted residual rw = W r (see residual()),
   /// written on the pupil's pixels of out only (the others are left as they are).
-  void adjoint_on_pupil(const T* rw, T* out) noexcept {
+  void adjoint_on_support(const T* rw, T* out) noexcept {
     adjoint_impl(rw, false);
     scatter_adjoint(out);
   }
 
-  /// The pupil's pixels (row-major flat indices).
+  /// The pupil's pixels (row-major flat indices): the support of the phase.
   const std::vector<Eigen::Index>& support() const noexcept { return support_; }
+
+  // ---- NOPE's model interface (nope.hpp): the phase on the grid is the unknown ----
+  std::size_t unknowns() const noexcept { return nn_; }
+  std::size_t data_size() const noexcept { return nn_; }
+  void set_point(const T* phi) noexcept { set_phase(phi); }
 
   /// Convenience forms that set the phase first.
   void intensity(const T* phi, T* out) noexcept {

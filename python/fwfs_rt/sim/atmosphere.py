@@ -1,6 +1,10 @@
-"""Multi-layer von Karman atmosphere with frozen flow (SPEC section 6).
+"""The atmosphere (SPEC section 6): von Karman phase screens and a multi-layer
+frozen-flow atmosphere, on top of the maintained phase-screen library aotools (the
+``sim`` extra).
 
-Each layer is an infinite phase screen from aotools (``PhaseScreenKolmogorov``, whose
+:func:`von_karman_phase` draws one piston-free screen on a detector-sampled grid (the
+demo, the studies, calibration phases). :class:`FrozenFlowAtmosphere` is the closed
+loop's: each layer is an infinite phase screen from aotools (``PhaseScreenKolmogorov``, whose
 statistics follow the von Karman structure function with outer scale L0; SPEC section
 6 measured it within -7..+12 % of theory) generated at 500 nm with the layer's Fried
 parameter ``r0_i = r0 f_i^(-3/5)`` (the fractions f_i of the turbulence add up in
@@ -20,8 +24,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._checks import integer, real_number
+from .._extras import require
+from ..pupil import disc_pupil
 
-__all__ = ["Layer", "FrozenFlowAtmosphere", "von_karman_structure_function"]
+__all__ = ["Layer", "FrozenFlowAtmosphere", "von_karman_structure_function", "von_karman_phase"]
+
+
+def _phase_screen_class():
+    """aotools' infinite screen, whose statistics follow the von Karman structure function
+    with outer scale L0 (measured within -7..+12 % of theory; tests/test_atmosphere.py).
+    Imported on first use: aotools pulls in numba (about a second), which the core does
+    not need; it emits no warnings (checked with aotools 1.0.8)."""
+    require("aotools", "sim", "the atmosphere (fwfs_rt.sim.atmosphere)")
+    from aotools.turbulence.infinitephasescreen import PhaseScreenKolmogorov
+
+    return PhaseScreenKolmogorov
 
 
 @dataclass(frozen=True)
@@ -59,8 +76,7 @@ class FrozenFlowAtmosphere:
 
     def __init__(self, M: int, pixel_scale: float, r0: float, L0: float = 25.0, layers=None,
                  dt: float = 1e-3, seed: int = 0):
-        from aotools.turbulence.infinitephasescreen import PhaseScreenKolmogorov
-
+        PhaseScreenKolmogorov = _phase_screen_class()
         self.M = integer("M", M, minimum=2)
         self.pixel_scale = real_number("pixel_scale", pixel_scale, minimum=0.0, strict_minimum=True)
         self.r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
@@ -142,3 +158,58 @@ class FrozenFlowAtmosphere:
             bottom = (1 - fv) * scr.take(base + n) + fv * scr.take(base + n + 1)
             out += (1 - x) * top + x * bottom
         return out * (self._strength * 500e-9 / lam)
+
+
+def von_karman_phase(N: int, D: float, *, telescope_diameter: float = 8.0, r0: float = 0.15,
+                     L0: float = 25.0, rms: float | None = None,
+                     seed: int | None = 0) -> np.ndarray:
+    """One von Karman phase screen [rad] on the `N x N` grid, piston-free over the pupil.
+
+    N: grid size [pixels], >= 2.
+    D: pupil diameter [pixels], ``0 < D <= N``; the pixel scale is
+        ``telescope_diameter / D`` [m/pixel].
+    telescope_diameter: diameter of the telescope pupil [m], > 0.
+    r0: Fried parameter [m] at the sensing wavelength, > 0.
+    L0: outer scale [m], > 0.
+    rms: if given, the screen is scaled so that its rms over the pupil is `rms` [rad]
+        (>= 0); if None the amplitude follows from `r0`.
+    seed: seed (integer >= 0) of the random generator: the same seed gives the same
+        screen. None draws a fresh, non-reproducible screen.
+
+    The piston (mean over the pixels of ``disc_pupil(N, D)``) is removed from the whole
+    grid, so the mean over the pupil is 0 to rounding; pixels outside the pupil keep
+    the screen's values (the sensor multiplies by the pupil anyway). Returns a new
+    C-contiguous float64 (N, N) array.
+    """
+    N = integer("N", N, minimum=2)
+    D = real_number("D", D, minimum=0.0, maximum=N, strict_minimum=True)
+    telescope_diameter = real_number("telescope_diameter", telescope_diameter, minimum=0.0,
+                                     strict_minimum=True)
+    r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
+    L0 = real_number("L0", L0, minimum=0.0, strict_minimum=True)
+    if rms is not None:
+        rms = real_number("rms", rms, minimum=0.0)
+    if seed is not None:
+        seed = integer("seed", seed, minimum=0)
+
+    pupil = disc_pupil(N, D) > 0
+    if not pupil.any():
+        raise ValueError(f"D: the disc pupil of diameter {D:g} pixels covers no pixel centre "
+                         f"of the {N} x {N} grid; expected a larger D")
+
+    screen = _phase_screen_class()(N, telescope_diameter / D, r0, L0, random_seed=seed)
+    phase = np.array(screen.scrn, dtype=np.float64, order="C", copy=True)
+    if phase.shape != (N, N) or not np.isfinite(phase).all():  # guards a change in aotools
+        raise RuntimeError(f"aotools returned a screen of shape {phase.shape} "
+                           f"(expected ({N}, {N})) or with non-finite values")
+
+    phase -= phase[pupil].mean()
+    # a second pass takes the rounding residual of the first down to ~1e-16 relative
+    phase -= phase[pupil].mean()
+    if rms is not None:
+        current = float(np.sqrt(np.mean(phase[pupil] ** 2)))
+        if current == 0.0 and rms > 0.0:
+            raise ValueError("rms: the screen is flat over the pupil (a pupil of one pixel?); "
+                             "it cannot be scaled to a given rms")
+        phase *= rms / current if current > 0.0 else 0.0
+    return phase

@@ -19,12 +19,15 @@ peak of the mean PSF / peak of the diffraction-limited one, beside the Marechal 
 :class:`LoopSystem` holds what does not depend on the atmosphere or the seed (the
 detector model, the mirrors, the truth optics with its FFTW plans, the calibrated
 reconstructors), so that many loops (:mod:`fwfs_rt.sim.e2e`) share one calibration.
+:class:`LoopConfig` is the one table of a loop's parameters and their defaults (used by
+:func:`closed_loop`, ``fwfs-rt loop`` and the experiment); :class:`WarmRestart` is the
+loop's bookkeeping of the paper's warm restart.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -33,24 +36,85 @@ from .._checks import integer, real_number
 from ..metrics import piston_free
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
-from ..reconstructors import MVM, NopeReconstructor, PCuReD, WarmRestart
+from ..reconstructors import DEFAULT_ITERATIONS, DEFAULT_PRIOR, MVM, SIGNALS, NopeReconstructor, PCuReD
 from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
 
-__all__ = ["BANDS", "RECONSTRUCTORS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopSystem", "LoopResult",
-           "closed_loop", "fft_size"]
+__all__ = ["BANDS", "RECONSTRUCTORS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopConfig",
+           "LoopSystem", "LoopResult", "WarmRestart", "closed_loop", "fft_size"]
 
 #: Sensing bands [m].
 BANDS = {"K": 2.2e-6, "R": 0.7e-6}
 #: The reconstructors a loop can run: the paper's four (sec. 4.2), and NOPE in command
-#: space on the oversampled model (:class:`fwfs_rt.sim.oversampled.OversampledNope`,
+#: space on the oversampled model (:class:`fwfs_rt.reconstructors.OversampledNope`,
 #: seeded by the MVM; beyond the paper).
 RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine")
 PAPER_RECONSTRUCTORS = RECONSTRUCTORS[:4]
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Every parameter of one closed loop, with the one set of defaults: ``closed_loop``
+    takes a config and/or any of these fields as keywords, ``fwfs-rt loop`` takes them as
+    options, and the experiment's runs are configs."""
+
+    r0: float = 0.15                  # Fried parameter at 500 nm [m]
+    L0: float = 25.0                  # outer scale [m]
+    layers: tuple = DEFAULT_LAYERS    # frozen-flow layers (fraction, speed [m/s], direction [deg]); None: these
+    sensing: float = 2.2e-6           # sensing wavelength [m] (K band; R: 0.7e-6)
+    science: float = 2.2e-6           # science wavelength of the Strehl [m]
+    gain: float = 0.3                 # integrator gain
+    leak: float = 0.0                 # integrator leak, in [0, 1]
+    steps: int = 200                  # time steps [frames at 1 kHz]
+    settle: int = 50                  # steps before the long exposure starts
+    photons: float | None = 1e4       # photons per pupil pixel and frame (None: noise-free)
+    read_noise: float = 1.0           # [electrons rms per pixel]
+    background: float = 0.000321      # [photons per pixel and frame]
+    regularisation: float = 1e-2      # the MVM's relative Laplacian regularisation
+    iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
+    prior: float = DEFAULT_PRIOR      # relative weight of NOPE's commands-fit prior
+    warm_after: int | None = None     # NOPE: warm restart from this frame on (None: never)
+    seed: int = 0                     # seeds the atmosphere and the detector noise
+
+    def __post_init__(self):
+        real_number("r0", self.r0, minimum=0.0, strict_minimum=True)
+        real_number("L0", self.L0, minimum=0.0, strict_minimum=True)
+        if self.layers is None:
+            object.__setattr__(self, "layers", DEFAULT_LAYERS)
+        if not self.layers or not all(isinstance(la, Layer) for la in self.layers):
+            raise ValueError("layers: expected a non-empty sequence of fwfs_rt.sim.atmosphere.Layer")
+        object.__setattr__(self, "layers", tuple(self.layers))
+        real_number("sensing", self.sensing, minimum=0.0, strict_minimum=True)
+        real_number("science", self.science, minimum=0.0, strict_minimum=True)
+        real_number("gain", self.gain, minimum=0.0)
+        real_number("leak", self.leak, minimum=0.0, maximum=1.0)
+        integer("steps", self.steps, minimum=1)
+        integer("settle", self.settle, minimum=0, maximum=self.steps - 1)
+        if self.photons is not None:
+            real_number("photons", self.photons, minimum=0.0, strict_minimum=True)
+        real_number("read_noise", self.read_noise, minimum=0.0)
+        real_number("background", self.background, minimum=0.0)
+        real_number("regularisation", self.regularisation, minimum=0.0)
+        integer("iterations", self.iterations, minimum=1)
+        real_number("prior", self.prior, minimum=0.0)
+        if self.warm_after is not None:
+            integer("warm_after", self.warm_after, minimum=1)
+        integer("seed", self.seed, minimum=0)
+
+    @classmethod
+    def fields(cls) -> tuple:
+        return tuple(f.name for f in fields(cls))
+
+    def replace(self, **changes) -> "LoopConfig":
+        """A copy with `changes`; ValueError naming an unknown parameter."""
+        unknown = sorted(set(changes) - set(self.fields()))
+        if unknown:
+            raise ValueError(f"{unknown[0]}: not a loop parameter; expected one of {self.fields()}")
+        return replace(self, **changes)
 
 
 def fft_size(n: int) -> int:
@@ -133,8 +197,6 @@ class LoopSystem:
             raise ValueError(f"sensor: expected a catalogue name from {names} (for N = {N}, "
                              f"D = {n}), got {sensor!r}")
         self.sensor_name = sensor
-        from ..reconstructors import SIGNALS
-
         if mvm_signal not in SIGNALS:
             raise ValueError(f"mvm_signal: expected one of {SIGNALS}, got {mvm_signal!r}")
         self.mvm_signal = mvm_signal
@@ -195,21 +257,22 @@ class LoopSystem:
             return self._linear[key]
         raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
 
-    def reconstructor(self, kind: str, regularisation: float = 1e-2, iterations: int = 5,
-                      prior: float = 1e-2, photons: float | None = 1e4, warm_after: int | None = None):
+    def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
+                      iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
+                      photons: float | None = LoopConfig.photons, warm_after: int | None = None):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The NOPE ones run
         `iterations` per frame from the linear seed's phase, their fit regularised by
-        `prior` (:class:`fwfs_rt.NopeReconstructor`, warm-restarted from frame
-        `warm_after` on if given); ``"mvm+nope-fine"`` runs them in
+        `prior` (:class:`fwfs_rt.NopeReconstructor`); ``"mvm+nope-fine"`` runs them in
         command space on the truth's own oversampling (``m = os``), `prior` centred on the
-        MVM's commands."""
+        MVM's commands. warm_after: deprecated (the warm restart is the loop's:
+        :func:`closed_loop`'s ``warm_after``)."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         linear = self.linear(kind.split("+")[0], regularisation, photons)
         if kind.endswith("+nope"):
             return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after)
         if kind.endswith("+nope-fine"):
-            from .oversampled import OversampledNope
+            from ..reconstructors import OversampledNope
 
             return OversampledNope(linear, self.masks, m=self.telescope.os, iterations=iterations,
                                    prior=prior, warm_after=warm_after)
@@ -237,77 +300,109 @@ class LoopResult:
                 "seconds_per_step": self.seconds, "nope": self.nope}
 
 
+class WarmRestart:
+    """The paper's warm restart (sec. 3), kept by the loop: from the `after`-th frame
+    since the loop closed on, an iterative reconstructor starts from its previous
+    frame's estimate (``recon.last_estimate``) moved by what the mirror did since
+    (``recon.estimate_shift(delta_commands)``, reported by :meth:`mirror_moved`); before
+    that, and with ``after=None`` always, from its seed. A frame whose solver stopped on
+    a guard leaves no estimate, and the next frame starts from the seed.
+
+    Measured, the loop-closing transient must keep the seed's start: a warm state taken
+    from the first frames of a loop closing on a large residual sits in a wrong basin of
+    the non-linear model and carries it on (K band, r0 = 15.7 cm: 3 -> 50 rad in 200
+    steps), while from a closed loop it is stable."""
+
+    def __init__(self, recon, after: int | None):
+        self.recon = recon
+        self.after = None if after is None else integer("warm_after", after, minimum=1)
+        self.state, self.frames, self.last_start = None, 0, None
+
+    def start(self):
+        """Count a frame; the start to pass to ``recon.reconstruct`` (None: the seed's)."""
+        self.frames += 1
+        warm = self.after is not None and self.state is not None and self.frames > self.after
+        self.last_start = "warm" if warm else "seed"
+        return self.state if warm else None
+
+    def mirror_moved(self, delta_commands) -> None:
+        if self.state is not None:
+            self.state = self.state - self.recon.estimate_shift(delta_commands)
+
+    def record(self) -> None:
+        """Keep the estimate of the frame just reconstructed (if warm restarts are on)."""
+        est = getattr(self.recon, "last_estimate", None)
+        self.state = None if self.after is None or est is None else np.array(est, copy=True)
+
+
 def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
-                telescope: Telescope | None = None, r0: float = 0.15, L0: float = 25.0,
-                layers=None, atmosphere: FrozenFlowAtmosphere | None = None,
-                sensing: float = 2.2e-6, science: float = 2.2e-6, gain: float = 0.3,
-                leak: float = 0.0, steps: int = 200, settle: int = 50,
-                photons: float | None = 1e4, read_noise: float = 1.0, background: float = 0.000321,
-                regularisation: float = 1e-2, iterations: int = 5, prior: float = 1e-2,
-                warm_after: int | None = None, seed: int = 0, progress: bool = False) -> LoopResult:
+                config: LoopConfig | None = None, telescope: Telescope | None = None,
+                atmosphere: FrozenFlowAtmosphere | None = None, progress: bool = False,
+                **parameters) -> LoopResult:
     """One closed loop (the system's sensor: by default the 4-sided unmodulated pyramid).
 
     system: a :class:`LoopSystem` to reuse (default: one made for `telescope`, default the
-    scaled 8 m telescope). reconstructor: one of :data:`RECONSTRUCTORS` (with
-    `regularisation`, `iterations`, `prior`) or any object with ``reconstruct(frame) ->
-    commands``. atmosphere: a ready :class:`FrozenFlowAtmosphere` on the fine grid (it is
-    stepped; pass a ``copy()``), else one from `r0` [m at 500 nm], `L0`, `layers` and
-    `seed`. The seed also seeds the detector noise (an independent stream), so runs with
-    the same seed are paired: same turbulence, same noise draws.
+    scaled 8 m telescope). reconstructor: one of :data:`RECONSTRUCTORS` (made with the
+    config's `regularisation`, `iterations`, `prior`, `photons`) or any object with
+    ``reconstruct(frame) -> commands``. config: a :class:`LoopConfig` (default: its
+    defaults); `parameters`: any of its fields, overriding it (``r0=0.1, gain=0.4``).
+    atmosphere: a ready :class:`FrozenFlowAtmosphere` on the fine grid (it is stepped;
+    pass a ``copy()``), else one from the config's `r0`, `L0`, `layers` and `seed`. The
+    seed also seeds the detector noise (an independent stream), so runs with the same
+    seed are paired: same turbulence, same noise draws.
     """
     if system is not None and telescope is not None:
         raise ValueError("telescope: give a telescope or a system (which has one), not both")
+    if config is not None and not isinstance(config, LoopConfig):
+        raise ValueError(f"config: expected a LoopConfig, got {type(config).__name__}")
+    cfg = (config or LoopConfig()).replace(**parameters)
     system = system or LoopSystem(telescope)
-    steps = integer("steps", steps, minimum=1)
-    settle = integer("settle", settle, minimum=0, maximum=steps - 1)
-    gain = real_number("gain", gain, minimum=0.0)
-    leak = real_number("leak", leak, minimum=0.0, maximum=1.0)
-    sensing = real_number("sensing", sensing, minimum=0.0, strict_minimum=True)
-    science = real_number("science", science, minimum=0.0, strict_minimum=True)
-    seed = integer("seed", seed, minimum=0)
-    atm_seq, noise_seq = np.random.SeedSequence(seed).spawn(2)
+    atm_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     if isinstance(reconstructor, str):
         kind = reconstructor
-        recon = system.reconstructor(kind, regularisation=regularisation, iterations=iterations,
-                                     prior=prior, photons=photons, warm_after=warm_after)
+        recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
+                                     prior=cfg.prior, photons=cfg.photons)
     elif callable(getattr(reconstructor, "reconstruct", None)):
         kind, recon = type(reconstructor).__name__, reconstructor
     else:
         raise ValueError("reconstructor: expected a name from RECONSTRUCTORS or an object with "
                          "reconstruct(frame)")
     if atmosphere is None:
-        atmosphere = system.atmosphere(r0, L0, layers,
+        atmosphere = system.atmosphere(cfg.r0, cfg.L0, cfg.layers,
                                        seed=int(atm_seq.generate_state(1)[0]))
     elif atmosphere.M != system.fine_pupil.shape[0]:
         raise ValueError(f"atmosphere: expected one on the fine grid ({system.fine_pupil.shape[0]} "
                          f"pixels), got {atmosphere.M}")
     truth = system.truth
-    truth.set_noise(photons, read_noise, background, noise_seq)
+    truth.set_noise(cfg.photons, cfg.read_noise, cfg.background, noise_seq)
     params = dict(telescope=asdict(system.telescope), sensor=system.sensor_name,
-                  mvm_signal=system.mvm_signal,
-                  reconstructor=kind, r0=atmosphere.r0,
+                  mvm_signal=system.mvm_signal, reconstructor=kind, r0=atmosphere.r0,
                   L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
-                  sensing=sensing, science=science, gain=gain, leak=leak, steps=steps,
-                  settle=settle, photons=photons, read_noise=read_noise, background=background,
-                  regularisation=regularisation, seed=seed)
-    # the iterative reconstructors (NopeReconstructor, OversampledNope) report their work
-    # and follow the mirror for their warm restarts; a new loop starts them afresh
-    is_nope = isinstance(recon, WarmRestart)
-    if is_nope:
-        params.update(iterations=recon.iterations, prior=recon.prior, warm_after=recon.warm_after)
+                  **{k: getattr(cfg, k) for k in ("sensing", "science", "gain", "leak", "steps", "settle",
+                                                  "photons", "read_noise", "background", "regularisation",
+                                                  "seed")})
+    # the iterative reconstructors (NopeReconstructor, OversampledNope) report their
+    # iterations and statuses, and may start from the loop's warm state
+    iterative = callable(getattr(recon, "estimate_shift", None))
+    warm = None
+    if iterative:
+        after = cfg.warm_after if cfg.warm_after is not None else getattr(recon, "warm_after", None)
+        warm = WarmRestart(recon, after)
+        params.update(iterations=recon.iterations, prior=recon.prior, warm_after=warm.after)
+    if callable(getattr(recon, "reset", None)):
         recon.reset()
-        recon.reset_timings()
     on, dm_fine = system.on, system.dm_fine
+    steps, settle, gain, leak = cfg.steps, cfg.settle, cfg.gain, cfg.leak
     commands = np.zeros(system.dm.actuators)
-    pipeline = [np.zeros_like(commands), np.zeros_like(commands)]   # 2-frame delay
+    delay = [np.zeros_like(commands), np.zeros_like(commands)]   # 2-frame delay
     long_psf = 0.0
     res_rms, open_rms, short = np.empty(steps), np.empty(steps), np.empty(steps)
     var_sum = 0.0
     parts = ("atmosphere", "mirror", "truth sensor", "reconstruction", "science")
     t_parts = dict.fromkeys(parts, 0.0)
-    nope_iters, nope_status = [], {}
-    to_path = sensing / (2 * np.pi)
-    moved = recon.mirror_moved if is_nope else None
+    recon_parts: dict = {}
+    nope_iters, nope_status, starts = [], {}, {}
+    to_path = cfg.sensing / (2 * np.pi)
     last_applied = np.zeros_like(commands)
     bar = None
     if progress:
@@ -320,24 +415,30 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         atmosphere.step()
         opd_atm = atmosphere.phase(500e-9) * (500e-9 / (2 * np.pi))
         tick.append(time.perf_counter())
-        applied = pipeline.pop(0)
+        applied = delay.pop(0)
         residual_opd = opd_atm - dm_fine.phase(applied) * to_path
         tick.append(time.perf_counter())
-        frame = truth.frame(residual_opd * (2 * np.pi / sensing))
+        frame = truth.frame(residual_opd * (2 * np.pi / cfg.sensing))
         tick.append(time.perf_counter())
-        if moved is not None:                   # a warm restart follows the mirror
-            moved(applied - last_applied)
-        last_applied = applied
-        commands = (1 - leak) * commands + gain * recon.reconstruct(frame).astype(np.float64)
-        pipeline.append(commands.copy())
-        if is_nope:
+        if warm is not None:                    # a warm restart follows the mirror
+            warm.mirror_moved(applied - last_applied)
+            r = recon.reconstruct(frame, start=warm.start())
+            warm.record()
+            starts[warm.last_start] = starts.get(warm.last_start, 0) + 1
             nope_iters.append(recon.last_iterations)
             nope_status[recon.last_status] = nope_status.get(recon.last_status, 0) + 1
+        else:
+            r = recon.reconstruct(frame)
+        last_applied = applied
+        for k, v in getattr(recon, "last_timings", {}).items():
+            recon_parts[k] = recon_parts.get(k, 0.0) + v
+        commands = (1 - leak) * commands + gain * np.asarray(r, dtype=np.float64)
+        delay.append(commands.copy())
         tick.append(time.perf_counter())
-        phi_sci = residual_opd * (2 * np.pi / science)
-        r = piston_free(phi_sci, on)
-        res_rms[t] = np.sqrt(np.mean(r ** 2))
-        open_rms[t] = np.sqrt(np.mean(piston_free(opd_atm * (2 * np.pi / science), on) ** 2))
+        phi_sci = residual_opd * (2 * np.pi / cfg.science)
+        res = piston_free(phi_sci, on)
+        res_rms[t] = np.sqrt(np.mean(res ** 2))
+        open_rms[t] = np.sqrt(np.mean(piston_free(opd_atm * (2 * np.pi / cfg.science), on) ** 2))
         p = system.psf(phi_sci)
         short[t] = p.max()
         if t >= settle:
@@ -353,11 +454,11 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         bar.close()
     long_psf = long_psf / (steps - settle)
     residual_map = np.full(on.shape, np.nan)
-    residual_map[on] = r
+    residual_map[on] = res
     nope = None
-    if is_nope:
-        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status,
-                "seconds_per_step": {k: v / steps for k, v in recon.timings.items()}}
+    if iterative:
+        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status, "starts": starts,
+                "seconds_per_step": {k: v / steps for k, v in recon_parts.items()}}
     return LoopResult(parameters=params, strehl=float(np.max(long_psf)),
                       marechal=float(np.exp(-var_sum / (steps - settle))),
                       residual_rms=res_rms, open_loop_rms=open_rms, short_strehl=short,

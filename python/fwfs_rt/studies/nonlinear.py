@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import masks as masks_mod
-from ..atmosphere import von_karman_phase
+from ..sim.atmosphere import von_karman_phase
 from ..metrics import relative_rms_error
 from ..nope import Nope
 from ..pupil import disc_pupil

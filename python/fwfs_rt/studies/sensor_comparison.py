@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..atmosphere import von_karman_phase
+from ..sim.atmosphere import von_karman_phase
 from ..metrics import add_photon_noise, relative_rms_error
 from ..nope import Nope
 from ..sensor import Sensor

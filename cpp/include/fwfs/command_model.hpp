@@ -1,0 +1,178 @@
+// fwfs/command_model.hpp -- the command-space oversampled model: NOPE's forward model
+// with the mirror commands as its unknowns (SPEC section 4, "NOPE over any forward
+// model").
+//
+// The optics are evaluated on an m-times finer pupil grid with the same focal sampling
+// (a Sensor<T> on the (m N)^2 grid) and binned to the N x N detector:
+//     F(c)       = B I_m(H_m c) / m^2                 B: sum over m x m blocks
+//     F'(c) h    = B I_m'(H_m c) H_m h / m^2
+//     F'(c)^* r  = H_m^T I_m'(H_m c)^* B^T r / m^2    B^T: copy each pixel to its block
+// H_m the mirror's influence on the fine grid (a FriedDM<T> on that grid). An optional
+// Laplacian prior mu ||L (c - c0)||^2 centred on c0 (set_prior_centre) is folded into the
+// model's three terms, so that Nope<CommandModel<T>> runs the regularised iteration:
+//     residual:   ||s - F(c)||^2 + mu ||L (c - c0)||^2
+//     adjoint:    F'(c)^* r - mu L^T L (c - c0)
+//     derivative: ||F'(c) h||^2 + mu ||L h||^2   (the step's denominator)
+// with mu = prior trace(H_P^T H_P) / trace(L^T L) (H_P: the influence on the fine
+// pupil's pixels), L the mirror's actuator Laplacian. Data are unweighted (W = 1).
+// Every buffer is made at construction; no call below allocates.
+#pragma once
+
+#include <Eigen/Core>
+#include <Eigen/Sparse>
+
+#include <cmath>
+#include <cstddef>
+#include <numeric>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "fft.hpp"
+#include "mirror.hpp"
+#include "sensor.hpp"
+
+namespace fwfs {
+
+template <class T>
+class CommandModel {
+ public:
+  using Real = T;
+  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+
+  /// mirror: the Fried mirror on the fine grid; sensor: the optics on the same fine
+  /// grid; bin: the oversampling m (the fine grid is m N); prior: relative weight of the
+  /// Laplacian prior (0: none). Both objects are used, not copied, and must outlive
+  /// the model (whose set_point changes the sensor's phase).
+  CommandModel(const FriedDM<T>& mirror, Sensor<T>& sensor, int bin, double prior = 0.0)
+      : dm_(mirror), sensor_(sensor), m_(bin), na_(static_cast<std::size_t>(mirror.actuators())) {
+    if (bin < 1) throw std::invalid_argument("bin: the oversampling must be >= 1, got " + std::to_string(bin));
+    if (mirror.grid() != sensor.n())
+      throw std::invalid_argument("mirror: its grid (" + std::to_string(mirror.grid()) + ") must be the sensor's (" +
+                                  std::to_string(sensor.n()) + ")");
+    if (sensor.n() % bin != 0)
+      throw std::invalid_argument("bin: must divide the sensor's grid " + std::to_string(sensor.n()));
+    if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
+    n_ = sensor.n() / bin;
+    const std::size_t fine = static_cast<std::size_t>(sensor.n()) * sensor.n();
+    fine_phase_ = AlignedBuffer<T>(fine);
+    fine_frame_ = AlignedBuffer<T>(fine);
+    fine_grad_ = AlignedBuffer<T>(fine);
+    support_.resize(na_);
+    std::iota(support_.begin(), support_.end(), Eigen::Index(0));
+    if (prior > 0) {
+      L_ = mirror.laplacian().template cast<T>();
+      const Eigen::SparseMatrix<double> LtL = mirror.laplacian().transpose() * mirror.laplacian();
+      double tr = 0;
+      for (Eigen::Index i = 0; i < LtL.rows(); ++i) tr += LtL.coeff(i, i);
+      mu_ = prior * mirror.pupil_influence_norm2() / tr;
+      centre_ = Vector::Zero(static_cast<Eigen::Index>(na_));
+      point_ = Vector::Zero(static_cast<Eigen::Index>(na_));
+      prior_res_ = Vector::Zero(L_.rows());
+      prior_dir_ = Vector::Zero(L_.rows());
+      work_ = Vector::Zero(static_cast<Eigen::Index>(na_));
+    }
+  }
+
+  int n() const noexcept { return n_; }
+  int bin() const noexcept { return m_; }
+  /// The prior's absolute weight mu (0 without a prior).
+  double prior_weight() const noexcept { return mu_; }
+
+  /// Centres the prior on commands c0 (actuators()); without a prior this does nothing.
+  void set_prior_centre(const T* c0) noexcept {
+    if (mu_ > 0) centre_ = Eigen::Map<const Vector>(c0, static_cast<Eigen::Index>(na_));
+  }
+
+  /// The noise-free detector frame F(c) (N*N) at the current point.
+  void frame(T* out) noexcept {
+    sensor_.intensity(fine_frame_.data());
+    bin_down(fine_frame_.data(), out);
+  }
+
+  // ---- NOPE's model interface (nope.hpp) ----
+  std::size_t unknowns() const noexcept { return na_; }
+  std::size_t data_size() const noexcept { return static_cast<std::size_t>(n_) * n_; }
+  const std::vector<Eigen::Index>& support() const noexcept { return support_; }
+
+  void set_point(const T* c) noexcept {
+    dm_.phase(c, fine_phase_.data());
+    sensor_.set_phase(fine_phase_.data());
+    if (mu_ > 0) point_ = Eigen::Map<const Vector>(c, static_cast<Eigen::Index>(na_));
+  }
+
+  double residual(const T* s, T* r) noexcept {
+    frame(r);
+    const std::size_t nd = data_size();
+    double rr = 0;
+    for (std::size_t i = 0; i < nd; ++i) {
+      r[i] = s[i] - r[i];
+      rr += double(r[i]) * r[i];
+    }
+    if (mu_ > 0) {
+      work_ = point_ - centre_;
+      prior_res_.noalias() = L_ * work_;  // kept for adjoint_on_support
+      rr += mu_ * double(prior_res_.squaredNorm());
+    }
+    return rr;
+  }
+
+  void adjoint_on_support(const T* r, T* g) noexcept {
+    // B^T r / m^2 on the fine grid, then the fine sensor's adjoint (on its pupil only:
+    // fine_grad_ stays 0 elsewhere), then H^T
+    const int fine = sensor_.n();
+    const T inv = T(1) / static_cast<T>(m_ * m_);
+    for (int y = 0; y < fine; ++y)
+      for (int x = 0; x < fine; ++x)
+        fine_frame_[static_cast<std::size_t>(y) * fine + x] =
+            r[static_cast<std::size_t>(y / m_) * n_ + x / m_] * inv;
+    sensor_.adjoint_on_support(fine_frame_.data(), fine_grad_.data());
+    dm_.phase_adjoint(fine_grad_.data(), g);
+    if (mu_ > 0) {
+      work_.noalias() = L_.transpose() * prior_res_;
+      Eigen::Map<Vector>(g, static_cast<Eigen::Index>(na_)) -= static_cast<T>(mu_) * work_;
+    }
+  }
+
+  double derivative(const T* h, T* out) noexcept {
+    dm_.phase(h, fine_phase_.data());
+    sensor_.derivative(fine_phase_.data(), fine_frame_.data());
+    bin_down(fine_frame_.data(), out);
+    const std::size_t nd = data_size();
+    double norm2 = 0;
+    for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
+    if (mu_ > 0) {
+      prior_dir_.noalias() = L_ * Eigen::Map<const Vector>(h, static_cast<Eigen::Index>(na_));
+      norm2 += mu_ * double(prior_dir_.squaredNorm());
+    }
+    return norm2;
+  }
+
+ private:
+  // out (n x n) = sum over m x m blocks of fine / m^2
+  void bin_down(const T* fine, T* out) const noexcept {
+    const int f = sensor_.n();
+    const T inv = T(1) / static_cast<T>(m_ * m_);
+    for (int y = 0; y < n_; ++y)
+      for (int x = 0; x < n_; ++x) {
+        T acc = 0;
+        for (int a = 0; a < m_; ++a) {
+          const T* row = fine + static_cast<std::size_t>(y * m_ + a) * f + x * m_;
+          for (int b = 0; b < m_; ++b) acc += row[b];
+        }
+        out[static_cast<std::size_t>(y) * n_ + x] = acc * inv;
+      }
+  }
+
+  const FriedDM<T>& dm_;
+  Sensor<T>& sensor_;
+  int m_, n_ = 0;
+  std::size_t na_;
+  std::vector<Eigen::Index> support_;
+  AlignedBuffer<T> fine_phase_, fine_frame_, fine_grad_;
+  double mu_ = 0;
+  Eigen::SparseMatrix<T, Eigen::RowMajor> L_;
+  Vector centre_, point_, prior_res_, prior_dir_, work_;  // prior_res_ = L (c - c0) at the point
+};
+
+}  // namespace fwfs

@@ -1,0 +1,159 @@
+"""The zonal matrix-vector-multiplication reconstructor (SPEC section 5).
+
+``MVM`` calibrates a push-pull interaction matrix of the mirror's active actuators on a
+sensor model, forms the Laplacian-regularised reconstructor
+``R = (D^T D + a' L^T L)^-1 D^T`` (``a' = a trace(D^T D) / trace(L^T L)``, `a` the
+relative `regularisation`) and applies it in the C++ core as a float matrix-vector
+product (``cpp/include/fwfs/mvm.hpp``). Calibration takes 2 sensor evaluations per
+actuator; application is real time.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+import time
+
+import numpy as np
+
+from .. import _core
+from .._checks import real_array, real_number
+from ..mirror import FriedDM
+from ..sensor import Sensor
+from .base import Reconstructor
+
+__all__ = ["MVM", "SIGNALS"]
+
+#: The MVM's signals: the whole normalised frame, or the pupils-only slope maps.
+SIGNALS = ("full-frame", "slopes")
+
+
+def check_sensor_and_mirror(sensor, dm) -> None:
+    """ValueError unless `sensor` is a :class:`Sensor` and `dm` a :class:`FriedDM` on its grid."""
+    if not isinstance(sensor, Sensor):
+        raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
+    if not isinstance(dm, FriedDM):
+        raise ValueError(f"dm: expected a fwfs_rt.FriedDM, got {type(dm).__name__}")
+    if dm.pupil.shape != (sensor.N, sensor.N):
+        raise ValueError(f"dm: its grid {dm.pupil.shape} must be the sensor's ({sensor.N}, {sensor.N})")
+
+
+class MVM(Reconstructor):
+    """Zonal MVM reconstructor: frame in, mirror commands out.
+
+    sensor: the model the interaction matrix is calibrated on. dm: a :class:`FriedDM` on
+    the sensor's grid. regularisation: relative weight `a` of the Laplacian prior.
+    signal: ``"full-frame"`` (``s / sum s - reference``) or ``"slopes"`` (pupils-only
+    ``[sx, sy]``, separated-image sensors). amplitude: push-pull amplitude [rad].
+    """
+
+    FILE_KIND = "mvm"
+
+    def __init__(self, sensor: Sensor, dm: FriedDM, regularisation: float = 1e-2,
+                 signal: str = "full-frame", amplitude: float = 0.01, progress: bool = False):
+        check_sensor_and_mirror(sensor, dm)
+        if signal not in SIGNALS:
+            raise ValueError(f"signal: expected one of {SIGNALS}, got {signal!r}")
+        self.regularisation = real_number("regularisation", regularisation, minimum=0.0)
+        self.amplitude = real_number("amplitude", amplitude, minimum=0.0, strict_minimum=True)
+        self.sensor, self.dm, self.signal_kind = sensor, dm, signal
+        if signal == "slopes":
+            sensor.images  # ValueError when the images are not separated
+        self._calib = self._make_core(np.float64)
+        self.interaction = self._interaction_matrix(progress)
+        self.reference = self.signal(sensor.intensity(np.zeros((sensor.N, sensor.N))))
+        self.R = self._solve(self.interaction, self.regularisation)
+        self._install()
+
+    # ---- calibration --------------------------------------------------------------
+    def signal(self, frame) -> np.ndarray:
+        """The raw signal of a frame (float64), as the real-time path computes it."""
+        f = real_array("frame", frame, (self.sensor.N, self.sensor.N), np.float64)
+        out = np.empty(self._calib.signal_length)
+        if not self._calib.signal(f, out):
+            raise ValueError("frame: has no positive flux")
+        return out
+
+    def _interaction_matrix(self, progress) -> np.ndarray:
+        n_act = self.dm.actuators
+        D = np.empty((self._calib.signal_length, n_act))
+        c = np.zeros(n_act)
+        t0 = time.perf_counter()
+        for j in range(n_act):
+            c[j] = self.amplitude
+            plus = self.signal(self.sensor.intensity(self.dm.phase(c)))
+            c[j] = -self.amplitude
+            minus = self.signal(self.sensor.intensity(self.dm.phase(c)))
+            c[j] = 0.0
+            D[:, j] = (plus - minus) / (2 * self.amplitude)
+            if progress and (j + 1) % max(1, n_act // 10) == 0:
+                print(f"interaction matrix: {j + 1}/{n_act} actuators "
+                      f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+        return D
+
+    def _solve(self, D, a) -> np.ndarray:
+        L = self.dm.laplacian()
+        DtD, LtL = D.T @ D, L.T @ L
+        scale = np.trace(DtD) / np.trace(LtL)
+        return np.linalg.solve(DtD + a * scale * LtL, D.T)
+
+    def _make_core(self, dtype):
+        """The C++ signal/MVM object in `dtype`, with the sensor's image geometry."""
+        geometry = self.sensor.geometry_core(dtype) if self.signal_kind == "slopes" else None
+        cls = _core.MVMF32 if dtype == np.float32 else _core.MVMF64
+        return cls(self.sensor.N, self.signal_kind, geometry)
+
+    def _install(self):
+        self._core = self._make_core(np.float32)
+        self._core.set_reconstructor(np.ascontiguousarray(self.R, np.float32),
+                                     np.ascontiguousarray(self.reference, np.float32))
+
+    def retune(self, regularisation: float) -> None:
+        """A new regularisation with the same interaction matrix (no recalibration)."""
+        self.regularisation = real_number("regularisation", regularisation, minimum=0.0)
+        self.R = self._solve(self.interaction, self.regularisation)
+        self._install()
+
+    def retuned(self, regularisation: float) -> "MVM":
+        """A new MVM with another regularisation, sharing this one's interaction matrix."""
+        new = copy.copy(self)
+        new.retune(regularisation)
+        return new
+
+    # ---- application ----------------------------------------------------------------
+    def reconstruct(self, frame) -> np.ndarray:
+        """Mirror commands (float32, actuators) for a frame (N, N). ValueError for a
+        frame that is not finite or has no flux."""
+        f = np.asarray(frame)
+        if f.shape != (self.sensor.N, self.sensor.N) or f.dtype.kind not in "fiu":
+            raise ValueError(f"frame: expected a real array of shape {(self.sensor.N,) * 2}")
+        f = np.ascontiguousarray(f, np.float32)
+        out = np.empty(self.dm.actuators, np.float32)
+        t0 = time.perf_counter()
+        if not self._core.reconstruct(f, out):
+            self.last_status = "bad_frame"
+            raise ValueError("frame: must be finite with positive flux")
+        self.last_status = "ok"
+        self.last_timings = {"reconstruction": time.perf_counter() - t0}
+        return out
+
+    # ---- persistence ------------------------------------------------------------------
+    def _arrays(self) -> dict:
+        return dict(R=self.R, reference=self.reference, interaction=self.interaction,
+                    regularisation=self.regularisation, amplitude=self.amplitude,
+                    signal=self.signal_kind)
+
+    @classmethod
+    def _from_arrays(cls, z, sensor, dm) -> "MVM":
+        check_sensor_and_mirror(sensor, dm)
+        self = cls.__new__(cls)
+        self.sensor, self.dm, self.signal_kind = sensor, dm, str(z["signal"])
+        self.regularisation, self.amplitude = float(z["regularisation"]), float(z["amplitude"])
+        self.R, self.reference, self.interaction = z["R"], z["reference"], z["interaction"]
+        self._calib = self._make_core(np.float64)
+        self._install()
+        return self
+
+    def __repr__(self) -> str:
+        return (f"MVM(signal={self.signal_kind!r}, regularisation={self.regularisation:g}, "
+                f"actuators={self.dm.actuators})")

@@ -1,0 +1,165 @@
+"""NOPE seeded by a linear reconstructor, with mirror commands out ("MVM-NOPE",
+"PCuReD-NOPE"; SPEC sections 4 and 6).
+
+Per frame: the seed's commands ``c0`` give the start phase ``phi0 = H c0`` (H the
+mirror's influence on the model grid); `iterations` NOPE iterations from ``phi0`` on the
+normalised frame give ``phi``; the commands are the fit of ``phi`` regularised by a
+Laplacian prior centred on the seed's commands,
+
+    c = argmin ||H c - phi||^2_P + mu' ||L (c - c0)||^2
+      = c0 + (H^T P H + mu' L^T L + eps I)^-1 H^T P (phi - phi0),
+
+P the pupil's pixels, ``mu' = prior trace(H^T P H) / trace(L^T L)``, eps the mirror's
+own Tikhonov floor (as in :meth:`fwfs_rt.FriedDM.fit`: with an actuator at every pixel
+corner the waffle mode is invisible at pixel centres, so H^T P H alone is singular),
+piston removed from ``phi - phi0``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+
+from .._checks import integer, real_array, real_number
+from ..mirror import FriedDM
+from .base import Reconstructor
+from .mvm import MVM
+from .pcured import PCuReD
+
+__all__ = ["NopeReconstructor", "laplacian_prior", "DEFAULT_PRIOR", "DEFAULT_ITERATIONS"]
+
+#: The default weight of the Laplacian prior of NOPE's commands fit (relative, see above):
+#: the one default of the library, the loop and the command line.
+DEFAULT_PRIOR = 0.3
+#: The default NOPE iterations per frame of the seeded reconstructors (K-band loops).
+DEFAULT_ITERATIONS = 5
+
+
+def laplacian_prior(dm: FriedDM, HtH_trace: float, prior: float):
+    """``(L^T L, mu')`` of the Laplacian prior of a commands fit on `dm`: the sparse L^T L
+    and its weight ``mu' = prior trace(H^T H) / trace(L^T L)``."""
+    L = dm.laplacian_sparse()
+    LtL = (L.T @ L).tocsc()
+    return LtL, prior * HtH_trace / float(LtL.diagonal().sum())
+
+
+def deprecated_warm_after(warm_after, owner: str):
+    """The former `warm_after` argument of the iterative reconstructors: the warm restart
+    is the loop's now (``closed_loop(..., warm_after=k)``); kept as a default for it."""
+    if warm_after is None:
+        return None
+    warnings.warn(f"{owner}(warm_after=...) is deprecated: the warm restart is kept by the loop; "
+                  f"pass warm_after to fwfs_rt.sim.loop.closed_loop (or LoopConfig)",
+                  DeprecationWarning, stacklevel=3)
+    return integer("warm_after", warm_after, minimum=1)
+
+
+class NopeReconstructor(Reconstructor):
+    """NOPE seeded by a linear reconstructor, commands out (see the module docstring).
+
+    seed: an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD`; NOPE runs on its sensor
+    model and mirror. prior: the relative weight of the fit's Laplacian prior; ``0`` is
+    the plain least-squares fit. background: subtracted from frames before NOPE's flux
+    normalisation (the seed sees the frame as given). Other arguments as
+    :class:`fwfs_rt.Nope`. The fit's sparse system is factorised once (SuperLU).
+
+    :meth:`reconstruct` takes an optional start phase (the loop's warm restart: the
+    previous frame's :attr:`last_estimate` moved by the mirror, see
+    :meth:`estimate_shift`); by default NOPE starts from the seed's phase every frame.
+    When NOPE stops on a guard (non-finite step, non-finite frame) the seed's commands
+    are returned unchanged and :attr:`last_status` says which guard.
+    """
+
+    FILE_KIND = "nope"
+    PARTS = ("seed", "nope", "fit")
+    SEEDS = {"mvm": MVM, "pcured": PCuReD}
+
+    def __init__(self, seed, iterations: int = DEFAULT_ITERATIONS, prior: float = DEFAULT_PRIOR,
+                 alpha: float = 3.0, step="steepest", bands=None, background: float = 0.0,
+                 warm_after: int | None = None):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import factorized
+
+        from ..nope import Nope
+
+        if not isinstance(seed, (MVM, PCuReD)):
+            raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
+        self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
+        self.prior = real_number("prior", prior, minimum=0.0)
+        self.background = real_number("background", background, minimum=0.0)
+        self.warm_after = deprecated_warm_after(warm_after, "NopeReconstructor")
+        self.nope = Nope(self.sensor, iterations=iterations, alpha=alpha, step=step, bands=bands)
+        self._options = dict(alpha=alpha, step=step, bands=bands)
+        self._on = self.dm.pupil > 0             # the rows of the influence matrix
+        H = self.dm.influence_matrix()
+        HtH = (H.T @ H).tocsc()
+        LtL, mu = laplacian_prior(self.dm, float(HtH.diagonal().sum()), self.prior)
+        eps = max(self.dm.regularisation, 1e-9) * HtH.diagonal().mean()
+        self._H = H
+        self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
+        self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
+        self.last_timings = dict.fromkeys(self.PARTS, 0.0)
+
+    @property
+    def iterations(self) -> int:
+        return self.nope.iterations
+
+    def estimate_shift(self, delta_commands) -> np.ndarray:
+        """How :attr:`last_estimate` (a phase on the model grid) moves when the applied
+        commands change by `delta_commands`: by the mirror's phase of that change."""
+        d = real_array("delta_commands", delta_commands, (self.dm.actuators,), self.dm.dtype)
+        return self.dm.phase(d)
+
+    def reconstruct(self, frame, start=None) -> np.ndarray:
+        """Mirror commands (float64, actuators) for a frame (N, N); `start`: NOPE's start
+        phase (N, N) [rad] instead of the seed's."""
+        t0 = time.perf_counter()
+        c0 = self.seed.reconstruct(frame).astype(np.float64)
+        phi_seed = self.dm.phase(c0)
+        t1 = time.perf_counter()
+        f = np.asarray(frame, dtype=np.float64) - self.background
+        res = self.nope.reconstruct(self.nope.normalise(f), phi0=phi_seed if start is None else start)
+        self.last_status, self.last_iterations = res.status, res.iterations
+        t2 = time.perf_counter()
+        self.last_estimate = None
+        if res.ok:
+            phi = res.phase.astype(np.float64)
+            self.last_estimate = phi
+            delta = (phi - phi_seed)[self._on]
+            delta -= delta.mean()                   # piston: not sensed, not commanded
+            c0 = c0 + self._solve(self._H.T @ delta)
+        t3 = time.perf_counter()
+        self.last_timings = dict(zip(self.PARTS, (t1 - t0, t2 - t1, t3 - t2)))
+        return c0
+
+    # ---- persistence ------------------------------------------------------------------
+    def _arrays(self) -> dict:
+        seed = {f"seed_{k}": v for k, v in self.seed._arrays().items()}
+        step = self._options["step"]
+        bands = self._options["bands"] or []
+        out = dict(seed, seed_kind=self.seed.FILE_KIND, iterations=self.iterations, prior=self.prior,
+                   alpha=float(self._options["alpha"]), background=self.background,
+                   step="steepest" if isinstance(step, str) else float(step))
+        if bands:
+            out.update(band_filters=np.stack([np.asarray(f, np.float64) for f, _ in bands]),
+                       band_weights=np.array([float(w) for _, w in bands]))
+        return out
+
+    @classmethod
+    def _from_arrays(cls, z, sensor, dm) -> "NopeReconstructor":
+        seed_cls = cls.SEEDS.get(str(z["seed_kind"]))
+        if seed_cls is None:
+            raise ValueError(f"path: unknown seed {str(z['seed_kind'])!r}")
+        seed = seed_cls._from_arrays({k[5:]: v for k, v in z.items() if k.startswith("seed_")}, sensor, dm)
+        step = str(z["step"]) if z["step"].dtype.kind in "US" else float(z["step"])
+        bands = None
+        if "band_filters" in z:
+            bands = [(f, float(w)) for f, w in zip(z["band_filters"], z["band_weights"])]
+        return cls(seed, iterations=int(z["iterations"]), prior=float(z["prior"]), alpha=float(z["alpha"]),
+                   step=step, bands=bands, background=float(z["background"]))
+
+    def __repr__(self) -> str:
+        return (f"NopeReconstructor(seed={type(self.seed).__name__}, iterations={self.iterations}, "
+                f"prior={self.prior:g})")
