@@ -1,4 +1,4 @@
-"""Time per call of the linear reconstructors and the mirror (issue 4), in one run.
+"""Time per call of the linear reconstructors and the mirror, in one run.
 
 For a 4-sided pyramid with n = 16, 32, 48 and 74 subapertures across (pupil of n
 detector pixels, N = 48, 80, 112, 160), float32, each call timed in C++ (median and p99 over

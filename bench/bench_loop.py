@@ -1,4 +1,4 @@
-"""Time per closed-loop step of each part (issue 6), for the default scaled telescope and
+"""Time per closed-loop step of each part for the default scaled telescope and
 the --elt preset, in one run.
 
 Parts: atmosphere (frozen-flow layers sampled on the fine grid), mirror (the fine-grid

@@ -1,4 +1,4 @@
-"""Per-call latency of NOPE's ``reconstruct`` (issue 3 targets), in one run.
+"""Per-call latency of NOPE's ``reconstruct``, in one run.
 
 For a 4-sided pyramid, float32, at N=160, D=74 (ELT-like detector sampling) and
 N=128, D=56, with 1 and 2 FFTW threads and 1, 3, 5, 10 iterations per call:

@@ -1,5 +1,4 @@
-"""The command line (``python -m fwfs_rt demo``), the sensor gallery figure and the von
-Karman phase screens."""
+"""The command line (``python -m fwfs_rt demo``) and the sensor gallery figure."""
 
 import os
 import pathlib
@@ -126,75 +125,3 @@ def test_gallery_one_sensor_float32(tmp_path):
     p = sensor_gallery(pupil, phase, {"bio_edge_grey": cat["bio_edge_grey"]},
                        str(tmp_path / "one.png"), dtype="float32", show_input=False)
     assert isinstance(p, pathlib.Path) and p.is_file()
-
-
-# ---- von_karman_phase -------------------------------------------------------------------
-
-N_VK, D_VK = 64, 16
-
-
-@pytest.fixture(scope="module")
-def on():
-    return fwfs_rt.disc_pupil(N_VK, D_VK) > 0
-
-
-def test_von_karman_deterministic_for_a_seed():
-    a = von_karman_phase(N_VK, D_VK, seed=3)
-    b = von_karman_phase(N_VK, D_VK, seed=3)
-    assert a.dtype == np.float64 and a.shape == (N_VK, N_VK) and a.flags.c_contiguous
-    assert np.isfinite(a).all()
-    np.testing.assert_array_equal(a, b)
-    c = von_karman_phase(N_VK, D_VK, seed=4)
-    assert not np.allclose(a, c)
-
-
-def test_von_karman_piston_free(on):
-    for seed in (0, 1, 2):
-        phi = von_karman_phase(N_VK, D_VK, seed=seed)
-        rms = np.sqrt(np.mean(phi[on] ** 2))
-        assert rms > 0
-        assert abs(phi[on].mean()) <= 1e-12 * rms
-
-
-@pytest.mark.parametrize("rms", [1e-3, 0.7, 2.5])
-def test_von_karman_rms_scaled(on, rms):
-    phi = von_karman_phase(N_VK, D_VK, rms=rms, seed=5)
-    assert np.sqrt(np.mean(phi[on] ** 2)) == pytest.approx(rms, rel=1e-12)
-    assert abs(phi[on].mean()) <= 1e-12 * rms
-    # scaling does not change the shape of the screen
-    raw = von_karman_phase(N_VK, D_VK, seed=5)
-    np.testing.assert_allclose(phi, raw * (rms / np.sqrt(np.mean(raw[on] ** 2))), rtol=1e-12,
-                               atol=1e-15)
-
-
-def test_von_karman_rms_zero_is_flat():
-    assert not np.any(von_karman_phase(N_VK, D_VK, rms=0.0))
-
-
-def test_von_karman_strength_follows_r0(on):
-    # the same seed: the screen scales as r0^(-5/6)
-    a = von_karman_phase(N_VK, D_VK, r0=0.1, seed=6)
-    b = von_karman_phase(N_VK, D_VK, r0=0.2, seed=6)
-    ratio = np.sqrt(np.mean(a[on] ** 2) / np.mean(b[on] ** 2))
-    assert ratio == pytest.approx(2 ** (5 / 6), rel=1e-6)
-
-
-@pytest.mark.parametrize("kwargs, name", [
-    ({"r0": 0.0}, "r0"), ({"r0": -0.1}, "r0"), ({"r0": float("nan")}, "r0"),
-    ({"r0": "0.15"}, "r0"), ({"L0": 0.0}, "L0"), ({"telescope_diameter": -8.0},
-                                                  "telescope_diameter"),
-    ({"rms": -1.0}, "rms"), ({"rms": float("inf")}, "rms"), ({"seed": -1}, "seed"),
-    ({"seed": 1.5}, "seed"),
-])
-def test_von_karman_bad_keywords(kwargs, name):
-    with pytest.raises(ValueError, match=f"^{name}:"):
-        von_karman_phase(N_VK, D_VK, **kwargs)
-
-
-@pytest.mark.parametrize("N, D, name", [
-    (1, 1, "N"), (0, 1, "N"), (64.0, 16, "N"), ("64", 16, "N"), (True, 1, "N"),
-    (64, 0, "D"), (64, 65, "D"), (64, -4, "D"), (64, float("nan"), "D"),
-])
-def test_von_karman_bad_grid(N, D, name):
-    with pytest.raises(ValueError, match=f"^{name}:"):
-        von_karman_phase(N, D)

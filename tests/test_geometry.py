@@ -1,4 +1,4 @@
-"""Pupil-image geometry and pupils-only slope maps (SPEC section 5)."""
+"""Pupil-image geometry and pupils-only slope maps (docs/spec.md section 5)."""
 
 import numpy as np
 import pytest

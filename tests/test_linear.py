@@ -1,4 +1,4 @@
-"""The Fried mirror, the zonal MVM and NOPE seeded by it (issue 4, first part) on a
+"""The Fried mirror, the zonal MVM and NOPE seeded by it on a
 pyramid in the linear regime: N = 64, D = 16 detector pixels, a 17 x 17 mirror."""
 
 import numpy as np
@@ -80,11 +80,13 @@ def test_mvm_noise_free_and_noise_tuned(setup, pupil):
     fitting = relative_rms_error(dm.phase(dm.fit(t)), t, pupil)
     assert fitting < 1e-3   # one actuator per pixel corner: the mirror fits almost exactly
     # noise-free, weak regularisation: the error is the pyramid's non-linearity at
-    # 0.1 rad (second-order terms, ~rms/2 = 5 % at most), far above the fitting error
+    # 0.1 rad (second-order terms, ~rms/2 = 5 % at most; measured 0.6 %), far above the
+    # fitting error
     mvm.retune(1e-4)
-    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.05
+    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.01
     # photon noise (1e4 photons per pupil pixel): tune a on one phase, judge on another;
-    # the bound adds to the noise-free error the noise propagated through R (~6 %)
+    # the noise propagated through R adds ~6 % (measured 0.070 tuned at a = 1e-2, 0.074
+    # with a = 1e-4); seeded noise, so the bound 0.085 leaves ~20 %
     rng = np.random.default_rng(0)
     tune = truth(pupil, 4)
     noisy_tune = add_photon_noise(sensor.intensity(tune), 1e4, rng)
@@ -100,7 +102,7 @@ def test_mvm_noise_free_and_noise_tuned(setup, pupil):
     mvm.retune(1e-4)
     e_untuned = relative_rms_error(mvm.phase(noisy), t, pupil)
     mvm.retune(1e-2)
-    assert e_tuned < 0.12 and e_tuned <= e_untuned, (best, e_tuned, e_untuned)
+    assert e_tuned < 0.085 and e_tuned <= e_untuned, (best, e_tuned, e_untuned)
     assert np.all(np.isfinite(mvm.phase(noisy)))
 
 
@@ -110,7 +112,8 @@ def test_slopes_signal_mvm(pupil):
     mvm = fwfs_rt.MVM(sensor, dm, regularisation=1e-3, signal="slopes")
     assert mvm.interaction.shape == (2 * int((pupil > 0).sum()), dm.actuators)
     t = truth(pupil, 5)
-    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.05
+    # noise-free: the pyramid's non-linearity at 0.1 rad (measured 1.3 %)
+    assert relative_rms_error(mvm.phase(sensor.intensity(t)), t, pupil) < 0.02
 
 
 def test_mvm_seeded_nope(setup, pupil):
@@ -121,7 +124,8 @@ def test_mvm_seeded_nope(setup, pupil):
     e_flat = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5).reconstruct(frame).phase, t, pupil)
     seeded = fwfs_rt.Nope(sensor, iterations=5, seed=mvm, warm_start=True)
     e_seed = relative_rms_error(seeded.reconstruct(frame).phase, t, pupil)
-    assert e_seed < 0.5 * e_mvm and e_seed < 0.5 * e_flat, (e_seed, e_mvm, e_flat)
+    # noise-free: measured 0.037 of the MVM's error and 0.0084 of NOPE's from flat
+    assert e_seed < 0.06 * e_mvm and e_seed < 0.015 * e_flat, (e_seed, e_mvm, e_flat)
     assert seeded.has_warm_state
     bad = frame.copy()
     bad[0, 0] = np.nan     # the seed is skipped, the core reports the frame
@@ -191,16 +195,19 @@ def test_pcured_variants_and_seeded_nope(pupil):
     noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
     e_cal = relative_rms_error(calibrated.phase(noisy), t, pupil)
     e_der = relative_rms_error(derived.phase(noisy), t, pupil)
-    # measured: both ~0.42: the derived roof-model kernel is what the least squares finds
-    # (the row structure, not the taps, limits an unmodulated pyramid; see the README)
-    assert e_cal < 0.6 and e_der < 0.6, (e_cal, e_der)
-    # the dominant taps (centre and neighbours) agree; the tails differ at the 0.1 level
+    # measured 0.422 and 0.431: the derived roof-model kernel is what the least squares
+    # finds (the row structure, not the taps, limits an unmodulated pyramid; see the
+    # README). Seeded noise: the figures move by rounding only; the band (+-7 %) catches
+    # a change in the taps' fit, the slope normalisation or the references
+    assert 0.39 < e_cal < 0.45 and 0.40 < e_der < 0.46, (e_cal, e_der)
+    # the dominant taps (centre and neighbours) agree to 0.046 (measured); the tails differ more
     np.testing.assert_allclose((calibrated.taps_x / calibrated.taps_x[4])[3:6],
-                               (derived.taps_x / derived.taps_x[4])[3:6], atol=0.1)
+                               (derived.taps_x / derived.taps_x[4])[3:6], atol=0.06)
     e_flat = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5).reconstruct(noisy).phase, t, pupil)
     e_seed = relative_rms_error(fwfs_rt.Nope(sensor, iterations=5, seed=calibrated)
                                 .reconstruct(noisy).phase, t, pupil)
-    assert e_seed < e_cal and e_seed < e_flat, (e_seed, e_cal, e_flat)
+    # measured 0.089 against 0.42 (PCuReD) and 0.13 (5 iterations from flat)
+    assert e_seed < 0.3 * e_cal and e_seed < 0.8 * e_flat, (e_seed, e_cal, e_flat)
     with pytest.raises(ValueError, match="taps"):
         fwfs_rt.PCuReD(sensor, dm, taps="learned")
     with pytest.raises(ValueError, match="dm"):
@@ -209,7 +216,7 @@ def test_pcured_variants_and_seeded_nope(pupil):
 
 def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
     """With modulation the roof model holds better: calibrated PCuReD comes within 2x of
-    a noise-tuned MVM (measured 1.3x at 2 lambda/D)."""
+    a noise-tuned MVM (measured 1.29x at 2 lambda/D; asserted below 1.4x, seeded noise)."""
     sensor = fwfs_rt.Sensor(pupil, fwfs_rt.masks.pyramid(N, 16, modulation=2.0, D=D),
                             dtype="float64")
     dm = fwfs_rt.FriedDM(D, pupil)
@@ -220,7 +227,7 @@ def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
     noisy = add_photon_noise(sensor.intensity(t), 1e4, rng)
     e_pc = relative_rms_error(pc.phase(noisy), t, pupil)
     e_mvm = relative_rms_error(mvm.phase(noisy), t, pupil)
-    assert e_pc <= 2 * e_mvm, (e_pc, e_mvm)
+    assert e_pc <= 1.4 * e_mvm, (e_pc, e_mvm)
 
 
 def test_influence_matrix_is_the_mirror_phase(setup, pupil, rng):

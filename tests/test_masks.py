@@ -1,5 +1,5 @@
-"""The catalogue against the formulas of SPEC section 2, written here independently, and
-the modulation expansion (SPEC section 1)."""
+"""The catalogue against the formulas of docs/spec.md section 2, written here independently, and
+the modulation expansion (docs/spec.md section 1)."""
 
 import math
 

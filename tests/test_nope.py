@@ -1,4 +1,4 @@
-"""NOPE (SPEC section 4): the iteration against a NumPy transcription of paper eq. n2,
+"""NOPE (docs/spec.md section 4): the iteration against a NumPy transcription of paper eq. n2,
 every sensor, the stopping rules, warm and given starts, the guards (non-finite frame,
 zero step) and the band variant."""
 
@@ -21,7 +21,11 @@ def rel_error(phase, truth):
 
 
 def reference_nope(sensor, frame, iterations, alpha=3.0, phi0=None, fixed=None):
-    """Paper eq. n2 written with the sensor's Python operators."""
+    """Paper eq. n2 written with the sensor's Python operators; the sensor's pixel
+    weights W (if any) weight the residual in the adjoint (Sensor.adjoint applies them)
+    and the step's denominator ||I'(psi) g||_W^2."""
+    W = sensor.pixel_weights
+    W = np.ones(frame.shape) if W is None else W.astype(np.float64)
     phi = np.zeros(frame.shape) if phi0 is None else phi0.astype(np.float64)
     prev = phi.copy()
     out = []
@@ -30,7 +34,7 @@ def reference_nope(sensor, frame, iterations, alpha=3.0, phi0=None, fixed=None):
         r = frame - sensor.intensity(psi)
         g = sensor.adjoint(psi, r)
         omega = fixed if fixed is not None else \
-            np.sum(g ** 2) / np.sum(sensor.derivative(psi, g) ** 2)
+            np.sum(g ** 2) / np.sum(W * sensor.derivative(psi, g) ** 2)
         prev, phi = phi, psi + omega * g
         out.append(phi)
     return out
@@ -45,12 +49,22 @@ def _sensor(name, pupil, dtype="float64", **kw):
     return fwfs_rt.Sensor(pupil, CATALOGUE[name], dtype=dtype, planner="estimate", **kw)
 
 
+@pytest.mark.parametrize("weights", [None, "graded"])
+@pytest.mark.parametrize("alpha", [3.0, 4.5, 12.0])
 @pytest.mark.parametrize("step", ["steepest", 0.05])
-def test_iterates_match_the_papers_formula(pupil, truth, step):
-    s = _sensor("pyramid", pupil)
+def test_iterates_match_the_papers_formula(pupil, truth, step, alpha, weights):
+    # across the Nesterov parameter (the momentum (k-1)/(k+alpha-1) differs from the
+    # second iterate on) and with non-binary pixel weights (0.2..1.8, some pixels 0),
+    # which weight both the adjoint's residual and the step's denominator; float64:
+    # the core and the reference differ by FFT rounding only, ~1e-15 per iterate
+    pw = None
+    if weights:
+        pw = 0.2 + 1.6 * np.random.default_rng(4).random((N, N))
+        pw[::7, ::5] = 0.0
+    s = _sensor("pyramid", pupil, pixel_weights=pw)
     frame = s.intensity(truth)
-    got = fwfs_rt.Nope(s, iterations=8, step=step).reconstruct(frame, record=True)
-    ref = reference_nope(s, frame, 8, fixed=None if step == "steepest" else step)
+    got = fwfs_rt.Nope(s, iterations=8, step=step, alpha=alpha).reconstruct(frame, record=True)
+    ref = reference_nope(s, frame, 8, alpha=alpha, fixed=None if step == "steepest" else step)
     assert got.iterations == 8 and got.status == "completed"
     for k in range(8):
         np.testing.assert_allclose(got.history[k], ref[k], rtol=0, atol=1e-12)

@@ -15,11 +15,13 @@ SMALL = Telescope(diameter=4.0, subapertures=8, os=4)
 def test_short_loop_converges_and_strehl_matches_marechal():
     res = closed_loop(telescope=SMALL, steps=80, settle=30, seed=2)
     tail = res.residual_rms[-30:].mean()
-    assert tail < 0.5 * res.open_loop_rms[-30:].mean(), (tail, res.open_loop_rms.mean())
-    # residual variance below ~1 rad^2: the Marechal approximation holds; the long
-    # exposure also carries the residual's slow wander, hence 0.1 in Strehl
-    assert tail < 1.0
-    assert abs(res.strehl - res.marechal) < 0.1, (res.strehl, res.marechal)
+    # measured: the loop leaves 0.078 of the open-loop rms (0.30 rad, K band); one seed,
+    # so the bounds leave about 2x (0.15) and 1.5x (0.45 rad) for other screen draws
+    assert tail < 0.15 * res.open_loop_rms[-30:].mean(), (tail, res.open_loop_rms.mean())
+    assert tail < 0.45
+    # residual variance ~0.1 rad^2: the Marechal approximation holds; measured Strehl
+    # 0.903 against Marechal 0.900 (the long exposure also carries slow wander)
+    assert abs(res.strehl - res.marechal) < 0.02, (res.strehl, res.marechal)
     assert set(res.seconds) == {"atmosphere", "truth sensor", "reconstruction", "mirror", "science"}
     assert np.all(np.isfinite(res.short_strehl)) and res.short_strehl.max() <= 1.0 + 1e-9
     assert res.nope is None
@@ -48,13 +50,14 @@ def test_paired_runs_repeat_and_nope_reports_its_work():
 
 def test_other_catalogue_sensors_close_the_loop():
     # the MVM takes any sensor: a cone (full-frame signal) closes the loop like the pyramid
+    # measured residual / open loop: cone 0.20, slopes MVM 0.17
     res = closed_loop(LoopSystem(SMALL, sensor="cone"), "mvm", steps=60, settle=20, seed=3)
-    assert res.residual_rms[-20:].mean() < 0.5 * res.open_loop_rms[-20:].mean()
+    assert res.residual_rms[-20:].mean() < 0.3 * res.open_loop_rms[-20:].mean()
     assert res.parameters["sensor"] == "cone"
     with pytest.raises(ValueError, match="sensor"):
         LoopSystem(SMALL, sensor="shack_hartmann")
     slopes = closed_loop(LoopSystem(SMALL, mvm_signal="slopes"), "mvm", steps=60, settle=20, seed=3)
-    assert slopes.residual_rms[-20:].mean() < 0.5 * slopes.open_loop_rms[-20:].mean()
+    assert slopes.residual_rms[-20:].mean() < 0.25 * slopes.open_loop_rms[-20:].mean()
     assert slopes.parameters["mvm_signal"] == "slopes"
     with pytest.raises(ValueError, match="mvm_signal"):
         LoopSystem(SMALL, mvm_signal="pixels")
@@ -82,31 +85,33 @@ def e2e():
 def test_e2e_loops_converge(e2e):
     # every loop closes where the pyramid stays near its linear range (K sensing, or the
     # weakest turbulence); R sensing at 9.7 cm is the regime where the linear loops do not
-    # (paper sec. 4.2), checked by the claims test below
+    # (paper sec. 4.2), checked by the claims test below; measured: at most 0.33 of the
+    # open-loop rms over these 32 loops
     for r in e2e.runs:
         if r["band"] == "K" or r["r0"] > 0.2:
-            assert r["residual_rms"] < 0.5 * r["open_loop_rms"], r
+            assert r["residual_rms"] < 0.45 * r["open_loop_rms"], r
     assert {r["reconstructor"] for r in e2e.runs} == {"mvm", MVM_PER_R0, "pcured", "pcured+nope", "mvm+nope"}
     assert len(e2e.runs) == 2 * 2 * 2 * 5
 
 
 def test_e2e_shows_the_papers_claims(e2e):
     # R band, 9.7 cm: NOPE seeded by either linear reconstructor beats it on every seed
-    for seed_kind in ("mvm", "pcured"):
+    # (measured +0.13..+0.17 over the MVM, +0.34..+0.35 over PCuReD)
+    for seed_kind, least in (("mvm", 0.08), ("pcured", 0.2)):
         gain = e2e.strehl("R", 0.097, seed_kind + "+nope") - e2e.strehl("R", 0.097, seed_kind)
-        assert np.all(gain > 0), (seed_kind, gain)
+        assert np.all(gain > least), (seed_kind, gain)
     # ... and beats the MVM with its gain retuned at that r0
     assert np.all(e2e.strehl("R", 0.097, "mvm+nope") > e2e.strehl("R", 0.097, MVM_PER_R0))
     # the gain grows as r0 falls
     def mean_gain(r0):
         return np.mean(e2e.strehl("R", r0, "mvm+nope") - e2e.strehl("R", r0, "mvm"))
-    assert mean_gain(0.097) > mean_gain(0.234)
-    # K band: the MVM is good, NOPE adds next to nothing: within 0.04 in Strehl of the
-    # MVM (the spread of one reconstructor over these two seeds is up to ~0.08 at R band),
-    # against a gain of several tenths at R band and 9.7 cm
+    assert mean_gain(0.097) > 3 * mean_gain(0.234)     # measured 0.146 against 0.029
+    # K band: the MVM is good, NOPE adds next to nothing: within 0.03 in Strehl of the
+    # MVM (measured -0.014..-0.023 on this small telescope), against a gain of several
+    # tenths at R band and 9.7 cm
     for r0 in (0.234, 0.097):
         d = e2e.strehl("K", r0, "mvm+nope") - e2e.strehl("K", r0, "mvm")
-        assert np.all(np.abs(d) < 0.04), (r0, d)
+        assert np.all(np.abs(d) < 0.03), (r0, d)
 
 
 def test_e2e_outputs(e2e, tmp_path):
@@ -176,9 +181,10 @@ def test_loop_command_runs_nope_and_checks_its_options(tmp_path, capsys):
 
 def test_oversampled_nope_removes_the_model_mismatch():
     # frames of the truth optics (noise-free) for a 1 rad rms mirror shape: NOPE on the
-    # detector-sampled model is limited by its mismatch (measured ~0.41 relative error
-    # with the prior, 0.46 without), NOPE in command space on the truth's own
-    # oversampling converges towards the truth (measured 0.07 after 30 iterations)
+    # detector-sampled model is limited by its mismatch (measured 0.41 relative error
+    # with the prior), NOPE in command space on the truth's own oversampling converges
+    # towards the truth (measured 0.075 after 30 iterations; noise-free and seeded, so
+    # the bound 0.1 only leaves room for rounding and a change of the plans)
     from fwfs_rt.sim.atmosphere import von_karman_phase
     from fwfs_rt.reconstructors import OversampledNope
 
@@ -195,7 +201,7 @@ def test_oversampled_nope_removes_the_model_mismatch():
     e_fine = error(fine.reconstruct(frame))
     e_model = error(fwfs_rt.NopeReconstructor(mvm, iterations=30, prior=0.3).reconstruct(frame))
     assert fine.last_status == "completed" and fine.last_iterations == 30
-    assert e_fine < 0.15 and e_fine < 0.3 * e_model, (e_fine, e_model)
+    assert e_fine < 0.1 and e_fine < 0.25 * e_model, (e_fine, e_model)
     bad = frame.copy()
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="frame"):     # the MVM seed rejects it first
@@ -215,8 +221,10 @@ def test_warm_restart_follows_the_mirror():
     warm = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), warm_after=5, **kw)
     assert seeded.nope["starts"] == {"seed": 40}
     assert warm.nope["starts"] == {"seed": 5, "warm": 35} and warm.parameters["warm_after"] == 5
-    assert abs(warm.strehl - seeded.strehl) < 0.01, (warm.strehl, seeded.strehl)
-    assert warm.residual_rms[-10:].mean() < 0.3 * warm.open_loop_rms[-10:].mean()
+    # measured: equal Strehl to 1e-6 (a frozen, noise-free atmosphere: both starts lead to
+    # the same fixed point), residual 0.27 of the open loop
+    assert abs(warm.strehl - seeded.strehl) < 1e-3, (warm.strehl, seeded.strehl)
+    assert warm.residual_rms[-10:].mean() < 0.35 * warm.open_loop_rms[-10:].mean()
     # the former form, a reconstructor carrying warm_after, still works and warns
     with pytest.warns(DeprecationWarning, match="warm_after"):
         recon = system.reconstructor("mvm+nope", iterations=5, prior=0.3, warm_after=5)

@@ -26,12 +26,13 @@ def test_truth_is_close_to_but_not_the_detector_model():
     m = model.intensity(np.zeros((N, N)))
     # flux in model units, to the discretisation of the two disc pupils (~2 %)
     assert t.sum() == pytest.approx(m.sum(), rel=0.05)
-    # SPEC section 6 measured ~15 % between the two flat frames at 16 pixels across
+    # measured: the two flat frames differ by 23 % at 8 pixels across (18 % at 16): the
+    # mismatch NOPE on the detector model lives with; a band of +-30 % around it
     diff = np.linalg.norm(t - m) / np.linalg.norm(m)
-    assert 0.03 < diff < 0.5, diff
-    # the light still falls in the model's pupil images
+    assert 0.16 < diff < 0.30, diff
+    # the light still falls in the model's pupil images (measured 62 % of it)
     im = model.images
-    assert sum(t[sl].sum() for sl in im.slices()) > 0.4 * t.sum()
+    assert sum(t[sl].sum() for sl in im.slices()) > 0.55 * t.sum()
 
 
 def test_detector_noise_statistics():

@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 
-__all__ = ["EXTRAS", "require", "available"]
+__all__ = ["EXTRAS", "require", "available", "progress_bar"]
 
 #: The module each extra provides, by extra.
 EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",)}
@@ -37,3 +37,8 @@ def require(module: str, extra: str, what: str):
         raise ImportError(f"{what} needs {module}, which is not installed: install the "
                           f"'{extra}' extra (pip install 'fwfs_rt[{extra}]') or "
                           f"'fwfs_rt[all]'") from e
+
+
+def progress_bar(**kw):
+    """A tqdm progress bar (the ``sim`` extra) with the keywords `kw`."""
+    return require("tqdm", "sim", "progress bars").tqdm(**kw)

@@ -97,7 +97,9 @@ def _add_nonlinear(subparsers) -> None:
 
 
 def _add_loop(subparsers) -> None:
-    from .sim.loop import BANDS, RECONSTRUCTORS
+    from .sim.loop import BANDS, RECONSTRUCTORS, LoopConfig
+
+    d = LoopConfig   # the one table of a loop's defaults
 
     p = subparsers.add_parser(
         "loop", help="one closed AO loop (pyramid; MVM, PCuReD, or NOPE seeded by either)",
@@ -121,24 +123,24 @@ def _add_loop(subparsers) -> None:
     p.add_argument("--signal", choices=("full-frame", "slopes"), default="full-frame",
                    help="the MVM's signal (default: %(default)s)")
     p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
-    p.add_argument("--r0", type=float, default=0.15, help="Fried parameter at 500 nm [m] (default: %(default)g)")
+    p.add_argument("--r0", type=float, default=d.r0, help="Fried parameter at 500 nm [m] (default: %(default)g)")
     p.add_argument("--layers", type=int, default=3,
                    help="frozen-flow layers: 1 (ground only) to 3 (default: %(default)s)")
     p.add_argument("--reconstructor", choices=RECONSTRUCTORS, default="mvm",
                    help="reconstructor (default: %(default)s)")
-    p.add_argument("--iterations", type=int, default=5, help="NOPE iterations per frame (default: %(default)s)")
-    p.add_argument("--prior", type=float, default=0.3,
+    p.add_argument("--iterations", type=int, default=d.iterations, help="NOPE iterations per frame (default: %(default)s)")
+    p.add_argument("--prior", type=float, default=d.prior,
                    help="weight of the Laplacian prior of NOPE's commands fit (default: %(default)g)")
     p.add_argument("--warm-after", type=int, default=None, metavar="K",
                    help="NOPE reconstructors: warm restart from frame K on (default: the seed "
                         "starts every frame; see the README for when a warm restart diverges)")
-    p.add_argument("--regularisation", type=float, default=1e-2,
+    p.add_argument("--regularisation", type=float, default=d.regularisation,
                    help="MVM's Laplacian regularisation (default: %(default)g)")
-    p.add_argument("--gain", type=float, default=0.2, help="integrator gain (default: %(default)g)")
-    p.add_argument("--steps", type=int, default=200, help="time steps [ms] (default: %(default)s)")
-    p.add_argument("--settle", type=int, default=50, help="steps before the long exposure (default: %(default)s)")
-    p.add_argument("--photons", type=float, default=1e4, help="photons per pupil pixel and frame (default: %(default)g)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the atmosphere and noise (default: %(default)s)")
+    p.add_argument("--gain", type=float, default=d.gain, help="integrator gain (default: %(default)g)")
+    p.add_argument("--steps", type=int, default=d.steps, help="time steps [ms] (default: %(default)s)")
+    p.add_argument("--settle", type=int, default=d.settle, help="steps before the long exposure (default: %(default)s)")
+    p.add_argument("--photons", type=float, default=d.photons, help="photons per pupil pixel and frame (default: %(default)g)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the atmosphere and noise (default: %(default)s)")
     p.add_argument("--json", type=pathlib.Path, help="where to write the JSON (default: <output>/loop.json)")
     _add_output(p)
     p.set_defaults(func=_cmd_loop, parser=p)
@@ -423,4 +425,10 @@ def main(argv: list[str] | None = None) -> int:
     Invalid arguments raise SystemExit(2) after printing the usage and the error."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args, args.parser)
+    try:
+        return args.func(args, args.parser)
+    except ImportError as e:           # an optional extra is missing: say which
+        if "fwfs_rt[" not in str(e):
+            raise
+        print(f"{PROG} {args.command}: error: {e}", file=sys.stderr)
+        return 1

@@ -1,4 +1,4 @@
-"""The catalogue of Fourier-type focal-plane masks (SPEC section 2).
+"""The catalogue of Fourier-type focal-plane masks (docs/spec.md section 2).
 
 Every factory returns a :class:`MaskSet`: the complex mask array(s) on the `N x N`
 focal grid in **centred order** (zero frequency at index ``N//2``), the channel

@@ -1,4 +1,4 @@
-"""The deformable mirror in Fried geometry (SPEC section 5), from the C++ core.
+"""The deformable mirror in Fried geometry (docs/spec.md section 5), from the C++ core.
 
 ``n x n`` subapertures span the pupil's bounding box on its grid (pitch = box/n
 pixels); ``(n+1) x (n+1)`` actuators sit at the subaperture corners, the active ones

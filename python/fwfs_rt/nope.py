@@ -1,4 +1,4 @@
-"""NOPE: the non-linear reconstructor for any Fourier-type sensor (paper eq. n2, SPEC
+"""NOPE: the non-linear reconstructor for any Fourier-type sensor (paper eq. n2, docs/spec.md
 section 4).
 
     psi_k   = phi_k + (k-1)/(k+alpha-1) (phi_k - phi_{k-1})          alpha >= 3
@@ -154,7 +154,7 @@ class Nope:
         self._core.reset()
 
     def normalise(self, frame) -> np.ndarray:
-        """Scale a background-subtracted frame to the model's flux (SPEC section 1): the
+        """Scale a background-subtracted frame to the model's flux (docs/spec.md section 1): the
         flux of the flat-wavefront model frame, over the pixels with non-zero weight."""
         s = self._sensor
         f = real_array("frame", frame, (s.N, s.N), np.float64)

@@ -1,5 +1,5 @@
 """Figures, drawn headless: a :class:`matplotlib.figure.Figure` on the Agg canvas, so
-nothing needs a display or pyplot's global state."""
+nothing needs a display or pyplot's global state (the ``plots`` extra: matplotlib)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,14 @@ import pathlib
 from collections.abc import Mapping
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.patches import Circle
+
+from ._extras import require
+
+require("matplotlib", "plots", "fwfs_rt.plots (every figure)")
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
 
 from ._checks import integer, real_number
 from .masks import MaskSet

@@ -1,4 +1,4 @@
-"""The Fourier-type sensor model: intensity, derivative and adjoint (SPEC sections 1, 3).
+"""The Fourier-type sensor model: intensity, derivative and adjoint (docs/spec.md sections 1, 3).
 
     u = chi exp(-i phi),  A_c = F^-1(M_c . F(u))
     I(phi)      = sum_c w_c |A_c|^2
@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _core
 from ._checks import integer, out_array, real_array
+from ._extras import require
 from .masks import MaskSet, custom
 
 __all__ = ["Sensor", "SensorImages"]
@@ -65,7 +66,8 @@ class Sensor:
         ``"patient"`` or ``"exhaustive"``. wisdom_file: FFTW wisdom read before and
         written after planning.
     backend: ``"cpp"`` (the real-time C++ core) or ``"taichi"`` (the Taichi prototype in
-        ``taichi_kernels``, FFTs by numpy; planner, wisdom_file and prune do not apply).
+        ``taichi_kernels``, the ``taichi`` extra; planner, wisdom_file and prune do not
+        apply).
     prune: transform pupil-supported fields with pruned FFTs (only the pupil's columns
         in the first pass; only its rows in the adjoint's last pass). Same results to
         rounding; off gives the plain full transforms.
@@ -111,6 +113,7 @@ class Sensor:
             self._core = cls(self._pupil, mask_set.fft_order(), list(mask_set.weights), pw,
                              threads, planner, wisdom_file or "", bool(prune))
         elif backend == "taichi":
+            require("taichi", "taichi", "Sensor(backend='taichi') (the Taichi prototype)")
             from taichi_kernels.sensor import TaichiSensorCore
 
             self._core = TaichiSensorCore(self._pupil, mask_set.fft_order(), mask_set.weights, pw,
@@ -251,7 +254,7 @@ class Sensor:
                             shape=(g.rows, g.cols), pupil_corner=tuple(g.pupil_corner))
 
     def slopes(self, frame, out=None) -> tuple[np.ndarray, np.ndarray]:
-        """Pupils-only slope maps ``(sx, sy)`` of a frame (SPEC section 5).
+        """Pupils-only slope maps ``(sx, sy)`` of a frame (docs/spec.md section 5).
 
         ``sx = sum_i slope_x[i] I_i / m`` over the pupil images ``I_i`` (for the pyramid:
         right images minus left images), ``m`` the frame's mean pupil intensity (mean over

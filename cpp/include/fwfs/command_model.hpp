@@ -1,5 +1,5 @@
 // fwfs/command_model.hpp -- the command-space oversampled model: NOPE's forward model
-// with the mirror commands as its unknowns (SPEC section 4, "NOPE over any forward
+// with the mirror commands as its unknowns (docs/spec.md section 4, "NOPE over any forward
 // model").
 //
 // The optics are evaluated on an m-times finer pupil grid with the same focal sampling

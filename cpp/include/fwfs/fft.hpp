@@ -37,7 +37,7 @@ struct FftOptions {
   int threads = 1;                      ///< FFTW threads per transform [count, >= 1]
   Planner planner = Planner::Measure;   ///< planning effort
   std::string wisdom_file;              ///< wisdom read before and written after planning; "" = none
-  bool prune = true;                    ///< pruned transforms of pupil-supported fields (SPEC section 7)
+  bool prune = true;                    ///< pruned transforms of pupil-supported fields (docs/spec.md section 7)
 };
 
 namespace detail {
@@ -275,7 +275,7 @@ class Fft2 {
 };
 
 /// The 2-D transforms of a field supported on a box (rows [r0, r1), columns
-/// [c0, c1)) of an n x n grid, pruned (SPEC section 7): forward() of such a field runs
+/// [c0, c1)) of an n x n grid, pruned (docs/spec.md section 7): forward() of such a field runs
 /// the column transforms of the box's columns only, then every row; backward_rows()
 /// runs every column, then only the rows of the box, so its result is right on those
 /// rows alone. Equal to the full transform to rounding (tests compare both paths).

@@ -1,5 +1,5 @@
 // fwfs/geometry.hpp -- where the pupil images of a separated-image sensor lie on the
-// detector, and the pupils-only slope maps of a frame (SPEC section 5).
+// detector, and the pupils-only slope maps of a frame (docs/spec.md section 5).
 #pragma once
 
 #include <cmath>

@@ -1,4 +1,4 @@
-// fwfs/masks.hpp -- the catalogue of Fourier-type focal-plane masks (SPEC section 2).
+// fwfs/masks.hpp -- the catalogue of Fourier-type focal-plane masks (docs/spec.md section 2).
 //
 // A mask is a complex transmission M(kx, ky) evaluated at a focal-plane frequency
 // (kx, ky) [focal pixels]; on the N x N grid the integer frequencies are numpy's
@@ -9,7 +9,7 @@
 // separated images. A MaskSet is the same set sampled on a grid (what a Sensor takes;
 // Python's fwfs_rt.MaskSet is the same concept, in centred order).
 //
-// Masks are kept as functions of continuous frequency so that modulation (SPEC
+// Masks are kept as functions of continuous frequency so that modulation (docs/spec.md
 // section 1) can evaluate M(k + k_m) at non-integer shifts: sample() turns a MaskSpec
 // into a MaskSet on the grid, expanding a circular modulation of radius r [focal
 // pixels] and n_m points into n_m copies of every channel with weight w_c / n_m.
@@ -51,7 +51,7 @@ struct MaskSpec {
   /// One entry per separated pupil image; empty when the images overlap or are not
   /// pupil-shaped (flattened pyramid, cone, Zernike, iQuad).
   std::vector<ImageOffset> images;
-  /// Slope maps (SPEC section 5): sx = sum_i slope_x[i] I_i / norm, likewise sy.
+  /// Slope maps (docs/spec.md section 5): sx = sum_i slope_x[i] I_i / norm, likewise sy.
   /// Empty when the sensor has no two-axis slope signal.
   std::vector<double> slope_x, slope_y;
 };

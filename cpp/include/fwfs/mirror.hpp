@@ -1,4 +1,4 @@
-// fwfs/mirror.hpp -- a deformable mirror in Fried geometry (SPEC section 5).
+// fwfs/mirror.hpp -- a deformable mirror in Fried geometry (docs/spec.md section 5).
 //
 // n x n subapertures span the pupil's bounding box on an M x M grid (pitch p = box/n
 // pixels); (n+1) x (n+1) actuators sit at the subaperture corners. An actuator is

@@ -1,4 +1,4 @@
-// fwfs/mvm.hpp -- linear reconstruction by a matrix-vector product (SPEC section 5):
+// fwfs/mvm.hpp -- linear reconstruction by a matrix-vector product (docs/spec.md section 5):
 // commands = R (signal(frame) - reference).
 //
 // Signals: full frame, s = frame / sum(frame) over all N x N pixels; or the pupils-only

@@ -1,5 +1,5 @@
 // fwfs/nope.hpp -- NOPE, the non-linear reconstructor: non-linear Landweber iteration
-// with Nesterov acceleration and a steepest-descent step (paper eq. n2, SPEC section 4),
+// with Nesterov acceleration and a steepest-descent step (paper eq. n2, docs/spec.md section 4),
 // written once for any forward model F.
 //
 // Start x_0 = x_{-1} (flat, a given start, or the previous call's result). For
@@ -13,7 +13,7 @@
 // count, or the discrepancy principle ||r_k||_W <= tau delta (tau > 1) with the count as
 // a cap; then psi_k, the point whose residual met the bound, is returned.
 //
-// The model (SPEC section 4, "NOPE over any forward model"). Nope<Model> needs:
+// The model (docs/spec.md section 4, "NOPE over any forward model"). Nope<Model> needs:
 //     using Real = T;                                     // float or double
 //     std::size_t unknowns() const;                       // length of x
 //     std::size_t data_size() const;                      // length of a frame s

@@ -1,5 +1,5 @@
 // fwfs/pcured.hpp -- PCuReD: preprocessed cumulative reconstructor with domain
-// decomposition (Shatokhina, Obereder, Ramlau 2013; SPEC section 5).
+// decomposition (Shatokhina, Obereder, Ramlau 2013; docs/spec.md section 5).
 //
 // Input: the pupils-only slope maps sx, sy of a separated-image sensor on its n x n
 // subaperture grid (one subaperture per pupil pixel of the slope maps), reference

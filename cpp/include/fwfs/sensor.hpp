@@ -1,5 +1,5 @@
 // fwfs/sensor.hpp -- the Fourier-type sensor model, its derivative and adjoint
-// (SPEC sections 1 and 3; paper eqs. i1, n3).
+// (docs/spec.md sections 1 and 3; paper eqs. i1, n3).
 //
 //   u = chi exp(-i phi),  A_c = T_c u,  T_c w = F^-1(M_c . F(w)),
 //   I(phi)        = sum_c w_c |A_c|^2

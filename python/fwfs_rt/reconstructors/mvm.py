@@ -1,4 +1,4 @@
-"""The zonal matrix-vector-multiplication reconstructor (SPEC section 5).
+"""The zonal matrix-vector-multiplication reconstructor (docs/spec.md section 5).
 
 ``MVM`` calibrates a push-pull interaction matrix of the mirror's active actuators on a
 sensor model, forms the Laplacian-regularised reconstructor

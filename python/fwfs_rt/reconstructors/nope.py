@@ -1,5 +1,5 @@
 """NOPE seeded by a linear reconstructor, with mirror commands out ("MVM-NOPE",
-"PCuReD-NOPE"; SPEC sections 4 and 6).
+"PCuReD-NOPE"; docs/spec.md sections 4 and 6).
 
 Per frame: the seed's commands ``c0`` give the start phase ``phi0 = H c0`` (H the
 mirror's influence on the model grid); `iterations` NOPE iterations from ``phi0`` on the
@@ -45,6 +45,20 @@ def laplacian_prior(dm: FriedDM, HtH_trace: float, prior: float):
     return LtL, prior * HtH_trace / float(LtL.diagonal().sum())
 
 
+def seed_arrays(seed) -> dict:
+    """A linear seed's saved arrays, prefixed ``seed_`` to sit beside its owner's."""
+    return dict({f"seed_{k}": v for k, v in seed._arrays().items()}, seed_kind=seed.FILE_KIND)
+
+
+def seed_from_arrays(z: dict, sensor, dm):
+    """The linear seed saved by :func:`seed_arrays`, rebuilt on `sensor` and `dm`."""
+    kinds = {cls.FILE_KIND: cls for cls in (MVM, PCuReD)}
+    cls = kinds.get(str(z.get("seed_kind", "")))
+    if cls is None:
+        raise ValueError(f"path: unknown seed {str(z.get('seed_kind', ''))!r}; expected one of {sorted(kinds)}")
+    return cls._from_arrays({k[5:]: v for k, v in z.items() if k.startswith("seed_")}, sensor, dm)
+
+
 def deprecated_warm_after(warm_after, owner: str):
     """The former `warm_after` argument of the iterative reconstructors: the warm restart
     is the loop's now (``closed_loop(..., warm_after=k)``); kept as a default for it."""
@@ -74,7 +88,6 @@ class NopeReconstructor(Reconstructor):
 
     FILE_KIND = "nope"
     PARTS = ("seed", "nope", "fit")
-    SEEDS = {"mvm": MVM, "pcured": PCuReD}
 
     def __init__(self, seed, iterations: int = DEFAULT_ITERATIONS, prior: float = DEFAULT_PRIOR,
                  alpha: float = 3.0, step="steepest", bands=None, background: float = 0.0,
@@ -136,10 +149,9 @@ class NopeReconstructor(Reconstructor):
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
-        seed = {f"seed_{k}": v for k, v in self.seed._arrays().items()}
         step = self._options["step"]
         bands = self._options["bands"] or []
-        out = dict(seed, seed_kind=self.seed.FILE_KIND, iterations=self.iterations, prior=self.prior,
+        out = dict(seed_arrays(self.seed), iterations=self.iterations, prior=self.prior,
                    alpha=float(self._options["alpha"]), background=self.background,
                    step="steepest" if isinstance(step, str) else float(step))
         if bands:
@@ -149,10 +161,7 @@ class NopeReconstructor(Reconstructor):
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "NopeReconstructor":
-        seed_cls = cls.SEEDS.get(str(z["seed_kind"]))
-        if seed_cls is None:
-            raise ValueError(f"path: unknown seed {str(z['seed_kind'])!r}")
-        seed = seed_cls._from_arrays({k[5:]: v for k, v in z.items() if k.startswith("seed_")}, sensor, dm)
+        seed = seed_from_arrays(z, sensor, dm)
         step = str(z["step"]) if z["step"].dtype.kind in "US" else float(z["step"])
         bands = None
         if "band_filters" in z:

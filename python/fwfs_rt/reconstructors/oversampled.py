@@ -1,8 +1,8 @@
 """NOPE in command space on an oversampled model: a reconstructor without the
-detector-sampled model's mismatch (beyond the paper; SPEC section 4, "NOPE over any
+detector-sampled model's mismatch (beyond the paper; docs/spec.md section 4, "NOPE over any
 forward model").
 
-The detector-sampled model differs from the real optics (SPEC section 6: ~15-20 % on the
+The detector-sampled model differs from the real optics (docs/spec.md section 6: ~15-20 % on the
 flat frame, up to ~34 % on the interaction matrix at 16 pixels across), and that
 mismatch is what limits NOPE in closed loop: its phase must then be fitted to the mirror
 under a prior. Here the model is instead the optics on an `m`-times finer pupil grid
@@ -35,7 +35,7 @@ from ..pupil import disc_pupil
 from ..sensor import Sensor
 from .base import Reconstructor
 from .mvm import MVM
-from .nope import deprecated_warm_after
+from .nope import deprecated_warm_after, seed_arrays, seed_from_arrays
 from .pcured import PCuReD
 
 __all__ = ["OversampledNope"]
@@ -119,18 +119,14 @@ class OversampledNope(Reconstructor):
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
-        seed = {f"seed_{k}": v for k, v in self.seed._arrays().items()}
         ms = self.fine_sensor.mask_set
-        return dict(seed, seed_kind=self.seed.FILE_KIND, m=self.m, iterations=self.iterations,
+        return dict(seed_arrays(self.seed), m=self.m, iterations=self.iterations,
                     prior=self.prior, alpha=self.alpha, fine_masks=np.stack(ms.masks),
                     fine_weights=ms.weights, fine_name=ms.name)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "OversampledNope":
-        seed_cls = {"mvm": MVM, "pcured": PCuReD}.get(str(z["seed_kind"]))
-        if seed_cls is None:
-            raise ValueError(f"path: unknown seed {str(z['seed_kind'])!r}")
-        seed = seed_cls._from_arrays({k[5:]: v for k, v in z.items() if k.startswith("seed_")}, sensor, dm)
+        seed = seed_from_arrays(z, sensor, dm)
         ms = MaskSet(tuple(z["fine_masks"]), z["fine_weights"], name=str(z["fine_name"]))
         return cls(seed, ms, m=int(z["m"]), iterations=int(z["iterations"]), prior=float(z["prior"]),
                    alpha=float(z["alpha"]))

@@ -1,4 +1,4 @@
-"""PCuReD: pyramid slopes -> Shack-Hartmann-like Fried differences -> CuReD (SPEC
+"""PCuReD: pyramid slopes -> Shack-Hartmann-like Fried differences -> CuReD (docs/spec.md
 section 5); the derivation of its preprocessing kernel is in :class:`PCuReD`'s docstring.
 
 The C++ core (``cpp/include/fwfs/pcured.hpp``) runs the preprocessing and the CuReD

@@ -1,4 +1,4 @@
-"""The validation simulator (SPEC section 6), Python on top of the core (the ``sim``
+"""The validation simulator (docs/spec.md section 6), Python on top of the core (the ``sim``
 extra: aotools, tqdm):
 
 - :mod:`~fwfs_rt.sim.atmosphere`: von Karman phase screens and the multi-layer

@@ -1,11 +1,11 @@
-"""The atmosphere (SPEC section 6): von Karman phase screens and a multi-layer
+"""The atmosphere (docs/spec.md section 6): von Karman phase screens and a multi-layer
 frozen-flow atmosphere, on top of the maintained phase-screen library aotools (the
 ``sim`` extra).
 
 :func:`von_karman_phase` draws one piston-free screen on a detector-sampled grid (the
 demo, the studies, calibration phases). :class:`FrozenFlowAtmosphere` is the closed
 loop's: each layer is an infinite phase screen from aotools (``PhaseScreenKolmogorov``, whose
-statistics follow the von Karman structure function with outer scale L0; SPEC section
+statistics follow the von Karman structure function with outer scale L0; docs/spec.md section
 6 measured it within -7..+12 % of theory) generated at 500 nm with the layer's Fried
 parameter ``r0_i = r0 f_i^(-3/5)`` (the fractions f_i of the turbulence add up in
 r0^(-5/3)). A layer moving at speed v [m/s] in direction theta [deg, counter-clockwise

@@ -1,4 +1,4 @@
-"""The paper's end-to-end experiment (sec. 4.2, SPEC section 6): long-exposure K-band
+"""The paper's end-to-end experiment (sec. 4.2, docs/spec.md section 6): long-exposure K-band
 Strehl against r0 for K- and R-band sensing, with the MVM, PCuReD, PCuReD+NOPE and
 MVM+NOPE, several seeds shared by all reconstructors, and a tuning procedure run on a
 seed that the table does not use.
@@ -34,12 +34,15 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from .._extras import progress_bar
 from .loop import BANDS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
 
 __all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0"]
 
 #: The paper's r0 values [m at 500 nm].
 R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
+
+
 def per_r0(kind: str) -> str:
     """The table's name of a reconstructor whose gain is retuned at each r0."""
     return f"{kind} (per-r0 gain)"
@@ -206,9 +209,7 @@ def _map(tasks, progress, label, executor):
         return []
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), desc=label, unit="loop")
+        bar = progress_bar(total=len(tasks), desc=label, unit="loop")
     out = []
     if executor is None:
         for t in tasks:

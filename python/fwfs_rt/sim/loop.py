@@ -1,4 +1,4 @@
-"""The closed AO loop (SPEC section 6): frozen-flow atmosphere, the truth sensor on a finer
+"""The closed AO loop (docs/spec.md section 6): frozen-flow atmosphere, the truth sensor on a finer
 grid, a reconstructor on the detector-sampled model, a Fried mirror, an integrator with a
 2-frame delay at 1 kHz, and the science metrics.
 
@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import masks as masks_mod
 from .._checks import integer, real_number
+from .._extras import progress_bar
 from ..metrics import piston_free
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
@@ -119,7 +120,7 @@ class LoopConfig:
 
 def fft_size(n: int) -> int:
     """The smallest integer >= n whose only prime factors are 2, 3, 5 and 7 (FFT-friendly
-    sizes: SPEC section 7 measured a 740^2 FFT at ~10 ms, a 768^2 one at a fraction)."""
+    sizes: docs/spec.md section 7 measured a 740^2 FFT at ~10 ms, a 768^2 one at a fraction)."""
     m = max(1, int(n))
     while True:
         k = m
@@ -406,10 +407,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     last_applied = np.zeros_like(commands)
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc=f"loop {kind} r0={atmosphere.r0 * 100:.1f} cm", unit="step",
-                   leave=False)
+        bar = progress_bar(total=steps, desc=f"loop {kind} r0={atmosphere.r0 * 100:.1f} cm", unit="step",
+                           leave=False)
     for t in range(steps):
         tick = [time.perf_counter()]
         atmosphere.step()

@@ -1,4 +1,4 @@
-"""The truth sensor of the simulator (SPEC section 6): the same optics on a finer pupil
+"""The truth sensor of the simulator (docs/spec.md section 6): the same optics on a finer pupil
 grid, binned to the detector, with photon noise, read noise and background.
 
 The truth is the core's own :class:`fwfs_rt.Sensor` on an ``os N`` grid with an ``os D``

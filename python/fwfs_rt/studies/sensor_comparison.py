@@ -1,4 +1,4 @@
-"""The paper's sensor comparison (sec. 4.1, SPEC section 6 item 1): every catalogue sensor,
+"""The paper's sensor comparison (sec. 4.1, docs/spec.md section 6 item 1): every catalogue sensor,
 one von Karman phase in the linear regime, NOPE from flat, noise-free and with photon
 noise; relative RMS wavefront error (piston removed) against iteration.
 

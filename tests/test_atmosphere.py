@@ -1,10 +1,12 @@
-"""The frozen-flow atmosphere: structure function against von Karman theory, frozen
-flow, wavelength scaling, layer fractions, bad input."""
+"""The atmosphere (fwfs_rt.sim.atmosphere): the von Karman phase screens and the
+frozen-flow atmosphere: structure function against von Karman theory, frozen flow,
+wavelength scaling, layer fractions, seeds, piston, rms and r0 scaling, bad input."""
 
 import numpy as np
 import pytest
 
-from fwfs_rt.sim.atmosphere import FrozenFlowAtmosphere, Layer, von_karman_structure_function
+import fwfs_rt
+from fwfs_rt.sim.atmosphere import FrozenFlowAtmosphere, Layer, von_karman_phase, von_karman_structure_function
 
 M, SCALE, R0, L0 = 64, 0.125, 0.15, 25.0
 
@@ -28,7 +30,7 @@ def test_theory_tends_to_kolmogorov_with_the_outer_scale_correction():
 
 @pytest.mark.parametrize("layers", [[Layer()], [Layer(0.5, 10, 0), Layer(0.5, 5, 90)]])
 def test_structure_function_matches_von_karman(layers):
-    # 12 independent screens; SPEC section 6 measured this generator within -7..+12 % of
+    # 12 independent screens; docs/spec.md section 6 measured this generator within -7..+12 % of
     # theory, and 12 screens of 64 x 64 leave a few % of sampling noise: 20 % bounds it
     phases = [FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=layers, seed=s).phase() for s in range(12)]
     for r in (1, 2, 4, 8, 16):
@@ -107,3 +109,89 @@ def test_bad_input():
         FrozenFlowAtmosphere(M, SCALE, R0, layers=[Layer(0.0)])
     with pytest.raises(ValueError, match="wavelength"):
         FrozenFlowAtmosphere(M, SCALE, R0).phase(0.0)
+
+
+# ---- von_karman_phase -------------------------------------------------------------------
+
+N_VK, D_VK = 64, 16
+
+
+@pytest.fixture(scope="module")
+def on():
+    return fwfs_rt.disc_pupil(N_VK, D_VK) > 0
+
+
+def test_von_karman_deterministic_for_a_seed():
+    a = von_karman_phase(N_VK, D_VK, seed=3)
+    b = von_karman_phase(N_VK, D_VK, seed=3)
+    assert a.dtype == np.float64 and a.shape == (N_VK, N_VK) and a.flags.c_contiguous
+    assert np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
+    c = von_karman_phase(N_VK, D_VK, seed=4)
+    assert not np.allclose(a, c)
+
+
+def test_von_karman_piston_free(on):
+    for seed in (0, 1, 2):
+        phi = von_karman_phase(N_VK, D_VK, seed=seed)
+        rms = np.sqrt(np.mean(phi[on] ** 2))
+        assert rms > 0
+        assert abs(phi[on].mean()) <= 1e-12 * rms
+
+
+@pytest.mark.parametrize("rms", [1e-3, 0.7, 2.5])
+def test_von_karman_rms_scaled(on, rms):
+    phi = von_karman_phase(N_VK, D_VK, rms=rms, seed=5)
+    assert np.sqrt(np.mean(phi[on] ** 2)) == pytest.approx(rms, rel=1e-12)
+    assert abs(phi[on].mean()) <= 1e-12 * rms
+    # scaling does not change the shape of the screen
+    raw = von_karman_phase(N_VK, D_VK, seed=5)
+    np.testing.assert_allclose(phi, raw * (rms / np.sqrt(np.mean(raw[on] ** 2))), rtol=1e-12,
+                               atol=1e-15)
+
+
+def test_von_karman_rms_zero_is_flat():
+    assert not np.any(von_karman_phase(N_VK, D_VK, rms=0.0))
+
+
+def test_von_karman_strength_follows_r0(on):
+    # the same seed: the screen scales as r0^(-5/6)
+    a = von_karman_phase(N_VK, D_VK, r0=0.1, seed=6)
+    b = von_karman_phase(N_VK, D_VK, r0=0.2, seed=6)
+    ratio = np.sqrt(np.mean(a[on] ** 2) / np.mean(b[on] ** 2))
+    assert ratio == pytest.approx(2 ** (5 / 6), rel=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"r0": 0.0}, "r0"), ({"r0": -0.1}, "r0"), ({"r0": float("nan")}, "r0"),
+    ({"r0": "0.15"}, "r0"), ({"L0": 0.0}, "L0"), ({"telescope_diameter": -8.0},
+                                                  "telescope_diameter"),
+    ({"rms": -1.0}, "rms"), ({"rms": float("inf")}, "rms"), ({"seed": -1}, "seed"),
+    ({"seed": 1.5}, "seed"),
+])
+def test_von_karman_bad_keywords(kwargs, name):
+    with pytest.raises(ValueError, match=f"^{name}:"):
+        von_karman_phase(N_VK, D_VK, **kwargs)
+
+
+@pytest.mark.parametrize("N, D, name", [
+    (1, 1, "N"), (0, 1, "N"), (64.0, 16, "N"), ("64", 16, "N"), (True, 1, "N"),
+    (64, 0, "D"), (64, 65, "D"), (64, -4, "D"), (64, float("nan"), "D"),
+])
+def test_von_karman_bad_grid(N, D, name):
+    with pytest.raises(ValueError, match=f"^{name}:"):
+        von_karman_phase(N, D)
+
+
+@pytest.mark.parametrize("module, name, new", [
+    ("fwfs_rt.atmosphere", "von_karman_phase", "fwfs_rt.sim.atmosphere"),
+    ("fwfs_rt.sim.oversampled", "OversampledNope", "fwfs_rt.reconstructors"),
+])
+def test_former_modules_still_work_and_warn(module, name, new):
+    import importlib
+    import sys
+
+    sys.modules.pop(module, None)
+    with pytest.warns(DeprecationWarning, match=new):
+        old = importlib.import_module(module)
+    assert getattr(old, name) is getattr(importlib.import_module(new), name)
