@@ -536,6 +536,216 @@ void bind_fft(py::module_& m, const char* name) {
            "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
 }
 
+// ---- the real-time pipeline ------------------------------------------------------------
+
+/// A numpy array of exactly `count` values (any shape) copied into a vector.
+template <class E>
+std::vector<E> values(const py::dict& d, const char* key, std::size_t count) {
+  const auto a = py::array_t<E, py::array::c_style | py::array::forcecast>::ensure(d[key]);
+  if (!a) throw std::invalid_argument(std::string(key) + ": expected a numeric array");
+  if (static_cast<std::size_t>(a.size()) != count)
+    throw std::invalid_argument(std::string(key) + ": expected " + std::to_string(count) + " values, got " +
+                                std::to_string(a.size()));
+  return {a.data(), a.data() + a.size()};
+}
+
+/// The same, of whatever size the array has (sizes checked by the pipeline).
+template <class E>
+std::vector<E> values(const py::dict& d, const char* key) {
+  const auto a = py::array_t<E, py::array::c_style | py::array::forcecast>::ensure(d[key]);
+  if (!a) throw std::invalid_argument(std::string(key) + ": expected a numeric array");
+  return {a.data(), a.data() + a.size()};
+}
+
+/// fwfs::Calibration<T> from the core form of a calibration (fwfs_rt.pipeline builds it):
+/// masks in FFT order, every array as numpy, options and fft as dicts.
+template <class T>
+fwfs::Calibration<T> calibration_from(const py::dict& d) {
+  fwfs::Calibration<T> c;
+  c.n = d["n"].cast<int>();
+  if (c.n < 2) throw std::invalid_argument("n: must be >= 2");
+  const std::size_t nn = static_cast<std::size_t>(c.n) * c.n;
+  c.pupil = values<double>(d, "pupil", nn);
+  c.masks.n = c.n;
+  for (const auto& m : d["masks"].cast<std::vector<CArr>>()) c.masks.masks.push_back(to_vector(m, c.n, "masks"));
+  c.masks.weights = d["weights"].cast<std::vector<double>>();
+  c.masks.name = d["mask_name"].cast<std::string>();
+  for (auto [dy, dx] : d["images"].cast<std::vector<std::pair<double, double>>>()) c.masks.images.push_back({dy, dx});
+  c.masks.slope_x = d["slope_x"].cast<std::vector<double>>();
+  c.masks.slope_y = d["slope_y"].cast<std::vector<double>>();
+  const py::dict fft = d["fft"].cast<py::dict>();
+  c.fft.threads = fft["threads"].cast<int>();
+  c.fft.planner = planner_from(fft["planner"].cast<std::string>());
+  c.subapertures = d["subapertures"].cast<int>();
+  c.mirror.active = d["active"].cast<std::vector<int>>();
+  const auto influence = d["influence"].cast<std::string>();
+  if (influence == "bilinear")
+    c.mirror.influence = fwfs::Influence::Bilinear;
+  else if (influence == "gaussian")
+    c.mirror.influence = fwfs::Influence::Gaussian;
+  else
+    throw std::invalid_argument("influence: expected 'bilinear' or 'gaussian', got '" + influence + "'");
+  c.mirror.coupling = d["coupling"].cast<double>();
+  c.mirror.regularisation = d["mirror_regularisation"].cast<double>();
+  if (!d["background"].is_none()) c.background = values<double>(d, "background", nn);
+  if (!d["flat"].is_none()) c.flat = values<double>(d, "flat", nn);
+  if (!d["bad_pixels"].is_none()) c.bad_pixels = values<std::uint8_t>(d, "bad_pixels", nn);
+  const auto seed = d["seed"].cast<std::string>();
+  if (seed == "mvm")
+    c.seed = fwfs::SeedKind::MvmFullFrame;
+  else if (seed == "mvm-slopes")
+    c.seed = fwfs::SeedKind::MvmSlopes;
+  else if (seed == "pcured")
+    c.seed = fwfs::SeedKind::PCuReD;
+  else
+    throw std::invalid_argument("seed: expected 'mvm', 'mvm-slopes' or 'pcured', got '" + seed + "'");
+  if (c.seed == fwfs::SeedKind::PCuReD) {
+    c.taps_x = d["taps_x"].cast<std::vector<double>>();
+    c.taps_y = d["taps_y"].cast<std::vector<double>>();
+    c.reference_x = values<T>(d, "reference_x");
+    c.reference_y = values<T>(d, "reference_y");
+    c.domains = d["domains"].cast<int>();
+  } else {
+    c.R = values<T>(d, "R");
+    c.reference = values<T>(d, "reference");
+  }
+  const py::dict o = d["options"].cast<py::dict>();
+  c.options.iterations = o["iterations"].cast<int>();
+  c.options.alpha = o["alpha"].cast<double>();
+  c.options.prior = o["prior"].cast<double>();
+  c.options.gain = o["gain"].cast<double>();
+  c.options.leak = o["leak"].cast<double>();
+  c.options.clip = o["clip"].cast<double>();
+  c.options.saturation = o["saturation"].cast<double>();
+  c.options.max_saturated = o["max_saturated"].cast<double>();
+  c.options.telemetry = o["telemetry"].cast<int>();
+  c.options.telemetry_frames = o["telemetry_frames"].cast<bool>();
+  return c;
+}
+
+py::dict record_dict(const fwfs::TelemetryRecord& r) {
+  py::dict out;
+  out["frame"] = r.frame;
+  out["status"] = std::string(fwfs::to_string(static_cast<fwfs::PipelineStatus>(r.status)));
+  out["nope_iterations"] = r.nope_iterations;
+  out["residual_first"] = r.residual_first;
+  out["residual_last"] = r.residual_last;
+  py::dict ns;
+  for (int k = 0; k < fwfs::kStages; ++k) ns[fwfs::to_string(static_cast<fwfs::Stage>(k))] = r.ns[k];
+  out["ns"] = ns;
+  return out;
+}
+
+template <class T>
+void bind_pipeline(py::module_& m, const char* name) {
+  using P = fwfs::Pipeline<T>;
+  py::class_<P>(m, name, "The real-time pipeline (see fwfs/pipeline.hpp); use fwfs_rt.Pipeline.")
+      .def(py::init([](const py::dict& d) {
+             auto cal = calibration_from<T>(d);
+             py::gil_scoped_release release;
+             return new P(cal);
+           }),
+           py::arg("calibration"))
+      .def_property_readonly("frame_size", &P::frame_size)
+      .def_property_readonly("actuators", &P::actuators)
+      .def_property_readonly("frames", &P::frames)
+      .def_property_readonly("fft_may_allocate", [](const P& p) { return p.stages().fft_may_allocate(); })
+      .def_property_readonly("gain", &P::gain)
+      .def_property_readonly("leak", &P::leak)
+      .def_property_readonly("clip", &P::clip)
+      .def("set_controller", &P::set_controller, py::arg("gain"), py::arg("leak"), py::arg("clip"))
+      .def_property_readonly("commands",
+                             [](const P& p) {
+                               py::array_t<T> a(p.actuators());
+                               std::copy(p.commands(), p.commands() + p.actuators(), a.mutable_data());
+                               return a;
+                             })
+      .def("reset", &P::reset)
+      .def("process",
+           [](P& p, const Arr<T>& frame, Arr<T>& out) {
+             const auto n = static_cast<py::ssize_t>(p.stages().n());
+             require_shape(frame, {n, n}, "frame");
+             require_shape(out, {static_cast<py::ssize_t>(p.actuators())}, "out");
+             const T* f = frame.data();
+             T* o = out.mutable_data();
+             fwfs::PipelineStatus s;
+             {
+               py::gil_scoped_release release;
+               s = p.process(f, o);
+             }
+             return std::string(fwfs::to_string(s));
+           },
+           py::arg("frame"), py::arg("out"))
+      .def("last_record", [](const P& p) { return record_dict(p.last_record()); })
+      .def("time_calls",
+           [](P& p, const Arr<T>& frame, int calls) {
+             const auto n = static_cast<py::ssize_t>(p.stages().n());
+             require_shape(frame, {n, n}, "frame");
+             std::vector<T> out(static_cast<std::size_t>(p.actuators()));
+             const T* f = frame.data();
+             return time_calls(calls, [&] { p.process(f, out.data()); });
+           },
+           py::arg("frame"), py::arg("calls"),
+           "Per-call wall time [ns] of process(frame), timed in C++ (the integrator runs: reset after).")
+      .def("offer",
+           [](P& p, const py::dict& d) {
+             auto cal = calibration_from<T>(d);
+             std::unique_ptr<fwfs::PipelineStages<T>> next;
+             {
+               py::gil_scoped_release release;
+               next = std::make_unique<fwfs::PipelineStages<T>>(cal);
+             }
+             return p.offer(std::move(next));
+           },
+           py::arg("calibration"),
+           "Builds the stages of a new calibration here and hands them to the loop, which takes them at its "
+           "next frame; False when the frame size or actuator count differs.")
+      .def("collect", &P::collect)
+      .def_property_readonly("pending", &P::pending)
+      .def_property_readonly("telemetry_dropped", [](P& p) { return p.telemetry().dropped(); })
+      .def_property_readonly("telemetry_available", [](P& p) { return p.telemetry().available(); })
+      .def("drain_telemetry",
+           [](P& p, int most) {
+             auto& ring = p.telemetry();
+             const std::size_t na = ring.actuators(), nf = ring.frame_values();
+             const std::size_t k = std::min<std::size_t>(ring.available(), most < 0 ? ring.capacity() : std::size_t(most));
+             py::array_t<std::uint64_t> frame(static_cast<py::ssize_t>(k));
+             py::array_t<std::int32_t> status(static_cast<py::ssize_t>(k)), iters(static_cast<py::ssize_t>(k));
+             py::array_t<double> r0(static_cast<py::ssize_t>(k)), r1(static_cast<py::ssize_t>(k));
+             py::array_t<std::int64_t> ns({static_cast<py::ssize_t>(k), static_cast<py::ssize_t>(fwfs::kStages)});
+             py::array_t<T> cmd({static_cast<py::ssize_t>(k), static_cast<py::ssize_t>(na)});
+             py::array_t<T> frames({static_cast<py::ssize_t>(nf ? k : 0), static_cast<py::ssize_t>(nf)});
+             std::size_t got = 0;
+             {
+               py::gil_scoped_release release;
+               fwfs::TelemetryRecord r;
+               while (got < k && ring.pop(r, cmd.mutable_data() + got * na, nf ? frames.mutable_data() + got * nf : nullptr)) {
+                 frame.mutable_data()[got] = r.frame;
+                 status.mutable_data()[got] = r.status;
+                 iters.mutable_data()[got] = r.nope_iterations;
+                 r0.mutable_data()[got] = r.residual_first;
+                 r1.mutable_data()[got] = r.residual_last;
+                 for (int s = 0; s < fwfs::kStages; ++s) ns.mutable_data()[got * fwfs::kStages + s] = r.ns[s];
+                 ++got;
+               }
+             }
+             py::dict out;
+             out["frame"] = frame;
+             out["status"] = status;
+             out["nope_iterations"] = iters;
+             out["residual_first"] = r0;
+             out["residual_last"] = r1;
+             out["ns"] = ns;
+             out["commands"] = cmd;
+             out["frames"] = frames;
+             return out;
+           },
+           py::arg("most") = -1,
+           "Pops up to `most` records (all waiting when < 0) into arrays: frame counter, status code, NOPE "
+           "iterations, first and last residual norms, per-stage ns (frames x 6, Stage order), commands and, "
+           "when recorded, frames.");
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -618,6 +828,34 @@ PYBIND11_MODULE(_core, m) {
   bind_pcured<double>(m, "PCuReDF64");
   m.attr("DEFAULT_COUPLING") = fwfs::MirrorOptions{}.coupling;
   m.attr("PcuredF64") = m.attr("PCuReDF64");  // TEMPORARY: old name, until tests/test_taichi.py is updated
+  bind_pipeline<float>(m, "PipelineF32");
+  bind_pipeline<double>(m, "PipelineF64");
+  m.attr("PIPELINE_STAGES") = [] {
+    std::vector<std::string> v;
+    for (int k = 0; k < fwfs::kStages; ++k) v.emplace_back(fwfs::to_string(static_cast<fwfs::Stage>(k)));
+    return v;
+  }();
+  m.attr("PIPELINE_STATUSES") = [] {
+    std::vector<std::string> v;
+    for (int k = 0; k <= static_cast<int>(fwfs::PipelineStatus::NonFiniteResult); ++k)
+      v.emplace_back(fwfs::to_string(static_cast<fwfs::PipelineStatus>(k)));
+    return v;
+  }();
+  m.attr("PIPELINE_DEFAULTS") = [] {
+    const fwfs::PipelineOptions o;
+    py::dict d;
+    d["iterations"] = o.iterations;
+    d["alpha"] = o.alpha;
+    d["prior"] = o.prior;
+    d["gain"] = o.gain;
+    d["leak"] = o.leak;
+    d["clip"] = o.clip;
+    d["saturation"] = o.saturation;
+    d["max_saturated"] = o.max_saturated;
+    d["telemetry"] = o.telemetry;
+    d["telemetry_frames"] = o.telemetry_frames;
+    return d;
+  }();
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
 }

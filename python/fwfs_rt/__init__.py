@@ -12,6 +12,7 @@ from . import masks
 from .masks import MaskSet
 from .mirror import FriedDM
 from .nope import Nope, NopeResult
+from .pipeline import Pipeline, PipelineResult
 from .pupil import disc_pupil
 from . import reconstructors
 from .reconstructors import MVM, NopeReconstructor, OversampledNope, PCuReD, Reconstructor
@@ -20,5 +21,6 @@ from .sensor import Sensor, SensorImages
 __version__ = "0.1.0"
 
 __all__ = ["Sensor", "SensorImages", "MaskSet", "Nope", "NopeResult", "FriedDM", "Reconstructor", "MVM",
-           "PCuReD", "NopeReconstructor", "OversampledNope", "disc_pupil", "masks", "reconstructors",
+           "PCuReD", "NopeReconstructor", "OversampledNope", "Pipeline", "PipelineResult", "disc_pupil",
+           "masks", "reconstructors",
            "__version__"]

@@ -123,6 +123,7 @@ class Sensor:
         self._backend = backend
         self._N = N
         self._threads = threads
+        self._planner = planner
         self._geometry = None
 
     # ---- properties -------------------------------------------------------------
@@ -147,6 +148,11 @@ class Sensor:
     @property
     def threads(self) -> int:
         return self._threads
+
+    @property
+    def planner(self) -> str:
+        """FFTW planning effort of the sensor's plans."""
+        return self._planner
 
     @property
     def fft_plan(self) -> str:

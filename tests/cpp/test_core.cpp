@@ -13,6 +13,8 @@
 #include <cstdio>
 #include <cstdlib>
 #include <functional>
+#include <limits>
+#include <memory>
 #include <random>
 #include <string>
 #include <thread>
@@ -261,6 +263,103 @@ void mirror_and_mvm_no_allocation() {
   check(count == 0 && ok, "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct");
 }
 
+// A pipeline on a 48 x 48 pyramid (12 subapertures): PCuReD-free calibration with a
+// random reconstructor (the allocation and swap checks do not need an accurate one)
+template <class T>
+fwfs::Calibration<T> small_calibration(fwfs::SeedKind seed, unsigned rng_seed, int iterations = 2) {
+  const int n = 48, d = 12;
+  fwfs::Calibration<T> cal;
+  cal.n = n;
+  cal.pupil = fwfs::disc_pupil(n, d);
+  cal.masks = fwfs::sample(fwfs::masks::pyramid(n, 12), n);
+  cal.fft.planner = fwfs::Planner::Estimate;
+  cal.subapertures = d;
+  cal.seed = seed;
+  cal.bad_pixels.assign(static_cast<std::size_t>(n) * n, 0);
+  cal.bad_pixels[static_cast<std::size_t>(18) * n + 20] = 1;  // a dead pixel in an image
+  cal.options.iterations = iterations;
+  cal.options.saturation = 50.0;
+  cal.options.max_saturated = 0.01;
+  cal.options.clip = 2.0;
+  std::vector<float> pf(cal.pupil.begin(), cal.pupil.end());
+  fwfs::FriedDM<float> dm(d, n, pf.data());
+  fwfs::ImageGeometry<float> geo(n, pf.data(), cal.masks.images, cal.masks.slope_x, cal.masks.slope_y);
+  const std::size_t len = seed == fwfs::SeedKind::MvmSlopes ? 2 * geo.pupil_pixels() : static_cast<std::size_t>(n) * n;
+  std::mt19937 rng(rng_seed);
+  std::normal_distribution<double> g;
+  cal.R.resize(static_cast<std::size_t>(dm.actuators()) * len);
+  for (auto& v : cal.R) v = T(1e-2 * g(rng));
+  cal.reference.assign(len, T(0));
+  return cal;
+}
+
+template <class T>
+void pipeline_no_allocation() {
+  auto cal = small_calibration<T>(fwfs::SeedKind::MvmFullFrame, 1);
+  fwfs::Pipeline<T> p(cal);
+  const std::size_t nn = p.frame_size();
+  std::vector<T> frame(nn), bad(nn), cmd(static_cast<std::size_t>(p.actuators()));
+  std::vector<T> zero(nn, T(0));
+  const auto& sensor = p.stages().sensor();
+  std::vector<T> phi(nn);
+  for (std::size_t i = 0; i < nn; ++i) phi[i] = T(0.2 * std::sin(0.03 * double(i)));
+  const_cast<fwfs::Sensor<T>&>(sensor).intensity(phi.data(), frame.data());  // a frame of the model
+  bad = frame;
+  bad[100] = std::numeric_limits<T>::quiet_NaN();
+  p.process(frame.data(), cmd.data());
+  auto next = std::make_unique<fwfs::PipelineStages<T>>(small_calibration<T>(fwfs::SeedKind::MvmFullFrame, 2));
+  int ok = 0, refused = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 30; ++k) {
+      const auto s = p.process((k % 5 == 4 ? bad : (k % 7 == 6 ? zero : frame)).data(), cmd.data());
+      (fwfs::refused(s) ? refused : ok)++;
+    }
+  });
+  p.offer(std::move(next));  // outside the count: offering runs on the configuring thread
+  const long swap = allocations_during([&] { p.process(frame.data(), cmd.data()); });
+  bool finite = true;
+  for (T v : cmd) finite = finite && std::isfinite(v);
+  std::printf("  pipeline %s: %ld allocations in 30 frames (%d ok, %d refused), %ld in the frame that swapped\n",
+              sizeof(T) == 4 ? "float" : "double", count, ok, refused, swap);
+  check(count == 0 && swap == 0 && refused == 10 && ok == 20 && finite && p.collect() == 1,
+        "no allocation in Pipeline::process, refused frames and a calibration swap included");
+}
+
+// A loop thread processes frames while another thread offers new calibrations: every
+// frame is processed with one complete calibration, nothing is lost or freed early
+void pipeline_swap_from_another_thread() {
+  fwfs::Pipeline<float> p(small_calibration<float>(fwfs::SeedKind::MvmSlopes, 3, 1));
+  const std::size_t nn = p.frame_size();
+  std::vector<float> frame(nn), cmd(static_cast<std::size_t>(p.actuators()));
+  std::vector<float> zero(nn, 0.f);
+  const_cast<fwfs::Sensor<float>&>(p.stages().sensor()).intensity(zero.data(), frame.data());
+  std::atomic<bool> done{false};
+  std::atomic<int> offered{0}, collected{0};
+  std::thread configure([&] {
+    for (unsigned k = 0; k < 8; ++k) {
+      auto next = std::make_unique<fwfs::PipelineStages<float>>(small_calibration<float>(fwfs::SeedKind::MvmSlopes, 10 + k, 1));
+      while (p.pending()) std::this_thread::yield();  // the loop took the last one
+      collected += p.collect();                       // free what it retired, off the loop
+      offered += p.offer(std::move(next)) ? 1 : 0;
+    }
+    while (p.pending()) std::this_thread::yield();
+    collected += p.collect();
+    done = true;
+  });
+  int frames = 0, bad = 0;
+  while (!done.load() || frames < 50) {
+    const auto s = p.process(frame.data(), cmd.data());
+    ++frames;
+    bad += fwfs::refused(s) ? 1 : 0;
+    for (float v : cmd) bad += std::isfinite(v) ? 0 : 1;
+  }
+  configure.join();
+  collected += p.collect();
+  std::printf("  %d frames while 8 calibrations were offered (%d taken and freed off the loop thread)\n", frames,
+              collected.load());
+  check(bad == 0 && offered == 8 && collected == 8, "calibrations swapped from another thread while frames are processed");
+}
+
 void counter_sees_allocations() {
   const long count = allocations_during([] {
     std::vector<double> v(1000, 1.0);
@@ -347,6 +446,9 @@ int main() {
   command_nope_no_allocation<float>();
   command_nope_no_allocation<double>();
   mirror_and_mvm_no_allocation();
+  pipeline_no_allocation<float>();
+  pipeline_no_allocation<double>();
+  pipeline_swap_from_another_thread();
   shared_plan_from_threads();
   concurrent_planning();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);

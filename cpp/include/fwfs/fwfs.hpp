@@ -5,10 +5,12 @@
 // geometry and slope maps (geometry.hpp) -> reconstructors: the matrix-vector product
 // (mvm.hpp), PCuReD (pcured.hpp) and NOPE (nope.hpp) over a forward model (the sensor
 // itself, or the command-space model of command_model.hpp) -> the Fried mirror's
-// commands (mirror.hpp).
+// commands (mirror.hpp). pipeline.hpp chains them, from a raw frame to integrated
+// commands, as a real-time controller embeds it.
 #pragma once
 
 #include "command_model.hpp"
+#include "commands_fit.hpp"
 #include "fft.hpp"
 #include "geometry.hpp"
 #include "masks.hpp"
@@ -16,5 +18,7 @@
 #include "mvm.hpp"
 #include "nope.hpp"
 #include "pcured.hpp"
+#include "pipeline.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"
+#include "telemetry.hpp"

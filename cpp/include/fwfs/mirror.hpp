@@ -16,7 +16,6 @@
 
 #include <Eigen/Core>
 #include <Eigen/Sparse>
-#include <Eigen/SparseCholesky>
 
 #include <algorithm>
 #include <cmath>
@@ -24,6 +23,8 @@
 #include <stdexcept>
 #include <string>
 #include <vector>
+
+#include "ldlt.hpp"
 
 namespace fwfs {
 
@@ -118,15 +119,12 @@ class FriedDM {
     hpt_ = Hp.transpose();
     pupil_influence_norm2_ = Hp.squaredNorm();
     Eigen::SparseMatrix<double> A = hpt_ * Hp;
+    regularisation_ = opt.regularisation;
     const double eps = opt.regularisation * A.diagonal().mean();
     for (Eigen::Index i = 0; i < na; ++i) A.coeffRef(i, i) += eps;
-    ldlt_.compute(A);
-    if (ldlt_.info() != Eigen::Success)
-      throw std::runtime_error("FriedDM: the fit's normal matrix could not be factorised");
-    inv_d_ = ldlt_.vectorD().cwiseInverse();  // vectorD() returns a copy: taken once, here
+    ldlt_.compute(A, "FriedDM: the fit's normal matrix");
     phase_p_.resize(static_cast<Eigen::Index>(pupil_.size()));
     rhs_.resize(na);
-    tmp_.resize(na);
   }
 
   int subapertures() const noexcept { return n_; }
@@ -138,6 +136,10 @@ class FriedDM {
   const std::vector<double>& positions_y() const noexcept { return pos_y_; }
   const std::vector<double>& positions_x() const noexcept { return pos_x_; }
   const Eigen::SparseMatrix<T, Eigen::RowMajor>& influence() const noexcept { return H_; }
+  /// The pupil's pixels (row-major indices on the grid): the rows of the fits.
+  const std::vector<Eigen::Index>& pupil_pixels() const noexcept { return pupil_; }
+  /// The fit's Tikhonov weight relative to mean(diag(H_P^T H_P)).
+  double regularisation() const noexcept { return regularisation_; }
 
   /// Mirror phase H c on the whole grid (M*M) for commands c (actuators()).
   void phase(const T* commands, T* out) const noexcept {
@@ -182,13 +184,8 @@ class FriedDM {
   void fit(const T* phase, T* commands) noexcept {
     for (std::size_t k = 0; k < pupil_.size(); ++k) phase_p_[static_cast<Eigen::Index>(k)] = phase[pupil_[k]];
     rhs_.noalias() = hpt_ * phase_p_;
-    // x = P^T L^-T D^-1 L^-1 P b, written out so that nothing is allocated
-    const auto& perm = ldlt_.permutationP().indices();
-    for (Eigen::Index i = 0; i < rhs_.size(); ++i) tmp_[perm[i]] = rhs_[i];
-    ldlt_.matrixL().solveInPlace(tmp_);
-    tmp_.array() *= inv_d_.array();
-    ldlt_.matrixU().solveInPlace(tmp_);
-    for (Eigen::Index i = 0; i < rhs_.size(); ++i) commands[i] = static_cast<T>(tmp_[perm[i]]);
+    ldlt_.solve(rhs_.data(), rhs_.data());
+    for (Eigen::Index i = 0; i < rhs_.size(); ++i) commands[i] = static_cast<T>(rhs_[i]);
   }
 
  private:
@@ -199,9 +196,9 @@ class FriedDM {
   std::vector<double> pos_y_, pos_x_;
   Eigen::SparseMatrix<T, Eigen::RowMajor> H_;
   Eigen::SparseMatrix<double> hpt_;
-  double pupil_influence_norm2_ = 0;
-  Eigen::SimplicialLDLT<Eigen::SparseMatrix<double>> ldlt_;
-  Eigen::VectorXd phase_p_, rhs_, tmp_, inv_d_;
+  double pupil_influence_norm2_ = 0, regularisation_ = 0;
+  SparseLdlt ldlt_;
+  Eigen::VectorXd phase_p_, rhs_;
 };
 
 /// Former name, kept for source compatibility.

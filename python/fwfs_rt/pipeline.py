@@ -1,0 +1,338 @@
+"""The real-time pipeline (docs/spec.md section 8): one C++ object
+(``cpp/include/fwfs/pipeline.hpp``) from a detector frame to integrated mirror commands
+— preprocessing (background, flat field, bad pixels, flux), the seed (MVM or PCuReD),
+k NOPE iterations on the sensor model, the regularised commands fit, the integrator
+with clipping — that an RTC embeds through the C API, and that Python drives here.
+
+    pipe = fwfs_rt.Pipeline(sensor, dm, seed="mvm", iterations=3, gain=0.3)
+    res = pipe.process(frame)          # res.commands, res.status, res.microseconds
+    pipe.save("pipeline.fits"); pipe = fwfs_rt.Pipeline.load("pipeline.fits")
+
+Everything the pipeline is built from is its *calibration*: a dict (the keys of
+``docs/calibration_file.md``) that :meth:`Pipeline.save` writes to a FITS file and
+:meth:`Pipeline.load` reads back. The seed is calibrated on the sensor model, or given
+already calibrated (an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD`, e.g. from frames
+measured on the instrument).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _core
+from ._checks import integer, real_array, real_number
+from .masks import MaskSet
+from .mirror import FriedDM
+from .reconstructors import DEFAULT_PRIOR, MVM, PCuReD
+from .sensor import Sensor
+
+__all__ = ["Pipeline", "PipelineResult", "STAGES", "STATUSES"]
+
+#: The stages of a frame, in the order of the per-stage times.
+STAGES = tuple(_core.PIPELINE_STAGES)
+#: Frame outcomes: "ok" and "seed_only" (NOPE stopped on a guard: the seed's commands)
+#: wrote new commands; the others refused the frame and kept the last commands.
+STATUSES = tuple(_core.PIPELINE_STATUSES)
+REFUSED = STATUSES[2:]
+_DEFAULTS = dict(_core.PIPELINE_DEFAULTS)
+_SEEDS = ("mvm", "mvm-slopes", "pcured")
+
+
+@dataclass(frozen=True)
+class PipelineResult:
+    """One frame's outcome: the commands written (the integrator's state, or the last
+    commands when the frame was refused), the status, NOPE's updates and first/last
+    residual norms [model units], the per-stage times [us]."""
+
+    commands: np.ndarray
+    status: str
+    nope_iterations: int
+    residual_norms: tuple
+    microseconds: dict
+
+    @property
+    def refused(self) -> bool:
+        return self.status in REFUSED
+
+
+def _optional_map(name, value, N, dtype=np.float64):
+    return None if value is None else real_array(name, value, (N, N), dtype)
+
+
+class Pipeline:
+    """The real-time chain on a sensor model and its mirror (see the module docstring).
+
+    sensor: the model (its pupil, masks, threads; the pipeline makes its own C++ sensor
+    in `dtype`). dm: a :class:`fwfs_rt.FriedDM` on the sensor's grid. seed: ``"mvm"``
+    (full-frame MVM calibrated on the model with `regularisation`), ``"mvm-slopes"``,
+    ``"pcured"`` (calibrated taps), or a calibrated :class:`fwfs_rt.MVM` /
+    :class:`fwfs_rt.PCuReD` on this sensor and mirror. iterations: NOPE iterations per
+    frame (0: the seed alone). gain, leak: the integrator
+    ``u_t = (1 - leak) u_{t-1} + gain c``; clip: stroke [rad] (None: none). prior: the
+    commands fit's relative Laplacian weight. background, flat: (N, N) maps [frame units]
+    subtracted / divided; bad_pixels: (N, N) boolean map (weight 0 in NOPE, neutral value
+    in the seed's signals); saturation: raw level of a saturated pixel (None: no check),
+    max_saturated: the fraction of good pixels that may reach it. telemetry: records kept
+    for :meth:`drain_telemetry`; telemetry_frames: record the frames too.
+    """
+
+    def __init__(self, sensor: Sensor, dm: FriedDM, seed="mvm", iterations: int = _DEFAULTS["iterations"],
+                 gain: float = _DEFAULTS["gain"], leak: float = _DEFAULTS["leak"],
+                 prior: float = DEFAULT_PRIOR, regularisation: float = 1e-2, clip: float | None = None,
+                 alpha: float = _DEFAULTS["alpha"], background=None, flat=None, bad_pixels=None,
+                 saturation: float | None = None, max_saturated: float = _DEFAULTS["max_saturated"],
+                 dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False):
+        if not isinstance(sensor, Sensor):
+            raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
+        if not isinstance(dm, FriedDM) or dm.pupil.shape != (sensor.N, sensor.N):
+            raise ValueError(f"dm: expected a fwfs_rt.FriedDM on the sensor's {sensor.N} x {sensor.N} grid")
+        if dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
+        N = sensor.N
+        if isinstance(seed, str):
+            if seed not in _SEEDS:
+                raise ValueError(f"seed: expected one of {_SEEDS} or a calibrated MVM or PCuReD, got {seed!r}")
+            if seed == "pcured":
+                seed = PCuReD(sensor, dm)
+            else:
+                seed = MVM(sensor, dm, regularisation=real_number("regularisation", regularisation, minimum=0.0),
+                           signal="slopes" if seed == "mvm-slopes" else "full-frame")
+        elif not isinstance(seed, (MVM, PCuReD)):
+            raise ValueError(f"seed: expected one of {_SEEDS} or a calibrated MVM or PCuReD, got "
+                             f"{type(seed).__name__}")
+        if seed.sensor.N != N or seed.dm.actuators != dm.actuators:
+            raise ValueError("seed: calibrated for another grid or mirror than this sensor and dm")
+        bad = None
+        if bad_pixels is not None:
+            b = np.asarray(bad_pixels)
+            if b.shape != (N, N) or b.dtype.kind not in "biu":
+                raise ValueError(f"bad_pixels: expected a boolean ({N}, {N}) map, got {b.shape} {b.dtype}")
+            bad = b.astype(bool)
+        options = dict(
+            iterations=integer("iterations", iterations, minimum=0),
+            alpha=real_number("alpha", alpha, minimum=3.0),
+            prior=real_number("prior", prior, minimum=0.0),
+            gain=real_number("gain", gain, minimum=0.0),
+            leak=real_number("leak", leak, minimum=0.0, maximum=1.0),
+            clip=0.0 if clip is None else real_number("clip", clip, minimum=0.0, strict_minimum=True),
+            saturation=0.0 if saturation is None else real_number("saturation", saturation, minimum=0.0,
+                                                                  strict_minimum=True),
+            max_saturated=real_number("max_saturated", max_saturated, minimum=0.0, maximum=1.0),
+            telemetry=integer("telemetry", telemetry, minimum=1),
+            telemetry_frames=bool(telemetry_frames))
+        flat = _optional_map("flat", flat, N)
+        if flat is not None and not np.all(flat > 0):
+            raise ValueError("flat: expected gains > 0")
+        cal = dict(
+            dtype=dtype, n=N, pupil=sensor.pupil.astype(np.float64), masks=sensor.mask_set,
+            subapertures=dm.n, active=np.flatnonzero(dm.active.ravel()).astype(np.int64),
+            influence=dm.influence, coupling=float(dm.coupling if dm.coupling is not None else _core.DEFAULT_COUPLING),
+            mirror_regularisation=float(dm.regularisation),
+            background=_optional_map("background", background, N), flat=flat, bad_pixels=bad,
+            options=options, fft=dict(threads=sensor.threads, planner=sensor.planner))
+        cal.update(self._seed_arrays(seed, dtype))
+        self._build(cal, sensor, dm, seed)
+
+    # ---- construction ---------------------------------------------------------------------
+    @staticmethod
+    def _seed_arrays(seed, dtype) -> dict:
+        if isinstance(seed, PCuReD):
+            return dict(seed="pcured", taps_x=np.asarray(seed.taps_x, np.float64),
+                        taps_y=np.asarray(seed.taps_y, np.float64),
+                        reference_x=np.asarray(seed.reference[0], dtype),
+                        reference_y=np.asarray(seed.reference[1], dtype), domains=int(seed.domains))
+        return dict(seed="mvm-slopes" if seed.signal_kind == "slopes" else "mvm",
+                    R=np.ascontiguousarray(seed.R, dtype), reference=np.ascontiguousarray(seed.reference, dtype))
+
+    def _build(self, cal: dict, sensor, dm, seed) -> None:
+        self._cal = cal
+        self.sensor, self.dm, self.seed = sensor, dm, seed
+        self._dtype = np.dtype(cal["dtype"])
+        cls = _core.PipelineF32 if self._dtype == np.float32 else _core.PipelineF64
+        self._core = cls(self._core_form(cal))
+        self.last_status, self.last_iterations = "ok", 0
+        self.last_timings = dict.fromkeys(STAGES[:-1], 0.0)
+
+    @staticmethod
+    def _core_form(cal: dict) -> dict:
+        """The calibration as the C++ binding takes it (masks in FFT order)."""
+        ms: MaskSet = cal["masks"]
+        core = dict(cal)
+        core.update(masks=ms.fft_order(), weights=[float(w) for w in ms.weights], mask_name=ms.name,
+                    images=[] if ms.images is None else [tuple(map(float, o)) for o in ms.images],
+                    slope_x=[] if ms.slope_x is None else [float(v) for v in ms.slope_x],
+                    slope_y=[] if ms.slope_y is None else [float(v) for v in ms.slope_y],
+                    active=[int(a) for a in cal["active"]],
+                    bad_pixels=None if cal["bad_pixels"] is None else cal["bad_pixels"].astype(np.uint8))
+        for key in ("taps_x", "taps_y"):
+            if key in core:
+                core[key] = [float(v) for v in core[key]]
+        return core
+
+    @classmethod
+    def from_calibration(cls, cal: dict) -> "Pipeline":
+        """A pipeline from a calibration dict (as :attr:`calibration` or
+        :func:`fwfs_rt.calibration_file.read_calibration` return)."""
+        cal = dict(cal)
+        N = integer("n", cal["n"], minimum=2)
+        sensor = Sensor(cal["pupil"], cal["masks"], dtype=cal["dtype"], threads=cal["fft"]["threads"],
+                        planner=cal["fft"]["planner"])
+        active = np.zeros((cal["subapertures"] + 1) ** 2, bool)
+        active[np.asarray(cal["active"], np.int64)] = True
+        dm = FriedDM(cal["subapertures"], cal["pupil"], influence=cal["influence"],
+                     coupling=cal["coupling"] if cal["influence"] == "gaussian" else None,
+                     regularisation=cal["mirror_regularisation"],
+                     active=active.reshape(cal["subapertures"] + 1, -1))
+        if sensor.N != N:
+            raise ValueError(f"pupil: expected ({N}, {N}), got {sensor.pupil.shape}")
+        self = cls.__new__(cls)
+        self._build(cal, sensor, dm, None)
+        return self
+
+    # ---- properties -----------------------------------------------------------------------
+    @property
+    def calibration(self) -> dict:
+        """Everything the pipeline is built from (a deep copy)."""
+        return copy.deepcopy(self._cal)
+
+    @property
+    def N(self) -> int:
+        return self._cal["n"]
+
+    @property
+    def actuators(self) -> int:
+        return self._core.actuators
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self._dtype
+
+    @property
+    def iterations(self) -> int:
+        return self._cal["options"]["iterations"]
+
+    @property
+    def prior(self) -> float:
+        return self._cal["options"]["prior"]
+
+    @property
+    def commands(self) -> np.ndarray:
+        """The last commands written (a copy)."""
+        return self._core.commands
+
+    @property
+    def fft_may_allocate(self) -> bool:
+        return self._core.fft_may_allocate
+
+    def controller(self) -> dict:
+        """The integrator's gain and leak and the clip [rad] (0: none) now in use."""
+        return {"gain": self._core.gain, "leak": self._core.leak, "clip": self._core.clip}
+
+    def set_controller(self, gain: float | None = None, leak: float | None = None,
+                       clip: float | None = None) -> None:
+        """New integrator parameters, taken at the next frame (any thread)."""
+        now = self.controller()
+        g = now["gain"] if gain is None else real_number("gain", gain, minimum=0.0)
+        lk = now["leak"] if leak is None else real_number("leak", leak, minimum=0.0, maximum=1.0)
+        c = now["clip"] if clip is None else real_number("clip", clip, minimum=0.0)
+        self._core.set_controller(g, lk, c)
+        self._cal["options"].update(gain=g, leak=lk, clip=c)
+
+    # ---- the real-time call ---------------------------------------------------------------
+    def _frame(self, frame) -> np.ndarray:
+        f = np.asarray(frame)
+        if f.shape != (self.N, self.N) or f.dtype.kind not in "fiu":
+            raise ValueError(f"frame: expected a real array of shape ({self.N}, {self.N}), got "
+                             f"{f.shape} {f.dtype}")
+        return np.ascontiguousarray(f, self._dtype)      # NaN passes: reported as a status
+
+    def process(self, frame, out=None) -> PipelineResult:
+        """One frame (N, N) in, a :class:`PipelineResult` out; out: an optional
+        (actuators,) array of the pipeline's dtype for the commands."""
+        f = self._frame(frame)
+        if out is None:
+            out = np.empty(self.actuators, self._dtype)
+        elif not (isinstance(out, np.ndarray) and out.shape == (self.actuators,) and out.dtype == self._dtype
+                  and out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError(f"out: expected a writable ({self.actuators},) {self._dtype} array")
+        status = self._core.process(f, out)
+        rec = self._core.last_record()
+        us = {k: v / 1e3 for k, v in rec["ns"].items()}
+        self.last_status, self.last_iterations = status, rec["nope_iterations"]
+        self.last_timings = {k: us[k] / 1e6 for k in STAGES[:-1]}
+        return PipelineResult(commands=out, status=status, nope_iterations=rec["nope_iterations"],
+                              residual_norms=(rec["residual_first"], rec["residual_last"]), microseconds=us)
+
+    def reset(self) -> None:
+        """Zero the integrator (the loop closes afresh)."""
+        self._core.reset()
+
+    def time_calls(self, frame, calls: int) -> np.ndarray:
+        """Per-call wall times [ns] (int64) of ``process(frame)``, timed in C++; the
+        integrator runs through them and is reset afterwards."""
+        ns = self._core.time_calls(self._frame(frame), integer("calls", calls, minimum=1))
+        self._core.reset()
+        return ns
+
+    def drain_telemetry(self, most: int | None = None) -> dict:
+        """The telemetry records waiting (at most `most`), oldest first: arrays ``frame``,
+        ``status`` (codes into :data:`STATUSES`), ``nope_iterations``, ``residual_first``,
+        ``residual_last``, ``ns`` (records x stages, :data:`STAGES` order), ``commands``
+        and ``frames`` (empty unless recorded); plus ``dropped``, the records lost so far
+        because the ring was full."""
+        out = self._core.drain_telemetry(-1 if most is None else integer("most", most, minimum=0))
+        out["frames"] = out["frames"].reshape(-1, self.N, self.N)
+        out["dropped"] = self._core.telemetry_dropped
+        return out
+
+    # ---- reconfiguration ------------------------------------------------------------------
+    def reconfigure(self, seed=None, **options) -> bool:
+        """Build a new calibration — another calibrated `seed` and/or new `options`
+        (iterations, alpha, prior, saturation, max_saturated) — and hand it to the loop,
+        which takes it at its next frame without waiting; the old one is freed on the
+        next call here (or by :meth:`collect`). Returns False when the loop has not taken
+        the previous one yet."""
+        if self._core.pending:
+            return False
+        self._core.collect()
+        cal = copy.deepcopy(self._cal)
+        allowed = ("iterations", "alpha", "prior", "saturation", "max_saturated")
+        for k, v in options.items():
+            if k not in allowed:
+                raise ValueError(f"{k}: not an option of reconfigure(); expected one of {allowed}")
+            cal["options"][k] = v
+        if seed is not None:
+            cal = {k: v for k, v in cal.items() if k not in ("R", "reference", "taps_x", "taps_y",
+                                                              "reference_x", "reference_y", "domains")}
+            cal.update(self._seed_arrays(seed, cal["dtype"]))
+        if not self._core.offer(self._core_form(cal)):
+            raise ValueError("seed: the new calibration's frame size or actuator count differs")
+        self._cal, self.seed = cal, seed if seed is not None else self.seed
+        return True
+
+    def collect(self) -> int:
+        """Free the calibration the loop retired (0 or 1)."""
+        return self._core.collect()
+
+    # ---- persistence ----------------------------------------------------------------------
+    def save(self, path, overwrite: bool = False) -> None:
+        """Write the calibration to a FITS file (``docs/calibration_file.md``)."""
+        from .calibration_file import write_calibration
+
+        write_calibration(path, self._cal, overwrite=overwrite)
+
+    @classmethod
+    def load(cls, path) -> "Pipeline":
+        """A pipeline from a calibration file written by :meth:`save` (or the C++
+        ``fwfs::save_calibration``)."""
+        from .calibration_file import read_calibration
+
+        return cls.from_calibration(read_calibration(path))
+
+    def __repr__(self) -> str:
+        seed = self._cal["seed"]
+        return (f"Pipeline(seed={seed!r}, iterations={self.iterations}, actuators={self.actuators}, "
+                f"dtype={self._dtype.name})")
