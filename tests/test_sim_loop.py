@@ -35,8 +35,16 @@ def test_paired_runs_repeat_and_nope_reports_its_work():
     b = closed_loop(system, "mvm+nope", atmosphere=atm.copy(), iterations=4, **kw)
     # same seed, same atmosphere copy: the same turbulence and noise draws, bit for bit
     np.testing.assert_array_equal(a.residual_rms, b.residual_rms)
-    assert a.nope["iterations_mean"] == 4 and a.nope["statuses"] == {"completed": 30}
-    assert set(a.nope["seconds_per_step"]) == {"seed", "nope", "fit"}
+    # the paper's reconstructors run through the float32 real-time pipeline
+    assert a.parameters["engine"] == "pipeline"
+    assert a.nope["iterations_mean"] == 4 and a.nope["statuses"] == {"ok": 30}
+    assert set(a.nope["seconds_per_step"]) == {"preprocess", "seed", "nope", "fit", "control"}
+    # the Python reconstructors (float64 NOPE, the loop integrating) give the same loop to
+    # float32 rounding, compounded over 30 closed-loop steps
+    py = closed_loop(system, system.reconstructor("mvm+nope", iterations=4, engine="python"),
+                     atmosphere=atm.copy(), **kw)
+    assert py.nope["statuses"] == {"completed": 30}
+    np.testing.assert_allclose(py.residual_rms, a.residual_rms, rtol=1e-3)
     c = closed_loop(system, "mvm", atmosphere=atm.copy(), **kw)
     np.testing.assert_array_equal(a.open_loop_rms, c.open_loop_rms)
     with pytest.raises(ValueError, match="reconstructor"):

@@ -260,16 +260,27 @@ class LoopSystem:
 
     def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
                       iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
-                      photons: float | None = LoopConfig.photons, warm_after: int | None = None):
-        """One of :data:`RECONSTRUCTORS` (frame in, commands out). The NOPE ones run
-        `iterations` per frame from the linear seed's phase, their fit regularised by
-        `prior` (:class:`fwfs_rt.NopeReconstructor`); ``"mvm+nope-fine"`` runs them in
-        command space on the truth's own oversampling (``m = os``), `prior` centred on the
-        MVM's commands. warm_after: deprecated (the warm restart is the loop's:
-        :func:`closed_loop`'s ``warm_after``)."""
+                      photons: float | None = LoopConfig.photons, warm_after: int | None = None,
+                      engine: str = "pipeline"):
+        """One of :data:`RECONSTRUCTORS` (frame in, commands out). The paper's four run
+        through the real-time pipeline in float32 (:class:`fwfs_rt.Pipeline`: the seed
+        alone, or `iterations` NOPE iterations per frame from the seed's phase and the fit
+        regularised by `prior`), which also integrates; ``engine="python"`` gives the
+        Python reconstructors instead (the MVM or PCuReD, :class:`fwfs_rt.NopeReconstructor`,
+        float64 NOPE; the loop integrates), which the warm restart needs.
+        ``"mvm+nope-fine"`` runs NOPE in command space on the truth's own oversampling
+        (``m = os``), `prior` centred on the MVM's commands. warm_after: deprecated (the
+        warm restart is the loop's: :func:`closed_loop`'s ``warm_after``)."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
+        if engine not in ("pipeline", "python"):
+            raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
         linear = self.linear(kind.split("+")[0], regularisation, photons)
+        if engine == "pipeline" and warm_after is None and kind in PAPER_RECONSTRUCTORS:
+            from ..pipeline import Pipeline
+
+            return Pipeline(self.model, self.dm, seed=linear, iterations=iterations if "+nope" in kind else 0,
+                            prior=prior, dtype="float32")
         if kind.endswith("+nope"):
             return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after)
         if kind.endswith("+nope-fine"):
@@ -359,10 +370,13 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     cfg = (config or LoopConfig()).replace(**parameters)
     system = system or LoopSystem(telescope)
     atm_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+    from ..pipeline import Pipeline
+
     if isinstance(reconstructor, str):
         kind = reconstructor
         recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
-                                     prior=cfg.prior, photons=cfg.photons)
+                                     prior=cfg.prior, photons=cfg.photons,
+                                     engine="python" if cfg.warm_after is not None else "pipeline")
     elif callable(getattr(reconstructor, "reconstruct", None)):
         kind, recon = type(reconstructor).__name__, reconstructor
     else:
@@ -382,14 +396,24 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                   **{k: getattr(cfg, k) for k in ("sensing", "science", "gain", "leak", "steps", "settle",
                                                   "photons", "read_noise", "background", "regularisation",
                                                   "seed")})
-    # the iterative reconstructors (NopeReconstructor, OversampledNope) report their
-    # iterations and statuses, and may start from the loop's warm state
-    iterative = callable(getattr(recon, "estimate_shift", None))
+    # a pipeline integrates itself; the iterative Python reconstructors (NopeReconstructor,
+    # OversampledNope) may start from the loop's warm state; both report NOPE's work
+    pipeline = isinstance(recon, Pipeline)
     warm = None
-    if iterative:
-        after = cfg.warm_after if cfg.warm_after is not None else getattr(recon, "warm_after", None)
-        warm = WarmRestart(recon, after)
-        params.update(iterations=recon.iterations, prior=recon.prior, warm_after=warm.after)
+    if pipeline:
+        recon.set_controller(gain=cfg.gain, leak=cfg.leak)
+        iterative = recon.iterations > 0
+        if cfg.warm_after is not None:
+            raise ValueError("warm_after: the pipeline seeds every frame; use engine='python' "
+                             "reconstructors for the warm restart")
+        if iterative:
+            params.update(iterations=recon.iterations, prior=recon.prior, warm_after=None, engine="pipeline")
+    else:
+        iterative = callable(getattr(recon, "estimate_shift", None))
+        if iterative:
+            after = cfg.warm_after if cfg.warm_after is not None else getattr(recon, "warm_after", None)
+            warm = WarmRestart(recon, after)
+            params.update(iterations=recon.iterations, prior=recon.prior, warm_after=warm.after)
     if callable(getattr(recon, "reset", None)):
         recon.reset()
     on, dm_fine = system.on, system.dm_fine
@@ -419,19 +443,23 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         tick.append(time.perf_counter())
         frame = truth.frame(residual_opd * (2 * np.pi / cfg.sensing))
         tick.append(time.perf_counter())
-        if warm is not None:                    # a warm restart follows the mirror
-            warm.mirror_moved(applied - last_applied)
-            r = recon.reconstruct(frame, start=warm.start())
-            warm.record()
-            starts[warm.last_start] = starts.get(warm.last_start, 0) + 1
+        if pipeline:                            # frame in, integrated commands out
+            commands = recon.process(frame).commands.astype(np.float64)
+        else:
+            if warm is not None:                # a warm restart follows the mirror
+                warm.mirror_moved(applied - last_applied)
+                r = recon.reconstruct(frame, start=warm.start())
+                warm.record()
+                starts[warm.last_start] = starts.get(warm.last_start, 0) + 1
+            else:
+                r = recon.reconstruct(frame)
+            commands = (1 - leak) * commands + gain * np.asarray(r, dtype=np.float64)
+        if iterative:
             nope_iters.append(recon.last_iterations)
             nope_status[recon.last_status] = nope_status.get(recon.last_status, 0) + 1
-        else:
-            r = recon.reconstruct(frame)
         last_applied = applied
         for k, v in getattr(recon, "last_timings", {}).items():
             recon_parts[k] = recon_parts.get(k, 0.0) + v
-        commands = (1 - leak) * commands + gain * np.asarray(r, dtype=np.float64)
         delay.append(commands.copy())
         tick.append(time.perf_counter())
         phi_sci = residual_opd * (2 * np.pi / cfg.science)
@@ -456,7 +484,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     residual_map[on] = res
     nope = None
     if iterative:
-        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status, "starts": starts,
+        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status,
+                "starts": starts if warm is not None else {"seed": steps},
                 "seconds_per_step": {k: v / steps for k, v in recon_parts.items()}}
     return LoopResult(parameters=params, strehl=float(np.max(long_psf)),
                       marechal=float(np.exp(-var_sum / (steps - settle))),
