@@ -232,3 +232,34 @@ def test_time_calls_and_bad_arguments(parts):
         fwfs_rt.Pipeline(sensor, dm, seed=mvm, gain=-1)
     with pytest.raises(ValueError, match="seed"):
         fwfs_rt.Pipeline(sensor, fwfs_rt.FriedDM(D // 2, sensor.pupil), seed=mvm)
+
+
+def test_telemetry_recorder_and_command(parts, tmp_path, capsys):
+    import fwfs_rt.cli
+    from fwfs_rt.telemetry import TelemetryRecorder, read_telemetry
+
+    sensor, dm, mvm, frames = parts
+    pipe = fwfs_rt.Pipeline(sensor, dm, seed=mvm, iterations=2, telemetry=64)
+    path = tmp_path / "run.fwtel"
+    outs = []
+    with TelemetryRecorder(pipe, path, period=0.001) as rec:   # drains while the loop runs
+        for k in range(300):
+            outs.append(pipe.process(frames[k % 4] if k % 50 != 49 else np.zeros((N, N))).commands.copy())
+    tel = read_telemetry(path)
+    assert rec.records == len(tel["frame"]) == 300 - tel["dropped"]
+    kept = tel["frame"].astype(int)
+    np.testing.assert_array_equal(tel["commands"], np.stack(outs)[kept])
+    assert np.sum(tel["status"] == 3) == np.sum((kept % 50) == 49)       # the refused frames, "no_flux"
+    assert fwfs_rt.cli.main(["telemetry", str(path), "--output", str(tmp_path / "out")]) == 0
+    text = capsys.readouterr().out
+    assert "records" in text and "| total |" in text and "no_flux" in text
+    assert (tmp_path / "out" / "telemetry.png").stat().st_size > 5000
+    (tmp_path / "junk.fwtel").write_bytes(b"not telemetry")
+    with pytest.raises(SystemExit):
+        fwfs_rt.cli.main(["telemetry", str(tmp_path / "junk.fwtel"), "--output", str(tmp_path)])
+    # a recording cut short (no end line) still reads up to its last whole record
+    data = path.read_bytes()
+    cut = tmp_path / "cut.fwtel"
+    cut.write_bytes(data[: len(data) // 2])
+    part = read_telemetry(cut)
+    assert part["dropped"] is None and 0 < len(part["frame"]) < len(tel["frame"])

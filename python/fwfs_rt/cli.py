@@ -175,6 +175,50 @@ def _add_e2e(subparsers) -> None:
     p.set_defaults(func=_cmd_e2e, parser=p)
 
 
+def _add_telemetry(subparsers) -> None:
+    p = subparsers.add_parser(
+        "telemetry", help="summarise and plot a pipeline telemetry recording (.fwtel)",
+        description="Reads a recording written by fwfs_rt.telemetry.TelemetryRecorder: prints the "
+                    "frames, dropped records, statuses, per-stage latency percentiles, NOPE's "
+                    "iterations and residuals and the commands' rms, and writes "
+                    "<output>/telemetry.png and telemetry.json.")
+    p.add_argument("file", type=pathlib.Path, help="the recording")
+    _add_output(p)
+    p.set_defaults(func=_cmd_telemetry, parser=p)
+
+
+def _cmd_telemetry(args, parser) -> int:
+    import json
+
+    from .telemetry import read_telemetry, summary
+
+    try:
+        tel = read_telemetry(args.file)
+    except (OSError, ValueError) as e:
+        parser.error(f"file: {e}")
+    s = summary(tel)
+    print(f"{s['records']} records ({s['dropped'] if s['dropped'] is not None else 'unknown'} dropped, "
+          f"{s['missing frames']} frame numbers missing); statuses: "
+          + ", ".join(f"{k} {v}" for k, v in s["statuses"].items()))
+    print("| stage | p50 [us] | p90 [us] | p99 [us] | max [us] |\n|---|---:|---:|---:|---:|")
+    for stage, q in s["microseconds"].items():
+        print(f"| {stage} | {q['p50']:.1f} | {q['p90']:.1f} | {q['p99']:.1f} | {q['max']:.1f} |")
+    print(f"NOPE iterations per frame {s['nope_iterations_mean']:.2f}, median last residual "
+          f"{s['residual_last_median']:.3g}; median commands rms {s['commands_rms_median']:.3g} rad")
+    args.output.mkdir(parents=True, exist_ok=True)
+    from .plots import telemetry_figure
+
+    h = tel["header"]
+    png = telemetry_figure(tel, args.output / "telemetry.png",
+                           f"{args.file.name}: seed {h.get('seed')}, {h.get('iterations')} NOPE iterations, "
+                           f"{h['actuators']} actuators, {h['n']} x {h['n']} frames")
+    js = args.output / "telemetry.json"
+    js.write_text(json.dumps(s, indent=1))
+    print(f"wrote {png}")
+    print(f"wrote {js}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``fwfs-rt`` parser with its subcommands."""
     from . import __version__
@@ -189,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_nonlinear(subparsers)
     _add_loop(subparsers)
     _add_e2e(subparsers)
+    _add_telemetry(subparsers)
     return parser
 
 

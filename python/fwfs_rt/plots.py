@@ -23,7 +23,7 @@ from .masks import MaskSet
 from .sensor import Sensor
 
 __all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot",
-           "loop_figure", "label"]
+           "loop_figure", "e2e_figure", "telemetry_figure", "label"]
 
 _UNIMODULAR_TOL = 1e-9
 _INPUT = object()  # the leading "input" column
@@ -409,5 +409,52 @@ def e2e_figure(result, path) -> pathlib.Path:
     tel = result.config.telescope
     fig.suptitle(f"{tel.diameter:g} m, {tel.subapertures} x {tel.subapertures} pyramid, "
                  f"{len(result.config.seeds)} seeds (mean, min-max)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def telemetry_figure(tel: dict, path, title: str) -> pathlib.Path:
+    """A pipeline recording: per-frame latency (total, and each stage), its histogram,
+    NOPE's first and last residual norms, and the commands' rms against the frame
+    counter; refused frames marked."""
+    h = tel["header"]
+    frames = tel["frame"]
+    us = tel["ns"].astype(np.float64) / 1e3
+    fig = Figure(figsize=(14, 3.8))
+    a1, a2, a3, a4 = fig.subplots(1, 4)
+    for j, stage in enumerate(h["stages"]):
+        if stage == "total":
+            a1.plot(frames, us[:, j], color="k", lw=0.8, label="total")
+        elif np.any(us[:, j] > 0):
+            a1.plot(frames, us[:, j], lw=0.6, label=stage)
+    refused = tel["status"] >= 2
+    if np.any(refused):
+        a1.plot(frames[refused], us[refused, -1], "rx", ms=4, label="refused")
+    a1.set_yscale("log")
+    a1.set_xlabel("frame")
+    a1.set_ylabel("time [us]")
+    a1.legend(fontsize=7, ncol=2)
+    a1.grid(True, which="both", alpha=0.3)
+    total = us[:, -1]
+    a2.hist(total, bins=60, color="C0")
+    for q, ls in ((50, "-"), (99, "--")):
+        v = np.percentile(total, q) if len(total) else 0.0
+        a2.axvline(v, color="k", ls=ls, lw=0.8, label=f"p{q} {v:.0f} us")
+    a2.set_yscale("log")
+    a2.set_xlabel("frame latency [us]")
+    a2.legend(fontsize=8)
+    ran = ~refused & (tel["nope_iterations"] > 0)
+    if np.any(ran):
+        a3.semilogy(frames[ran], tel["residual_first"][ran], lw=0.7, label="first")
+        a3.semilogy(frames[ran], tel["residual_last"][ran], lw=0.7, label="last")
+        a3.legend(fontsize=8)
+    a3.set_xlabel("frame")
+    a3.set_ylabel("NOPE residual norm [model units]")
+    a3.grid(True, which="both", alpha=0.3)
+    a4.plot(frames, np.sqrt(np.mean(tel["commands"].astype(np.float64) ** 2, axis=1)), lw=0.8)
+    a4.set_xlabel("frame")
+    a4.set_ylabel("commands rms [rad]")
+    a4.grid(True, alpha=0.3)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
