@@ -2,8 +2,11 @@ cmake_minimum_required(VERSION 3.18)
 project(fwfs_rt VERSION 0.1.0 LANGUAGES CXX)
 
 # The core is header-only: target fwfs_rt::core (interface library) carries the
-# include path, C++17, Eigen and FFTW (float and double, with threads).
+# include path, C++17, Eigen and FFTW (float and double, with threads). Target
+# fwfs_rt::fits adds cfitsio for calibration files (fwfs/calibration_file.hpp, the one
+# header that needs it).
 option(FWFS_RT_PYTHON "Build the pybind11 extension fwfs_rt._core" ${SKBUILD})
+option(FWFS_RT_FITS "Build the target fwfs_rt::fits (calibration files; needs cfitsio)" ON)
 option(FWFS_RT_WERROR "Treat compiler warnings as errors" OFF)
 option(FWFS_RT_NATIVE "Compile the extension for this machine's CPU (-march=native); off: portable" OFF)
 
@@ -23,6 +26,24 @@ target_include_directories(fwfs_rt_core INTERFACE
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
   $<INSTALL_INTERFACE:include>)
 target_link_libraries(fwfs_rt_core INTERFACE Eigen3::Eigen FFTW3::fftw3 FFTW3::fftw3f)
+
+# fwfs_rt::fits = fwfs_rt::core + cfitsio. Required by the stand-alone C++ build unless
+# FWFS_RT_FITS=OFF; the Python extension does not use it, so its build only looks.
+set(FWFS_RT_HAS_FITS OFF)
+if(FWFS_RT_FITS)
+  find_package(CFITSIO)
+  if(CFITSIO_FOUND)
+    add_library(fwfs_rt_fits INTERFACE)
+    add_library(fwfs_rt::fits ALIAS fwfs_rt_fits)
+    set_target_properties(fwfs_rt_fits PROPERTIES EXPORT_NAME fits)
+    target_link_libraries(fwfs_rt_fits INTERFACE fwfs_rt::core CFITSIO::cfitsio)
+    set(FWFS_RT_HAS_FITS ON)
+  elseif(NOT FWFS_RT_PYTHON)
+    message(FATAL_ERROR "fwfs_rt::fits (calibration files) needs cfitsio, which was not found. "
+                        "On Debian/Ubuntu: apt-get install libcfitsio-dev; or configure with "
+                        "-DFWFS_RT_FITS=OFF to build without fwfs_rt::fits")
+  endif()
+endif()
 
 function(fwfs_rt_warnings tgt)
   if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
@@ -49,6 +70,9 @@ else()
   include(CMakePackageConfigHelpers)
   install(DIRECTORY cpp/include/fwfs DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
   install(TARGETS fwfs_rt_core EXPORT fwfs_rtTargets)
+  if(FWFS_RT_HAS_FITS)
+    install(TARGETS fwfs_rt_fits EXPORT fwfs_rtTargets)
+  endif()
   install(EXPORT fwfs_rtTargets NAMESPACE fwfs_rt::
           DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)
   configure_package_config_file(cmake/fwfs_rtConfig.cmake.in
@@ -59,5 +83,6 @@ else()
   install(FILES ${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfig.cmake
                 ${CMAKE_CURRENT_BINARY_DIR}/fwfs_rtConfigVersion.cmake
                 cmake/FindFFTW3.cmake
+                cmake/FindCFITSIO.cmake
           DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)
 endif()

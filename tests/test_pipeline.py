@@ -263,3 +263,22 @@ def test_telemetry_recorder_and_command(parts, tmp_path, capsys):
     cut.write_bytes(data[: len(data) // 2])
     part = read_telemetry(cut)
     assert part["dropped"] is None and 0 < len(part["frame"]) < len(tel["frame"])
+
+
+@pytest.mark.parametrize("seed", ["mvm", "mvm-slopes", "pcured"])
+def test_save_and_load_give_the_same_pipeline(parts, tmp_path, seed):
+    sensor, dm, mvm, frames = parts
+    bad = np.zeros((N, N), bool)
+    bad[3, 4] = True
+    s = {"mvm": mvm, "mvm-slopes": "mvm-slopes", "pcured": fwfs_rt.PCuReD(sensor, dm, training=2)}[seed]
+    pipe = fwfs_rt.Pipeline(sensor, dm, seed=s, iterations=2, gain=0.4, leak=0.01, clip=5.0,
+                            background=np.full((N, N), 1e-4), bad_pixels=bad, saturation=10.0)
+    path = tmp_path / "pipeline.fits"
+    pipe.save(path)
+    again = fwfs_rt.Pipeline.load(path)
+    assert repr(again) == repr(pipe) and again.controller() == pipe.controller()
+    for frame in frames:
+        np.testing.assert_array_equal(again.process(frame).commands, pipe.process(frame).commands)
+    with pytest.raises(FileExistsError, match="overwrite"):
+        pipe.save(path)                    # no silent overwrite
+    pipe.save(path, overwrite=True)

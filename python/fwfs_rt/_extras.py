@@ -4,6 +4,7 @@ and scipy alone; the rest comes as extras of the package:
     sim     aotools (phase screens), tqdm (progress): the simulator, the studies, the demo
     plots   matplotlib: every figure
     taichi  taichi: the CPU-parallel prototype (Sensor(..., backend="taichi"))
+    fits    astropy: calibration files (fwfs_rt.calibration_file, Pipeline.save/load)
     all     all of the above
 
 :func:`require` turns a missing one into an ImportError that names the extra to install.
@@ -17,7 +18,7 @@ import importlib.util
 __all__ = ["EXTRAS", "require", "available", "progress_bar"]
 
 #: The module each extra provides, by extra.
-EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",)}
+EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",), "fits": ("astropy",)}
 
 
 def available(module: str) -> bool:
