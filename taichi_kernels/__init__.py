@@ -1,10 +1,16 @@
-"""Taichi prototype of the fwfs_rt core: the same operators as CPU-parallel Taichi
-kernels, for trying a new mask, step rule or reconstructor in Python before it moves to
-C++ (``fwfs_rt.Sensor(..., backend="taichi")``). The FFTs are handed to numpy between
-kernels (Taichi has none; see the README for why and what it costs).
+"""Taichi prototype of the fwfs_rt core: the same operators and the same NOPE iteration
+as Taichi kernels, for trying a new mask, step rule, forward model or reconstructor in
+Python before it moves to C++ (``fwfs_rt.Sensor(..., backend="taichi")``).
+
+Modules: ``fft`` (mixed-radix Stockham FFTs in Taichi), ``model`` (the forward-model
+protocol NOPE is written against), ``sensor`` (the phase-space sensor model and its
+operators), ``nope`` (NOPE on any model: one kernel launch per iteration), ``masks``
+(the mask catalogue's formulas), ``pcured`` (PCuReD). Data stay in Taichi ndarrays
+between calls; numpy arrays are copied in and out at the calls' boundaries only.
 
 Taichi starts once per process, on the CPU, with a thread count (``init``); that start-up
-and each kernel's first-call compilation are paid once and reported by ``timings()``.
+and each kernel's first call (its compilation, or its load from Taichi's offline cache
+in ~/.cache/taichi) are paid once and reported by ``timings()``.
 """
 
 from __future__ import annotations
@@ -31,8 +37,12 @@ def init(threads: int | None = None):
     t0 = time.perf_counter()
     ti = import_taichi()
     # float literals and locals in double: the masks are evaluated in double, and kernels
-    # on float32 arrays keep float32 arithmetic (their operands are float32)
-    kw = {"arch": ti.cpu, "log_level": ti.WARN, "default_fp": ti.f64}
+    # on float32 arrays keep float32 arithmetic (their operands are float32; constants are
+    # cast to the arrays' type). Taichi's own "advanced" IR optimisations are off: for the
+    # FFT butterflies their time grows faster than the kernel's size (measured: 1.8, 5.4
+    # and 12 s for one, two and three inlined FFTs; 1.2 s for one and 2.8 s for three
+    # without them), and LLVM's optimiser gives the same speed without them.
+    kw = {"arch": ti.cpu, "log_level": ti.WARN, "default_fp": ti.f64, "advanced_optimization": False}
     if threads is not None:
         kw["cpu_max_num_threads"] = int(threads)
     ti.init(**kw)

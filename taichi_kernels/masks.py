@@ -1,4 +1,4 @@
-"""The mask catalogue (SPEC section 2) evaluated in Taichi kernels from its formulas
+"""The mask catalogue (docs/spec.md section 2) evaluated in Taichi kernels from its formulas
 (no `from __future__ import annotations` here: Taichi reads the annotations).
 
 ``sample(mask_set)`` re-evaluates a catalogue :class:`fwfs_rt.MaskSet` from its name and

@@ -155,8 +155,8 @@ def cured_pass(direction: ti.i32, r0: ti.i32, r1: ti.i32, c0: ti.i32, c1: ti.i32
                     part[i, j] -= mean0 if (i + j) % 2 == 0 else mean1
 
 
-class TaichiPcured:
-    """The interface of fwfs_rt._core.PcuredF32/F64, in Taichi kernels."""
+class TaichiPCuReD:
+    """The interface of fwfs_rt._core.PCuReDF32/F64, in Taichi kernels."""
 
     def __init__(self, n, valid, active, taps_x, taps_y, domains=1):
         init()

@@ -827,7 +827,6 @@ PYBIND11_MODULE(_core, m) {
   bind_pcured<float>(m, "PCuReDF32");
   bind_pcured<double>(m, "PCuReDF64");
   m.attr("DEFAULT_COUPLING") = fwfs::MirrorOptions{}.coupling;
-  m.attr("PcuredF64") = m.attr("PCuReDF64");  // TEMPORARY: old name, until tests/test_taichi.py is updated
   bind_pipeline<float>(m, "PipelineF32");
   bind_pipeline<double>(m, "PipelineF64");
   m.attr("PIPELINE_STAGES") = [] {

@@ -3,7 +3,7 @@ and scipy alone; the rest comes as extras of the package:
 
     sim     aotools (phase screens), tqdm (progress): the simulator, the studies, the demo
     plots   matplotlib: every figure
-    taichi  taichi: the CPU-parallel prototype (Sensor(..., backend="taichi"))
+    taichi  taichi: the editable prototype (Sensor(..., backend="taichi"))
     fits    astropy: calibration files (fwfs_rt.calibration_file, Pipeline.save/load)
     all     all of the above
 

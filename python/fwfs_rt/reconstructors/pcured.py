@@ -140,7 +140,7 @@ class PCuReD(Reconstructor):
 
     def _install(self) -> None:
         if self.sensor.backend == "taichi":
-            from taichi_kernels.pcured import TaichiPcured as core_cls
+            from taichi_kernels.pcured import TaichiPCuReD as core_cls
         else:
             core_cls = _core.PCuReDF32
         self._core = core_cls(self.n, [int(v) for v in self._valid.ravel()],
