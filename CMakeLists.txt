@@ -10,6 +10,12 @@ option(FWFS_RT_FITS "Build the target fwfs_rt::fits (calibration files; needs cf
 option(FWFS_RT_WERROR "Treat compiler warnings as errors" OFF)
 option(FWFS_RT_NATIVE "Compile the extension for this machine's CPU (-march=native); off: portable" OFF)
 
+# The package compiles one library (fwfs_rt::c): a stand-alone configure without a build
+# type would build it unoptimised, so Release is the default here.
+if(CMAKE_SOURCE_DIR STREQUAL PROJECT_SOURCE_DIR AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type (default Release)" FORCE)
+endif()
+
 list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 find_package(Eigen3 3.3 NO_MODULE)
 if(NOT Eigen3_FOUND)
@@ -54,6 +60,47 @@ function(fwfs_rt_warnings tgt)
   endif()
 endfunction()
 
+# fwfs_rt::c: the C API (cpp/include/fwfs_rt.h, cpp/src/c_api.cpp), a shared library
+# libfwfs_rt holding a float32 fwfs::Pipeline behind an opaque pointer, for real-time
+# controllers written in C. Built in the stand-alone configuration (not in the Python
+# wheel) when fwfs_rt::fits is there. Its C++ dependencies (libstdc++, FFTW, cfitsio)
+# are private: the library records them as its own DT_NEEDED, so a project with
+# LANGUAGES C links it with the C compiler alone. Symbols are hidden (-fvisibility=hidden)
+# but for the fwfs_* functions the header marks; a version script also keeps the
+# template code of the C++ standard library (default visibility) out of the export table.
+# SONAME: libfwfs_rt.so.MAJOR, or libfwfs_rt.so.0.MINOR before 1.0 (a 0.x minor release
+# may change the ABI).
+set(FWFS_RT_HAS_C OFF)
+if(NOT FWFS_RT_PYTHON AND FWFS_RT_HAS_FITS)
+  add_library(fwfs_rt_c SHARED cpp/src/c_api.cpp)
+  add_library(fwfs_rt::c ALIAS fwfs_rt_c)
+  if(PROJECT_VERSION_MAJOR EQUAL 0)
+    set(_fwfs_rt_soversion "0.${PROJECT_VERSION_MINOR}")
+  else()
+    set(_fwfs_rt_soversion "${PROJECT_VERSION_MAJOR}")
+  endif()
+  set_target_properties(fwfs_rt_c PROPERTIES
+    EXPORT_NAME c
+    OUTPUT_NAME fwfs_rt
+    VERSION ${PROJECT_VERSION}
+    SOVERSION ${_fwfs_rt_soversion}
+    CXX_VISIBILITY_PRESET hidden
+    VISIBILITY_INLINES_HIDDEN ON)
+  target_compile_definitions(fwfs_rt_c PRIVATE FWFS_RT_VERSION="${PROJECT_VERSION}")
+  target_include_directories(fwfs_rt_c PUBLIC
+    $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
+    $<INSTALL_INTERFACE:include>)
+  target_link_libraries(fwfs_rt_c PRIVATE fwfs_rt::fits)
+  fwfs_rt_warnings(fwfs_rt_c)
+  if(CMAKE_SYSTEM_NAME STREQUAL "Linux")
+    set(_fwfs_rt_map "${CMAKE_CURRENT_BINARY_DIR}/fwfs_rt_c.map")
+    file(CONFIGURE OUTPUT "${_fwfs_rt_map}" CONTENT "{\n  global: fwfs_*;\n  local: *;\n};\n")
+    target_link_options(fwfs_rt_c PRIVATE "LINKER:--version-script=${_fwfs_rt_map}")
+    set_property(TARGET fwfs_rt_c APPEND PROPERTY LINK_DEPENDS "${_fwfs_rt_map}")
+  endif()
+  set(FWFS_RT_HAS_C ON)
+endif()
+
 if(FWFS_RT_PYTHON)
   find_package(Python 3.10 REQUIRED COMPONENTS Interpreter Development.Module)
   find_package(pybind11 CONFIG REQUIRED)
@@ -72,6 +119,13 @@ else()
   install(TARGETS fwfs_rt_core EXPORT fwfs_rtTargets)
   if(FWFS_RT_HAS_FITS)
     install(TARGETS fwfs_rt_fits EXPORT fwfs_rtTargets)
+  endif()
+  if(FWFS_RT_HAS_C)
+    install(TARGETS fwfs_rt_c EXPORT fwfs_rtTargets
+            LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR}
+            ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
+            RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+    install(FILES cpp/include/fwfs_rt.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
   endif()
   install(EXPORT fwfs_rtTargets NAMESPACE fwfs_rt::
           DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/fwfs_rt)

@@ -4,10 +4,46 @@ N = 64, D = 16: separated pyramid images need D/2 <= a <= N/2 - D/2 (a = N//4 = 
 the Zernike dot needs N >= 4 D.
 """
 
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import fwfs_rt
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_checked(cmd, **kw) -> str:
+    """Run a command; fail the test with its output unless it exits 0. Its stdout."""
+    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, **kw)
+    assert res.returncode == 0, f"{' '.join(map(str, cmd))} failed:\n{res.stdout}\n{res.stderr}"
+    return res.stdout
+
+
+def cmake_build(src, build, *defines, build_type="Release"):
+    """Configure (Ninja when available) and build a CMake project."""
+    gen = ["-G", "Ninja"] if shutil.which("ninja") else []
+    run_checked(["cmake", "-S", src, "-B", build, *gen, f"-DCMAKE_BUILD_TYPE={build_type}", *defines])
+    run_checked(["cmake", "--build", build, "--parallel", str(os.cpu_count() or 2)])
+
+
+@pytest.fixture(scope="session")
+def installed(tmp_path_factory):
+    """The stand-alone C++ package (FWFS_RT_PYTHON=OFF, warnings as errors: headers,
+    fwfs_rt::core, fwfs_rt::fits, the C API's fwfs_rt::c), built and installed once per
+    test session into a prefix: its path."""
+    if shutil.which("cmake") is None:
+        pytest.fail("cmake is not on PATH: the set-up command installs it")
+    work = tmp_path_factory.mktemp("package")
+    prefix = work / "prefix"
+    cmake_build(ROOT, work / "core", f"-DCMAKE_INSTALL_PREFIX={prefix}", "-DFWFS_RT_PYTHON=OFF",
+                "-DFWFS_RT_WERROR=ON")
+    run_checked(["cmake", "--install", work / "core"])
+    return prefix
 
 N, D = 64, 16
 CATALOGUE = fwfs_rt.masks.catalogue(N, D)

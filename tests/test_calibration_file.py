@@ -22,6 +22,7 @@ from astropy.io import fits
 
 import fwfs_rt
 from fwfs_rt.calibration_file import FORMAT, VERSION, read_calibration, write_calibration
+from conftest import cmake_build
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N, D = 32, 8            # separated pyramid images, 8 x 8 pupil box = 8 subapertures
@@ -505,25 +506,15 @@ int main(int, char** argv) {
 """
 
 
-def test_installed_package_exports_fits(tmp_path):
+def test_installed_package_exports_fits(installed, tmp_path):
     """cmake --install puts fwfs_rt::fits and FindCFITSIO.cmake in the package;
     find_package(fwfs_rt COMPONENTS fits) in another project finds cfitsio, and a program
     linked with fwfs_rt::fits loads a file Python wrote."""
-    if shutil.which("cmake") is None:
-        pytest.fail("cmake is not on PATH: the set-up command installs it")
-    gen = ["-G", "Ninja"] if shutil.which("ninja") else []
-    prefix, src = tmp_path / "prefix", tmp_path / "consumer"
+    prefix, src = installed, tmp_path / "consumer"
     src.mkdir()
     (src / "CMakeLists.txt").write_text(CONSUMER_CMAKE)
     (src / "consumer.cpp").write_text(CONSUMER_CPP)
-    for cmd in (["cmake", "-S", ROOT, "-B", str(tmp_path / "core"), *gen, "-DFWFS_RT_PYTHON=OFF",
-                 f"-DCMAKE_INSTALL_PREFIX={prefix}"],
-                ["cmake", "--install", str(tmp_path / "core")],
-                ["cmake", "-S", str(src), "-B", str(tmp_path / "build"), *gen,
-                 "-DCMAKE_BUILD_TYPE=Debug", f"-DCMAKE_PREFIX_PATH={prefix}"],
-                ["cmake", "--build", str(tmp_path / "build")]):
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        assert res.returncode == 0, f"{' '.join(cmd)} failed:\n{res.stdout}\n{res.stderr}"
+    cmake_build(src, tmp_path / "build", f"-DCMAKE_PREFIX_PATH={prefix}", build_type="Debug")
     assert (prefix / "include" / "fwfs" / "calibration_file.hpp").is_file()
     assert (prefix / "lib" / "cmake" / "fwfs_rt" / "FindCFITSIO.cmake").is_file()
     cal = case("pcured-float32")

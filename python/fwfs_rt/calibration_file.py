@@ -50,6 +50,7 @@ import warnings
 
 import numpy as np
 
+from ._checks import real_array
 from ._extras import require
 from .masks import MaskSet
 
@@ -219,15 +220,7 @@ def _array(name, v, shape, dtype, allow_none=False):
         if allow_none:
             return None
         raise ValueError(f"{name}: expected an array of shape {shape}, got None")
-    a = np.asarray(v)
-    if a.dtype.kind not in "fiu":
-        raise ValueError(f"{name}: expected a real array of shape {shape}, got dtype {a.dtype}")
-    if a.shape != tuple(shape):
-        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {a.shape}")
-    a = np.ascontiguousarray(a, dtype=dtype)
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: must be finite (found NaN or inf)")
-    return a
+    return real_array(name, v, shape, dtype)
 
 
 def _vector(name, v, dtype, length=None):
