@@ -88,3 +88,46 @@ def test_pcured_training_argument(parts):
     passed = PCuReD(sensor, dm, training=phases, photons=None)
     np.testing.assert_array_equal(drawn.taps_x, passed.taps_x)
     np.testing.assert_array_equal(drawn.taps_y, passed.taps_y)
+
+
+def test_calibration_from_measured_frames(parts):
+    """The MVM calibrates on any source of frames (the instrument, as real systems do):
+    with the model as that source it is the model-calibrated MVM bit for bit; from
+    push-pull frames measured beforehand the same; from another optics (here the same
+    pyramid with its images 1 pixel further out) a different, working reconstructor."""
+    sensor, dm, made, frame = parts
+    model = made["mvm"]
+    via = MVM(sensor, dm, measure=lambda c: sensor.intensity(dm.phase(c)))
+    np.testing.assert_array_equal(via.R, model.R)
+    a = model.amplitude
+    plus, minus = [], []
+    for j in range(dm.actuators):
+        c = np.zeros(dm.actuators)
+        c[j] = a
+        plus.append(sensor.intensity(dm.phase(c)))
+        minus.append(sensor.intensity(dm.phase(-c)))
+    flat = sensor.intensity(np.zeros((N, N)))
+    arrays = MVM.from_frames(sensor, dm, np.stack(plus), np.stack(minus), flat, a)
+    np.testing.assert_array_equal(arrays.R, model.R)
+    assert model.calibrated_on == "model" and arrays.calibrated_on == "measured"
+    other = fwfs_rt.Sensor(sensor.pupil, fwfs_rt.masks.pyramid(N, N // 4 + 1), dtype="float64")
+    real = MVM(sensor, dm, measure=lambda c: other.intensity(dm.phase(c)))
+    assert real.calibrated_on == "measured" and not np.allclose(real.R, model.R)
+    on = sensor.pupil > 0
+    c_true = dm.fit(von_karman_phase(N, D, rms=0.1, seed=4) * on)
+    seen = other.intensity(dm.phase(c_true))
+
+    def error(rec):
+        d = dm.phase(rec.reconstruct(seen).astype(np.float64) - c_true)[on]
+        return np.std(d) / np.std(dm.phase(c_true)[on])
+    # the MVM calibrated on the optics that made the frame beats the one calibrated on a
+    # model of them (measured 0.018 against 2.6: a 1-pixel image shift defeats the model)
+    assert error(real) < 0.05 and error(real) < 0.3 * error(model), (error(real), error(model))
+    with pytest.raises(ValueError, match="plus, minus"):
+        MVM.from_frames(sensor, dm, np.stack(plus)[:-1], np.stack(minus), flat, a)
+    with pytest.raises(ValueError, match="measure"):
+        MVM(sensor, dm, measure="truth")
+    # PCuReD's reference slopes from a measured flat frame
+    pc = PCuReD(sensor, dm, training=3, photons=None, reference_frame=other.intensity(np.zeros((N, N))))
+    assert pc.calibrated_on == "measured"
+    assert not np.allclose(pc.reference[0], made["pcured"].reference[0])

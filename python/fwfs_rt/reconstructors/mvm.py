@@ -41,16 +41,67 @@ def check_sensor_and_mirror(sensor, dm) -> None:
 class MVM(Reconstructor):
     """Zonal MVM reconstructor: frame in, mirror commands out.
 
-    sensor: the model the interaction matrix is calibrated on. dm: a :class:`FriedDM` on
-    the sensor's grid. regularisation: relative weight `a` of the Laplacian prior.
-    signal: ``"full-frame"`` (``s / sum s - reference``) or ``"slopes"`` (pupils-only
-    ``[sx, sy]``, separated-image sensors). amplitude: push-pull amplitude [rad].
+    sensor: the model whose signal geometry the MVM uses (and which it is calibrated on
+    by default). dm: a :class:`FriedDM` on the sensor's grid. regularisation: relative
+    weight `a` of the Laplacian prior. signal: ``"full-frame"`` (``s / sum s -
+    reference``) or ``"slopes"`` (pupils-only ``[sx, sy]``, separated-image sensors).
+    amplitude: push-pull amplitude [rad]. measure: how a frame is obtained for commands
+    ``c`` during calibration, ``measure(c) -> (N, N) frame``: the instrument (as real
+    systems calibrate: push-pull frames of the real sensor through the real mirror, and
+    its flat frame as the reference); default the model, ``sensor.intensity(dm.phase(c))``.
+    :meth:`from_frames` takes frames measured beforehand instead.
     """
 
     FILE_KIND = "mvm"
 
     def __init__(self, sensor: Sensor, dm: FriedDM, regularisation: float = 1e-2,
-                 signal: str = "full-frame", amplitude: float = 0.01, progress: bool = False):
+                 signal: str = "full-frame", amplitude: float = 0.01, progress: bool = False,
+                 measure=None):
+        self._set_up(sensor, dm, regularisation, signal, amplitude)
+        if measure is None:
+            def measure(c):
+                return sensor.intensity(dm.phase(c))
+            self.calibrated_on = "model"
+        elif callable(measure):
+            self.calibrated_on = "measured"
+        else:
+            raise ValueError("measure: expected a function commands -> (N, N) frame")
+        a, n_act = self.amplitude, dm.actuators
+
+        def pairs():
+            c = np.zeros(n_act)
+            for j in range(n_act):
+                c[j] = a
+                plus = measure(c.copy())
+                c[j] = -a
+                minus = measure(c.copy())
+                c[j] = 0.0
+                yield plus, minus
+        self.interaction = self._interaction_matrix(pairs(), progress)
+        self.reference = self.signal(measure(np.zeros(n_act)))
+        self.R = self._solve(self.interaction, self.regularisation)
+        self._install()
+
+    @classmethod
+    def from_frames(cls, sensor: Sensor, dm: FriedDM, plus, minus, reference, amplitude: float,
+                    regularisation: float = 1e-2, signal: str = "full-frame") -> "MVM":
+        """An MVM from push-pull frames measured beforehand: `plus` and `minus` (actuators,
+        N, N), the frames with actuator j at +`amplitude` and -`amplitude` [rad] (the
+        others at 0), and `reference`, the frame with every actuator at 0."""
+        self = cls.__new__(cls)
+        self._set_up(sensor, dm, regularisation, signal, amplitude)
+        shape = (dm.actuators, sensor.N, sensor.N)
+        p, m = np.asarray(plus), np.asarray(minus)
+        if p.shape != shape or m.shape != shape:
+            raise ValueError(f"plus, minus: expected push-pull frames of shape {shape}, got {p.shape} and {m.shape}")
+        self.calibrated_on = "measured"
+        self.interaction = self._interaction_matrix(zip(p, m), False)
+        self.reference = self.signal(reference)
+        self.R = self._solve(self.interaction, self.regularisation)
+        self._install()
+        return self
+
+    def _set_up(self, sensor, dm, regularisation, signal, amplitude) -> None:
         check_sensor_and_mirror(sensor, dm)
         if signal not in SIGNALS:
             raise ValueError(f"signal: expected one of {SIGNALS}, got {signal!r}")
@@ -60,10 +111,6 @@ class MVM(Reconstructor):
         if signal == "slopes":
             sensor.images  # ValueError when the images are not separated
         self._calib = self._make_core(np.float64)
-        self.interaction = self._interaction_matrix(progress)
-        self.reference = self.signal(sensor.intensity(np.zeros((sensor.N, sensor.N))))
-        self.R = self._solve(self.interaction, self.regularisation)
-        self._install()
 
     # ---- calibration --------------------------------------------------------------
     def signal(self, frame) -> np.ndarray:
@@ -74,18 +121,13 @@ class MVM(Reconstructor):
             raise ValueError("frame: has no positive flux")
         return out
 
-    def _interaction_matrix(self, progress) -> np.ndarray:
+    def _interaction_matrix(self, pairs, progress) -> np.ndarray:
+        """D from (plus, minus) frame pairs, one per active actuator, in order."""
         n_act = self.dm.actuators
         D = np.empty((self._calib.signal_length, n_act))
-        c = np.zeros(n_act)
         t0 = time.perf_counter()
-        for j in range(n_act):
-            c[j] = self.amplitude
-            plus = self.signal(self.sensor.intensity(self.dm.phase(c)))
-            c[j] = -self.amplitude
-            minus = self.signal(self.sensor.intensity(self.dm.phase(c)))
-            c[j] = 0.0
-            D[:, j] = (plus - minus) / (2 * self.amplitude)
+        for j, (plus, minus) in enumerate(pairs):
+            D[:, j] = (self.signal(plus) - self.signal(minus)) / (2 * self.amplitude)
             if progress and (j + 1) % max(1, n_act // 10) == 0:
                 print(f"interaction matrix: {j + 1}/{n_act} actuators "
                       f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
@@ -141,13 +183,14 @@ class MVM(Reconstructor):
     def _arrays(self) -> dict:
         return dict(R=self.R, reference=self.reference, interaction=self.interaction,
                     regularisation=self.regularisation, amplitude=self.amplitude,
-                    signal=self.signal_kind)
+                    signal=self.signal_kind, calibrated_on=self.calibrated_on)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "MVM":
         check_sensor_and_mirror(sensor, dm)
         self = cls.__new__(cls)
         self.sensor, self.dm, self.signal_kind = sensor, dm, str(z["signal"])
+        self.calibrated_on = str(z.get("calibrated_on", "model"))
         self.regularisation, self.amplitude = float(z["regularisation"]), float(z["amplitude"])
         self.R, self.reference, self.interaction = z["R"], z["reference"], z["interaction"]
         self._calib = self._make_core(np.float64)

@@ -86,6 +86,8 @@ class PCuReD(Reconstructor):
     screens; only the pupil's pixels are used), or a count k of von Karman phases of
     `training_rms` [rad] rms drawn here (needs the simulator's phase screens: the
     ``sim`` extra). seed: seeds the drawn phases and the training frames' photon noise.
+    reference_frame: the flat frame whose slopes are the reference (measured on the
+    instrument, as real systems calibrate); default the model's, ``sensor.intensity(0)``.
     """
 
     FILE_KIND = "pcured"
@@ -93,8 +95,9 @@ class PCuReD(Reconstructor):
 
     def __init__(self, sensor: Sensor, dm: FriedDM, taps: str = "calibrated",
                  half_length: int = 4, domains: int = 1, training=20,
-                 training_rms: float = 0.1, photons: float | None = 1e4, seed: int = 12345):
-        self._set_up(sensor, dm, taps, half_length, domains)
+                 training_rms: float = 0.1, photons: float | None = 1e4, seed: int = 12345,
+                 reference_frame=None):
+        self._set_up(sensor, dm, taps, half_length, domains, reference_frame)
         if photons is not None:
             photons = real_number("photons", photons, minimum=0.0, strict_minimum=True)
         rng = np.random.default_rng(integer("seed", seed, minimum=0))
@@ -120,7 +123,7 @@ class PCuReD(Reconstructor):
             self.taps_y = base * self._gain(train, base, axis=0)
         self._install()
 
-    def _set_up(self, sensor, dm, taps, half_length, domains) -> None:
+    def _set_up(self, sensor, dm, taps, half_length, domains, reference_frame=None) -> None:
         check_sensor_and_mirror(sensor, dm)
         if taps not in self.TAPS:
             raise ValueError(f"taps: expected one of {self.TAPS}, got {taps!r}")
@@ -135,7 +138,10 @@ class PCuReD(Reconstructor):
         self.n = rows
         r0, c0 = im.pupil_corner
         self._valid = (sensor.pupil[r0:r0 + rows, c0:c0 + cols] > 0)
-        self.reference = [s.astype(np.float64) for s in sensor.slopes(sensor.intensity(np.zeros((sensor.N,) * 2)))]
+        flat = sensor.intensity(np.zeros((sensor.N,) * 2)) if reference_frame is None else \
+            real_array("reference_frame", reference_frame, (sensor.N, sensor.N), sensor.dtype)
+        self.calibrated_on = "model" if reference_frame is None else "measured"
+        self.reference = [s.astype(np.float64) for s in sensor.slopes(flat)]
         self._grid_index = np.asarray(dm._core.active)
 
     def _install(self) -> None:
