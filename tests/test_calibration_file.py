@@ -31,7 +31,7 @@ MANDATORY = {"SIMPLE", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "NAXIS3", "EXTEND"
 
 OPTIONS = dict(iterations=2, alpha=3.0, prior=0.3, gain=0.1 + 0.2, leak=1e-3,
                clip=1.2345678901234567e-5, saturation=65535.0, max_saturated=0.01,
-               telemetry=16, telemetry_frames=True)
+               telemetry=16, telemetry_frames=True, lock_factor=3.5, lock_frames=4, lock_memory=60)
 
 
 def make_cal(seed, dtype, n=N, full=True, rng_seed=0):
@@ -388,10 +388,11 @@ def expected_summary(cal, T) -> dict:
                subapertures=str(cal["subapertures"]), influence=cal["influence"],
                domains=str(cal.get("domains", 1)), iterations=str(o["iterations"]),
                telemetry=str(o["telemetry"]), telemetry_frames=str(int(o["telemetry_frames"])),
+               lock_frames=str(o["lock_frames"]), lock_memory=str(o["lock_memory"]),
                fft_threads=str(cal["fft"]["threads"]), fft_planner=cal["fft"]["planner"])
     reals = {"coupling": cal["coupling"], "mirror_regularisation": cal["mirror_regularisation"]}
     reals.update({k: o[k] for k in ("alpha", "prior", "gain", "leak", "clip", "saturation",
-                                    "max_saturated")})
+                                    "max_saturated", "lock_factor")})
     return out, reals
 
 

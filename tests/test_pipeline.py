@@ -282,3 +282,24 @@ def test_save_and_load_give_the_same_pipeline(parts, tmp_path, seed):
     with pytest.raises(FileExistsError, match="overwrite"):
         pipe.save(path)                    # no silent overwrite
     pipe.save(path, overwrite=True)
+
+
+def test_loss_of_lock_resets_the_integrator(parts):
+    sensor, dm, mvm, frames = parts
+    on = sensor.pupil > 0
+    weak = [sensor.intensity(0.1 * von_karman_phase(N, D, rms=1.0, seed=s) * on) for s in range(10, 14)]
+    strong = sensor.intensity(dm.phase(dm.fit(von_karman_phase(N, D, rms=3.0, seed=20) * on)))
+    pipe = fwfs_rt.Pipeline(sensor, dm, seed=mvm, iterations=0, gain=0.2, lock_factor=4.0, lock_frames=3,
+                            lock_memory=8, dtype="float64")
+    statuses = [pipe.process(weak[k % 4]).status for k in range(12)]   # the running level: weak frames
+    assert set(statuses) == {"ok"}
+    statuses = [pipe.process(strong).status for _ in range(3)]
+    # the reconstruction of the strong frame is > 4x the running level: the third such
+    # frame in a row is a loss of lock, and the integrator restarts from 0
+    assert statuses == ["ok", "ok", "lock_reset"], statuses
+    assert np.all(pipe.commands == 0) and pipe.process(weak[0]).status == "ok"
+    # off (the default), the same frames just integrate
+    plain = fwfs_rt.Pipeline(sensor, dm, seed=mvm, iterations=0, gain=0.2, dtype="float64")
+    assert {plain.process(f).status for f in weak * 3 + [strong] * 3} == {"ok"}
+    with pytest.raises(ValueError, match="lock_factor"):
+        fwfs_rt.Pipeline(sensor, dm, seed=mvm, lock_factor=0.5)

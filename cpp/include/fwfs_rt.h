@@ -20,8 +20,9 @@
  *
  * Threads. fwfs_pipeline_process() and fwfs_pipeline_reset() belong to one thread, the
  * loop's. fwfs_pipeline_process() neither allocates, locks nor waits (provided its FFT
- * plans do not allocate: fwfs_pipeline_fft_may_allocate()); a refused frame (status >=
- * FWFS_NON_FINITE_FRAME) returns the last commands and leaves every state alone.
+ * plans do not allocate: fwfs_pipeline_fft_may_allocate()); a refused frame (status
+ * FWFS_NON_FINITE_FRAME to FWFS_NON_FINITE_RESULT) returns the last commands and leaves
+ * every state alone.
  * fwfs_pipeline_set_controller() may be called from any thread. fwfs_pipeline_reload()
  * and fwfs_pipeline_collect() belong to one other thread (they plan FFTs, allocate and
  * free), fwfs_pipeline_telemetry_pop() to one reader thread; fwfs_pipeline_load() and
@@ -57,6 +58,7 @@ enum {
   FWFS_NO_FLUX = 3,             /* refused: no positive flux over the good pixels */
   FWFS_SATURATED = 4,           /* refused: too many saturated good pixels */
   FWFS_NON_FINITE_RESULT = 5,   /* refused: the new commands would not be finite */
+  FWFS_LOCK_RESET = 6,          /* loss of lock detected: the integrator was reset, commands 0 */
   FWFS_ERROR_ARGUMENT = -1      /* a NULL pointer or a value out of range: nothing done */
 };
 

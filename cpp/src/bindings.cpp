@@ -620,6 +620,9 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   c.options.max_saturated = o["max_saturated"].cast<double>();
   c.options.telemetry = o["telemetry"].cast<int>();
   c.options.telemetry_frames = o["telemetry_frames"].cast<bool>();
+  c.options.lock_factor = o["lock_factor"].cast<double>();
+  c.options.lock_frames = o["lock_frames"].cast<int>();
+  c.options.lock_memory = o["lock_memory"].cast<int>();
   return c;
 }
 
@@ -836,7 +839,7 @@ PYBIND11_MODULE(_core, m) {
   }();
   m.attr("PIPELINE_STATUSES") = [] {
     std::vector<std::string> v;
-    for (int k = 0; k <= static_cast<int>(fwfs::PipelineStatus::NonFiniteResult); ++k)
+    for (int k = 0; k <= static_cast<int>(fwfs::PipelineStatus::LockReset); ++k)
       v.emplace_back(fwfs::to_string(static_cast<fwfs::PipelineStatus>(k)));
     return v;
   }();
@@ -853,6 +856,9 @@ PYBIND11_MODULE(_core, m) {
     d["max_saturated"] = o.max_saturated;
     d["telemetry"] = o.telemetry;
     d["telemetry_frames"] = o.telemetry_frames;
+    d["lock_factor"] = o.lock_factor;
+    d["lock_frames"] = o.lock_frames;
+    d["lock_memory"] = o.lock_memory;
     return d;
   }();
   bind_fft<float>(m, "FftF32");

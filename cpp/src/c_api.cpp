@@ -29,7 +29,8 @@ static_assert(FWFS_OK == static_cast<int>(fwfs::PipelineStatus::Ok) &&
                   FWFS_NON_FINITE_FRAME == static_cast<int>(fwfs::PipelineStatus::NonFiniteFrame) &&
                   FWFS_NO_FLUX == static_cast<int>(fwfs::PipelineStatus::NoFlux) &&
                   FWFS_SATURATED == static_cast<int>(fwfs::PipelineStatus::Saturated) &&
-                  FWFS_NON_FINITE_RESULT == static_cast<int>(fwfs::PipelineStatus::NonFiniteResult),
+                  FWFS_NON_FINITE_RESULT == static_cast<int>(fwfs::PipelineStatus::NonFiniteResult) &&
+                  FWFS_LOCK_RESET == static_cast<int>(fwfs::PipelineStatus::LockReset),
               "the C API's status codes are the pipeline's");
 static_assert(FWFS_STAGES == fwfs::kStages && FWFS_STAGE_PREPROCESS == static_cast<int>(fwfs::Stage::Preprocess) &&
                   FWFS_STAGE_SEED == static_cast<int>(fwfs::Stage::Seed) &&
@@ -105,7 +106,7 @@ const char* fwfs_last_error(void) {
 
 const char* fwfs_status_name(int status) {
   if (status == FWFS_ERROR_ARGUMENT) return "error_argument";
-  if (status < FWFS_OK || status > FWFS_NON_FINITE_RESULT) return "unknown";
+  if (status < FWFS_OK || status > FWFS_LOCK_RESET) return "unknown";
   return fwfs::to_string(static_cast<fwfs::PipelineStatus>(status));
 }
 

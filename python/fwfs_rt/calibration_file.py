@@ -29,7 +29,8 @@ The dict has exactly these keys:
                  PCuReD only: odd-length float64 kernels, (rows, cols) reference slope
                  maps of the pupil box in dtype, domains per axis
     options      iterations, alpha, prior, gain, leak, clip [rad], saturation
-                 [frame units], max_saturated, telemetry [frames], telemetry_frames
+                 [frame units], max_saturated, telemetry [frames], telemetry_frames,
+                 lock_factor, lock_frames [frames], lock_memory [frames]
     fft          threads, planner ("estimate", "measure", "patient", "exhaustive")
 
 Files are written to a temporary file beside `path` and moved into place, so a failed
@@ -87,6 +88,9 @@ _OPTIONS = (
     ("max_saturated", "MAXSAT", float, "fraction of good pixels allowed saturated"),
     ("telemetry", "TELEMTRY", int, "telemetry records held [frames]"),
     ("telemetry_frames", "TELFRAME", bool, "telemetry also records raw frames"),
+    ("lock_factor", "LOCKFAC", float, "loss of lock: rms above this x level; 0 = off"),
+    ("lock_frames", "LOCKFRM", int, "loss of lock: for so many frames [frames]"),
+    ("lock_memory", "LOCKMEM", int, "loss of lock: level averaging [frames]"),
 )
 
 # comments of the primary header's other keywords

@@ -34,9 +34,12 @@ __all__ = ["Pipeline", "PipelineResult", "STAGES", "STATUSES"]
 #: The stages of a frame, in the order of the per-stage times.
 STAGES = tuple(_core.PIPELINE_STAGES)
 #: Frame outcomes: "ok" and "seed_only" (NOPE stopped on a guard: the seed's commands)
-#: wrote new commands; the others refused the frame and kept the last commands.
+#: wrote new commands; "lock_reset" (loss of lock detected) reset the integrator to 0; the
+#: others (:data:`REFUSED`) refused the frame and kept the last commands.
 STATUSES = tuple(_core.PIPELINE_STATUSES)
-REFUSED = STATUSES[2:]
+REFUSED = ("non_finite_frame", "no_flux", "saturated", "non_finite_result")
+#: The status codes of :data:`REFUSED` (as in the telemetry).
+REFUSED_CODES = tuple(STATUSES.index(s) for s in REFUSED)
 _DEFAULTS = dict(_core.PIPELINE_DEFAULTS)
 _SEEDS = ("mvm", "mvm-slopes", "pcured")
 
@@ -76,7 +79,11 @@ class Pipeline:
     subtracted / divided; bad_pixels: (N, N) boolean map (weight 0 in NOPE, neutral value
     in the seed's signals); saturation: raw level of a saturated pixel (None: no check),
     max_saturated: the fraction of good pixels that may reach it. telemetry: records kept
-    for :meth:`drain_telemetry`; telemetry_frames: record the frames too.
+    for :meth:`drain_telemetry`; telemetry_frames: record the frames too. lock_factor:
+    loss-of-lock detection (None: off): when the reconstruction's rms stays above
+    `lock_factor` (> 1) times its running level (averaged over `lock_memory` accepted
+    frames, after as many) for `lock_frames` frames in a row, the integrator is reset to 0
+    (status ``"lock_reset"``) and the loop closes again.
     """
 
     def __init__(self, sensor: Sensor, dm: FriedDM, seed="mvm", iterations: int = _DEFAULTS["iterations"],
@@ -84,7 +91,9 @@ class Pipeline:
                  prior: float = DEFAULT_PRIOR, regularisation: float = 1e-2, clip: float | None = None,
                  alpha: float = _DEFAULTS["alpha"], background=None, flat=None, bad_pixels=None,
                  saturation: float | None = None, max_saturated: float = _DEFAULTS["max_saturated"],
-                 dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False):
+                 dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False,
+                 lock_factor: float | None = None, lock_frames: int = _DEFAULTS["lock_frames"],
+                 lock_memory: int = _DEFAULTS["lock_memory"]):
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         if not isinstance(dm, FriedDM) or dm.pupil.shape != (sensor.N, sensor.N):
@@ -122,7 +131,11 @@ class Pipeline:
                                                                   strict_minimum=True),
             max_saturated=real_number("max_saturated", max_saturated, minimum=0.0, maximum=1.0),
             telemetry=integer("telemetry", telemetry, minimum=1),
-            telemetry_frames=bool(telemetry_frames))
+            telemetry_frames=bool(telemetry_frames),
+            lock_factor=0.0 if lock_factor is None else real_number("lock_factor", lock_factor, minimum=1.0,
+                                                                    strict_minimum=True),
+            lock_frames=integer("lock_frames", lock_frames, minimum=1),
+            lock_memory=integer("lock_memory", lock_memory, minimum=1))
         flat = _optional_map("flat", flat, N)
         if flat is not None and not np.all(flat > 0):
             raise ValueError("flat: expected gains > 0")
@@ -299,7 +312,8 @@ class Pipeline:
             return False
         self._core.collect()
         cal = copy.deepcopy(self._cal)
-        allowed = ("iterations", "alpha", "prior", "saturation", "max_saturated")
+        allowed = ("iterations", "alpha", "prior", "saturation", "max_saturated", "lock_factor",
+                   "lock_frames", "lock_memory")
         for k, v in options.items():
             if k not in allowed:
                 raise ValueError(f"{k}: not an option of reconfigure(); expected one of {allowed}")

@@ -427,7 +427,9 @@ def telemetry_figure(tel: dict, path, title: str) -> pathlib.Path:
             a1.plot(frames, us[:, j], color="k", lw=0.8, label="total")
         elif np.any(us[:, j] > 0):
             a1.plot(frames, us[:, j], lw=0.6, label=stage)
-    refused = tel["status"] >= 2
+    from .pipeline import REFUSED_CODES
+
+    refused = np.isin(tel["status"], REFUSED_CODES)
     if np.any(refused):
         a1.plot(frames[refused], us[refused, -1], "rx", ms=4, label="refused")
     a1.set_yscale("log")

@@ -220,13 +220,14 @@ int main(int argc, char** argv) {
   check(strlen(fwfs_version()) >= 5, "fwfs_version", fwfs_version());
 
   /* ---- status names (tests/test_cpp.py compares 0..5 with fwfs_rt.STATUSES) ---- */
-  for (int s = -1; s <= FWFS_NON_FINITE_RESULT + 1; ++s) printf("status %d %s\n", s, fwfs_status_name(s));
+  for (int s = -1; s <= FWFS_LOCK_RESET + 1; ++s) printf("status %d %s\n", s, fwfs_status_name(s));
   check(strcmp(fwfs_status_name(FWFS_OK), "ok") == 0, "status name of FWFS_OK", fwfs_status_name(FWFS_OK));
   check(strcmp(fwfs_status_name(FWFS_NON_FINITE_FRAME), "non_finite_frame") == 0, "status name of 2",
         fwfs_status_name(2));
   check(strcmp(fwfs_status_name(FWFS_ERROR_ARGUMENT), "error_argument") == 0, "status name of -1",
         fwfs_status_name(-1));
-  check(strcmp(fwfs_status_name(6), "unknown") == 0 && strcmp(fwfs_status_name(-2), "unknown") == 0 &&
+  check(strcmp(fwfs_status_name(FWFS_LOCK_RESET), "lock_reset") == 0, "status name of 6", fwfs_status_name(6));
+  check(strcmp(fwfs_status_name(7), "unknown") == 0 && strcmp(fwfs_status_name(-2), "unknown") == 0 &&
             strcmp(fwfs_status_name(1 << 30), "unknown") == 0,
         "status names out of range", NULL);
 

@@ -99,6 +99,9 @@ void summary(const fwfs::Calibration<T>& c) {
   real("max_saturated", o.max_saturated);
   std::printf("telemetry %d\n", o.telemetry);
   std::printf("telemetry_frames %d\n", o.telemetry_frames ? 1 : 0);
+  real("lock_factor", o.lock_factor);
+  std::printf("lock_frames %d\n", o.lock_frames);
+  std::printf("lock_memory %d\n", o.lock_memory);
   std::printf("fft_threads %d\n", c.fft.threads);
   std::printf("fft_planner %s\n", fwfs::calibration_detail::planner_name(c.fft.planner));
 }
@@ -176,7 +179,8 @@ bool equal(const fwfs::Calibration<T>& a, const fwfs::Calibration<U>& b) {
   const auto &p = a.options, &q = b.options;
   return ok && p.iterations == q.iterations && p.alpha == q.alpha && p.prior == q.prior && p.gain == q.gain &&
          p.leak == q.leak && p.clip == q.clip && p.saturation == q.saturation && p.max_saturated == q.max_saturated &&
-         p.telemetry == q.telemetry && p.telemetry_frames == q.telemetry_frames;
+         p.telemetry == q.telemetry && p.telemetry_frames == q.telemetry_frames && p.lock_factor == q.lock_factor &&
+         p.lock_frames == q.lock_frames && p.lock_memory == q.lock_memory;
 }
 
 // A small pyramid calibration made in C++ (n = 32, D = 8, 8 subapertures).
@@ -211,6 +215,9 @@ fwfs::Calibration<double> made(fwfs::SeedKind seed, int n = 32) {
   c.options.gain = 0.1 + 0.2;  // 0.30000000000000004: needs 17 digits
   c.options.clip = 1.2345678901234567e-100;
   c.options.telemetry_frames = true;
+  c.options.lock_factor = 4.25;
+  c.options.lock_frames = 3;
+  c.options.lock_memory = 70;
   return c;
 }
 

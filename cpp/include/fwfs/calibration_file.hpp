@@ -103,6 +103,9 @@ inline constexpr KeyDoc primary_keys[] = {
     {"MAXSAT", "fraction of good pixels allowed saturated"},
     {"TELEMTRY", "telemetry records held [frames]"},
     {"TELFRAME", "telemetry also records raw frames"},
+    {"LOCKFAC", "loss of lock: rms above this x level; 0 = off"},
+    {"LOCKFRM", "loss of lock: for so many frames [frames]"},
+    {"LOCKMEM", "loss of lock: level averaging [frames]"},
 };
 
 inline const char* key_comment(const std::string& key) {
@@ -756,6 +759,9 @@ Calibration<T> load_calibration(const std::string& path) {
   o.max_saturated = r.real("MAXSAT");
   o.telemetry = static_cast<int>(r.integer("TELEMTRY", int_min, int_max));
   o.telemetry_frames = r.logical("TELFRAME");
+  o.lock_factor = r.real("LOCKFAC");
+  o.lock_frames = static_cast<int>(r.integer("LOCKFRM", int_min, int_max));
+  o.lock_memory = static_cast<int>(r.integer("LOCKMEM", int_min, int_max));
   cal.fft.threads = static_cast<int>(r.integer("FFTTHRDS", 1, std::numeric_limits<int>::max()));
   const std::string planner = r.choice("FFTPLAN", {"estimate", "measure", "patient", "exhaustive"});
   cal.fft.planner = planner == "estimate"  ? Planner::Estimate
@@ -969,6 +975,9 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
   w.real("MAXSAT", o.max_saturated);
   w.key("TELEMTRY", o.telemetry);
   w.flag("TELFRAME", o.telemetry_frames);
+  w.real("LOCKFAC", o.lock_factor);
+  w.key("LOCKFRM", o.lock_frames);
+  w.key("LOCKMEM", o.lock_memory);
   w.seal();
   w.array("PUPIL", {n, n}, cal.pupil);
   // masks: FFT order -> centred order, one channel plane at a time

@@ -11,7 +11,11 @@
 //   4. the regularised commands fit of NOPE's phase (commands_fit.hpp): c;
 //   5. the controller: integrator u_t = clip((1 - leak) u_{t-1} + gain c), clipping to
 //      +-clip [rad] when clip > 0 (gain, leak and clip start from the calibration's
-//      options and may be changed from any thread with set_controller()).
+//      options and may be changed from any thread with set_controller()); optionally
+//      loss-of-lock detection: when rms(c) stays above lock_factor times its running
+//      level (an exponential average over lock_memory accepted frames) for lock_frames
+//      frames in a row, the integrator is reset to 0 (status LockReset) and the loop
+//      closes again from flat.
 //
 // process(frame, commands) writes u_t and returns a status. A frame is refused, with the
 // last commands returned and every state (integrator, calibration) left alone, when a
@@ -60,6 +64,7 @@ enum class PipelineStatus : int {
   NoFlux = 3,          ///< no positive flux over the good pixels (or in the pupil images): refused
   Saturated = 4,       ///< too many saturated good pixels: refused
   NonFiniteResult = 5, ///< the new commands would not be finite: refused
+  LockReset = 6,       ///< loss of lock detected: the integrator was reset to 0
 };
 
 inline const char* to_string(PipelineStatus s) noexcept {
@@ -70,12 +75,16 @@ inline const char* to_string(PipelineStatus s) noexcept {
     case PipelineStatus::NoFlux: return "no_flux";
     case PipelineStatus::Saturated: return "saturated";
     case PipelineStatus::NonFiniteResult: return "non_finite_result";
+    case PipelineStatus::LockReset: return "lock_reset";
   }
   return "unknown";
 }
 
 /// True when the status refused the frame (the commands and every state were kept).
-inline bool refused(PipelineStatus s) noexcept { return static_cast<int>(s) >= 2; }
+inline bool refused(PipelineStatus s) noexcept {
+  return s == PipelineStatus::NonFiniteFrame || s == PipelineStatus::NoFlux || s == PipelineStatus::Saturated ||
+         s == PipelineStatus::NonFiniteResult;
+}
 
 /// The seed reconstructor of a pipeline.
 enum class SeedKind { MvmFullFrame, MvmSlopes, PCuReD };
@@ -101,6 +110,9 @@ struct PipelineOptions {
   double max_saturated = 0.0;    ///< fraction of the good pixels that may be saturated
   int telemetry = 1024;          ///< telemetry records held [frames]
   bool telemetry_frames = false; ///< also record the raw frames
+  double lock_factor = 0.0;      ///< loss of lock: the reconstruction's rms above lock_factor x its running level; 0 = off
+  int lock_frames = 5;           ///< ... for this many accepted frames in a row [frames]
+  int lock_memory = 100;         ///< the running level's averaging length, and the frames before detection starts [frames]
 };
 
 /// Everything a pipeline is built from: what a calibration file holds.
@@ -296,6 +308,10 @@ class PipelineStages {
     if (!(o.max_saturated >= 0 && o.max_saturated <= 1))
       throw std::invalid_argument("max_saturated: must be a fraction in [0, 1]");
     if (o.telemetry < 1) throw std::invalid_argument("telemetry: must hold at least 1 record");
+    if (!(std::isfinite(o.lock_factor) && (o.lock_factor == 0 || o.lock_factor > 1)))
+      throw std::invalid_argument("lock_factor: must be 0 (off) or a finite factor > 1");
+    if (o.lock_frames < 1) throw std::invalid_argument("lock_frames: must be >= 1");
+    if (o.lock_memory < 1) throw std::invalid_argument("lock_memory: must be >= 1");
     return o;
   }
 
@@ -398,8 +414,13 @@ class Pipeline {
   double leak() const noexcept { return leak_.load(std::memory_order_relaxed); }
   double clip() const noexcept { return clip_.load(std::memory_order_relaxed); }
 
-  /// Zeroes the integrator (call from the loop thread, between frames).
-  void reset() noexcept { std::fill(u_.data(), u_.data() + na_, T(0)); }
+  /// Zeroes the integrator and the loss-of-lock detector's state (call from the loop
+  /// thread, between frames).
+  void reset() noexcept {
+    std::fill(u_.data(), u_.data() + na_, T(0));
+    level_ = 0;
+    level_frames_ = above_ = 0;
+  }
 
   /// One frame (frame_size() values) in, the commands (actuators() values) out: the
   /// integrator's new state, or the last commands when the frame is refused.
@@ -411,7 +432,10 @@ class Pipeline {
     rec.frame = frames_++;
     PipelineStatus status = current_->reconstruct(frame, next_.data(), rec);
     const auto t4 = clock::now();
-    if (!refused(status)) {
+    if (!refused(status) && lock_lost()) {
+      std::fill(u_.data(), u_.data() + na_, T(0));
+      status = PipelineStatus::LockReset;
+    } else if (!refused(status)) {
       // the controller, into a scratch vector first: a non-finite result changes nothing
       const T keep = static_cast<T>(1.0 - leak()), g = static_cast<T>(gain()), clip = static_cast<T>(this->clip());
       double bad = 0;
@@ -457,6 +481,29 @@ class Pipeline {
   bool pending() const noexcept { return pending_.load(std::memory_order_acquire) != nullptr; }
 
  private:
+  // the loss-of-lock detector on the reconstruction next_ of an accepted frame: true
+  // when its rms has stayed above lock_factor x the running level for lock_frames frames
+  bool lock_lost() noexcept {
+    const auto& o = current_->options();
+    if (!(o.lock_factor > 0)) return false;
+    double ss = 0;
+    for (std::size_t a = 0; a < na_; ++a) ss += double(next_[a]) * next_[a];
+    const double r = std::sqrt(ss / static_cast<double>(na_));
+    if (!std::isfinite(r)) return false;  // the controller refuses it next
+    const bool high = level_frames_ >= o.lock_memory && r > o.lock_factor * level_;
+    if (high) {
+      if (++above_ >= o.lock_frames) {
+        above_ = 0;
+        return true;
+      }
+      return false;  // the running level follows the normal frames only
+    }
+    above_ = 0;
+    level_frames_ = std::min(level_frames_ + 1, o.lock_memory);
+    level_ += (r - level_) / static_cast<double>(level_frames_);
+    return false;
+  }
+
   // at a frame boundary, on the loop thread: take offered stages if the retired slot is
   // free (else keep the current ones until collect() has run)
   void take_pending() noexcept {
@@ -473,6 +520,8 @@ class Pipeline {
   TelemetryRing<T> telemetry_;
   std::uint64_t frames_ = 0;
   TelemetryRecord last_;
+  double level_ = 0;              // loss of lock: the running rms of the reconstruction
+  int level_frames_ = 0, above_ = 0;
   std::atomic<double> gain_{0}, leak_{0}, clip_{0};
   std::atomic<PipelineStages<T>*> pending_{nullptr};
   std::atomic<PipelineStages<T>*> retired_{nullptr};
