@@ -219,6 +219,64 @@ def _cmd_telemetry(args, parser) -> int:
     return 0
 
 
+def _add_faults(subparsers) -> None:
+    from .sim.loop import BANDS
+
+    p = subparsers.add_parser(
+        "faults", help="the closed loop through faults: frames refused, Strehl lost, frames to recover",
+        description="Runs each fault of the default schedule (dropped and repeated frames, a NaN "
+                    "burst, a saturated region, dead pixels, a cloud, a pupil shift, a stuck "
+                    "actuator; fwfs_rt.sim.faults.DEFAULT_FAULTS) in its own loop on the scaled "
+                    "telescope, for the MVM and MVM+NOPE through the real-time pipeline, against "
+                    "the same loop without the fault (same seed). Writes faults.csv, faults.md, "
+                    "faults.json and faults.png; prints the table.")
+    p.add_argument("--band", choices=sorted(BANDS), default="K", help="sensing band (default: %(default)s)")
+    p.add_argument("--r0", type=float, default=0.157, help="Fried parameter at 500 nm [m] (default: %(default)g)")
+    p.add_argument("--steps", type=int, default=400, help="steps per loop (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the loops (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="a small, fast run (4 m, 8 x 8, os 4): a smoke test")
+    p.add_argument("--no-supervisor", action="store_true",
+                   help="without the supervisor (stuck-pixel map, recalibration when degraded)")
+    _add_output(p)
+    p.set_defaults(func=_cmd_faults, parser=p)
+
+
+def _cmd_faults(args, parser) -> int:
+    from ._checks import integer, real_number
+    from .sim.faults import DEFAULT_FAULTS, fault_markdown, fault_table, write_fault_outputs
+    from .sim.loop import BANDS, LoopConfig, LoopSystem, Telescope
+
+    from dataclasses import replace
+
+    import numpy as np
+
+    telescope = Telescope(diameter=4.0, subapertures=8, os=4) if args.quick else Telescope()
+    system = LoopSystem(telescope)
+    # the detector saturates at ten times the flat frame's brightest pixel (the open loop's
+    # brightest pixel reaches ~4 times it); the saturated region reads twenty times it
+    bright = float(system.model.intensity(np.zeros((telescope.N, telescope.N))).max())
+    try:
+        steps = integer("--steps", args.steps, minimum=200, maximum=100000)
+        cfg = LoopConfig(r0=real_number("--r0", args.r0, minimum=0.01, maximum=2.0), sensing=BANDS[args.band],
+                         steps=steps, settle=100, seed=integer("--seed", args.seed, minimum=0),
+                         saturation=10 * bright, max_saturated=0.02, lock_factor=10.0,
+                         supervise=not args.no_supervisor)
+    except ValueError as e:
+        parser.error(str(e))
+    faults = tuple(replace(f, value=20 * bright) if f.kind == "saturate" else f for f in DEFAULT_FAULTS)
+    if args.quick:     # the 16 x 16 detector of the small telescope: regions inside it
+        faults = tuple(replace(f, region=(0, 16, 0, 16)) if f.kind == "nan" else
+                       replace(f, region=(3, 7, 3, 7)) if f.kind == "saturate" else f for f in faults)
+    table = fault_table(system, faults=faults, config=cfg, progress=True)
+    paths = write_fault_outputs(table, args.output)
+    print(fault_markdown(table))
+    bad = sum(r["non_finite_commands"] for r in table["rows"])
+    print(f"non-finite commands in any loop: {bad}")
+    for p in paths:
+        print(f"wrote {p}")
+    return 0 if bad == 0 else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``fwfs-rt`` parser with its subcommands."""
     from . import __version__
@@ -234,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_loop(subparsers)
     _add_e2e(subparsers)
     _add_telemetry(subparsers)
+    _add_faults(subparsers)
     return parser
 
 

@@ -302,9 +302,10 @@ class Pipeline:
         return out
 
     # ---- reconfiguration ------------------------------------------------------------------
-    def reconfigure(self, seed=None, **options) -> bool:
-        """Build a new calibration — another calibrated `seed` and/or new `options`
-        (iterations, alpha, prior, saturation, max_saturated) — and hand it to the loop,
+    def reconfigure(self, seed=None, bad_pixels=None, **options) -> bool:
+        """Build a new calibration — another calibrated `seed`, a new `bad_pixels` map
+        ((N, N) boolean) and/or new `options` (iterations, alpha, prior, saturation,
+        max_saturated, lock_factor, lock_frames, lock_memory) — and hand it to the loop,
         which takes it at its next frame without waiting; the old one is freed on the
         next call here (or by :meth:`collect`). Returns False when the loop has not taken
         the previous one yet."""
@@ -312,6 +313,11 @@ class Pipeline:
             return False
         self._core.collect()
         cal = copy.deepcopy(self._cal)
+        if bad_pixels is not None:
+            b = np.asarray(bad_pixels)
+            if b.shape != (self.N, self.N) or b.dtype.kind not in "biu":
+                raise ValueError(f"bad_pixels: expected a boolean ({self.N}, {self.N}) map, got {b.shape} {b.dtype}")
+            cal["bad_pixels"] = b.astype(bool)
         allowed = ("iterations", "alpha", "prior", "saturation", "max_saturated", "lock_factor",
                    "lock_frames", "lock_memory")
         for k, v in options.items():

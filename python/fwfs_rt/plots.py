@@ -23,7 +23,7 @@ from .masks import MaskSet
 from .sensor import Sensor
 
 __all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot",
-           "loop_figure", "e2e_figure", "telemetry_figure", "label"]
+           "loop_figure", "e2e_figure", "telemetry_figure", "fault_figure", "label"]
 
 _UNIMODULAR_TOL = 1e-9
 _INPUT = object()  # the leading "input" column
@@ -458,5 +458,38 @@ def telemetry_figure(tel: dict, path, title: str) -> pathlib.Path:
     a4.set_ylabel("commands rms [rad]")
     a4.grid(True, alpha=0.3)
     fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fault_figure(table: dict, path) -> pathlib.Path:
+    """One panel per fault: the science residual rms against the step, the faulty loop
+    and the same loop without the fault, per reconstructor; the fault's steps shaded."""
+    faults = table["faults"]
+    kinds = sorted({r["reconstructor"] for r in table["rows"]}, key=[r["reconstructor"] for r in table["rows"]].index)
+    cols = 4
+    rows_n = math.ceil(len(faults) / cols)
+    fig = Figure(figsize=(3.6 * cols, 2.8 * rows_n))
+    axes = np.atleast_1d(fig.subplots(rows_n, cols, squeeze=False)).ravel()
+    labels = {r["fault"]: r["label"] for r in table["rows"]}
+    for ax, f in zip(axes, faults):
+        for i, kind in enumerate(kinds):
+            ref = np.asarray(table["runs"][f"{kind}|none"])
+            run = np.asarray(table["runs"][f"{kind}|{f['kind']}"])
+            t = np.arange(len(run))
+            ax.semilogy(t, ref, color=f"C{i}", lw=0.6, alpha=0.5, label=f"{kind}, no fault")
+            ax.semilogy(t, run, color=f"C{i}", lw=0.9, label=f"{kind}, fault")
+        end = len(run) if f["duration"] == 0 else f["start"] + f["duration"]
+        ax.axvspan(f["start"], end, color="0.85", zorder=0)
+        ax.set_xlim(max(0, f["start"] - 60), min(len(run), end + 120 if f["duration"] else len(run)))
+        ax.set_title(labels.get(f["kind"], f["kind"]), fontsize=8)
+        ax.set_xlabel("step [ms]", fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+    for ax in axes[len(faults):]:
+        ax.set_visible(False)
+    axes[0].set_ylabel("residual rms, science [rad]", fontsize=8)
+    axes[0].legend(fontsize=6)
+    fig.suptitle("closed loop through faults: the faulty loop against the same loop without the fault "
+                 "(same turbulence and noise)", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

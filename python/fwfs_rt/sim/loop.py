@@ -79,7 +79,12 @@ class LoopConfig:
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
     prior: float = DEFAULT_PRIOR      # relative weight of NOPE's commands-fit prior
     warm_after: int | None = None     # NOPE: warm restart from this frame on (None: never)
-    seed: int = 0                     # seeds the atmosphere and the detector noise
+    saturation: float | None = None   # pipeline: a pixel's saturated reading [model units] (None: no check)
+    max_saturated: float = 0.0        # pipeline: the fraction of pixels that may be saturated
+    lock_factor: float | None = None  # pipeline: loss-of-lock detection (None: off)
+    faults: tuple = ()                # faults injected (fwfs_rt.sim.faults.Fault)
+    supervise: bool = False           # pipeline: a supervisor flags stuck pixels, recalibrates when degraded
+    seed: int = 0                     # seeds the atmosphere, the detector noise and the faults
 
     def __post_init__(self):
         real_number("r0", self.r0, minimum=0.0, strict_minimum=True)
@@ -104,6 +109,16 @@ class LoopConfig:
         real_number("prior", self.prior, minimum=0.0)
         if self.warm_after is not None:
             integer("warm_after", self.warm_after, minimum=1)
+        if self.saturation is not None:
+            real_number("saturation", self.saturation, minimum=0.0, strict_minimum=True)
+        real_number("max_saturated", self.max_saturated, minimum=0.0, maximum=1.0)
+        if self.lock_factor is not None:
+            real_number("lock_factor", self.lock_factor, minimum=1.0, strict_minimum=True)
+        from .faults import Fault
+
+        if not all(isinstance(f, Fault) for f in self.faults):
+            raise ValueError("faults: expected a sequence of fwfs_rt.sim.faults.Fault")
+        object.__setattr__(self, "faults", tuple(self.faults))
         integer("seed", self.seed, minimum=0)
 
     @classmethod
@@ -261,7 +276,7 @@ class LoopSystem:
     def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
                       iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
                       photons: float | None = LoopConfig.photons, warm_after: int | None = None,
-                      engine: str = "pipeline"):
+                      engine: str = "pipeline", **pipeline_options):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The paper's four run
         through the real-time pipeline in float32 (:class:`fwfs_rt.Pipeline`: the seed
         alone, or `iterations` NOPE iterations per frame from the seed's phase and the fit
@@ -270,7 +285,9 @@ class LoopSystem:
         float64 NOPE; the loop integrates), which the warm restart needs.
         ``"mvm+nope-fine"`` runs NOPE in command space on the truth's own oversampling
         (``m = os``), `prior` centred on the MVM's commands. warm_after: deprecated (the
-        warm restart is the loop's: :func:`closed_loop`'s ``warm_after``)."""
+        warm restart is the loop's: :func:`closed_loop`'s ``warm_after``).
+        pipeline_options: more :class:`fwfs_rt.Pipeline` options (saturation,
+        max_saturated, lock_factor, ...)."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         if engine not in ("pipeline", "python"):
@@ -280,7 +297,7 @@ class LoopSystem:
             from ..pipeline import Pipeline
 
             return Pipeline(self.model, self.dm, seed=linear, iterations=iterations if "+nope" in kind else 0,
-                            prior=prior, dtype="float32")
+                            prior=prior, dtype="float32", **pipeline_options)
         if kind.endswith("+nope"):
             return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after)
         if kind.endswith("+nope-fine"):
@@ -303,6 +320,9 @@ class LoopResult:
     nope: dict | None = None                      # NOPE's iterations and statuses, if it ran
     long_psf: np.ndarray | None = None            # mean PSF / diffraction-limited peak
     residual_map: np.ndarray | None = None        # last residual phase [rad, science], pupil
+    statuses: dict | None = None                  # the pipeline's frame statuses, counted
+    non_finite_commands: int = 0                  # steps whose commands were not finite
+    actions: list = field(default_factory=list)   # the supervisor's reconfigurations: (step, what)
 
     def to_json(self) -> dict:
         return {"parameters": self.parameters, "strehl": self.strehl, "marechal": self.marechal,
@@ -369,14 +389,17 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         raise ValueError(f"config: expected a LoopConfig, got {type(config).__name__}")
     cfg = (config or LoopConfig()).replace(**parameters)
     system = system or LoopSystem(telescope)
-    atm_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+    atm_seq, noise_seq, fault_seq = np.random.SeedSequence(cfg.seed).spawn(3)
     from ..pipeline import Pipeline
+    from .faults import FaultInjector
 
     if isinstance(reconstructor, str):
         kind = reconstructor
         recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
                                      prior=cfg.prior, photons=cfg.photons,
-                                     engine="python" if cfg.warm_after is not None else "pipeline")
+                                     engine="python" if cfg.warm_after is not None else "pipeline",
+                                     saturation=cfg.saturation, max_saturated=cfg.max_saturated,
+                                     lock_factor=cfg.lock_factor)
     elif callable(getattr(reconstructor, "reconstruct", None)):
         kind, recon = type(reconstructor).__name__, reconstructor
     else:
@@ -416,6 +439,23 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
             params.update(iterations=recon.iterations, prior=recon.prior, warm_after=warm.after)
     if callable(getattr(recon, "reset", None)):
         recon.reset()
+    faults = FaultInjector(cfg.faults, system, np.random.default_rng(fault_seq)) if cfg.faults else None
+    if faults is not None:
+        params["faults"] = [asdict(f) for f in cfg.faults]
+    supervisor, step = None, [0]
+    if cfg.supervise:
+        if not pipeline:
+            raise ValueError("supervise: the supervisor reconfigures a pipeline; this reconstructor is not one")
+        from .faults import Supervisor
+
+        def instrument(c):
+            """The real sensor's noise-free frame for commands c, as the system is now."""
+            c = faults.applied(step[0], c) if faults is not None else c
+            phase = system.dm_fine.phase(c)
+            return truth.clean_frame(faults.sensor_phase(step[0], phase) if faults is not None else phase)
+        supervisor = Supervisor(recon, instrument, settle=cfg.settle)
+        params["supervise"] = True
+    statuses, non_finite = {}, 0
     on, dm_fine = system.on, system.dm_fine
     steps, settle, gain, leak = cfg.steps, cfg.settle, cfg.gain, cfg.leak
     commands = np.zeros(system.dm.actuators)
@@ -439,12 +479,28 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         opd_atm = atmosphere.phase(500e-9) * (500e-9 / (2 * np.pi))
         tick.append(time.perf_counter())
         applied = delay.pop(0)
+        if faults is not None:
+            applied = faults.applied(t, applied)
         residual_opd = opd_atm - dm_fine.phase(applied) * to_path
         tick.append(time.perf_counter())
-        frame = truth.frame(residual_opd * (2 * np.pi / cfg.sensing))
+        seen = residual_opd * (2 * np.pi / cfg.sensing)
+        if faults is None:
+            frame = truth.frame(seen)
+        else:
+            frame = faults.frame(t, truth.frame(faults.sensor_phase(t, seen), flux=faults.photons_scale(t)))
         tick.append(time.perf_counter())
-        if pipeline:                            # frame in, integrated commands out
+        step[0] = t
+        if frame is None:                       # no frame: the mirror keeps its commands
+            if supervisor is not None:
+                supervisor.after(t, None, None)
+        elif pipeline:                          # frame in, integrated commands out
+            before = commands
             commands = recon.process(frame).commands.astype(np.float64)
+            statuses[recon.last_status] = statuses.get(recon.last_status, 0) + 1
+            if supervisor is not None:
+                c = recon.controller()
+                ok = recon.last_status in ("ok", "seed_only") and c["gain"] > 0
+                supervisor.after(t, frame, (commands - (1 - c["leak"]) * before) / c["gain"] if ok else None)
         else:
             if warm is not None:                # a warm restart follows the mirror
                 warm.mirror_moved(applied - last_applied)
@@ -454,9 +510,11 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
             else:
                 r = recon.reconstruct(frame)
             commands = (1 - leak) * commands + gain * np.asarray(r, dtype=np.float64)
-        if iterative:
+        if iterative and frame is not None:
             nope_iters.append(recon.last_iterations)
             nope_status[recon.last_status] = nope_status.get(recon.last_status, 0) + 1
+        if not np.all(np.isfinite(commands)):
+            non_finite += 1
         last_applied = applied
         for k, v in getattr(recon, "last_timings", {}).items():
             recon_parts[k] = recon_parts.get(k, 0.0) + v
@@ -484,7 +542,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     residual_map[on] = res
     nope = None
     if iterative:
-        nope = {"iterations_mean": float(np.mean(nope_iters)), "statuses": nope_status,
+        nope = {"iterations_mean": float(np.mean(nope_iters)) if nope_iters else 0.0, "statuses": nope_status,
                 "starts": starts if warm is not None else {"seed": steps},
                 "seconds_per_step": {k: v / steps for k, v in recon_parts.items()}}
     return LoopResult(parameters=params, strehl=float(np.max(long_psf)),
@@ -492,4 +550,6 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                       residual_rms=res_rms, open_loop_rms=open_rms, short_strehl=short,
                       seconds={k: v / steps for k, v in t_parts.items()}, nope=nope,
                       long_psf=np.fft.fftshift(long_psf),
-                      residual_map=residual_map)
+                      residual_map=residual_map, statuses=statuses if pipeline else None,
+                      non_finite_commands=non_finite,
+                      actions=[] if supervisor is None else list(supervisor.actions))

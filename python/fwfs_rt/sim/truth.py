@@ -73,10 +73,12 @@ class TruthSensor:
         ph = real_array("phase_fine", phase_fine, (self.fine_N, self.fine_N), np.float64)
         return bin_frame(self.sensor.intensity(ph), self.os) / self.os ** 2
 
-    def frame(self, phase_fine) -> np.ndarray:
+    def frame(self, phase_fine, flux: float = 1.0) -> np.ndarray:
         """The detector frame in model units with photon noise, read noise and background
-        (background subtracted, as a real-time pipeline would)."""
-        clean = self.clean_frame(phase_fine)
+        (background subtracted, as a real-time pipeline would); `flux`: the fraction of
+        the light that arrives (a cloud: the frame is `flux` times dimmer, its noise that
+        of the fewer photons)."""
+        clean = self.clean_frame(phase_fine) * real_number("flux", flux, minimum=0.0)
         if self.photons is None:
             return clean
         expected = np.maximum(clean, 0.0) * self.photons + self.background

@@ -1,0 +1,333 @@
+"""Faults injected into the closed loop, from a schedule in its config
+(``LoopConfig(faults=(Fault(...), ...))``), and the fault table of ``fwfs-rt faults``.
+
+Each fault acts on one part of the simulated system from step `start` for `duration`
+steps (0: until the end of the run, a permanent fault):
+
+- ``drop``: no frame arrives; the reconstructor is not called and the mirror keeps its
+  commands (a lost detector read-out);
+- ``repeat``: the previous frame arrives again (a stale buffer);
+- ``nan``: the pixels of `region` read NaN (a read-out glitch);
+- ``saturate``: the pixels of `region` read `value` [frame units] (a saturated spot, the
+  detector's full well);
+- ``dead``: `count` pixels, drawn once from the loop's seed, read 0 (unknown to the
+  reconstructor);
+- ``cloud``: the flux falls to the fraction `value` (photon noise and read noise as a
+  real detector would give them);
+- ``pupil_shift``: the sensor sees the residual phase shifted by `shift` detector pixels
+  along x (a misregistration of the sensor's pupil against the mirror; whole fine-grid
+  pixels, so `shift * os` is rounded);
+- ``stuck_actuator``: actuator `actuator` (-1: the one nearest the pupil's centre) keeps
+  the command it had when the fault began.
+
+:func:`fault_table` runs every fault of a schedule, one per loop, against the same loop
+without it (the same seed: the same turbulence and noise), for each reconstructor, and
+reports the frames refused, the long-exposure Strehl lost, the frames the residual
+needs to come back to its level before the fault, and any non-finite command.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from .._checks import integer, real_number
+
+__all__ = ["Fault", "FAULT_KINDS", "DEFAULT_FAULTS", "FaultInjector", "fault_table", "write_fault_outputs"]
+
+FAULT_KINDS = ("drop", "repeat", "nan", "saturate", "dead", "cloud", "pupil_shift", "stuck_actuator")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of a schedule (see the module docstring)."""
+
+    kind: str
+    start: int                          # first faulty step [frames]
+    duration: int = 1                   # faulty steps [frames]; 0: until the end
+    region: tuple = (0, 8, 0, 8)        # nan, saturate: rows r0:r1, columns c0:c1 [detector pixels]
+    value: float = 0.0                  # saturate: the reading [frame units]; cloud: the flux kept
+    count: int = 0                      # dead: how many pixels
+    shift: float = 0.5                  # pupil_shift: [detector pixels] along x
+    actuator: int = -1                  # stuck_actuator: its index (-1: the central one)
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"faults: kind expected one of {FAULT_KINDS}, got {self.kind!r}")
+        integer("faults: start", self.start, minimum=0)
+        integer("faults: duration", self.duration, minimum=0)
+        if len(self.region) != 4 or not all(isinstance(v, (int, np.integer)) for v in self.region):
+            raise ValueError(f"faults: region expected (r0, r1, c0, c1) in pixels, got {self.region!r}")
+        real_number("faults: value", self.value)
+        integer("faults: count", self.count, minimum=0)
+        real_number("faults: shift", self.shift)
+        integer("faults: actuator", self.actuator, minimum=-1)
+        if self.kind == "cloud" and not 0 < self.value <= 1:
+            raise ValueError(f"faults: a cloud keeps a flux fraction in (0, 1], got {self.value}")
+
+    def active(self, t: int) -> bool:
+        """True at step t."""
+        return t >= self.start and (self.duration == 0 or t < self.start + self.duration)
+
+    @property
+    def end(self) -> int | None:
+        """The first step after the fault, None for a permanent one."""
+        return None if self.duration == 0 else self.start + self.duration
+
+    def label(self) -> str:
+        span = "from then on" if self.duration == 0 else f"{self.duration} frames"
+        what = {"nan": "NaN burst", "saturate": "saturated region", "dead": f"{self.count} dead pixels",
+                "cloud": f"cloud ({100 * (1 - self.value):.0f} % flux drop)",
+                "pupil_shift": f"{self.shift:g}-pixel pupil shift", "stuck_actuator": "stuck actuator",
+                "drop": "dropped frames", "repeat": "repeated frames"}[self.kind]
+        return f"{what}, {span}"
+
+
+#: The schedule of the fault table: one fault at a time, each from step 150.
+DEFAULT_FAULTS = (
+    Fault("drop", 150, 5),
+    Fault("repeat", 150, 5),
+    Fault("nan", 150, 10, region=(0, 32, 0, 32)),
+    Fault("saturate", 150, 20, region=(6, 14, 6, 14), value=1.0),
+    Fault("dead", 150, 0, count=20),
+    Fault("cloud", 150, 50, value=0.1),
+    Fault("pupil_shift", 150, 0, shift=0.5),
+    Fault("stuck_actuator", 150, 0),
+)
+
+
+class FaultInjector:
+    """Applies a schedule inside :func:`fwfs_rt.sim.loop.closed_loop` (its hooks are
+    called at the points of a step where each fault acts)."""
+
+    def __init__(self, faults, system, rng: np.random.Generator):
+        self.faults = tuple(faults)
+        N = system.model.N
+        self._dead = {}
+        self._stuck = {}
+        for i, f in enumerate(self.faults):
+            r0, r1, c0, c1 = f.region
+            if f.kind in ("nan", "saturate") and not (0 <= r0 < r1 <= N and 0 <= c0 < c1 <= N):
+                raise ValueError(f"faults: region {f.region} outside the {N} x {N} detector")
+            if f.kind == "dead":
+                self._dead[i] = rng.choice(N * N, size=f.count, replace=False)
+            if f.kind == "stuck_actuator" and f.actuator >= system.dm.actuators:
+                raise ValueError(f"faults: actuator {f.actuator} >= {system.dm.actuators} actuators")
+        pos = system.dm.positions
+        centre = np.argmin(np.sum((pos - pos.mean(axis=0)) ** 2, axis=1))
+        self._centre = int(centre)
+        self._os = system.telescope.os
+        self._prev = None
+
+    def photons_scale(self, t: int) -> float:
+        return float(np.prod([f.value for f in self.faults if f.kind == "cloud" and f.active(t)]))
+
+    def sensor_phase(self, t: int, phase: np.ndarray) -> np.ndarray:
+        """The fine-grid phase [rad] the sensor sees (a misregistered pupil)."""
+        for f in self.faults:
+            if f.kind == "pupil_shift" and f.active(t):
+                phase = np.roll(phase, int(round(f.shift * self._os)), axis=1)
+        return phase
+
+    def applied(self, t: int, commands: np.ndarray) -> np.ndarray:
+        """The commands the mirror really takes (stuck actuators)."""
+        out = commands
+        for i, f in enumerate(self.faults):
+            if f.kind == "stuck_actuator" and f.active(t):
+                j = self._centre if f.actuator < 0 else f.actuator
+                if i not in self._stuck:
+                    self._stuck[i] = float(commands[j])
+                out = out.copy() if out is commands else out
+                out[j] = self._stuck[i]
+        return out
+
+    def frame(self, t: int, frame: np.ndarray) -> np.ndarray | None:
+        """The frame the reconstructor receives at step t (None: no frame)."""
+        prev, self._prev = self._prev, frame
+        out = frame
+        for i, f in enumerate(self.faults):
+            if not f.active(t):
+                continue
+            if f.kind == "drop":
+                return None
+            if f.kind == "repeat" and prev is not None:
+                out = prev.copy()
+                self._prev = prev
+            elif f.kind in ("nan", "saturate"):
+                out = out.copy()
+                r0, r1, c0, c1 = f.region
+                out[r0:r1, c0:c1] = np.nan if f.kind == "nan" else f.value
+            elif f.kind == "dead":
+                out = out.copy()
+                out.flat[self._dead[i]] = 0.0
+        return out
+
+
+class Supervisor:
+    """What an RTC's supervisor does beside the loop, through the pipeline's lock-free
+    reconfiguration (:meth:`fwfs_rt.Pipeline.reconfigure`; the loop never waits):
+
+    - **stuck pixels**: a pixel whose reading has not changed by a single bit for
+      `stuck_frames` frames in a row (a dead, stuck or saturated pixel: noise changes
+      every live one; a frame equal to the last one everywhere is a repeated frame and
+      does not count) joins the bad-pixel map, and the pipeline gets the new map; a
+      flagged pixel that has changed at every one of `stuck_frames` frames in a row
+      leaves it again;
+    - **degradation**: when the reconstruction's rms, averaged over `window` frames, stays
+      above `degraded` times its level before (the average over the `window` frames up
+      to `settle`) for `patience` frames, the seed is recalibrated on the instrument
+      (push-pull frames of the real sensor through the real mirror, as it is now: e.g.
+      misregistered) and swapped in; the new calibration's level, measured over the
+      `window` frames from `rebase` frames after the swap, is the reference from then on.
+      The push-pull frames are taken noise-free and the time they would take is not
+      simulated: an idealised operator.
+
+    `measure(c)` gives the instrument's frame for commands c."""
+
+    def __init__(self, pipeline, measure, settle: int, stuck_frames: int = 5, degraded: float = 1.5,
+                 window: int = 20, patience: int = 20, rebase: int = 50):
+        self.pipeline, self.measure = pipeline, measure
+        self.settle, self.stuck_frames = settle, stuck_frames
+        self.degraded, self.window, self.patience, self.rebase = degraded, window, patience, rebase
+        self._last = None
+        self._same = self._moving = None
+        self._bad = None
+        self._rms, self._level, self._above = [], None, 0
+        self._level_at = settle                     # the frame count at which the level is (re)measured
+        self.actions: list = []           # (step, what) of every reconfiguration handed over
+
+    def after(self, t: int, frame, increment) -> None:
+        """Called after step t's frame (None when none came) with the reconstruction's
+        increment (the integrated commands' change over the gain; None when refused)."""
+        if frame is not None and not (self._last is not None and np.array_equal(frame, self._last)):
+            # (a frame equal to the last one in every pixel is a repeated frame, not stuck
+            # pixels: it does not count)
+            f = np.asarray(frame)
+            if self._last is None:
+                self._same = np.zeros(f.shape, int)
+                self._moving = np.zeros(f.shape, int)
+                self._bad = np.zeros(f.shape, bool)
+            else:
+                same = f == self._last
+                self._same = np.where(same, self._same + 1, 0)
+                self._moving = np.where(same, 0, self._moving + 1)
+            self._last = f.copy()
+            flagged = (self._same >= self.stuck_frames) & ~self._bad
+            cleared = (self._moving >= self.stuck_frames) & self._bad
+            if (flagged.any() or cleared.any()) and \
+                    self.pipeline.reconfigure(bad_pixels=(self._bad | flagged) & ~cleared):
+                self._bad = (self._bad | flagged) & ~cleared
+                what = [f"+{int(flagged.sum())}"] * bool(flagged.any()) + [f"-{int(cleared.sum())}"] * bool(cleared.any())
+                self.actions.append((t, f"bad-pixel map {' '.join(what)} pixels"))
+        if increment is None:
+            return
+        self._rms.append(float(np.sqrt(np.mean(np.asarray(increment, np.float64) ** 2))))
+        if len(self._rms) == self._level_at:
+            self._level = float(np.mean(self._rms[-self.window:]))
+            self._above = 0
+        if self._level is None or len(self._rms) < self._level_at + self.window:
+            return
+        now = float(np.mean(self._rms[-self.window:]))
+        self._above = self._above + 1 if now > self.degraded * self._level else 0
+        if self._above >= self.patience:
+            from ..reconstructors import MVM
+
+            old = self.pipeline.seed
+            if not isinstance(old, MVM):          # only an MVM seed is recalibrated here
+                return
+            seed = MVM(old.sensor, old.dm, regularisation=old.regularisation, signal=old.signal_kind,
+                       amplitude=old.amplitude, measure=self.measure)
+            if self.pipeline.reconfigure(seed=seed):
+                self.actions.append((t, "seed recalibrated on the instrument"))
+                self._above, self._level = 0, None
+                self._level_at = len(self._rms) + self.rebase + self.window   # a new reference level
+
+
+def _recovery(residual, fault: Fault, window: int = 10, margin: float = 1.1) -> int | None:
+    """Steps after the fault's end (its start for a permanent one) until the residual,
+    averaged over the `window` steps that follow, is back under `margin` times its mean
+    over the 50 steps before the fault (0: it never left); None when it never is."""
+    residual = np.asarray(residual, dtype=np.float64)
+    pre = float(np.mean(residual[max(0, fault.start - 50):fault.start]))
+    begin = fault.start if fault.end is None else fault.end
+    for t in range(begin, len(residual) - window + 1):
+        if np.mean(residual[t:t + window]) <= margin * pre:
+            return t - begin
+    return None
+
+
+def fault_table(system, reconstructors=("mvm", "mvm+nope"), faults=DEFAULT_FAULTS, config=None,
+                progress: bool = False) -> dict:
+    """Every fault of `faults` in its own loop, for each reconstructor, against the same
+    loop without faults (paired seeds): a dict with ``rows`` (fault, reconstructor,
+    frames refused, lock resets, Strehl, Strehl lost, frames to recover, non-finite
+    commands) and ``runs`` (the residual per step of every loop)."""
+    from ..pipeline import REFUSED
+    from .loop import LoopConfig, closed_loop
+
+    cfg = config or LoopConfig(steps=400, settle=100)
+    rows, runs = [], {}
+    t0 = time.perf_counter()
+    total = len(reconstructors) * (len(faults) + 1)
+    bar = None
+    if progress:
+        from .._extras import progress_bar
+
+        bar = progress_bar(total=total, desc="faults", unit="loop")
+    for kind in reconstructors:
+        ref = closed_loop(system, kind, config=replace(cfg, faults=()))
+        runs[(kind, "none")] = ref.residual_rms
+        if bar is not None:
+            bar.update()
+        for f in faults:
+            res = closed_loop(system, kind, config=replace(cfg, faults=(f,)))
+            runs[(kind, f.kind)] = res.residual_rms
+            statuses = res.statuses or {}
+            rows.append(dict(fault=f.kind, label=f.label(), reconstructor=kind,
+                             actions="; ".join(f"{w} (step {s})" for s, w in res.actions) or "-",
+                             refused=int(sum(v for s, v in statuses.items() if s in REFUSED)),
+                             lock_resets=int(statuses.get("lock_reset", 0)), strehl=res.strehl,
+                             strehl_lost=ref.strehl - res.strehl, recover=_recovery(res.residual_rms, f),
+                             non_finite_commands=res.non_finite_commands))
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return {"config": {k: v for k, v in asdict(cfg).items() if k != "layers"}, "faults": [asdict(f) for f in faults],
+            "rows": rows, "runs": {f"{k}|{f}": v for (k, f), v in runs.items()},
+            "seconds": time.perf_counter() - t0}
+
+
+def fault_markdown(table: dict) -> str:
+    lines = ["| fault | reconstructor | frames refused | lock resets | Strehl | Strehl lost | "
+             "frames to recover | supervisor |",
+             "|---|---|---:|---:|---:|---:|---:|---|"]
+    for r in table["rows"]:
+        rec = "never" if r["recover"] is None else str(r["recover"])
+        lines.append(f"| {r['label']} | {r['reconstructor']} | {r['refused']} | {r['lock_resets']} | "
+                     f"{r['strehl']:.3f} | {r['strehl_lost']:+.3f} | {rec} | {r['actions']} |")
+    return "\n".join(lines)
+
+
+def write_fault_outputs(table: dict, out_dir) -> list:
+    """faults.csv, faults.md, faults.json and the figure faults.png."""
+    from ..plots import fault_figure
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = ["fault", "label", "reconstructor", "refused", "lock_resets", "strehl", "strehl_lost", "recover",
+            "non_finite_commands", "actions"]
+    with open(out / "faults.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(table["rows"])
+    (out / "faults.md").write_text(fault_markdown(table) + "\n")
+    js = dict(table, runs={k: np.asarray(v).tolist() for k, v in table["runs"].items()})
+    (out / "faults.json").write_text(json.dumps(js, indent=1, default=str))
+    fig = fault_figure(table, out / "faults.png")
+    return [out / "faults.csv", out / "faults.md", out / "faults.json", fig]
