@@ -235,6 +235,8 @@ def _add_faults(subparsers) -> None:
     p.add_argument("--steps", type=int, default=400, help="steps per loop (default: %(default)s)")
     p.add_argument("--seed", type=int, default=1, help="seed of the loops (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="a small, fast run (4 m, 8 x 8, os 4): a smoke test")
+    p.add_argument("--lock-factor", type=float, default=None,
+                   help="the pipeline's loss-of-lock detection factor (default: off)")
     p.add_argument("--no-supervisor", action="store_true",
                    help="without the supervisor (stuck-pixel map, recalibration when degraded)")
     _add_output(p)
@@ -259,7 +261,9 @@ def _cmd_faults(args, parser) -> int:
         steps = integer("--steps", args.steps, minimum=200, maximum=100000)
         cfg = LoopConfig(r0=real_number("--r0", args.r0, minimum=0.01, maximum=2.0), sensing=BANDS[args.band],
                          steps=steps, settle=100, seed=integer("--seed", args.seed, minimum=0),
-                         saturation=10 * bright, max_saturated=0.02, lock_factor=10.0,
+                         saturation=10 * bright, max_saturated=0.02,
+                         lock_factor=None if args.lock_factor is None else
+                         real_number("--lock-factor", args.lock_factor, minimum=1.0, strict_minimum=True),
                          supervise=not args.no_supervisor)
     except ValueError as e:
         parser.error(str(e))

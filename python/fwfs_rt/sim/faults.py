@@ -38,7 +38,8 @@ import numpy as np
 
 from .._checks import integer, real_number
 
-__all__ = ["Fault", "FAULT_KINDS", "DEFAULT_FAULTS", "FaultInjector", "fault_table", "write_fault_outputs"]
+__all__ = ["Fault", "FAULT_KINDS", "DEFAULT_FAULTS", "DEFAULT_RECONSTRUCTORS", "FaultInjector", "Supervisor",
+           "fault_table", "fault_markdown", "write_fault_outputs"]
 
 FAULT_KINDS = ("drop", "repeat", "nan", "saturate", "dead", "cloud", "pupil_shift", "stuck_actuator")
 
@@ -178,9 +179,13 @@ class Supervisor:
       does not count) joins the bad-pixel map, and the pipeline gets the new map; a
       flagged pixel that has changed at every one of `stuck_frames` frames in a row
       leaves it again;
-    - **degradation**: when the reconstruction's rms, averaged over `window` frames, stays
-      above `degraded` times its level before (the average over the `window` frames up
-      to `settle`) for `patience` frames, the seed is recalibrated on the instrument
+    - **degradation**: when a signal of the loop's health, averaged over `window`
+      frames, stays above `degraded` times its level before (the average over the
+      `window` frames up to `settle`) for `patience` frames, the seed is recalibrated on
+      the instrument. The signal is NOPE's first residual norm when the pipeline runs
+      NOPE (the seed's misfit to the model: measured 1.04x its level in a fault-free
+      loop, 3x after a 0.5-pixel pupil shift), else the reconstruction's rms (which
+      turbulence alone moves by up to 1.8x, hence `degraded_increments`), and the seed
       (push-pull frames of the real sensor through the real mirror, as it is now: e.g.
       misregistered) and swapped in; the new calibration's level, measured over the
       `window` frames from `rebase` frames after the swap, is the reference from then on.
@@ -190,10 +195,11 @@ class Supervisor:
     `measure(c)` gives the instrument's frame for commands c."""
 
     def __init__(self, pipeline, measure, settle: int, stuck_frames: int = 5, degraded: float = 1.5,
-                 window: int = 20, patience: int = 20, rebase: int = 50):
+                 degraded_increments: float = 2.5, window: int = 20, patience: int = 20, rebase: int = 50):
         self.pipeline, self.measure = pipeline, measure
         self.settle, self.stuck_frames = settle, stuck_frames
-        self.degraded, self.window, self.patience, self.rebase = degraded, window, patience, rebase
+        self.degraded = degraded if pipeline.iterations > 0 else degraded_increments
+        self.window, self.patience, self.rebase = window, patience, rebase
         self._last = None
         self._same = self._moving = None
         self._bad = None
@@ -201,9 +207,10 @@ class Supervisor:
         self._level_at = settle                     # the frame count at which the level is (re)measured
         self.actions: list = []           # (step, what) of every reconfiguration handed over
 
-    def after(self, t: int, frame, increment) -> None:
+    def after(self, t: int, frame, increment, misfit=None) -> None:
         """Called after step t's frame (None when none came) with the reconstruction's
-        increment (the integrated commands' change over the gain; None when refused)."""
+        increment (the integrated commands' change over the gain; None when refused) and
+        NOPE's first residual norm (None without NOPE)."""
         if frame is not None and not (self._last is not None and np.array_equal(frame, self._last)):
             # (a frame equal to the last one in every pixel is a repeated frame, not stuck
             # pixels: it does not count)
@@ -226,7 +233,8 @@ class Supervisor:
                 self.actions.append((t, f"bad-pixel map {' '.join(what)} pixels"))
         if increment is None:
             return
-        self._rms.append(float(np.sqrt(np.mean(np.asarray(increment, np.float64) ** 2))))
+        self._rms.append(float(misfit) if misfit is not None else
+                         float(np.sqrt(np.mean(np.asarray(increment, np.float64) ** 2))))
         if len(self._rms) == self._level_at:
             self._level = float(np.mean(self._rms[-self.window:]))
             self._above = 0
@@ -261,16 +269,27 @@ def _recovery(residual, fault: Fault, window: int = 10, margin: float = 1.1) -> 
     return None
 
 
-def fault_table(system, reconstructors=("mvm", "mvm+nope"), faults=DEFAULT_FAULTS, config=None,
+#: The reconstructors of the fault table and their loop parameters (the default K-band
+#: experiment's tuning at 15.7 cm: docs/results/e2e_table.md).
+DEFAULT_RECONSTRUCTORS = {"mvm": dict(gain=0.3, regularisation=1e-2),
+                          "mvm+nope": dict(gain=0.2, regularisation=1e-2, prior=0.3, iterations=5)}
+
+
+def fault_table(system, reconstructors=None, faults=DEFAULT_FAULTS, config=None,
                 progress: bool = False) -> dict:
-    """Every fault of `faults` in its own loop, for each reconstructor, against the same
-    loop without faults (paired seeds): a dict with ``rows`` (fault, reconstructor,
-    frames refused, lock resets, Strehl, Strehl lost, frames to recover, non-finite
-    commands) and ``runs`` (the residual per step of every loop)."""
+    """Every fault of `faults` in its own loop, for each reconstructor (a dict name ->
+    LoopConfig changes, default :data:`DEFAULT_RECONSTRUCTORS`), against the same loop
+    without faults (paired seeds): a dict with ``rows`` (fault, reconstructor, frames
+    refused, lock resets, Strehl, Strehl lost, frames to recover, non-finite commands,
+    the supervisor's actions) and ``runs`` (the residual per step of every loop)."""
     from ..pipeline import REFUSED
     from .loop import LoopConfig, closed_loop
 
     cfg = config or LoopConfig(steps=400, settle=100)
+    if reconstructors is None:
+        reconstructors = DEFAULT_RECONSTRUCTORS
+    elif not isinstance(reconstructors, dict):
+        reconstructors = {k: {} for k in reconstructors}
     rows, runs = [], {}
     t0 = time.perf_counter()
     total = len(reconstructors) * (len(faults) + 1)
@@ -279,13 +298,14 @@ def fault_table(system, reconstructors=("mvm", "mvm+nope"), faults=DEFAULT_FAULT
         from .._extras import progress_bar
 
         bar = progress_bar(total=total, desc="faults", unit="loop")
-    for kind in reconstructors:
-        ref = closed_loop(system, kind, config=replace(cfg, faults=()))
+    for kind, changes in reconstructors.items():
+        base = cfg.replace(**changes)
+        ref = closed_loop(system, kind, config=replace(base, faults=()))
         runs[(kind, "none")] = ref.residual_rms
         if bar is not None:
             bar.update()
         for f in faults:
-            res = closed_loop(system, kind, config=replace(cfg, faults=(f,)))
+            res = closed_loop(system, kind, config=replace(base, faults=(f,)))
             runs[(kind, f.kind)] = res.residual_rms
             statuses = res.statuses or {}
             rows.append(dict(fault=f.kind, label=f.label(), reconstructor=kind,
@@ -298,7 +318,8 @@ def fault_table(system, reconstructors=("mvm", "mvm+nope"), faults=DEFAULT_FAULT
                 bar.update()
     if bar is not None:
         bar.close()
-    return {"config": {k: v for k, v in asdict(cfg).items() if k != "layers"}, "faults": [asdict(f) for f in faults],
+    return {"config": {k: v for k, v in asdict(cfg).items() if k != "layers"},
+            "reconstructors": dict(reconstructors), "faults": [asdict(f) for f in faults],
             "rows": rows, "runs": {f"{k}|{f}": v for (k, f), v in runs.items()},
             "seconds": time.perf_counter() - t0}
 

@@ -400,11 +400,11 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                                      engine="python" if cfg.warm_after is not None else "pipeline",
                                      saturation=cfg.saturation, max_saturated=cfg.max_saturated,
                                      lock_factor=cfg.lock_factor)
-    elif callable(getattr(reconstructor, "reconstruct", None)):
+    elif isinstance(reconstructor, Pipeline) or callable(getattr(reconstructor, "reconstruct", None)):
         kind, recon = type(reconstructor).__name__, reconstructor
     else:
-        raise ValueError("reconstructor: expected a name from RECONSTRUCTORS or an object with "
-                         "reconstruct(frame)")
+        raise ValueError("reconstructor: expected a name from RECONSTRUCTORS, a fwfs_rt.Pipeline or an "
+                         "object with reconstruct(frame)")
     if atmosphere is None:
         atmosphere = system.atmosphere(cfg.r0, cfg.L0, cfg.layers,
                                        seed=int(atm_seq.generate_state(1)[0]))
@@ -495,12 +495,14 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                 supervisor.after(t, None, None)
         elif pipeline:                          # frame in, integrated commands out
             before = commands
-            commands = recon.process(frame).commands.astype(np.float64)
+            out = recon.process(frame)
+            commands = out.commands.astype(np.float64)
             statuses[recon.last_status] = statuses.get(recon.last_status, 0) + 1
             if supervisor is not None:
                 c = recon.controller()
                 ok = recon.last_status in ("ok", "seed_only") and c["gain"] > 0
-                supervisor.after(t, frame, (commands - (1 - c["leak"]) * before) / c["gain"] if ok else None)
+                supervisor.after(t, frame, (commands - (1 - c["leak"]) * before) / c["gain"] if ok else None,
+                                 out.residual_norms[0] if ok and recon.iterations > 0 else None)
         else:
             if warm is not None:                # a warm restart follows the mirror
                 warm.mirror_moved(applied - last_applied)
