@@ -257,16 +257,21 @@ class Supervisor:
 
 
 def _recovery(residual, fault: Fault, window: int = 10, margin: float = 1.1) -> int | None:
-    """Steps after the fault's end (its start for a permanent one) until the residual,
-    averaged over the `window` steps that follow, is back under `margin` times its mean
-    over the 50 steps before the fault (0: it never left); None when it never is."""
+    """Steps after the fault's end (its start for a permanent one) until the residual is
+    back for good: from then to the end of the run its average over every `window`
+    steps stays under `margin` times its mean over the 50 steps before the fault (0: it
+    never left that level); None when the run ends above it (or too soon to tell)."""
     residual = np.asarray(residual, dtype=np.float64)
     pre = float(np.mean(residual[max(0, fault.start - 50):fault.start]))
     begin = fault.start if fault.end is None else fault.end
-    for t in range(begin, len(residual) - window + 1):
-        if np.mean(residual[t:t + window]) <= margin * pre:
-            return t - begin
-    return None
+    if len(residual) - begin < window:
+        return None                      # the run ends before a window after the fault
+    means = np.convolve(residual[begin:], np.ones(window) / window, mode="valid")
+    above = np.flatnonzero(means > margin * pre)
+    if not len(above):
+        return 0
+    last = int(above[-1]) + 1            # the first window start after the last one above
+    return last if last < len(means) else None
 
 
 #: The reconstructors of the fault table and their loop parameters (the default K-band
