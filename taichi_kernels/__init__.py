@@ -2,11 +2,12 @@
 as Taichi kernels, for trying a new mask, step rule, forward model or reconstructor in
 Python before it moves to C++ (``fwfs_rt.Sensor(..., backend="taichi")``).
 
-Modules: ``fft`` (mixed-radix Stockham FFTs in Taichi), ``model`` (the forward-model
-protocol NOPE is written against), ``sensor`` (the phase-space sensor model and its
-operators), ``nope`` (NOPE on any model: one kernel launch per iteration), ``masks``
-(the mask catalogue's formulas), ``pcured`` (PCuReD). Data stay in Taichi ndarrays
-between calls; numpy arrays are copied in and out at the calls' boundaries only.
+Modules: ``fft`` (mixed-radix Stockham FFTs in Taichi, on SIMD vectors), ``model`` (the
+forward-model protocol NOPE is written against), ``sensor`` (the phase-space sensor
+model and its operators), ``nope`` (NOPE on any model: one kernel launch for a call's
+iterations), ``masks`` (the mask catalogue's formulas), ``pcured`` (PCuReD). Data stay in
+Taichi ndarrays between calls; numpy arrays are copied in and out at the calls'
+boundaries only.
 
 Taichi starts once per process, on the CPU, with a thread count (``init``); that start-up
 and each kernel's first call (its compilation, or its load from Taichi's offline cache
@@ -41,8 +42,11 @@ def init(threads: int | None = None):
     # cast to the arrays' type). Taichi's own "advanced" IR optimisations are off: for the
     # FFT butterflies their time grows faster than the kernel's size (measured: 1.8, 5.4
     # and 12 s for one, two and three inlined FFTs; 1.2 s for one and 2.8 s for three
-    # without them), and LLVM's optimiser gives the same speed without them.
-    kw = {"arch": ti.cpu, "log_level": ti.WARN, "default_fp": ti.f64, "advanced_optimization": False}
+    # without them), and LLVM's optimiser gives the same speed without them. Vector
+    # (ti.types.vector) elements are kept whole (not scalarised): the FFT and the sensor's
+    # planes compute on them as SIMD vectors (see taichi_kernels.fft).
+    kw = {"arch": ti.cpu, "log_level": ti.WARN, "default_fp": ti.f64, "advanced_optimization": False,
+          "real_matrix_scalarize": False}
     if threads is not None:
         kw["cpu_max_num_threads"] = int(threads)
     ti.init(**kw)

@@ -11,11 +11,12 @@ Python side (attributes of the model object, e.g. ``TaichiSensorCore``):
   reads only these entries of x and h);
 * ``kind``: a ``@ti.data_oriented`` object shared by every model of its class and dtype
   (the ti.funcs below; ``kind.dt`` its Taichi dtype), passed to kernels as a
-  ``ti.template()``: kernels are compiled once per kind, not per model;
-* ``arrays``: ``(mr, mi)``, the model's data in two flat Taichi ndarrays, one of its
-  dtype and one of int32 (sizes and offsets in it): kernels take them as two arguments
-  (Taichi sets every array argument, or argpack member, anew at each launch, a few
-  microseconds each);
+  ``ti.template()``: kernels are compiled once per kind, not per model (the sensor has
+  one kind per dtype and set of FFT butterflies, i.e. per N's radices);
+* ``arrays``: ``(mr, mi)``, the model's data in two flat Taichi ndarrays, a real one
+  (elements of its dtype, or SIMD vectors of it, as the sensor's) and one of int32
+  (sizes and offsets in it): kernels take them as two arguments (Taichi sets every array
+  argument, or argpack member, anew at each launch, about 10 us each);
 * ``steps(method)``: how many steps each method below takes (0 for FILTER_GRID: the
   model has no phase grid, the band variant is refused);
 * ``grid_shape``: the (n, n) grid of x for the band variant (None without one).

@@ -20,16 +20,19 @@ start returned, the warm state kept); a non-finite numerator or denominator of t
 iterate ("non_finite_step") end it with the last finite iterate. Finiteness is tested
 on the bits (exponent all ones), which no floating-point optimisation can fold away.
 
-Execution: one kernel launch per iteration (``iterate``): a serial loop over the
-iteration's schedule, rows of (step, j) built once per solver: NOPE's own steps
-(extrapolation, the discrepancy test, ||g||^2, the guarded update) and the model's
-method steps, each followed by ``kind.transform`` (the model's one FFT call site); the
-scalars (the residual norm, ||g||^2, ||F' g||_W^2, the step, the status) are locals of
-that loop. The kernel is compiled once per model kind. The data stay in Taichi ndarrays
-between calls (three per solver: real rows x_k, x_(k-1), psi, g, the warm state, the
-frame, r, F' g and the band filters; f64 options and residual norms; int32 sizes, the
-support and the schedule); numpy arrays are copied in by one launch (``start``: frame,
-start) and out by one (``finish``: result, residual norms, iterates).
+Execution: one kernel launch runs every iteration of a call (``iterate``; a launch
+costs 50-100 us of Python and argument set-up, a fifth of an iteration at N = 128): a
+serial loop over the iterations, each a serial loop over the iteration's schedule, rows
+of (step, j) built once per solver: NOPE's own steps (extrapolation, the discrepancy
+test, ||g||^2, the guarded update) and the model's method steps (``_step``), each
+followed by ``kind.transform`` (the model's one FFT call site); the scalars (the residual
+norm, ||g||^2, ||F' g||_W^2, the step, the status) are locals of that loop. The kernel is
+compiled once per model kind. The data stay in Taichi ndarrays between calls (three per
+solver: real rows x_k, x_(k-1), psi, g, the warm state, the frame, r, F' g and the band
+filters; f64 options and residual norms; int32 sizes, the support and the schedule);
+numpy arrays are copied in by one launch (``start``: frame, start) and out by one
+(``finish``: result, residual norms, iterates). ``TaichiNopeCore.step_times`` times each
+row of the schedule on its own (``time_steps``), for profiling.
 """
 
 import math
@@ -43,6 +46,10 @@ ti = import_taichi()
 
 # NOPE's own steps in the schedule
 EXTRAPOLATE, CHECK_RESIDUAL, GRADIENT_NORM, UPDATE = 100, 101, 102, 103
+STEP_NAMES = {EXTRAPOLATE: "extrapolate", CHECK_RESIDUAL: "check residual", GRADIENT_NORM: "gradient norm",
+              UPDATE: "update", protocol.SET_POINT: "set_point", protocol.RESIDUAL: "residual",
+              protocol.ADJOINT: "adjoint_on_support", protocol.DERIVATIVE: "derivative",
+              protocol.FILTER_GRID: "filter_grid"}
 # statuses, the order of NopeStatus in nope.hpp
 COMPLETED, DISCREPANCY, ZERO_STEP, NON_FINITE_STEP, NON_FINITE_FRAME = range(5)
 STATUSES = ("completed", "discrepancy", "zero_step", "non_finite_step", "non_finite_frame")
@@ -68,79 +75,114 @@ def finite(x: ti.f64) -> ti.i32:
     return ti.i32(((ti.bit_cast(x, ti.u64) >> ti.u64(52)) & ti.u64(0x7FF)) != ti.u64(0x7FF))
 
 
-@ti.kernel
-def iterate(kind: ti.template(), mr: ti.types.ndarray(ndim=1), mi: ti.types.ndarray(ndim=1),
-            nr: ti.types.ndarray(ndim=1), nf: ti.types.ndarray(dtype=ti.f64, ndim=1),
-            ni: ti.types.ndarray(dtype=ti.i32, ndim=1), iterates: ti.types.ndarray(ndim=2), k: ti.i32,
-            record: ti.i32) -> ti.i32:
-    """Iteration k of NOPE on the model (kind, mr, mi): x_k in row X0 (k even) or X1, x_(k+1)
-    written over x_(k-1); returns the status (COMPLETED: the update was applied)."""
+@ti.func
+def _step(kind: ti.template(), mr: ti.template(), mi: ti.template(), nr: ti.template(), nf: ti.template(),
+          ni: ti.template(), iterates: ti.template(), k, record, e, rr, num, den, status):
+    """Row e of the schedule in iteration k (x_k in row X0 for even k, else X1): NOPE's
+    own step or a model step, whose transform (if any) is left pending. rr, num, den: the
+    iteration's sums so far (||s - F||_W^2, ||g||^2, ||F' g||_W^2), status its status;
+    returns them updated."""
     dt = kind.dt
     nx, nd, ns, sup = ni[I_NX], ni[I_ND], ni[I_NS], ni[I_SUP]
     cur, prev = (U_X0, U_X1) if k % 2 == 0 else (U_X1, U_X0)
     xc, xp, psi, g = cur * nx, prev * nx, U_PSI * nx, U_G * nx
     frame, r, dg = N_U * nx + D_FRAME * nd, N_U * nx + D_R * nd, N_U * nx + D_DG * nd
-    hb = N_U * nx + N_D * nd + (k % ti.max(ni[I_BANDS], 1)) * nx  # band k mod B's filter
-    beta = ti.cast((k - 1.0) / (k + nf[F_ALPHA] - 1.0), dt)
-    status = COMPLETED
-    rr, num, den = 0.0, 0.0, 0.0
-    ti.loop_config(serialize=True)
-    for e in range(ni[I_STEPS]):
-        what, j = ni[ni[I_SCHED] + 2 * e], ni[ni[I_SCHED] + 2 * e + 1]
-        if what == EXTRAPOLATE:
+    what, j = ni[ni[I_SCHED] + 2 * e], ni[ni[I_SCHED] + 2 * e + 1]
+    if what == EXTRAPOLATE:
+        beta = ti.cast((k - 1.0) / (k + nf[F_ALPHA] - 1.0), dt)
+        for q in range(ns):
+            i = ni[sup + q]
+            x = nr[xc + i]
+            nr[psi + i] = x + beta * (x - nr[xp + i])
+    elif what == protocol.SET_POINT:
+        kind.set_point(mr, mi, j, nr, psi)
+    elif what == protocol.RESIDUAL:
+        rr += kind.residual(mr, mi, j, nr, frame, r)
+    elif what == CHECK_RESIDUAL:
+        res = ti.sqrt(rr)
+        nf[F_NORMS + k] = res
+        if nf[F_TAU] > 0 and res <= nf[F_BOUND]:
             for q in range(ns):
                 i = ni[sup + q]
-                x = nr[xc + i]
-                nr[psi + i] = x + beta * (x - nr[xp + i])
-        elif what == protocol.SET_POINT:
-            kind.set_point(mr, mi, j, nr, psi)
-        elif what == protocol.RESIDUAL:
-            rr += kind.residual(mr, mi, j, nr, frame, r)
-        elif what == CHECK_RESIDUAL:
-            res = ti.sqrt(rr)
-            nf[F_NORMS + k] = res
-            if nf[F_TAU] > 0 and res <= nf[F_BOUND]:
-                for q in range(ns):
-                    i = ni[sup + q]
-                    nr[xc + i] = nr[psi + i]
-                status = DISCREPANCY
-        elif what == protocol.ADJOINT:
-            kind.adjoint_on_support(mr, mi, j, nr, r, nr, g)
-        elif what == protocol.FILTER_GRID:
-            kind.filter_grid(mr, mi, j, nr, g, nr, hb)
-        elif what == GRADIENT_NORM:
+                nr[xc + i] = nr[psi + i]
+            status = DISCREPANCY
+    elif what == protocol.ADJOINT:
+        kind.adjoint_on_support(mr, mi, j, nr, r, nr, g)
+    elif what == protocol.FILTER_GRID:
+        hb = N_U * nx + N_D * nd + (k % ti.max(ni[I_BANDS], 1)) * nx  # band k mod B's filter
+        kind.filter_grid(mr, mi, j, nr, g, nr, hb)
+    elif what == GRADIENT_NORM:
+        for q in range(ns):
+            gi = ti.cast(nr[g + ni[sup + q]], ti.f64)
+            num += gi * gi
+    elif what == protocol.DERIVATIVE:
+        den += kind.derivative(mr, mi, j, nr, g, nr, dg)
+    elif what == UPDATE:
+        omega = nf[F_FIXED]
+        if ni[I_STEEPEST]:
+            if not (finite(num) and finite(den)):
+                status = NON_FINITE_STEP
+            elif not den > 0:
+                status = ZERO_STEP
+            else:
+                omega = num / den
+        if status == COMPLETED:
+            # x_(k+1) = psi + omega g over x_(k-1); x_k stays intact for a guard
+            om = ti.cast(omega, dt)
+            bad = 1 - finite(ti.cast(om, ti.f64))
             for q in range(ns):
-                gi = ti.cast(nr[g + ni[sup + q]], ti.f64)
-                num += gi * gi
-        elif what == protocol.DERIVATIVE:
-            den += kind.derivative(mr, mi, j, nr, g, nr, dg)
-        elif what == UPDATE:
-            omega = nf[F_FIXED]
-            if ni[I_STEEPEST]:
-                if not (finite(num) and finite(den)):
-                    status = NON_FINITE_STEP
-                elif not den > 0:
-                    status = ZERO_STEP
-                else:
-                    omega = num / den
-            if status == COMPLETED:
-                # x_(k+1) = psi + omega g over x_(k-1); x_k stays intact for a guard
-                om = ti.cast(omega, dt)
-                bad = 1 - finite(ti.cast(om, ti.f64))
-                for q in range(ns):
-                    i = ni[sup + q]
-                    v = nr[psi + i] + om * nr[g + i]
-                    nr[xp + i] = v
-                    bad |= 1 - finite(ti.cast(v, ti.f64))
-                if bad:
-                    status = NON_FINITE_STEP
-                elif record:
-                    for i in range(nx):
-                        iterates[k, i] = nr[xp + i]
-        kind.transform(mr, mi)
+                i = ni[sup + q]
+                v = nr[psi + i] + om * nr[g + i]
+                nr[xp + i] = v
+                bad |= 1 - finite(ti.cast(v, ti.f64))
+            if bad:
+                status = NON_FINITE_STEP
+            elif record:
+                for i in range(nx):
+                    iterates[k, i] = nr[xp + i]
+    return rr, num, den, status
+
+
+@ti.kernel
+def iterate(kind: ti.template(), mr: ti.types.ndarray(ndim=1), mi: ti.types.ndarray(ndim=1),
+            nr: ti.types.ndarray(ndim=1), nf: ti.types.ndarray(dtype=ti.f64, ndim=1),
+            ni: ti.types.ndarray(dtype=ti.i32, ndim=1), iterates: ti.types.ndarray(ndim=2), iterations: ti.i32,
+            record: ti.i32) -> ti.i32:
+    """Iterations k = 0 .. iterations - 1 of NOPE on the model (kind, mr, mi), until one
+    ends with a status other than COMPLETED: iteration k reads x_k in row X0 (k even) or
+    X1 and writes x_(k+1) over x_(k-1). Returns status + 8 * (iterations evaluated)."""
+    status = COMPLETED
+    evaluated = 0
+    ti.loop_config(serialize=True)
+    for k in range(iterations):
+        rr, num, den = 0.0, 0.0, 0.0
+        for e in range(ni[I_STEPS]):
+            rr, num, den, status = _step(kind, mr, mi, nr, nf, ni, iterates, k, record, e, rr, num, den, status)
+            kind.transform(mr, mi)
+            if status != COMPLETED:
+                break
+        evaluated = k + 1
         if status != COMPLETED:
             break
-    return status
+    return status + 8 * evaluated
+
+
+@ti.kernel
+def time_steps(kind: ti.template(), mr: ti.types.ndarray(ndim=1), mi: ti.types.ndarray(ndim=1),
+               nr: ti.types.ndarray(ndim=1), nf: ti.types.ndarray(dtype=ti.f64, ndim=1),
+               ni: ti.types.ndarray(dtype=ti.i32, ndim=1), iterates: ti.types.ndarray(ndim=2), k: ti.i32,
+               e0: ti.i32, e1: ti.i32, reps: ti.i32) -> ti.f64:
+    """Rows e0 <= e < e1 of iteration k's schedule, each with its transform, `reps` times
+    over (for timing a step: its results are not used; returns the sums, so that nothing
+    is optimised away)."""
+    rr, num, den = 0.0, 0.0, 0.0
+    status = COMPLETED
+    ti.loop_config(serialize=True)
+    for _ in range(reps):
+        for e in range(e0, e1):
+            rr, num, den, status = _step(kind, mr, mi, nr, nf, ni, iterates, k, 0, e, rr, num, den, status)
+            kind.transform(mr, mi)
+    return rr + num + den + status
 
 
 @ti.kernel
@@ -295,13 +337,10 @@ class TaichiNopeCore:
         done, evaluated = 0, 0
         if status == COMPLETED:
             kind, (mr, mi) = self.model.kind, self.model.arrays
-            for k in range(self.iterations):
-                status = timed_first_call(f"nope iteration ({name})", iterate, kind, mr, mi, self._nr, self._nf,
-                                          self._ni, iterates, k, int(record))
-                evaluated = k + 1
-                if status != COMPLETED:
-                    break
-                done = k + 1
+            packed = timed_first_call(f"nope iteration ({name})", iterate, kind, mr, mi, self._nr, self._nf,
+                                      self._ni, iterates, self.iterations, int(record))
+            status, evaluated = packed % 8, packed // 8
+            done = evaluated if status == COMPLETED else evaluated - 1
         store = status != NON_FINITE_FRAME
         hist = history.reshape(history.shape[0], -1) if record else self._no_history
         flat_out = np.ascontiguousarray(out).reshape(-1)
@@ -313,3 +352,29 @@ class TaichiNopeCore:
         if store:
             self.warm = True
         return done, STATUSES[status], [float(v) for v in self._norms_out[:evaluated]]
+
+    def step_times(self, frame, reps: int = 20, rounds: int = 7) -> list:
+        """The time of each row of an iteration's schedule, its transform included: rows
+        (step name, j, median [us] over `rounds` launches of `reps` repetitions each), in
+        the schedule's order, at the state the last iteration of a call on `frame`
+        leaves (a profiling aid: it compiles a kernel of its own; the warm state is
+        dropped)."""
+        import time
+
+        out = np.zeros(self._nx, self.dtype)
+        self.reconstruct(frame, None, out)
+        kind, (mr, mi) = self.model.kind, self.model.arrays
+        k = self.iterations - 1
+        rows = np.asarray(self._schedule(self.model)).reshape(-1, 2)
+        args = (kind, mr, mi, self._nr, self._nf, self._ni, self._no_iterates, k)
+        timed_first_call(f"nope step timing ({self.dtype.name})", time_steps, *args, 0, 1, 1)
+        result = []
+        for e, (what, j) in enumerate(rows):
+            samples = []
+            for _ in range(rounds):
+                t0 = time.perf_counter_ns()
+                time_steps(*args, e, e + 1, reps)
+                samples.append((time.perf_counter_ns() - t0) / 1e3 / reps)
+            result.append((STEP_NAMES[int(what)], int(j), float(np.median(samples))))
+        self.warm = False
+        return result

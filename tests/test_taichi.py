@@ -11,7 +11,9 @@ operation, amplified by the FFTs: 1e-5. Twenty float32 NOPE iterates compound th
 through the step and the momentum: 1e-4 of the phase's peak (measured ~1e-6); in
 float64 1e-12 (measured ~2e-15). The FFT: a length-n transform has O(log n) roundings
 of 1.1e-16 (float64) or 6e-8 (float32) relative to the largest output, the generic
-O(p^2) butterfly up to p of them: 1e-13 and 2e-6 (measured 1e-15 and 3e-7).
+O(p^2) butterfly up to p of them: 1e-13 and 2e-6 (measured 1e-15 and 3e-7). The
+operators and iterates also at an N that is not a multiple of the SIMD vectors' lanes
+(the padded last block of each row), at the same tolerances.
 """
 
 import numpy as np
@@ -166,6 +168,47 @@ def test_fft_plans_use_few_stages():
     assert taichi_fft.radices(1) == []
     for n in range(1, 200):
         assert int(np.prod(taichi_fft.radices(n))) == n, n
+    # the butterflies a sensor's kernels compile in
+    assert taichi_fft.butterflies(128) == (8, 16)
+    assert taichi_fft.butterflies(160) == (8, 20)
+    assert taichi_fft.butterflies(77) == (taichi_fft.GENERIC,)
+    assert taichi_fft.butterflies(50) == (2, 5)
+    assert taichi_fft.butterflies(1) == ()
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_backends_agree_for_n_not_a_multiple_of_the_vector_lanes(dtype, rng):
+    # N = 50: rows of 4 vectors of 16 lanes (float32) or 7 of 8 (float64), the last one
+    # partly padding; radices 5 x 5 x 2
+    n, d = 50, 12
+    pupil = fwfs_rt.disc_pupil(n, d)
+    ms = fwfs_rt.masks.pyramid(n, n // 4)
+    cpp = fwfs_rt.Sensor(pupil, ms, dtype=dtype, planner="estimate")
+    tai = fwfs_rt.Sensor(pupil, ms, dtype=dtype, backend="taichi")
+    phi = smooth_phase(pupil, 1.0, seed=41)
+    h, r = rng.normal(size=pupil.shape) * pupil, rng.normal(size=pupil.shape)
+    for quantity, args in (("intensity", (phi,)), ("derivative", (phi, h)), ("adjoint", (phi, r))):
+        a, b = getattr(cpp, quantity)(*args), getattr(tai, quantity)(*args)
+        err = np.max(np.abs(a - b)) / np.max(np.abs(a))
+        assert err <= TOL[dtype], f"N={n} {dtype}: {quantity} differs by {err:.1e}"
+    truth = smooth_phase(pupil, 0.3, seed=42)
+    a, b = (fwfs_rt.Nope(s, iterations=20).reconstruct(s.intensity(truth), record=True) for s in (cpp, tai))
+    assert (a.status, a.iterations) == (b.status, b.iterations)
+    err = np.max(np.abs(a.history - b.history)) / np.max(np.abs(truth))
+    assert err < NOPE_TOL[dtype], f"N={n} {dtype}: NOPE iterates differ by {err:.1e} of the phase's peak"
+
+
+def test_step_times_cover_the_schedule(pupil):
+    # the profiling aid of bench/bench_taichi.py --breakdown: one row per schedule step;
+    # the solver is left usable
+    s = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32", backend="taichi")
+    frame = s.intensity(smooth_phase(pupil, 0.3, seed=43))
+    solver = fwfs_rt.Nope(s, iterations=3)
+    before = solver.reconstruct(frame).phase
+    rows = solver._core.step_times(frame, reps=1, rounds=1)
+    assert [name for name, _, _ in rows][:3] == ["extrapolate", "set_point", "set_point"]
+    assert len(rows) == len(solver._core._schedule(solver._core.model)) and all(t > 0 for _, _, t in rows)
+    np.testing.assert_array_equal(solver.reconstruct(frame).phase, before)
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
