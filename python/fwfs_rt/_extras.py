@@ -5,6 +5,7 @@ and scipy alone; the rest comes as extras of the package:
     plots   matplotlib: every figure
     taichi  taichi: the editable prototype (Sensor(..., backend="taichi"))
     fits    astropy: calibration files (fwfs_rt.calibration_file, Pipeline.save/load)
+    cluster dask[distributed]: sweeps on a local or remote Dask cluster (fwfs_rt.cluster)
     all     all of the above
 
 :func:`require` turns a missing one into an ImportError that names the extra to install.
@@ -18,7 +19,8 @@ import importlib.util
 __all__ = ["EXTRAS", "require", "available", "progress_bar"]
 
 #: The module each extra provides, by extra.
-EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",), "fits": ("astropy",)}
+EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",), "fits": ("astropy",),
+          "cluster": ("distributed",)}
 
 
 def available(module: str) -> bool:

@@ -96,6 +96,45 @@ def _add_nonlinear(subparsers) -> None:
     p.set_defaults(func=_cmd_nonlinear, parser=p)
 
 
+def _add_sd_factor(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sd-factor", help="sensitivity and linear range of every sensor (and the modulated pyramid)",
+        description="For every catalogue sensor and the pyramid at each modulation radius: the "
+                    "photon-noise sensitivity and the linear range (10 %% gain error) of Zernike "
+                    "and Fourier modes at a flat wavefront, and their product, the SD-factor "
+                    "(docs/spec.md section 2.1); the roof's and the iQuad's unseen modes beside. "
+                    "Writes sd_factor.csv, sd_factor.md and sd_factor.png; prints the table.")
+    _add_grid(p, 128, 32.0, seed=False)
+    p.add_argument("--modulations", type=float, nargs="*", default=[1.0, 2.0, 3.0, 5.0],
+                   metavar="R", help="modulation radii of the pyramid series [lambda/D] "
+                                     "(default: 1 2 3 5)")
+    _add_cluster(p)
+    p.set_defaults(func=_cmd_sd_factor, parser=p)
+
+
+def _cmd_sd_factor(args, parser) -> int:
+    from ._checks import real_number
+
+    N, D = _grid(args, parser, need_4d=True)
+    workers, scheduler = _sweep_options(args, parser)
+    try:
+        mods = [real_number("--modulations", m, minimum=0.0, maximum=D / 2, strict_minimum=True)
+                for m in args.modulations]
+    except ValueError as e:
+        parser.error(str(e))
+    from .studies import sd_factor as sd
+
+    try:
+        res = sd.sd_factor(N, D, modulations=mods, workers=workers, scheduler=scheduler, progress=True)
+    except ValueError as e:
+        if not str(e).startswith("scheduler:"):
+            raise
+        parser.error(f"--{e}")
+    command = (f"{PROG} sd-factor --N {N} --D {D:g} --modulations "
+               + " ".join(f"{m:g}" for m in mods) + f" --output {args.output}")
+    return _report(sd.table(res), sd.write_outputs(res, args.output, command=command))
+
+
 def _add_loop(subparsers) -> None:
     from .sim.loop import BANDS, RECONSTRUCTORS, LoopConfig
 
@@ -146,6 +185,30 @@ def _add_loop(subparsers) -> None:
     p.set_defaults(func=_cmd_loop, parser=p)
 
 
+def _add_cluster(p, workers: int = 2) -> None:
+    p.add_argument("--workers", type=int, default=workers,
+                   help="processes of the local Dask cluster that runs the sweep; 1: in this "
+                        "process (default: %(default)s)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on an existing Dask cluster (e.g. tcp://host:8786, started with "
+                        "'dask scheduler' and 'dask worker ADDRESS --nthreads 1'); --workers "
+                        "is then ignored")
+
+
+def _sweep_options(args, parser):
+    """(workers, scheduler) of the cluster options, checked."""
+    from ._checks import integer
+
+    try:
+        workers = integer("--workers", args.workers, minimum=1, maximum=256)
+    except ValueError as e:
+        parser.error(str(e))
+    scheduler = args.scheduler
+    if scheduler is not None and (not scheduler.strip() or any(c.isspace() for c in scheduler)):
+        parser.error(f"--scheduler: expected an address such as tcp://host:8786, got {scheduler!r}")
+    return workers, scheduler
+
+
 def _add_e2e(subparsers) -> None:
     from .sim.loop import BANDS
 
@@ -158,7 +221,7 @@ def _add_e2e(subparsers) -> None:
                     "e2e_table.md, e2e.json and e2e.png; prints the table.")
     p.add_argument("--seeds", type=int, default=3, help="table seeds 1..S (default: %(default)s)")
     p.add_argument("--steps", type=int, default=400, help="steps per table loop (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    _add_cluster(p)
     p.add_argument("--bands", nargs="+", choices=sorted(BANDS), default=["K", "R"],
                    help="sensing bands (default: K R)")
     p.add_argument("--r0s", nargs="+", type=float, default=None, metavar="R0",
@@ -239,6 +302,7 @@ def _add_faults(subparsers) -> None:
                    help="the pipeline's loss-of-lock detection factor (default: off)")
     p.add_argument("--no-supervisor", action="store_true",
                    help="without the supervisor (stuck-pixel map, recalibration when degraded)")
+    _add_cluster(p)
     _add_output(p)
     p.set_defaults(func=_cmd_faults, parser=p)
 
@@ -252,6 +316,7 @@ def _cmd_faults(args, parser) -> int:
 
     import numpy as np
 
+    workers, scheduler = _sweep_options(args, parser)
     telescope = Telescope(diameter=4.0, subapertures=8, os=4) if args.quick else Telescope()
     system = LoopSystem(telescope)
     # the detector saturates at ten times the flat frame's brightest pixel (the open loop's
@@ -271,7 +336,16 @@ def _cmd_faults(args, parser) -> int:
     if args.quick:     # the 16 x 16 detector of the small telescope: regions inside it
         faults = tuple(replace(f, region=(0, 16, 0, 16)) if f.kind == "nan" else
                        replace(f, region=(3, 7, 3, 7)) if f.kind == "saturate" else f for f in faults)
-    table = fault_table(system, faults=faults, config=cfg, progress=True)
+    from .cluster import Sweep
+
+    try:
+        with Sweep(workers, scheduler) as sweep:
+            table = fault_table(system, faults=faults, config=cfg, progress=True,
+                                sweep=None if sweep.client is None else sweep)
+    except ValueError as e:
+        if not str(e).startswith("scheduler:"):
+            raise
+        parser.error(f"--{e}")
     paths = write_fault_outputs(table, args.output)
     print(fault_markdown(table))
     bad = sum(r["non_finite_commands"] for r in table["rows"])
@@ -293,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(subparsers)
     _add_unseen(subparsers)
     _add_nonlinear(subparsers)
+    _add_sd_factor(subparsers)
     _add_loop(subparsers)
     _add_e2e(subparsers)
     _add_telemetry(subparsers)
@@ -495,10 +570,10 @@ def _cmd_e2e(args, parser) -> int:
     from .sim.e2e import E2EConfig, quick_config, run_e2e, write_outputs
     from .sim.loop import PAPER_RECONSTRUCTORS
 
+    workers, scheduler = _sweep_options(args, parser)
     try:
         seeds = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
         steps = integer("--steps", args.steps, minimum=20)
-        workers = integer("--workers", args.workers, minimum=1, maximum=64)
         extra = dict(bands=tuple(args.bands), workers=workers, seeds=seeds)
         if args.r0s:
             for r0 in args.r0s:
@@ -516,7 +591,12 @@ def _cmd_e2e(args, parser) -> int:
         parser.error(str(e))
     if args.output.exists() and not args.output.is_dir():
         parser.error(f"--output: {str(args.output)!r} exists and is not a folder")
-    result = run_e2e(config, progress=True)
+    try:
+        result = run_e2e(config, progress=True, scheduler=scheduler)
+    except ValueError as e:
+        if not str(e).startswith("scheduler:"):
+            raise
+        parser.error(f"--{e}")
     paths = write_outputs(result, args.output)
     print(result.table())
     print("tuned: " + json.dumps(result.tuned))

@@ -19,22 +19,25 @@ The table then runs every (band, r0, reconstructor) on every seed with the tuned
 parameters. Paired differences: the same seed's Strehl minus the MVM's, seed by seed
 (same turbulence, same noise draws), summarised by mean and range.
 
-Loops run in `workers` processes; each process builds one :class:`LoopSystem` (one
-calibration) and one atmosphere per seed (scaled to each r0: the same realisation).
+Execution: the loops are the work units of a :class:`fwfs_rt.cluster.Sweep`: in this
+process (``workers=1``), on a local Dask cluster of `workers` processes, or on an
+existing Dask cluster (``run_e2e(..., scheduler=ADDRESS)``). Each process builds one
+:class:`LoopSystem` (one calibration) per telescope and one atmosphere per seed (scaled
+to each r0: the same realisation), and a loop depends on its task alone, so the table is
+the same bit for bit wherever and in whichever order its loops run (tested).
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import json
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from .._extras import progress_bar
+from ..cluster import Sweep
 from .loop import BANDS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
 
 __all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0"]
@@ -178,24 +181,31 @@ class E2EResult:
 
 
 # ---- worker side -----------------------------------------------------------------------
-_SYSTEM: LoopSystem | None = None
-_ATMOSPHERES: dict = {}
+_SYSTEM: LoopSystem | None = None     # this process's calibration (of one telescope)
+_ATMOSPHERES: dict = {}               # seed -> its atmosphere at R0S[0], for that system
 
 
-def _init_worker(telescope: Telescope) -> None:
+def _system(telescope: Telescope) -> LoopSystem:
+    """This process's LoopSystem for `telescope` (built on first use, kept for the next
+    tasks; a new telescope replaces it)."""
     global _SYSTEM
-    _SYSTEM = LoopSystem(telescope)
-    _ATMOSPHERES.clear()
+    if _SYSTEM is None or _SYSTEM.telescope != telescope:
+        _SYSTEM = None
+        _ATMOSPHERES.clear()
+        _SYSTEM = LoopSystem(telescope)
+    return _SYSTEM
 
 
-def _run(task: dict) -> dict:
-    """One loop in a worker: the seed's atmosphere (made once per process) at the task's r0."""
+def _run(telescope: Telescope, task: dict) -> dict:
+    """One loop (a work unit): the seed's atmosphere (made once per process) at the
+    task's r0, on this process's system for `telescope`."""
+    system = _system(telescope)
     seed, r0 = task["seed"], task["r0"]
     if seed not in _ATMOSPHERES:
-        _ATMOSPHERES[seed] = _SYSTEM.atmosphere(R0S[0], seed=seed)
+        _ATMOSPHERES[seed] = system.atmosphere(R0S[0], seed=seed)
     kw = {k: task[k] for k in ("gain", "steps", "settle", "photons", "read_noise", "background",
                                "regularisation", "iterations", "prior")}
-    res = closed_loop(_SYSTEM, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
+    res = closed_loop(system, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
                       sensing=BANDS[task["band"]], seed=seed, **kw)
     tail = res.residual_rms[task["settle"]:]
     return dict(task, strehl=res.strehl, marechal=res.marechal,
@@ -204,27 +214,23 @@ def _run(task: dict) -> dict:
                 seconds=res.seconds, nope=res.nope)
 
 
+class _Loops:
+    """The experiment's executor: the sweep that runs its loops, on one telescope."""
+
+    def __init__(self, sweep: Sweep, telescope: Telescope):
+        self.sweep, self.telescope = sweep, telescope
+
+    def map(self, tasks, progress, label) -> list:
+        return self.sweep.map(functools.partial(_run, self.telescope), tasks, progress=progress,
+                              label=label, unit="loop")
+
+    def close(self) -> None:
+        self.sweep.close()
+
+
 def _map(tasks, progress, label, executor):
-    if not tasks:
-        return []
-    bar = None
-    if progress:
-        bar = progress_bar(total=len(tasks), desc=label, unit="loop")
-    out = []
-    if executor is None:
-        for t in tasks:
-            out.append(_run(t))
-            if bar is not None:
-                bar.update()
-    else:
-        futures = [executor.submit(_run, t) for t in tasks]
-        for f in futures:                       # in submission order: reproducible lists
-            out.append(f.result())
-            if bar is not None:
-                bar.update()
-    if bar is not None:
-        bar.close()
-    return out
+    """The loops of `tasks` (results in task order, wherever they ran)."""
+    return executor.map(tasks, progress, label)
 
 
 def _best(runs, key):
@@ -245,25 +251,18 @@ def _pick_per_r0(runs, gain_per_r0) -> None:
                     by_r0[r0] = _best(mine, "gain")
 
 
-def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResult:
-    """Tune, then run the table (see the module docstring)."""
+def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=None) -> E2EResult:
+    """Tune, then run the table (see the module docstring). scheduler: run the loops on
+    an existing Dask cluster (its address, a ``distributed.Client`` or a cluster object;
+    ``config.workers`` is then ignored); default a local cluster of ``config.workers``
+    processes, or this process with one worker."""
     cfg = config or E2EConfig()
     base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background,
                 regularisation=1e-2, iterations=5, prior=0.1)
     tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
     seconds, tuning_runs = {}, []
-    executor = None
-    if cfg.workers > 1:
-        # fresh interpreters with single-threaded BLAS: one loop per core, no
-        # oversubscription (the variables must be set before numpy is imported)
-        import multiprocessing
-
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(var, "1")
-        executor = ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_init_worker, initargs=(cfg.telescope,))
-    else:
-        _init_worker(cfg.telescope)
+    # single-threaded worker processes (fwfs_rt.cluster): one loop per core
+    executor = _Loops(Sweep(cfg.workers, scheduler), cfg.telescope)
     try:
         # 1. linear reconstructors at the tuning r0
         t0 = time.perf_counter()
@@ -353,8 +352,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
         runs = _map(tasks, progress, "table", executor)
         seconds["table"] = time.perf_counter() - t0
     finally:
-        if executor is not None:
-            executor.shutdown()
+        executor.close()
     for r in runs:
         r["reconstructor"] = r.pop("name")
     per_step = {}

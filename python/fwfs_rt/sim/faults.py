@@ -280,13 +280,44 @@ DEFAULT_RECONSTRUCTORS = {"mvm": dict(gain=0.3, regularisation=1e-2),
                           "mvm+nope": dict(gain=0.2, regularisation=1e-2, prior=0.3, iterations=5)}
 
 
+# ---- the fault table's work units -------------------------------------------------------
+_SYSTEMS: dict = {}      # this process's LoopSystem, keyed by (telescope, sensor, MVM signal)
+
+
+def _loop_system(key):
+    from .loop import LoopSystem
+
+    if key not in _SYSTEMS:
+        _SYSTEMS.clear()                 # one calibration per process
+        telescope, sensor, signal = key
+        _SYSTEMS[key] = LoopSystem(telescope, sensor=sensor, mvm_signal=signal)
+    return _SYSTEMS[key]
+
+
+def _summary(res) -> dict:
+    """What the table keeps of a loop."""
+    return dict(residual_rms=res.residual_rms, statuses=res.statuses or {}, actions=list(res.actions),
+                strehl=res.strehl, non_finite_commands=res.non_finite_commands)
+
+
+def _fault_loop(key, task) -> dict:
+    """One loop of the table (a work unit) on this process's system for `key`."""
+    from .loop import closed_loop
+
+    kind, config = task
+    return _summary(closed_loop(_loop_system(key), kind, config=config))
+
+
 def fault_table(system, reconstructors=None, faults=DEFAULT_FAULTS, config=None,
-                progress: bool = False) -> dict:
+                progress: bool = False, sweep=None) -> dict:
     """Every fault of `faults` in its own loop, for each reconstructor (a dict name ->
     LoopConfig changes, default :data:`DEFAULT_RECONSTRUCTORS`), against the same loop
     without faults (paired seeds): a dict with ``rows`` (fault, reconstructor, frames
     refused, lock resets, Strehl, Strehl lost, frames to recover, non-finite commands,
-    the supervisor's actions) and ``runs`` (the residual per step of every loop)."""
+    the supervisor's actions) and ``runs`` (the residual per step of every loop).
+    sweep: a :class:`fwfs_rt.cluster.Sweep` that runs the loops (each worker process
+    calibrates its own copy of `system`: same telescope, sensor and MVM signal); default
+    this process, on `system` itself. The table is the same either way."""
     from ..pipeline import REFUSED
     from .loop import LoopConfig, closed_loop
 
@@ -297,32 +328,45 @@ def fault_table(system, reconstructors=None, faults=DEFAULT_FAULTS, config=None,
         reconstructors = {k: {} for k in reconstructors}
     rows, runs = [], {}
     t0 = time.perf_counter()
-    total = len(reconstructors) * (len(faults) + 1)
-    bar = None
-    if progress:
-        from .._extras import progress_bar
-
-        bar = progress_bar(total=total, desc="faults", unit="loop")
+    tasks = []                 # per reconstructor: the loop without faults, then one per fault
     for kind, changes in reconstructors.items():
         base = cfg.replace(**changes)
-        ref = closed_loop(system, kind, config=replace(base, faults=()))
-        runs[(kind, "none")] = ref.residual_rms
-        if bar is not None:
-            bar.update()
-        for f in faults:
-            res = closed_loop(system, kind, config=replace(base, faults=(f,)))
-            runs[(kind, f.kind)] = res.residual_rms
-            statuses = res.statuses or {}
-            rows.append(dict(fault=f.kind, label=f.label(), reconstructor=kind,
-                             actions="; ".join(f"{w} (step {s})" for s, w in res.actions) or "-",
-                             refused=int(sum(v for s, v in statuses.items() if s in REFUSED)),
-                             lock_resets=int(statuses.get("lock_reset", 0)), strehl=res.strehl,
-                             strehl_lost=ref.strehl - res.strehl, recover=_recovery(res.residual_rms, f),
-                             non_finite_commands=res.non_finite_commands))
+        tasks.append((kind, replace(base, faults=())))
+        tasks += [(kind, replace(base, faults=(f,))) for f in faults]
+    if sweep is not None:
+        import functools
+
+        key = (system.telescope, system.sensor_name, system.mvm_signal)
+        results = sweep.map(functools.partial(_fault_loop, key), tasks, progress=progress,
+                            label="faults", unit="loop")
+    else:
+        bar = None
+        if progress:
+            from .._extras import progress_bar
+
+            bar = progress_bar(total=len(tasks), desc="faults", unit="loop")
+        results = []
+        for kind, c in tasks:
+            results.append(_summary(closed_loop(system, kind, config=c)))
             if bar is not None:
                 bar.update()
-    if bar is not None:
-        bar.close()
+        if bar is not None:
+            bar.close()
+    it = iter(results)
+    for kind in reconstructors:
+        ref = next(it)
+        runs[(kind, "none")] = ref["residual_rms"]
+        for f in faults:
+            res = next(it)
+            runs[(kind, f.kind)] = res["residual_rms"]
+            statuses = res["statuses"]
+            rows.append(dict(fault=f.kind, label=f.label(), reconstructor=kind,
+                             actions="; ".join(f"{w} (step {s})" for s, w in res["actions"]) or "-",
+                             refused=int(sum(v for s, v in statuses.items() if s in REFUSED)),
+                             lock_resets=int(statuses.get("lock_reset", 0)), strehl=res["strehl"],
+                             strehl_lost=ref["strehl"] - res["strehl"],
+                             recover=_recovery(res["residual_rms"], f),
+                             non_finite_commands=res["non_finite_commands"]))
     return {"config": {k: v for k, v in asdict(cfg).items() if k != "layers"},
             "reconstructors": dict(reconstructors), "faults": [asdict(f) for f in faults],
             "rows": rows, "runs": {f"{k}|{f}": v for (k, f), v in runs.items()},
