@@ -23,7 +23,7 @@ from .masks import MaskSet
 from .sensor import Sensor
 
 __all__ = ["sensor_gallery", "convergence_plot", "residual_maps", "mode_gallery", "regime_plot",
-           "loop_figure", "e2e_figure", "telemetry_figure", "fault_figure", "label"]
+           "loop_figure", "e2e_figure", "telemetry_figure", "fault_figure", "sd_factor_figure", "label"]
 
 _UNIMODULAR_TOL = 1e-9
 _INPUT = object()  # the leading "input" column
@@ -493,3 +493,55 @@ def fault_figure(table: dict, path) -> pathlib.Path:
                  "(same turbulence and noise)", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def sd_factor_figure(res, path, frequencies) -> pathlib.Path:
+    """Left: the sensitivity of the Fourier modes along x against their spatial frequency,
+    one line per sensor (0: unseen); right: sensitivity against linear range for every seen mode
+    (the trade-off), one colour per sensor, the pyramid's modulation series joined."""
+    fig = Figure(figsize=(12.5, 5.2))
+    ax1, ax2 = fig.subplots(1, 2)
+    cmap = _cmap("tab20")
+    for i, r in enumerate(res.rows):
+        colour = cmap(i % 20)
+        name = label(r["name"]) if r["modulation"] == 0 else r["label"]
+        s = [r["modes"][f"cos {f}/pupil along x"]["sensitivity"] for f in frequencies]
+        ax1.plot(frequencies, s, "o-", color=colour, label=name, lw=1.2, ms=3)
+        pts = [(v["linear_range"], v["sensitivity"]) for v in r["modes"].values()
+               if math.isfinite(v["linear_range"])]
+        if pts:
+            L, sv = zip(*pts)
+            ax2.scatter(L, sv, s=12, color=colour, label=name)
+    series = [r for r in res.rows if r["name"] == "pyramid"]
+    series.sort(key=lambda r: r["modulation"])
+    for mode, style in (("tilt x", "k-"), ("cos 4/pupil along x", "k--")):
+        L = [r["modes"][mode]["linear_range"] for r in series]
+        sv = [r["modes"][mode]["sensitivity"] for r in series]
+        ax2.plot(L, sv, style, lw=0.8, label=f"pyramid modulation series, {mode}")
+    ax1.set_ylim(-0.05, 2.1)
+    ax1.set_xlabel("spatial frequency of cos(2 pi f x / D) [cycles per pupil]")
+    ax1.set_ylabel("sensitivity s (per photon)")
+    ax1.axhline(2.0, color="grey", lw=0.8, ls=":")
+    ax1.grid(True, which="both", alpha=0.3)
+    ax1.legend(fontsize=6, ncol=2)
+    ax2.set_xscale("log")
+    ax2.set_yscale("log")
+    ax2.set_xlabel("linear range L [rad rms, 10 % gain error]")
+    ax2.set_ylabel("sensitivity s (per photon)")
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    for axis in (ax2.xaxis, ax2.yaxis):
+        axis.set_major_formatter(ScalarFormatter())
+        axis.set_minor_formatter(NullFormatter())
+    ax2.grid(True, which="both", alpha=0.3)
+    ax2.legend(fontsize=5.5, ncol=2)
+    fig.suptitle(f"Sensitivity and linear range (N = {res.N}, D = {res.D:g}, flat wavefront; "
+                 f"dotted: the photon bound s = 2)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _cmap(name: str):
+    from matplotlib import colormaps
+
+    return colormaps[name]
