@@ -99,10 +99,23 @@ def test_sweep_bad_input():
 
 
 def test_sd_factor_on_a_local_cluster_equals_in_process(cluster):
+    # the in-process reference runs in a fresh interpreter: FFTW reuses the wisdom of any
+    # plan measured earlier in a process for the same sizes, even for estimated plans,
+    # and a different plan rounds differently (measured: 1 ulp after this suite's other
+    # tests); the study's own plans are estimated, so fresh processes agree exactly
+    import json
+    import subprocess
+    import sys
+
     from fwfs_rt.studies import sd_factor as sd
 
     kw = dict(N=48, D=12, names=["pyramid", "iquad"], modulations=(2.0,))
-    assert sd.sd_factor(scheduler=cluster, **kw).rows == sd.sd_factor(workers=1, **kw).rows
+    code = ("import json; from fwfs_rt.studies import sd_factor as sd; "
+            f"print(json.dumps(sd.sd_factor(workers=1, **{kw!r}).rows))")
+    here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          timeout=600).stdout.strip()
+    there = json.dumps(sd.sd_factor(scheduler=cluster, **kw).rows)
+    assert there == here       # bit for bit: JSON writes every float exactly (nan as NaN)
 
 
 def test_fault_table_on_a_local_cluster_equals_in_process(cluster):

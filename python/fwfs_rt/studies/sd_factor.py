@@ -29,7 +29,8 @@ the Jacobian at flat (:mod:`fwfs_rt.studies.unseen_modes`), whose sensitivity an
 range are measured the same way (for the x-roof that mode lies in its null space).
 
 Each sensor is one work unit of a :class:`fwfs_rt.cluster.Sweep` (this process, a local
-Dask cluster or an existing one): the results are the same wherever they run.
+Dask cluster or an existing one): the results are the same wherever they run (the
+sensors' FFTW plans are estimated, not measured, so every process makes the same plans).
 """
 
 from __future__ import annotations
@@ -142,7 +143,10 @@ def _measure(N: int, D: float, task: dict) -> dict:
     """One sensor: sensitivity and linear range of every mode (and, for the sensors of
     UNSEEN_SENSORS, of its weakest-seen mode)."""
     pupil = disc_pupil(N, D)
-    sensor = Sensor(pupil, _masks(task["name"], N, D, task["modulation"]), dtype="float64")
+    # FFTW's estimated plans are the same in every process (measured ones may not be,
+    # and their rounding differs): the results do not depend on where the task ran
+    sensor = Sensor(pupil, _masks(task["name"], N, D, task["modulation"]), dtype="float64",
+                    planner="estimate")
     I0 = sensor.intensity(np.zeros((N, N)))
     modes = study_modes(pupil, D)
     out = dict(task, modes={})
@@ -150,7 +154,7 @@ def _measure(N: int, D: float, task: dict) -> dict:
     if task["name"] in UNSEEN_SENSORS and task["modulation"] == 0:
         from .unseen_modes import unseen_modes
 
-        um = unseen_modes(N, D, names=[task["name"]], count=1, progress=False)
+        um = unseen_modes(N, D, names=[task["name"]], count=1, progress=False, planner="estimate")
         sigma, z, frac, nu = um.weakest_seen[task["name"]]
         unseen = dict(null_dimension=um.null_dimension[task["name"]],
                       null_zernike=um.null_zernike[task["name"]],

@@ -63,7 +63,10 @@ def piston_free_basis(n: int) -> np.ndarray:
 
 
 def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
-                 progress=True) -> UnseenModes:
+                 progress=True, planner: str = "measure") -> UnseenModes:
+    """The weakest modes of each sensor (module docstring); planner: the sensors' FFTW
+    planning (``"estimate"`` gives the same plans, hence the same rounding, in every
+    process)."""
     pupil, catalogue, names = pick_sensors(N, D, names)
     on = pupil > 0
     zb = zernike_basis(pupil)
@@ -71,7 +74,7 @@ def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
     B = None
     for i, name in enumerate(names):
         t0 = time.perf_counter()
-        J, index = Sensor(pupil, catalogue[name], dtype="float64").jacobian()
+        J, index = Sensor(pupil, catalogue[name], dtype="float64", planner=planner).jacobian()
         if B is None:
             B = piston_free_basis(index.size)
         _, s, vt = np.linalg.svd(J @ B, full_matrices=False)
