@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import fwfs_rt
-from fwfs_rt.sim.e2e import MVM_PER_R0, quick_config, run_e2e, write_outputs
-from fwfs_rt.sim.loop import LoopSystem, Telescope, closed_loop, fft_size
+from fwfs_rt.sim.e2e import MVM_PER_R0, model_calibrated, per_r0, quick_config, run_e2e, write_outputs
+from fwfs_rt.sim.loop import PAPER_RECONSTRUCTORS, LoopSystem, Telescope, closed_loop, fft_size
 
 SMALL = Telescope(diameter=4.0, subapertures=8, os=4)
 
@@ -86,8 +86,11 @@ def test_telescope_presets_and_fft_sizes():
 
 @pytest.fixture(scope="module")
 def e2e():
-    # two r0 of the paper, both bands, 2 seeds, 4 m / 8 x 8 / os = 4, 120-step loops
-    return run_e2e(quick_config(r0s=(0.234, 0.097), workers=1))
+    # the paper's setup: its four reconstructors calibrated on the detector model, fixed
+    # grids; two r0 of the paper, both bands, 2 seeds, 4 m / 8 x 8 / os = 4, 120-step loops
+    return run_e2e(quick_config(r0s=(0.234, 0.097), workers=1, reconstructors=PAPER_RECONSTRUCTORS,
+                                calibration="model", model_calibrated=(), retune_per_r0=("mvm",),
+                                expansions=0))
 
 
 def test_e2e_loops_converge(e2e):
@@ -135,7 +138,8 @@ def test_e2e_outputs(e2e, tmp_path):
     data = json.loads((tmp_path / "e2e.json").read_text())
     assert set(data["tuned"]) == {"K", "R"} and "gain" in data["tuned"]["R"]["mvm+nope"]
     table = (tmp_path / "e2e_table.md").read_text()
-    assert table.count("\n") == 2 + 2 * 2 * 5 and "paired diff" in table
+    table = table.split("\n\n")[0]
+    assert table.count("\n") == 1 + 2 * 2 * 5 and "paired diff" in table
     assert (tmp_path / "e2e.png").stat().st_size > 10000
 
 
@@ -273,3 +277,31 @@ def test_e2e_command_writes_its_outputs(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         fwfs_rt.cli.main(["e2e", "--r0s", "5", "--output", str(tmp_path)])
     assert exc.value.code == 2
+
+
+def test_e2e_instrument_calibration_og_and_interior_tuning(tmp_path):
+    # the fair baselines: instrument calibration, the model-calibrated MVM as its own
+    # row, the OG-compensated MVM, grids that grow past an edge optimum
+    cfg = quick_config(reconstructors=("mvm", "mvm-og"), bands=("R",), r0s=(0.157,), seeds=(1,), workers=1,
+                       gains=(0.2, 0.3), r0_gains=(0.3, 0.45), regularisations=(3e-3, 1e-2), expansions=2,
+                       tuning_steps=230, tuning_settle=100, steps=230, settle=100)
+    res = run_e2e(cfg)
+    names = {r["reconstructor"] for r in res.runs}
+    assert names == {"mvm", model_calibrated("mvm"), MVM_PER_R0, "mvm-og", per_r0("mvm-og")}
+    assert {r["calibration"] for r in res.runs if r["reconstructor"] == model_calibrated("mvm")} == {"model"}
+    assert {r["calibration"] for r in res.runs if r["reconstructor"] != model_calibrated("mvm")} == {"instrument"}
+    # every chosen value is interior to the values tried, or flagged as on an edge
+    for name, p in res.tuned["R"].items():
+        for param in ("gain", "regularisation"):
+            tried = sorted({r[param] for r in res.tuning_runs if r["reconstructor"] == name
+                            and not r.get("per_r0")})
+            on_edge = p[param] in (tried[0], tried[-1])
+            assert on_edge == (param in p["edge"]), (name, param, p, tried)
+    # the grids grew: the gains tried go past the initial two
+    assert any(len({r["gain"] for r in res.tuning_runs if r["reconstructor"] == n}) > 2 for n in res.tuned["R"])
+    # mvm-og estimated its gains in the table's loops (every 100 frames)
+    og = [r for r in res.runs if r["reconstructor"] == "mvm-og"]
+    assert og and all(len(r["og_updates"]) == 2 for r in og)
+    table = res.table()
+    assert "Tuned values" in table and "| R | mvm-og |" in table and "MVM-OG" in table
+    write_outputs(res, tmp_path)

@@ -102,7 +102,7 @@ def _add_loop(subparsers) -> None:
     d = LoopConfig   # the one table of a loop's defaults
 
     p = subparsers.add_parser(
-        "loop", help="one closed AO loop (pyramid; MVM, PCuReD, or NOPE seeded by either)",
+        "loop", help="one closed AO loop (pyramid; MVM, OG-compensated MVM, PCuReD, or NOPE seeded by MVM or PCuReD)",
         description="A closed loop on a scaled telescope: frozen-flow von Karman atmosphere, "
                     "the truth sensor on an os-times finer grid, the reconstructor on the "
                     "detector model, integrator with 2-frame delay at 1 kHz. Prints the "
@@ -136,6 +136,16 @@ def _add_loop(subparsers) -> None:
                         "starts every frame; see the README for when a warm restart diverges)")
     p.add_argument("--regularisation", type=float, default=d.regularisation,
                    help="MVM's Laplacian regularisation (default: %(default)g)")
+    p.add_argument("--calibration", choices=("instrument", "model"), default=d.calibration,
+                   help="where the MVM's, mvm-og's and PCuReD's interaction matrix and reference "
+                        "come from: push-pull frames of the truth sensor through the loop's mirror "
+                        "(instrument, as real systems calibrate) or the detector-sampled model "
+                        "(default: %(default)s)")
+    p.add_argument("--og-amplitude", type=float, default=d.og_amplitude,
+                   help="mvm-og: each probe's peak, pupil-rms phase [rad at the sensing "
+                        "wavelength] (default: %(default)g)")
+    p.add_argument("--og-window", type=int, default=d.og_window,
+                   help="mvm-og: frames per optical-gain estimate, the update period (default: %(default)s)")
     p.add_argument("--gain", type=float, default=d.gain, help="integrator gain (default: %(default)g)")
     p.add_argument("--steps", type=int, default=d.steps, help="time steps [ms] (default: %(default)s)")
     p.add_argument("--settle", type=int, default=d.settle, help="steps before the long exposure (default: %(default)s)")
@@ -150,7 +160,7 @@ def _add_e2e(subparsers) -> None:
     from .sim.loop import BANDS
 
     p = subparsers.add_parser(
-        "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, 4 reconstructors",
+        "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, the paper's 4 reconstructors and mvm-og",
         description="Tunes every reconstructor's gain (and regularisation or NOPE prior) on a "
                     "tuning seed, retunes the MVM's gain at each r0, then runs the table: "
                     "r0 = 23.4, 17.8, 15.7, 13.9, 9.7 cm, K and R sensing, MVM, PCuReD, "
@@ -168,6 +178,12 @@ def _add_e2e(subparsers) -> None:
                         "the MVM (beyond the paper; ~0.1 s per step in R band)")
     p.add_argument("--retune-nope", action="store_true",
                    help="also retune the NOPE reconstructors' gain at every r0 (extra rows)")
+    p.add_argument("--calibration", choices=("instrument", "model"), default="instrument",
+                   help="the linear reconstructors' (and NOPE's seeds') calibration: push-pull "
+                        "frames of the truth sensor (instrument) or the detector model; with "
+                        "instrument, the MVM also gets a model-calibrated row (default: %(default)s)")
+    p.add_argument("--expansions", type=int, default=3,
+                   help="how many times a tuning grid may grow past an edge optimum (default: %(default)s)")
     p.add_argument("--quick", action="store_true",
                    help="a small, fast run (4 m, 8 x 8, os 4, its own short loops: --steps "
                         "does not apply): a smoke test")
@@ -449,6 +465,9 @@ def _cmd_loop(args, parser) -> int:
                   iterations=integer("--iterations", args.iterations, minimum=1),
                   prior=real_number("--prior", args.prior, minimum=0.0),
                   regularisation=real_number("--regularisation", args.regularisation, minimum=0.0),
+                  calibration=args.calibration,
+                  og_amplitude=real_number("--og-amplitude", args.og_amplitude, minimum=0.0),
+                  og_window=integer("--og-window", args.og_window, minimum=4),
                   warm_after=None if args.warm_after is None else integer("--warm-after", args.warm_after, minimum=1),
                   seed=integer("--seed", args.seed, minimum=0))
         kw["settle"] = integer("--settle", args.settle, minimum=0, maximum=kw["steps"] - 1)
@@ -492,22 +511,24 @@ def _cmd_e2e(args, parser) -> int:
     import json
 
     from ._checks import integer, real_number
-    from .sim.e2e import E2EConfig, quick_config, run_e2e, write_outputs
-    from .sim.loop import PAPER_RECONSTRUCTORS
+    from .sim.e2e import DEFAULT_RECONSTRUCTORS, E2EConfig, quick_config, run_e2e, write_outputs
 
     try:
         seeds = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
         steps = integer("--steps", args.steps, minimum=20)
         workers = integer("--workers", args.workers, minimum=1, maximum=64)
-        extra = dict(bands=tuple(args.bands), workers=workers, seeds=seeds)
+        extra = dict(bands=tuple(args.bands), workers=workers, seeds=seeds, calibration=args.calibration,
+                     expansions=integer("--expansions", args.expansions, minimum=0, maximum=10))
+        if args.calibration == "model":
+            extra["model_calibrated"] = ()
         if args.r0s:
             for r0 in args.r0s:
                 real_number("--r0s", r0, minimum=0.01, maximum=2.0)
             extra["r0s"] = tuple(args.r0s)
         if args.fine_model:
-            extra["reconstructors"] = PAPER_RECONSTRUCTORS + ("mvm+nope-fine",)
+            extra["reconstructors"] = DEFAULT_RECONSTRUCTORS + ("mvm+nope-fine",)
         if args.retune_nope:
-            extra["retune_per_r0"] = ("mvm", "mvm+nope", "pcured+nope")
+            extra["retune_per_r0"] = ("mvm", "mvm-og", "mvm+nope", "pcured+nope")
         if args.quick:
             config = quick_config(**extra)
         else:

@@ -1,31 +1,46 @@
 """The paper's end-to-end experiment (sec. 4.2, docs/spec.md section 6): long-exposure K-band
-Strehl against r0 for K- and R-band sensing, with the MVM, PCuReD, PCuReD+NOPE and
-MVM+NOPE, several seeds shared by all reconstructors, and a tuning procedure run on a
-seed that the table does not use.
+Strehl against r0 for K- and R-band sensing, with the MVM, PCuReD, PCuReD+NOPE,
+MVM+NOPE and the MVM with modal optical-gain compensation (``mvm-og``), several seeds
+shared by all reconstructors, and a tuning procedure run on a seed that the table does
+not use.
 
-Tuning (per sensing band, at the tuning r0, on the tuning seed, `tuning_steps` long):
+Calibration (``calibration``, default ``"instrument"``): the MVM's, the OG-compensated
+MVM's and PCuReD's interaction matrices and references come from push-pull frames of the
+truth sensor through the loop's mirror, as real systems calibrate; the reconstructors of
+``model_calibrated`` also get a row calibrated on the detector-sampled model, labelled
+``"... (model calibration)"`` and tuned alike. NOPE's model stays the detector model.
 
-1. Linear reconstructors. MVM: every (gain, regularisation) of ``gains x
-   regularisations``; PCuReD: every gain. The best long-exposure Strehl wins.
-2. NOPE reconstructors, seeded by the tuned linear ones: every (gain, prior) of ``gains
-   x priors``. The MVM's gain is also retuned at every r0 over the wider ``r0_gains``
-   (its regularisation kept): the row "mvm (per-r0 gain)" of the table, so that a NOPE
-   gain is not a gain over a mistuned linear loop (in R band the pyramid's optical gain
-   falls with r0, which a larger loop gain may make up for). With ``retune_per_r0``
-   naming NOPE reconstructors too (``fwfs-rt e2e --retune-nope``), their gain is then
-   retuned at every r0 the same way (their prior kept): rows "... (per-r0 gain)".
+Tuning (per sensing band, on the tuning seed, `tuning_steps` long), every parameter to
+an interior optimum:
+
+1. Linear reconstructors at the tuning r0. The MVMs (both calibrations, and mvm-og): every
+   (gain, regularisation) of ``gains x regularisations``; PCuReD: every gain.
+2. NOPE reconstructors, seeded by the tuned linear ones (instrument calibration): every
+   (gain, prior) of ``gains x priors``. The gain of the reconstructors in
+   ``retune_per_r0`` is also retuned at every r0 over ``r0_gains`` (their other
+   parameters kept): rows "... (per-r0 gain)", so that a NOPE gain is not a gain over a
+   mistuned linear loop (in R band the pyramid's optical gain falls with r0).
+
+Each search is a grid that grows while its optimum sits on an edge: when the best
+Strehl is at a grid's lowest or highest value of a parameter, the next value beyond it
+(gain x/÷ 1.4, regularisation and prior x/÷ 3, within hard bounds) is added for every
+value of the other parameter, up to `expansions` times; a chosen value still on an edge
+is flagged (``edge`` in ``tuned``, a mark in the table of tuned values).
 
 The table then runs every (band, r0, reconstructor) on every seed with the tuned
-parameters. Paired differences: the same seed's Strehl minus the MVM's, seed by seed
-(same turbulence, same noise draws), summarised by mean and range.
+parameters. Paired differences: the same seed's Strehl minus a reference's (the MVM,
+the MVM with its per-r0 gain, the OG-compensated MVM), seed by seed (same turbulence,
+same noise draws), summarised by mean and range.
 
 Loops run in `workers` processes; each process builds one :class:`LoopSystem` (one
-calibration) and one atmosphere per seed (scaled to each r0: the same realisation).
+calibration of each kind) and one atmosphere per seed (scaled to each r0: the same
+realisation).
 """
 
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import os
 import time
@@ -35,9 +50,11 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from .._extras import progress_bar
-from .loop import BANDS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopSystem, Telescope, closed_loop
+from .loop import BANDS, CALIBRATIONS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopConfig, LoopSystem, Telescope, \
+    closed_loop
 
-__all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0"]
+__all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0", "model_calibrated",
+           "EXPANSION", "DEFAULT_RECONSTRUCTORS"]
 
 #: The paper's r0 values [m at 500 nm].
 R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
@@ -48,9 +65,19 @@ def per_r0(kind: str) -> str:
     return f"{kind} (per-r0 gain)"
 
 
+def model_calibrated(kind: str) -> str:
+    """The table's name of a linear reconstructor calibrated on the detector-sampled model."""
+    return f"{kind} (model calibration)"
+
+
 #: The table's name of the MVM retuned at each r0.
 MVM_PER_R0 = per_r0("mvm")
 NOPE_KINDS = tuple(k for k in RECONSTRUCTORS if "+nope" in k)
+LINEAR_KINDS = ("mvm", "pcured", "mvm-og")
+#: The experiment's reconstructors by default: the paper's four and the OG-compensated MVM.
+DEFAULT_RECONSTRUCTORS = PAPER_RECONSTRUCTORS + ("mvm-og",)
+#: How a tuning grid grows past an edge: (factor, lowest value, highest value).
+EXPANSION = {"gain": (1.4, 0.02, 4.0), "regularisation": (3.0, 1e-5, 10.0), "prior": (3.0, 1e-3, 30.0)}
 
 
 @dataclass(frozen=True)
@@ -61,7 +88,9 @@ class E2EConfig:
     telescope: Telescope = field(default_factory=Telescope)
     r0s: tuple = R0S
     bands: tuple = ("K", "R")
-    reconstructors: tuple = PAPER_RECONSTRUCTORS
+    reconstructors: tuple = DEFAULT_RECONSTRUCTORS
+    calibration: str = "instrument"   # the linear reconstructors' (and the NOPE seeds') calibration
+    model_calibrated: tuple = ("mvm",)   # linear reconstructors with an extra model-calibrated row
     seeds: tuple = (1, 2, 3)
     tuning_seed: int = 0
     tuning_r0: float = 0.157
@@ -71,11 +100,14 @@ class E2EConfig:
     tuning_settle: int = 80
     gains: tuple = (0.15, 0.2, 0.3, 0.45, 0.6)
     r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)   # the per-r0 retunes: wider
-    retune_per_r0: tuple = ("mvm",)   # reconstructors that also get a row with a per-r0 gain
+    retune_per_r0: tuple = ("mvm", "mvm-og")   # reconstructors that also get a row with a per-r0 gain
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
     fine_priors: tuple = (0.0,)     # "mvm+nope-fine": no model error left to regularise
+    expansions: int = 3             # how many times a tuning grid may grow past an edge
     iterations: dict = field(default_factory=lambda: {"K": 5, "R": 20})
+    og_amplitude: float = LoopConfig.og_amplitude
+    og_window: int = LoopConfig.og_window
     photons: float = 1e4
     read_noise: float = 1.0
     background: float = 0.000321
@@ -90,9 +122,18 @@ class E2EConfig:
         for k in self.reconstructors:
             if k not in RECONSTRUCTORS:
                 raise ValueError(f"reconstructors: expected names from {RECONSTRUCTORS}, got {k!r}")
-        if any(k.endswith(("+nope", "+nope-fine")) and k.split("+")[0] not in self.reconstructors
+        if any(k.endswith(("+nope", "+nope-fine", "-og")) and k.split("+")[0].split("-")[0] not in self.reconstructors
                for k in self.reconstructors):
             raise ValueError("reconstructors: a NOPE reconstructor needs its linear seed in the list")
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {self.calibration!r}")
+        for k in self.model_calibrated:
+            if k not in self.reconstructors or k not in LINEAR_KINDS:
+                raise ValueError(f"model_calibrated: {k!r} is not a linear reconstructor among the reconstructors")
+        if self.calibration == "model" and self.model_calibrated:
+            raise ValueError("model_calibrated: the table is calibrated on the model already; expected ()")
+        if self.expansions < 0:
+            raise ValueError(f"expansions: expected at least 0, got {self.expansions}")
         if self.tuning_seed in self.seeds:
             raise ValueError(f"tuning_seed: {self.tuning_seed} is also a table seed; expected "
                              f"a seed outside {self.seeds}")
@@ -115,11 +156,12 @@ class E2EConfig:
 @dataclass
 class E2EResult:
     config: E2EConfig
-    tuned: dict            # band -> reconstructor -> {"gain": ..., ("regularisation"|"prior"): ...}
+    tuned: dict            # band -> name -> {"gain": ..., ("regularisation"|"prior"): ..., "edge": [...]}
     gain_per_r0: dict      # reconstructor -> band -> {r0: gain}
     runs: list             # one dict per table loop: band, r0, reconstructor, seed, strehl, marechal
     seconds: dict          # wall time of each stage; time per step of each part, per reconstructor
     tuning_runs: list = field(default_factory=list)
+    edges_per_r0: dict = field(default_factory=dict)   # reconstructor -> band -> {r0: True if on an edge}
 
     def strehl(self, band: str, r0: float, reconstructor: str) -> np.ndarray:
         """The table's Strehls, ordered as ``config.seeds``."""
@@ -127,24 +169,36 @@ class E2EResult:
                    if r["band"] == band and r["r0"] == r0 and r["reconstructor"] == reconstructor}
         return np.array([by_seed[s] for s in self.config.seeds])
 
+    @property
+    def references(self) -> dict:
+        """The paired differences' references: column key -> table name."""
+        names = self.names
+        refs = {}
+        for key, name in (("diff", "mvm"), ("diff_r0", MVM_PER_R0), ("diff_og", "mvm-og"),
+                          ("diff_og_r0", per_r0("mvm-og"))):
+            if name in names:
+                refs[key] = name
+        return refs
+
     def rows(self) -> list[dict]:
-        """Summary rows: mean, min, max over seeds, and the paired differences to the MVM
-        (``diff_*``) and to the MVM with its gain retuned at that r0 (``diff_r0_*``)."""
+        """Summary rows: mean, min, max over seeds, and the paired differences to each of
+        :attr:`references` (``diff_*`` to the MVM, ``diff_r0_*`` to the MVM with its gain
+        retuned at that r0, ``diff_og_*`` / ``diff_og_r0_*`` to the OG-compensated MVM),
+        with the per-seed differences (``diff_seeds`` ...)."""
         out = []
         for band in self.config.bands:
             for r0 in self.config.r0s:
-                has_mvm = "mvm" in self.config.reconstructors
-                refs = {"diff": self.strehl(band, r0, "mvm"),
-                        "diff_r0": self.strehl(band, r0, MVM_PER_R0)} if has_mvm else {}
+                refs = {key: (name, self.strehl(band, r0, name)) for key, name in self.references.items()}
                 for name in self.names:
                     s = self.strehl(band, r0, name)
                     row = dict(band=band, r0=r0, reconstructor=name, mean=s.mean(), min=s.min(),
                                max=s.max())
-                    if not name.startswith("mvm") or "nope" in name:
-                        for key, ref in refs.items():
-                            d = s - ref
-                            row.update({f"{key}_mean": d.mean(), f"{key}_min": d.min(),
-                                        f"{key}_max": d.max()})
+                    for key, (ref_name, ref) in refs.items():
+                        if ref_name == name:
+                            continue
+                        d = s - ref
+                        row.update({f"{key}_mean": d.mean(), f"{key}_min": d.min(), f"{key}_max": d.max(),
+                                    f"{key}_seeds": d.tolist()})
                     out.append(row)
         return out
 
@@ -152,27 +206,54 @@ class E2EResult:
     def names(self) -> list[str]:
         names = []
         for k in self.config.reconstructors:
-            names += [k, per_r0(k)] if k in self.config.retune_per_r0 else [k]
+            names.append(k)
+            if k in self.config.model_calibrated:
+                names.append(model_calibrated(k))
+            if k in self.config.retune_per_r0:
+                names.append(per_r0(k))
         return names
 
     def table(self) -> str:
-        """The summary as a Markdown table."""
+        """The summary as a Markdown table, then the tuned values (edge optima flagged)."""
+        refs = self.references
+        head = {"diff": "MVM", "diff_r0": "MVM (per-r0 gain)", "diff_og": "MVM-OG",
+                "diff_og_r0": "MVM-OG (per-r0 gain)"}
         lines = ["| band | r0 [cm] | reconstructor | Strehl mean | min - max | "
-                 "paired diff. to MVM: mean | min - max | to MVM (per-r0 gain): mean | min - max |",
-                 "|---|---|---|---|---|---|---|---|---|"]
+                 + " | ".join(f"paired diff. to {head[k]}: mean | per seed" for k in refs) + " |",
+                 "|---|---|---|---|---|" + "---|---|" * len(refs)]
         for r in self.rows():
             cells = []
-            for key in ("diff", "diff_r0"):
-                cells.append(f"{r[key + '_mean']:+.3f} | {r[key + '_min']:+.3f} - {r[key + '_max']:+.3f}"
+            for key in refs:
+                cells.append(f"{r[key + '_mean']:+.3f} | " + ", ".join(f"{v:+.3f}" for v in r[key + "_seeds"])
                              if key + "_mean" in r else " | ")
             lines.append(f"| {r['band']} | {r['r0'] * 100:.1f} | {r['reconstructor']} | "
-                         f"{r['mean']:.3f} | {r['min']:.3f} - {r['max']:.3f} | {cells[0]} | {cells[1]} |")
+                         f"{r['mean']:.3f} | {r['min']:.3f} - {r['max']:.3f} | " + " | ".join(cells) + " |")
+        lines += ["", "Tuned values (at the tuning r0 on the tuning seed; `*`: on its grid's edge "
+                      "after the grid's expansions):", "",
+                  "| band | reconstructor | gain | regularisation | prior | iterations |", "|---|---|---|---|---|---|"]
+        for band in self.config.bands:
+            for name, p in self.tuned[band].items():
+                def cell(k):
+                    return "" if k not in p else f"{p[k]:g}{'*' if k in p.get('edge', ()) else ''}"
+                lines.append(f"| {band} | {name} | {cell('gain')} | {cell('regularisation')} | "
+                             f"{cell('prior')} | {p.get('iterations', '')} |")
+        if self.gain_per_r0:
+            lines += ["", "Per-r0 gains (`*`: on the grid's edge):", "",
+                      "| band | reconstructor | " + " | ".join(f"{r0 * 100:.1f} cm" for r0 in self.config.r0s) + " |",
+                      "|---|---|" + "---|" * len(self.config.r0s)]
+            for kind, bands in self.gain_per_r0.items():
+                for band, by_r0 in bands.items():
+                    edges = self.edges_per_r0.get(kind, {}).get(band, {})
+                    lines.append(f"| {band} | {per_r0(kind)} | " + " | ".join(
+                        f"{by_r0[r0]:g}{'*' if edges.get(r0) else ''}" for r0 in self.config.r0s) + " |")
         return "\n".join(lines)
 
     def to_json(self) -> dict:
         return {"config": self.config.to_json(), "tuned": self.tuned,
                 "gain_per_r0": {kind: {b: {str(k): v for k, v in d.items()} for b, d in bands.items()}
                                 for kind, bands in self.gain_per_r0.items()},
+                "edges_per_r0": {kind: {b: {str(k): v for k, v in d.items()} for b, d in bands.items()}
+                                 for kind, bands in self.edges_per_r0.items()},
                 "rows": self.rows(), "runs": self.runs, "tuning_runs": self.tuning_runs,
                 "seconds": self.seconds}
 
@@ -194,14 +275,15 @@ def _run(task: dict) -> dict:
     if seed not in _ATMOSPHERES:
         _ATMOSPHERES[seed] = _SYSTEM.atmosphere(R0S[0], seed=seed)
     kw = {k: task[k] for k in ("gain", "steps", "settle", "photons", "read_noise", "background",
-                               "regularisation", "iterations", "prior")}
+                               "regularisation", "iterations", "prior", "calibration", "og_amplitude",
+                               "og_window")}
     res = closed_loop(_SYSTEM, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
                       sensing=BANDS[task["band"]], seed=seed, **kw)
     tail = res.residual_rms[task["settle"]:]
     return dict(task, strehl=res.strehl, marechal=res.marechal,
                 residual_rms=float(np.sqrt(np.mean(tail ** 2))),
                 open_loop_rms=float(np.sqrt(np.mean(res.open_loop_rms ** 2))),
-                seconds=res.seconds, nope=res.nope)
+                seconds=res.seconds, nope=res.nope, og_updates=res.og_updates)
 
 
 def _map(tasks, progress, label, executor):
@@ -228,28 +310,69 @@ def _map(tasks, progress, label, executor):
 
 
 def _best(runs, key):
-    """The run with the best Strehl (ties: the first, i.e. the smaller parameters), or its
-    value of `key`."""
+    """The run with the best Strehl (ties: the first), or its value of `key`."""
     best = max(runs, key=lambda r: r["strehl"])     # max keeps the first of equals
     return best[key] if key else best
 
 
-def _pick_per_r0(runs, gain_per_r0) -> None:
-    """The best gain of each (reconstructor, band, r0) among per-r0 tuning runs."""
-    for kind, bands in gain_per_r0.items():
-        for band, by_r0 in bands.items():
-            for r0 in {r["r0"] for r in runs}:
-                mine = [r for r in runs if r.get("per_r0") and r["reconstructor"] == kind
-                        and r["band"] == band and r["r0"] == r0]
-                if mine:
-                    by_r0[r0] = _best(mine, "gain")
+def _grown(param: str, values: list, side: int):
+    """The next value of `param` past its grid's lowest (side -1) or highest (+1) value,
+    or None past the hard bound (:data:`EXPANSION`)."""
+    factor, lo, hi = EXPANSION[param]
+    v = values[-1] * factor if side > 0 else values[0] / factor
+    v = float(f"{v:.3g}")
+    return v if lo <= v <= hi else None
+
+
+def _tune(specs, expansions, progress, label, executor) -> list:
+    """Grid searches that grow while their optimum is on an edge (the module docstring).
+    specs: dicts with ``base`` (the task without the searched parameters) and ``grid``
+    (parameter -> values; one value: fixed). Sets each spec's ``best`` run and ``edge``
+    (the parameters still on an edge); returns every run."""
+    for spec in specs:
+        spec["grid"] = {p: sorted(float(v) for v in vals) for p, vals in spec["grid"].items()}
+        spec["runs"], spec["seen"] = [], set()
+    every = []
+    for round_ in range(expansions + 1):
+        tasks, owners = [], []
+        for i, spec in enumerate(specs):
+            params = list(spec["grid"])
+            for combo in itertools.product(*spec["grid"].values()):
+                if combo not in spec["seen"]:
+                    spec["seen"].add(combo)
+                    tasks.append(dict(spec["base"], **dict(zip(params, combo))))
+                    owners.append(i)
+        if not tasks:
+            break
+        runs = _map(tasks, progress, label if round_ == 0 else f"{label}, grown x{round_}", executor)
+        every += runs
+        for i, r in zip(owners, runs):
+            specs[i]["runs"].append(r)
+        if round_ == expansions:
+            break
+        for spec in specs:
+            best = _best(spec["runs"], None)
+            for p, vals in spec["grid"].items():
+                if len(vals) < 2:
+                    continue
+                side = 1 if best[p] == vals[-1] else -1 if best[p] == vals[0] else 0
+                v = _grown(p, vals, side) if side else None
+                if v is not None and v not in vals:
+                    vals.append(v)
+                    vals.sort()
+    for spec in specs:
+        best = spec["best"] = _best(spec["runs"], None)
+        spec["edge"] = [p for p, vals in spec["grid"].items()
+                        if len(vals) > 1 and best[p] in (vals[0], vals[-1])]
+    return every
 
 
 def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResult:
     """Tune, then run the table (see the module docstring)."""
     cfg = config or E2EConfig()
     base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background,
-                regularisation=1e-2, iterations=5, prior=0.1)
+                regularisation=1e-2, iterations=5, prior=0.1, calibration=cfg.calibration,
+                og_amplitude=cfg.og_amplitude, og_window=cfg.og_window)
     tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
     seconds, tuning_runs = {}, []
     executor = None
@@ -265,34 +388,34 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
     else:
         _init_worker(cfg.telescope)
     try:
-        # 1. linear reconstructors at the tuning r0
+        # 1. linear reconstructors at the tuning r0 (both calibrations where asked)
         t0 = time.perf_counter()
-        tasks = []
+        specs = []
         for band in cfg.bands:
             it = cfg.iterations[band]
-            for g in cfg.gains:
-                if "mvm" in cfg.reconstructors:
-                    tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor="mvm", gain=g,
-                                   regularisation=a, iterations=it) for a in cfg.regularisations]
-                if "pcured" in cfg.reconstructors:
-                    tasks.append(dict(tune, band=band, r0=cfg.tuning_r0, reconstructor="pcured",
-                                      gain=g, iterations=it))
-        runs = _map(tasks, progress, "tuning linear", executor)
-        tuning_runs += runs
+            for kind in LINEAR_KINDS:
+                if kind not in cfg.reconstructors:
+                    continue
+                grid = {"gain": cfg.gains}
+                if kind.startswith("mvm"):
+                    grid["regularisation"] = cfg.regularisations
+                cals = [(kind, cfg.calibration)]
+                if kind in cfg.model_calibrated:
+                    cals.append((model_calibrated(kind), "model"))
+                for name, cal in cals:
+                    specs.append(dict(band=band, name=name, grid=dict(grid),
+                                      base=dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind,
+                                                name=name, calibration=cal, iterations=it)))
+        tuning_runs += _tune(specs, cfg.expansions, progress, "tuning linear", executor)
         tuned = {b: {} for b in cfg.bands}
-        for band in cfg.bands:
-            for kind in ("mvm", "pcured"):
-                mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
-                if mine:
-                    best = _best(mine, None)
-                    tuned[band][kind] = {"gain": best["gain"]}
-                    if kind == "mvm":
-                        tuned[band][kind]["regularisation"] = best["regularisation"]
+        for spec in specs:
+            best = spec["best"]
+            tuned[spec["band"]][spec["name"]] = dict({p: best[p] for p in spec["grid"]}, edge=spec["edge"])
         seconds["tuning linear"] = time.perf_counter() - t0
 
-        # 2. NOPE reconstructors on the tuned seeds; the MVM's gain at every r0
+        # 2. NOPE reconstructors on the tuned seeds; the linear ones' gain at every r0
         t0 = time.perf_counter()
-        tasks = []
+        specs, r0_specs = [], []
         for band in cfg.bands:
             it = cfg.iterations[band]
             for kind in NOPE_KINDS:
@@ -300,39 +423,43 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
                     continue
                 seed_reg = tuned[band][kind.split("+")[0]].get("regularisation", base["regularisation"])
                 priors = cfg.fine_priors if kind.endswith("-fine") else cfg.priors
-                tasks += [dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, gain=g,
-                               prior=p, regularisation=seed_reg, iterations=it)
-                          for g in cfg.gains for p in priors]
-            for kind in ("mvm", "pcured"):
+                specs.append(dict(band=band, name=kind, grid={"gain": cfg.gains, "prior": priors},
+                                  base=dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, name=kind,
+                                            regularisation=seed_reg, iterations=it)))
+            for kind in LINEAR_KINDS:
                 if kind in cfg.retune_per_r0:
-                    tasks += [dict(tune, band=band, r0=r0, reconstructor=kind, iterations=it,
-                                   per_r0=True, **dict(tuned[band][kind], gain=g))
-                              for r0 in cfg.r0s for g in cfg.r0_gains]
-        runs = _map(tasks, progress, "tuning NOPE, linear per r0", executor)
-        tuning_runs += runs
+                    p = {k: v for k, v in tuned[band][kind].items() if k not in ("gain", "edge")}
+                    r0_specs += [dict(band=band, name=kind, r0=r0, grid={"gain": cfg.r0_gains},
+                                      base=dict(tune, band=band, r0=r0, reconstructor=kind, name=kind,
+                                                iterations=it, per_r0=True, **p))
+                                 for r0 in cfg.r0s]
+        tuning_runs += _tune(specs + r0_specs, cfg.expansions, progress, "tuning NOPE, linear per r0", executor)
+        for spec in specs:
+            best = spec["best"]
+            tuned[spec["band"]][spec["name"]] = {"gain": best["gain"], "prior": best["prior"],
+                                                 "iterations": best["iterations"], "edge": spec["edge"]}
+            if spec["name"].startswith("mvm"):
+                tuned[spec["band"]][spec["name"]]["regularisation"] = best["regularisation"]
         gain_per_r0 = {k: {b: {} for b in cfg.bands} for k in cfg.retune_per_r0}
-        for band in cfg.bands:
-            for kind in NOPE_KINDS:
-                mine = [r for r in runs if r["band"] == band and r["reconstructor"] == kind]
-                if mine:
-                    best = _best(mine, None)
-                    tuned[band][kind] = {"gain": best["gain"], "prior": best["prior"],
-                                         "iterations": best["iterations"]}
-                    if kind.startswith("mvm"):
-                        tuned[band][kind]["regularisation"] = best["regularisation"]
-        _pick_per_r0(runs, gain_per_r0)
+        edges_per_r0 = {k: {b: {} for b in cfg.bands} for k in cfg.retune_per_r0}
+
+        def pick(r0_specs):
+            for spec in r0_specs:
+                gain_per_r0[spec["name"]][spec["band"]][spec["r0"]] = spec["best"]["gain"]
+                edges_per_r0[spec["name"]][spec["band"]][spec["r0"]] = bool(spec["edge"])
+        pick(r0_specs)
         seconds["tuning NOPE, linear per r0"] = time.perf_counter() - t0
 
         # 2b. the NOPE reconstructors' gain at every r0 (their prior kept), if asked
         t0 = time.perf_counter()
-        tasks = [dict(tune, band=band, r0=r0, reconstructor=kind, per_r0=True,
-                      **dict(tuned[band][kind], gain=g))
-                 for kind in cfg.retune_per_r0 if "+nope" in kind
-                 for band in cfg.bands for r0 in cfg.r0s for g in cfg.r0_gains]
-        runs = _map(tasks, progress, "tuning NOPE per r0", executor)
-        tuning_runs += runs
-        _pick_per_r0(runs, gain_per_r0)
-        if tasks:
+        r0_specs = [dict(band=band, name=kind, r0=r0, grid={"gain": cfg.r0_gains},
+                         base=dict(tune, band=band, r0=r0, reconstructor=kind, name=kind, per_r0=True,
+                                   **{k: v for k, v in tuned[band][kind].items() if k not in ("gain", "edge")}))
+                    for kind in cfg.retune_per_r0 if "+nope" in kind
+                    for band in cfg.bands for r0 in cfg.r0s]
+        if r0_specs:
+            tuning_runs += _tune(r0_specs, cfg.expansions, progress, "tuning NOPE per r0", executor)
+            pick(r0_specs)
             seconds["tuning NOPE per r0"] = time.perf_counter() - t0
 
         # 3. the table
@@ -343,9 +470,14 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
             for r0 in cfg.r0s:
                 for seed in cfg.seeds:
                     for kind in cfg.reconstructors:
-                        p = dict(tuned[band][kind])
+                        p = {k: v for k, v in tuned[band][kind].items() if k != "edge"}
                         tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
                                           name=kind, **p))
+                        if kind in cfg.model_calibrated:
+                            name = model_calibrated(kind)
+                            pm = {k: v for k, v in tuned[band][name].items() if k != "edge"}
+                            tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
+                                              name=name, **dict(pm, calibration="model")))
                         if kind in cfg.retune_per_r0:
                             tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
                                               name=per_r0(kind),
@@ -357,13 +489,15 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False) -> E2EResul
             executor.shutdown()
     for r in runs:
         r["reconstructor"] = r.pop("name")
+    for r in tuning_runs:
+        r["reconstructor"] = r.pop("name", r["reconstructor"])
     per_step = {}
     for name in {r["reconstructor"] for r in runs}:
         mine = [r["seconds"] for r in runs if r["reconstructor"] == name]
         per_step[name] = {k: float(np.mean([m[k] for m in mine])) for k in mine[0]}
     seconds["per step"] = per_step
     return E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=runs,
-                     seconds=seconds, tuning_runs=tuning_runs)
+                     seconds=seconds, tuning_runs=tuning_runs, edges_per_r0=edges_per_r0)
 
 
 def write_outputs(result: E2EResult, out_dir) -> list:
@@ -375,7 +509,7 @@ def write_outputs(result: E2EResult, out_dir) -> list:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / "e2e.csv"
-    keys = ["band", "r0", "reconstructor", "seed", "gain", "regularisation", "prior", "iterations",
+    keys = ["band", "r0", "reconstructor", "seed", "calibration", "gain", "regularisation", "prior", "iterations",
             "strehl", "marechal", "residual_rms", "open_loop_rms"]
     with open(csv_path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")

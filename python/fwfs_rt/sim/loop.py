@@ -42,16 +42,21 @@ from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
 
-__all__ = ["BANDS", "RECONSTRUCTORS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopConfig",
+__all__ = ["BANDS", "RECONSTRUCTORS", "CALIBRATIONS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopConfig",
            "LoopSystem", "LoopResult", "WarmRestart", "closed_loop", "fft_size"]
 
 #: Sensing bands [m].
 BANDS = {"K": 2.2e-6, "R": 0.7e-6}
 #: The reconstructors a loop can run: the paper's four (sec. 4.2), and NOPE in command
 #: space on the oversampled model (:class:`fwfs_rt.reconstructors.OversampledNope`,
-#: seeded by the MVM; beyond the paper).
-RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine")
+#: seeded by the MVM; beyond the paper), and the MVM with modal optical-gain
+#: compensation by probes (:class:`fwfs_rt.reconstructors.OGMVM`).
+RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine", "mvm-og")
 PAPER_RECONSTRUCTORS = RECONSTRUCTORS[:4]
+#: Where the linear reconstructors' interaction matrices and references come from:
+#: push-pull frames of the truth sensor through the loop's mirror, as real systems
+#: calibrate ("instrument"), or the detector-sampled model ("model").
+CALIBRATIONS = ("instrument", "model")
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -76,6 +81,9 @@ class LoopConfig:
     read_noise: float = 1.0           # [electrons rms per pixel]
     background: float = 0.000321      # [photons per pixel and frame]
     regularisation: float = 1e-2      # the MVM's relative Laplacian regularisation
+    calibration: str = "instrument"   # the MVM's and PCuReD's calibration: "instrument" or "model"
+    og_amplitude: float = 0.05        # mvm-og: each probe's peak, pupil rms [rad at the sensing wavelength]
+    og_window: int = 100              # mvm-og: frames per optical-gain estimate (the update period)
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
     prior: float = DEFAULT_PRIOR      # relative weight of NOPE's commands-fit prior
     warm_after: int | None = None     # NOPE: warm restart from this frame on (None: never)
@@ -105,6 +113,10 @@ class LoopConfig:
         real_number("read_noise", self.read_noise, minimum=0.0)
         real_number("background", self.background, minimum=0.0)
         real_number("regularisation", self.regularisation, minimum=0.0)
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {self.calibration!r}")
+        real_number("og_amplitude", self.og_amplitude, minimum=0.0)
+        integer("og_window", self.og_window, minimum=4)
         integer("iterations", self.iterations, minimum=1)
         real_number("prior", self.prior, minimum=0.0)
         if self.warm_after is not None:
@@ -253,30 +265,48 @@ class LoopSystem:
                                     layers=list(layers or DEFAULT_LAYERS), seed=seed)
 
     # ---- reconstructors -----------------------------------------------------------------
-    def linear(self, kind: str, regularisation: float = 1e-2, photons: float | None = 1e4):
+    def instrument_frame(self, commands) -> np.ndarray:
+        """The truth sensor's noise-free detector frame for mirror `commands` (the loop's
+        mirror on the fine grid, [rad at the sensing wavelength]): what a calibration on
+        the instrument measures (a long average of push-pull frames on a bright source)."""
+        return self.truth.clean_frame(self.dm_fine.phase(np.asarray(commands, dtype=np.float64)))
+
+    def linear(self, kind: str, regularisation: float = 1e-2, photons: float | None = 1e4,
+               calibration: str = "instrument"):
         """The calibrated MVM (one interaction matrix, retuned per regularisation) or
-        PCuReD (taps calibrated at `photons`), cached."""
+        PCuReD (taps calibrated at `photons`), cached. calibration: ``"instrument"``
+        (default: the MVM's interaction matrix and reference from push-pull frames of the
+        truth sensor through the loop's mirror, :meth:`instrument_frame`; PCuReD's
+        reference slopes from the truth's flat frame, its taps fitted on the model) or
+        ``"model"`` (both on the detector-sampled model)."""
+        if calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {calibration!r}")
         if kind == "mvm":
-            base = self._linear.get("mvm")
+            base = self._linear.get(("mvm", calibration))
             if base is None:
-                base = self._linear["mvm"] = MVM(self.model, self.dm, regularisation=regularisation,
-                                                 signal=self.mvm_signal)
-            key = ("mvm", float(regularisation))
+                measure = self.instrument_frame if calibration == "instrument" else None
+                base = self._linear[("mvm", calibration)] = MVM(
+                    self.model, self.dm, regularisation=regularisation, signal=self.mvm_signal,
+                    measure=measure)
+            key = ("mvm", calibration, float(regularisation))
             if key not in self._linear:
                 self._linear[key] = base if base.regularisation == regularisation else \
                     base.retuned(regularisation)
             return self._linear[key]
         if kind == "pcured":
-            key = ("pcured", photons)
+            key = ("pcured", calibration, photons)
             if key not in self._linear:
-                self._linear[key] = PCuReD(self.model, self.dm, photons=photons)
+                ref = self.instrument_frame(np.zeros(self.dm.actuators)) if calibration == "instrument" else None
+                self._linear[key] = PCuReD(self.model, self.dm, photons=photons, reference_frame=ref)
             return self._linear[key]
         raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
 
     def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
                       iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
                       photons: float | None = LoopConfig.photons, warm_after: int | None = None,
-                      engine: str = "pipeline", **pipeline_options):
+                      engine: str = "pipeline", calibration: str = LoopConfig.calibration,
+                      og_amplitude: float = LoopConfig.og_amplitude, og_window: int = LoopConfig.og_window,
+                      **pipeline_options):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The paper's four run
         through the real-time pipeline in float32 (:class:`fwfs_rt.Pipeline`: the seed
         alone, or `iterations` NOPE iterations per frame from the seed's phase and the fit
@@ -287,12 +317,19 @@ class LoopSystem:
         (``m = os``), `prior` centred on the MVM's commands. warm_after: deprecated (the
         warm restart is the loop's: :func:`closed_loop`'s ``warm_after``).
         pipeline_options: more :class:`fwfs_rt.Pipeline` options (saturation,
-        max_saturated, lock_factor, ...)."""
+        max_saturated, lock_factor, ...). calibration: the linear reconstructors'
+        (:meth:`linear`). ``"mvm-og"``: :class:`fwfs_rt.reconstructors.OGMVM` on the MVM,
+        probes of `og_amplitude`, an estimate every `og_window` frames (the loop
+        integrates and adds its probes)."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
-        linear = self.linear(kind.split("+")[0], regularisation, photons)
+        linear = self.linear(kind.split("+")[0].split("-")[0], regularisation, photons, calibration)
+        if kind == "mvm-og":
+            from ..reconstructors import OGMVM
+
+            return OGMVM(linear, amplitude=og_amplitude, window=og_window)
         if engine == "pipeline" and warm_after is None and kind in PAPER_RECONSTRUCTORS:
             from ..pipeline import Pipeline
 
@@ -323,13 +360,14 @@ class LoopResult:
     statuses: dict | None = None                  # the pipeline's frame statuses, counted
     non_finite_commands: int = 0                  # steps whose commands were not finite
     actions: list = field(default_factory=list)   # the supervisor's reconfigurations: (step, what)
+    og_updates: list | None = None                # mvm-og: each optical-gain update (frame, probed gains)
 
     def to_json(self) -> dict:
         return {"parameters": self.parameters, "strehl": self.strehl, "marechal": self.marechal,
                 "residual_rms_rad": self.residual_rms.tolist(),
                 "open_loop_rms_rad": self.open_loop_rms.tolist(),
                 "short_exposure_strehl": self.short_strehl.tolist(),
-                "seconds_per_step": self.seconds, "nope": self.nope}
+                "seconds_per_step": self.seconds, "nope": self.nope, "og_updates": self.og_updates}
 
 
 class WarmRestart:
@@ -396,7 +434,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     if isinstance(reconstructor, str):
         kind = reconstructor
         recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
-                                     prior=cfg.prior, photons=cfg.photons,
+                                     prior=cfg.prior, photons=cfg.photons, calibration=cfg.calibration,
+                                     og_amplitude=cfg.og_amplitude, og_window=cfg.og_window,
                                      engine="python" if cfg.warm_after is not None else "pipeline",
                                      saturation=cfg.saturation, max_saturated=cfg.max_saturated,
                                      lock_factor=cfg.lock_factor)
@@ -418,7 +457,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                   L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
                   **{k: getattr(cfg, k) for k in ("sensing", "science", "gain", "leak", "steps", "settle",
                                                   "photons", "read_noise", "background", "regularisation",
-                                                  "seed")})
+                                                  "calibration", "seed")})
     # a pipeline integrates itself; the iterative Python reconstructors (NopeReconstructor,
     # OversampledNope) may start from the loop's warm state; both report NOPE's work
     pipeline = isinstance(recon, Pipeline)
@@ -442,6 +481,12 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     faults = FaultInjector(cfg.faults, system, np.random.default_rng(fault_seq)) if cfg.faults else None
     if faults is not None:
         params["faults"] = [asdict(f) for f in cfg.faults]
+    # a probing reconstructor (mvm-og) adds its probe to the sent commands and reads the
+    # applied ones
+    probing = not pipeline and callable(getattr(recon, "probe", None))
+    if probing:
+        params.update(og_amplitude=recon.amplitude, og_window=recon.estimator.window)
+    og_updates = None
     supervisor, step = None, [0]
     if cfg.supervise:
         if not pipeline:
@@ -509,6 +554,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                 r = recon.reconstruct(frame, start=warm.start())
                 warm.record()
                 starts[warm.last_start] = starts.get(warm.last_start, 0) + 1
+            elif probing:
+                r = recon.reconstruct(frame, applied=applied)
             else:
                 r = recon.reconstruct(frame)
             commands = (1 - leak) * commands + gain * np.asarray(r, dtype=np.float64)
@@ -520,7 +567,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         last_applied = applied
         for k, v in getattr(recon, "last_timings", {}).items():
             recon_parts[k] = recon_parts.get(k, 0.0) + v
-        delay.append(commands.copy())
+        delay.append(commands + recon.probe() if probing else commands.copy())
         tick.append(time.perf_counter())
         phi_sci = residual_opd * (2 * np.pi / cfg.science)
         res = piston_free(phi_sci, on)
@@ -542,6 +589,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
     long_psf = long_psf / (steps - settle)
     residual_map = np.full(on.shape, np.nan)
     residual_map[on] = res
+    if probing:
+        og_updates = [{"frame": t, "gains": g} for t, g in recon.updates]
     nope = None
     if iterative:
         nope = {"iterations_mean": float(np.mean(nope_iters)) if nope_iters else 0.0, "statuses": nope_status,
@@ -554,4 +603,5 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                       long_psf=np.fft.fftshift(long_psf),
                       residual_map=residual_map, statuses=statuses if pipeline else None,
                       non_finite_commands=non_finite,
-                      actions=[] if supervisor is None else list(supervisor.actions))
+                      actions=[] if supervisor is None else list(supervisor.actions),
+                      og_updates=og_updates)
