@@ -24,8 +24,11 @@ def system():
 @pytest.fixture(scope="module")
 def config(system):
     bright = float(system.model.intensity(np.zeros((SMALL.N, SMALL.N))).max())
+    # the seed calibrated on the detector model, as when these expectations were measured
+    # (with the instrument calibration, now the loop's default, the supervisor also
+    # recalibrates at step 123 after the dead pixels)
     return LoopConfig(steps=220, settle=60, seed=1, saturation=10 * bright, max_saturated=0.02,
-                      lock_factor=10.0), bright
+                      lock_factor=10.0, calibration="model"), bright
 
 
 def test_each_fault_acts_and_no_command_is_ever_non_finite(system, config):

@@ -6,22 +6,24 @@ The pyramid's sensitivity to a mode falls under residual turbulence: a mode of a
 integrator's times ``g_i`` and the loop under-corrects. The compensated reconstructor
 divides each mode by its estimated optical gain:
 
-    R_og = V diag(1 / g) V^T R,
+    R_og = B diag(1 / g) B^-1 R,
 
-``R`` the calibrated MVM, ``V`` an orthonormal modal basis of the commands: the
-eigenvectors of the mirror's actuator Laplacian ``L^T L``, ordered by eigenvalue (the
-mirror's Fourier-like modes from low to high spatial frequency; the convolutional model
-of the pyramid makes its optical gain mostly a function of spatial frequency).
+``R`` the calibrated MVM, ``B`` the mirror's modes from low to high spatial frequency
+(:func:`modal_basis`: the generalised eigenvectors of the actuator Laplacian's ``L^T L``
+against the Gram matrix of the actuators' phases on the pupil, so that each mode has
+unit pupil-rms phase; the convolutional model of the pyramid makes its optical gain
+mostly a function of spatial frequency).
 
-Estimation: probes with lock-in demodulation in closed loop. `probes` modes spread
-log-uniformly over the mode ranks (tip/tilt first, then up to the highest spatial
-frequencies) are each driven by a sinusoid added to the mirror commands after the
+Estimation: probes with lock-in demodulation in closed loop (the dithering approach of
+real pyramid systems, written here from its principle). `probes` modes spread
+log-uniformly over the mode ranks (tip/tilt first, then up to 80 % of the modes the
+pupil sees) are each driven by a sinusoid added to the mirror commands after the
 integrator (the probe is not integrated), at its own frequency ``n_p / W`` cycles per
 frame (``n_p`` distinct integers: whole periods in the window of ``W`` frames, so that
 the probes, the turbulence's slow drift and each other are orthogonal over a window).
 Over each window the estimator accumulates the Fourier coefficients at ``n_p / W`` of
-the probed mode's raw reconstruction ``y_p(t) = (V^T R s_t)_p`` and of the mode's
-*applied* command ``m_p(t) = (V^T c_applied(t))_p`` (the commands on the mirror when
+the probed mode's raw reconstruction ``y_p(t) = (B^-1 R s_t)_p`` and of the mode's
+*applied* command ``m_p(t) = (B^-1 c_applied(t))_p`` (the commands on the mirror when
 frame t was taken, probe included). Linearised, ``y = t_p g_p (phi - m) + noise``, and in
 closed loop ``m = probe + K y`` (K the integrator and delay); the probe is the
 instrument: at the probe's frequency ``Y = -t_p g_p P / (1 + t_p g_p K)`` and ``M = P / (1 +
@@ -30,11 +32,14 @@ t_p g_p K)``, so
     g_p = -Re(Y(w_p) / M(w_p)) / t_p
 
 exactly, whatever the loop's gain and delay, the turbulence and the noise entering only
-as estimation noise (uncorrelated with the probe; relative error about ``|Phi(w)| /
+as estimation noise. Both series are first differenced (the same filter on y and m:
+their ratio is unchanged, the turbulence's slow drift is suppressed) and Hann-weighted
+over the window (the probes sit at least 2 bins apart, so they stay orthogonal) (uncorrelated with the probe; relative error about ``|Phi(w)| /
 |M(w)|``, which falls as ``1 / (a sqrt(W))`` for a probe of amplitude a). Between the
 probed modes the gains are interpolated linearly in log(rank); below the first and above
 the last they are held. The update rate: one estimate per window, every ``W`` frames
-(default 100 frames: 10 Hz at 1 kHz); the first replaces the calibration's gains of 1,
+(default 100 frames: 10 Hz at 1 kHz; a window needs W + 1 frames, its first one only
+starting the differences); the first replaces the calibration's gains of 1,
 later ones are averaged geometrically with weight `smoothing` (``g <- g^(1-b) g_new^b``).
 Estimates are clipped to [0.05, 2] so that a window dominated by turbulence cannot
 invert the loop. The compensated matrix is installed in the float32 core between frames
