@@ -125,6 +125,8 @@ def test_og_mvm_checks_its_input(small):
         OGMVM(mvm, probes=0)
     with pytest.raises(ValueError, match="probed"):
         OGMVM(mvm).set_gains([1.0])
+    with pytest.raises(ValueError, match="window"):
+        OGMVM(mvm, window=30)                     # too short for 6 probes below its Nyquist
 
 
 def test_og_mvm_closes_the_loop():
@@ -140,3 +142,19 @@ def test_og_mvm_closes_the_loop():
     assert np.all((g >= 0.05) & (g <= 2.0)) and np.mean(g) < 0.9
     assert np.mean(res.residual_rms[100:]) < 0.5 * np.mean(res.open_loop_rms[100:])
     assert res.parameters["calibration"] == "instrument" and np.isfinite(res.strehl)
+
+
+def test_loop_command_takes_mvm_og_and_the_calibration(tmp_path, capsys):
+    import fwfs_rt.cli
+
+    args = ["loop", "--reconstructor", "mvm-og", "--diameter", "4", "--subapertures", "8", "--os", "4",
+            "--steps", "130", "--settle", "10", "--og-window", "60", "--output", str(tmp_path)]
+    assert fwfs_rt.cli.main(args + ["--calibration", "model"]) == 0
+    assert "long-exposure Strehl" in capsys.readouterr().out
+    import json
+
+    data = json.loads((tmp_path / "loop.json").read_text())
+    assert data["parameters"]["calibration"] == "model" and len(data["og_updates"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        fwfs_rt.cli.main(args + ["--calibration", "truth"])
+    assert exc.value.code == 2

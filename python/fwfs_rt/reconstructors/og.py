@@ -60,11 +60,22 @@ from .._checks import integer, real_number
 from .base import Reconstructor
 from .mvm import MVM
 
-__all__ = ["ModalGainEstimator", "OGMVM", "modal_basis", "PROBE_CYCLES"]
+__all__ = ["ModalGainEstimator", "OGMVM", "modal_basis", "probe_cycles"]
 
-#: Default probe frequencies [cycles per window]: distinct primes, 110-370 Hz at a
-#: 100-frame window and 1 kHz, above the loop's correction bandwidth.
-PROBE_CYCLES = (11, 13, 17, 19, 23, 29, 31, 37)
+def probe_cycles(window: int, probes: int) -> tuple:
+    """The default probe frequencies [cycles per window]: the first `probes` primes from
+    ``ceil(0.11 W)`` on (from 110 Hz at 1 kHz, above the loop's correction bandwidth; at
+    least 2 bins apart: orthogonal under the Hann weighting, and no one a harmonic of
+    another); ValueError if the window is too short for them (below the window's Nyquist)."""
+    cycles, n = [], max(3, int(np.ceil(0.11 * window)))
+    while len(cycles) < probes:
+        if all(n % d for d in range(2, int(n ** 0.5) + 1)):
+            cycles.append(n)
+        n += 1
+    if 2 * cycles[-1] >= window:
+        raise ValueError(f"window: {window} frames are too few for {probes} probes at the primes from "
+                         f"0.11 cycles per frame on; expected at least {2 * cycles[-1] + 1}")
+    return tuple(cycles)
 
 
 def modal_basis(dm) -> tuple[np.ndarray, np.ndarray, int]:
@@ -148,7 +159,7 @@ class OGMVM(Reconstructor):
     amplitude: each probe's peak, as the pupil-rms phase of its mode [rad at the sensing
     wavelength]. window: frames per estimate (the update period). smoothing: the
     weight of a new estimate after the first. cycles: the probes' frequencies [cycles per
-    window] (default :data:`PROBE_CYCLES`).
+    window] (default :func:`probe_cycles`).
 
     The loop that runs it adds :meth:`probe` to the commands it sends after its
     integrator, and passes the commands applied when each frame was taken to
@@ -165,8 +176,10 @@ class OGMVM(Reconstructor):
         self.amplitude = real_number("amplitude", amplitude, minimum=0.0)
         self.smoothing = real_number("smoothing", smoothing, minimum=0.0, maximum=1.0, strict_minimum=True)
         window = integer("window", window, minimum=4)
-        cycles = PROBE_CYCLES if cycles is None else tuple(cycles)
-        n_probes = integer("probes", probes, minimum=1, maximum=len(cycles))
+        n_probes = integer("probes", probes, minimum=1, maximum=16)
+        cycles = probe_cycles(window, n_probes) if cycles is None else tuple(cycles)
+        if len(cycles) != n_probes:
+            raise ValueError(f"cycles: expected {n_probes} frequencies (one per probe), got {len(cycles)}")
         self.B, self.B_inv, visible = modal_basis(self.dm)
         n = self.B.shape[1]
         top = max(2, int(0.8 * visible))
@@ -180,7 +193,7 @@ class OGMVM(Reconstructor):
         # calibrated modal responses t_p = (B^-1 R D B)_pp of the probed modes
         RD = mvm.R @ mvm.interaction
         self.response = np.array([self.B_inv[r] @ RD @ self.B[:, r] for r in ranks])
-        self.estimator = ModalGainEstimator(cycles[:n_probes], window, self.response)
+        self.estimator = ModalGainEstimator(cycles, window, self.response)
         self._core_mvm = copy.copy(mvm)
         self._log_rank = np.log(np.arange(1, n + 1))
         self.reset()
