@@ -15,7 +15,7 @@ def _synthetic_loop(gains, response, cycles, window, windows, amplitude, noise, 
     modal gains compensated by 1/t only) with a 2-frame delay, probes added after it;
     phi a random walk (the turbulence's drift). Returns the estimates of every window."""
     rng = np.random.default_rng(seed)
-    est = ModalGainEstimator(cycles, window, response)
+    est = ModalGainEstimator(cycles, window, response, clip=(0.05, 2.0))   # gains down to 0.15
     P = len(gains)
     phi, c = np.zeros(P), np.zeros(P)
     sent = [np.zeros(P), np.zeros(P)]
@@ -139,7 +139,7 @@ def test_og_mvm_closes_the_loop():
     res = closed_loop(system, "mvm-og", r0=0.157, sensing=0.7e-6, gain=0.4, steps=320, settle=100, seed=1)
     assert len(res.og_updates) == 3
     g = np.array([u["gains"] for u in res.og_updates])
-    assert np.all((g >= 0.05) & (g <= 2.0)) and np.mean(g) < 0.9
+    assert np.all((g >= 0.25) & (g <= 2.0)) and np.mean(g) < 0.9
     assert np.mean(res.residual_rms[100:]) < 0.5 * np.mean(res.open_loop_rms[100:])
     assert res.parameters["calibration"] == "instrument" and np.isfinite(res.strehl)
 

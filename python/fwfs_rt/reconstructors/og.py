@@ -41,8 +41,10 @@ the last they are held. The update rate: one estimate per window, every ``W`` fr
 (default 100 frames: 10 Hz at 1 kHz; a window needs W + 1 frames, its first one only
 starting the differences); the first replaces the calibration's gains of 1,
 later ones are averaged geometrically with weight `smoothing` (``g <- g^(1-b) g_new^b``).
-Estimates are clipped to [0.05, 2] so that a window dominated by turbulence cannot
-invert the loop. The compensated matrix is installed in the float32 core between frames
+Estimates are clipped to [0.25, 2] (the compensation amplifies a mode by 4 at most):
+measured in R band at r0 = 9.7 cm (tuning seed 0, gain 0.45, 250 steps), a clip at 0.05
+let the lowest modes' estimates (0.05-0.1, taken in the loop's non-linear regime) drive
+the loop unstable, Strehl 0.14, against 0.61 with the clip at 0.25. The compensated matrix is installed in the float32 core between frames
 (one matrix per update; the real-time path is the MVM's).
 
 Probe cost: each probe adds ``a^2 / 2`` [rad^2 at the sensing wavelength] of residual
@@ -107,7 +109,7 @@ class ModalGainEstimator:
     cycles: the probes' frequencies, whole cycles per window (distinct integers in
     [1, window/2)). response: the calibrated modal responses ``t_p`` (default 1)."""
 
-    def __init__(self, cycles, window: int, response=None, clip=(0.05, 2.0)):
+    def __init__(self, cycles, window: int, response=None, clip=(0.25, 2.0)):
         self.window = integer("window", window, minimum=4)
         c = np.asarray(cycles, dtype=np.int64)
         if c.ndim != 1 or c.size < 1 or len(set(c.tolist())) != c.size or c.min() < 1 \
