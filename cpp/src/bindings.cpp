@@ -1,10 +1,15 @@
 // Python bindings of the fwfs_rt C++ core (module fwfs_rt._core).
 //
-// Arrays cross the boundary without copies: every array argument is a C-contiguous
-// numpy array of exactly the operator's dtype (py::array_t without forcecast); the
-// pure-Python layer (fwfs_rt.sensor) converts and validates user input and gives clear
-// errors, these functions re-check shapes so that a direct call cannot crash. The GIL
-// is released while the core computes. std::invalid_argument becomes ValueError.
+// Arrays cross the boundary without copies. Every array argument of every function and
+// method goes through one check, checked<T>() below, BEFORE any work: a numpy array of
+// exactly the dtype T (native byte order), C-contiguous and aligned, of exactly the shape
+// the object's own sizes give (and writeable for outputs); anything else raises
+// ValueError naming the argument, the expected shape and dtype and what was given. Nothing
+// is converted silently (an `out=` converted to a copy would be lost). The pure-Python
+// layer (fwfs_rt.sensor, ...) converts user input and gives user-level errors; these
+// checks make a direct call of the extension unable to crash (tests/test_bindings_sizes.py
+// calls every method of every class with wrong sizes, dtypes and strides). The GIL is
+// released while the core computes. std::invalid_argument becomes ValueError.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -25,7 +30,7 @@ namespace {
 /// latency a C++ caller sees, without the Python layer.
 template <class F>
 py::array_t<std::int64_t> time_calls(int calls, F&& f) {
-  if (calls < 1) throw std::invalid_argument("calls: must be >= 1");
+  if (calls < 1 || calls > 10'000'000) throw std::invalid_argument("calls: must be in [1, 10^7]");
   std::vector<std::int64_t> ns(static_cast<std::size_t>(calls));
   {
     py::gil_scoped_release release;
@@ -43,32 +48,66 @@ py::array_t<std::int64_t> time_calls(int calls, F&& f) {
 template <class T>
 using Arr = py::array_t<T, py::array::c_style>;
 using CArr = py::array_t<std::complex<double>, py::array::c_style>;
+using Shape = std::vector<py::ssize_t>;
 
-void require_square(const py::array& a, int n, const char* name) {
-  if (a.ndim() != 2 || a.shape(0) != n || a.shape(1) != n)
-    throw std::invalid_argument(std::string(name) + ": expected shape (" + std::to_string(n) + ", " +
-                                std::to_string(n) + ")");
+std::string shape_text(const Shape& shape) {
+  std::string s = "(";
+  for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + std::to_string(shape[i]);
+  return s + (shape.size() == 1 ? ",)" : ")");
 }
 
-void require_shape(const py::array& a, const std::vector<py::ssize_t>& shape, const char* name) {
-  bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
-  for (std::size_t i = 0; ok && i < shape.size(); ++i) ok = a.shape(static_cast<py::ssize_t>(i)) == shape[i];
-  if (!ok) {
-    std::string s = "(";
-    for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + std::to_string(shape[i]);
-    throw std::invalid_argument(std::string(name) + ": expected shape " + s + (shape.size() == 1 ? ",)" : ")"));
-  }
+enum class Access { Read, Write };
+
+/// The one boundary check of an array argument `name`: a numpy array of exactly dtype T
+/// (native order), C-contiguous, aligned, of exactly `shape`, writeable when `access` is
+/// Write. Returns its data; otherwise throws std::invalid_argument (ValueError) naming
+/// the argument, what is expected and what was given.
+template <class T>
+T* checked(const py::handle& o, const Shape& shape, const char* name, Access access = Access::Read) {
+  const std::string want = std::string(name) + ": expected a C-contiguous " +
+                           std::string(py::str(py::dtype::of<T>())) + " array of shape " + shape_text(shape);
+  if (!py::isinstance<py::array>(o))
+    throw std::invalid_argument(want + ", got " + std::string(py::str(o.get_type().attr("__name__"))));
+  const auto a = py::reinterpret_borrow<py::array>(o);
+  const Shape got(a.shape(), a.shape() + a.ndim());
+  if (got != shape) throw std::invalid_argument(want + ", got shape " + shape_text(got));
+  if (!py::array_t<T>::check_(a))
+    throw std::invalid_argument(want + ", got dtype " + std::string(py::str(a.dtype())));
+  if (!(a.flags() & py::array::c_style)) throw std::invalid_argument(want + ", got a non-contiguous array");
+  if (!(a.flags() & py::detail::npy_api::NPY_ARRAY_ALIGNED_))
+    throw std::invalid_argument(want + ", got an unaligned array");
+  if (access == Access::Write && !a.writeable())
+    throw std::invalid_argument(want + " (written in place), got a read-only array");
+  return static_cast<T*>(const_cast<void*>(a.data()));
 }
 
-int square_size(const py::array& a, const char* name) {
+/// checked() of an optional argument: nullptr for None.
+template <class T>
+T* checked_or_null(const py::handle& o, const Shape& shape, const char* name, Access access = Access::Read) {
+  return o.is_none() ? nullptr : checked<T>(o, shape, name, access);
+}
+
+Shape square(py::ssize_t n) { return {n, n}; }
+Shape vec(py::ssize_t n) { return {n}; }
+
+/// The size n of a square array (n >= 2) that sets an object's own size (a pupil); its
+/// dtype and layout are then checked by checked<T>().
+template <class T>
+int square_size(const py::handle& o, const char* name) {
+  const std::string want = std::string(name) + ": expected a square C-contiguous " +
+                           std::string(py::str(py::dtype::of<T>())) + " array of size >= 2";
+  if (!py::isinstance<py::array>(o))
+    throw std::invalid_argument(want + ", got " + std::string(py::str(o.get_type().attr("__name__"))));
+  const auto a = py::reinterpret_borrow<py::array>(o);
   if (a.ndim() != 2 || a.shape(0) != a.shape(1) || a.shape(0) < 2)
-    throw std::invalid_argument(std::string(name) + ": expected a square 2-D array of size >= 2");
+    throw std::invalid_argument(want + ", got shape " + shape_text(Shape(a.shape(), a.shape() + a.ndim())));
+  checked<T>(o, square(a.shape(0)), name);
   return static_cast<int>(a.shape(0));
 }
 
-std::vector<std::complex<double>> to_vector(const CArr& a, int n, const char* name) {
-  require_square(a, n, name);
-  return {a.data(), a.data() + static_cast<std::size_t>(n) * n};
+std::vector<std::complex<double>> to_vector(const py::handle& a, int n, const char* name) {
+  const auto* p = checked<std::complex<double>>(a, square(n), name);
+  return {p, p + static_cast<std::size_t>(n) * n};
 }
 
 fwfs::Planner planner_from(const std::string& s) {
@@ -98,23 +137,23 @@ template <class T>
 void bind_sensor(py::module_& m, const char* name) {
   using S = fwfs::Sensor<T>;
   py::class_<S>(m, name, "Fourier-type sensor model (see fwfs/sensor.hpp); use fwfs_rt.Sensor.")
-      .def(py::init([](const Arr<T>& pupil, const std::vector<CArr>& masks, const std::vector<double>& weights,
-                       const std::optional<Arr<T>>& pixel_weights, int threads, const std::string& planner,
-                       const std::string& wisdom_file, bool prune) {
-             const int n = square_size(pupil, "pupil");
+      .def(py::init([](const py::object& pupil, const std::vector<py::object>& masks,
+                       const std::vector<double>& weights, const py::object& pixel_weights, int threads,
+                       const std::string& planner, const std::string& wisdom_file, bool prune) {
+             const int n = square_size<T>(pupil, "pupil");
+             const T* pp = checked<T>(pupil, square(n), "pupil");
              fwfs::MaskSet sm;
              sm.n = n;
              for (const auto& a : masks) sm.masks.push_back(to_vector(a, n, "masks"));
              sm.weights = weights;
-             if (pixel_weights) require_square(*pixel_weights, n, "pixel_weights");
+             const T* pw = checked_or_null<T>(pixel_weights, square(n), "pixel_weights");
              fwfs::FftOptions opt;
              opt.threads = threads;
              opt.planner = planner_from(planner);
              opt.wisdom_file = wisdom_file;
              opt.prune = prune;
-             const T* pw = pixel_weights ? pixel_weights->data() : nullptr;
              py::gil_scoped_release release;
-             return new S(n, pupil.data(), sm, pw, opt);
+             return new S(n, pp, sm, pw, opt);
            }),
            py::arg("pupil"), py::arg("masks"), py::arg("weights"), py::arg("pixel_weights") = py::none(),
            py::arg("threads") = 1, py::arg("planner") = "measure", py::arg("wisdom_file") = "",
@@ -135,33 +174,27 @@ void bind_sensor(py::module_& m, const char* name) {
            "Per-call wall time [ns] of `forward` + `backward` full transforms with this sensor's own "
            "plans, timed in C++ (the FFT-only floor of its operators).")
       .def("intensity",
-           [](S& s, const Arr<T>& phi, Arr<T>& out) {
-             require_square(phi, s.n(), "phi");
-             require_square(out, s.n(), "out");
-             const T* p = phi.data();
-             T* o = out.mutable_data();
+           [](S& s, const py::object& phi, const py::object& out) {
+             const T* p = checked<T>(phi, square(s.n()), "phi");
+             T* o = checked<T>(out, square(s.n()), "out", Access::Write);
              py::gil_scoped_release release;
              s.intensity(p, o);
            },
            py::arg("phi"), py::arg("out"))
       .def("derivative",
-           [](S& s, const Arr<T>& phi, const Arr<T>& h, Arr<T>& out) {
-             require_square(phi, s.n(), "phi");
-             require_square(h, s.n(), "h");
-             require_square(out, s.n(), "out");
-             const T *p = phi.data(), *hp = h.data();
-             T* o = out.mutable_data();
+           [](S& s, const py::object& phi, const py::object& h, const py::object& out) {
+             const T* p = checked<T>(phi, square(s.n()), "phi");
+             const T* hp = checked<T>(h, square(s.n()), "h");
+             T* o = checked<T>(out, square(s.n()), "out", Access::Write);
              py::gil_scoped_release release;
              s.derivative(p, hp, o);
            },
            py::arg("phi"), py::arg("h"), py::arg("out"))
       .def("adjoint",
-           [](S& s, const Arr<T>& phi, const Arr<T>& r, Arr<T>& out) {
-             require_square(phi, s.n(), "phi");
-             require_square(r, s.n(), "r");
-             require_square(out, s.n(), "out");
-             const T *p = phi.data(), *rp = r.data();
-             T* o = out.mutable_data();
+           [](S& s, const py::object& phi, const py::object& r, const py::object& out) {
+             const T* p = checked<T>(phi, square(s.n()), "phi");
+             const T* rp = checked<T>(r, square(s.n()), "r");
+             T* o = checked<T>(out, square(s.n()), "out", Access::Write);
              py::gil_scoped_release release;
              s.adjoint(p, rp, o);
            },
@@ -172,12 +205,12 @@ template <class T>
 void bind_geometry(py::module_& m, const char* name) {
   using G = fwfs::ImageGeometry<T>;
   py::class_<G>(m, name, "Pupil-image geometry (see fwfs/geometry.hpp); use fwfs_rt.Sensor.images.")
-      .def(py::init([](const Arr<T>& pupil, const std::vector<std::pair<double, double>>& images,
+      .def(py::init([](const py::object& pupil, const std::vector<std::pair<double, double>>& images,
                        const std::vector<double>& slope_x, const std::vector<double>& slope_y) {
-             const int n = square_size(pupil, "pupil");
+             const int n = square_size<T>(pupil, "pupil");
              std::vector<fwfs::ImageOffset> off;
              for (auto [dy, dx] : images) off.push_back({dy, dx});
-             return new G(n, pupil.data(), off, slope_x, slope_y);
+             return new G(n, checked<T>(pupil, square(n), "pupil"), off, slope_x, slope_y);
            }),
            py::arg("pupil"), py::arg("images"), py::arg("slope_x"), py::arg("slope_y"))
       .def_property_readonly("rows", &G::rows)
@@ -191,14 +224,11 @@ void bind_geometry(py::module_& m, const char* name) {
                              })
       .def_property_readonly("has_slopes", &G::has_slopes)
       .def("slopes",
-           [](const G& g, const Arr<T>& frame, Arr<T>& sx, Arr<T>& sy) {
-             const int n = square_size(frame, "frame");
-             (void)n;
-             if (sx.ndim() != 2 || sx.shape(0) != g.rows() || sx.shape(1) != g.cols() || sy.ndim() != 2 ||
-                 sy.shape(0) != g.rows() || sy.shape(1) != g.cols())
-               throw std::invalid_argument("sx, sy: expected the pupil box shape");
-             const T* f = frame.data();
-             T *x = sx.mutable_data(), *y = sy.mutable_data();
+           [](const G& g, const py::object& frame, const py::object& sx, const py::object& sy) {
+             const Shape box{g.rows(), g.cols()};
+             const T* f = checked<T>(frame, square(g.n()), "frame");
+             T* x = checked<T>(sx, box, "sx", Access::Write);
+             T* y = checked<T>(sy, box, "sy", Access::Write);
              py::gil_scoped_release release;
              return g.slopes(f, x, y);
            },
@@ -235,21 +265,15 @@ void def_nope_calls(Cls& cls, Solver solver, DataShape data_shape, XShape x_shap
   cls.def_property_readonly("has_warm_state", [solver](Self& self) { return solver(self).has_warm_state(); })
       .def("reset", [solver](Self& self) { solver(self).reset(); })
       .def("reconstruct",
-           [solver, data_shape, x_shape](Self& self, const Arr<T>& frame, const std::optional<Arr<T>>& x0,
-                                         Arr<T>& out, std::optional<Arr<T>> history) {
+           [solver, data_shape, x_shape](Self& self, const py::object& frame, const py::object& x0,
+                                         const py::object& out, const py::object& history) {
              N& nope = solver(self);
-             require_shape(frame, data_shape(self), "frame");
-             require_shape(out, x_shape(self), "out");
-             if (x0) require_shape(*x0, x_shape(self), "phi0");
-             if (history) {
-               std::vector<py::ssize_t> h{nope.options().iterations};
-               for (auto d : x_shape(self)) h.push_back(d);
-               require_shape(*history, h, "history");
-             }
-             const T* f = frame.data();
-             const T* p0 = x0 ? x0->data() : nullptr;
-             T* o = out.mutable_data();
-             T* h = history ? history->mutable_data() : nullptr;
+             Shape hs{nope.options().iterations};
+             for (auto d : x_shape(self)) hs.push_back(d);
+             const T* f = checked<T>(frame, data_shape(self), "frame");
+             const T* p0 = checked_or_null<T>(x0, x_shape(self), "phi0");
+             T* o = checked<T>(out, x_shape(self), "out", Access::Write);
+             T* h = checked_or_null<T>(history, hs, "history", Access::Write);
              fwfs::NopeReport rep;
              {
                py::gil_scoped_release release;
@@ -260,11 +284,10 @@ void def_nope_calls(Cls& cls, Solver solver, DataShape data_shape, XShape x_shap
            },
            py::arg("frame"), py::arg("phi0"), py::arg("out"), py::arg("history") = py::none())
       .def("time_calls",
-           [solver, data_shape](Self& self, const Arr<T>& frame, int calls) {
+           [solver, data_shape](Self& self, const py::object& frame, int calls) {
              N& nope = solver(self);
-             require_shape(frame, data_shape(self), "frame");
+             const T* f = checked<T>(frame, data_shape(self), "frame");
              std::vector<T> out(nope.model().unknowns());
-             const T* f = frame.data();
              return time_calls(calls, [&] { nope.reconstruct(f, nullptr, out.data()); });
            },
            py::arg("frame"), py::arg("calls"),
@@ -278,11 +301,12 @@ void bind_nope(py::module_& m, const char* name) {
   py::class_<N> cls(m, name, "NOPE on the phase-space sensor model (see fwfs/nope.hpp); use fwfs_rt.Nope.");
   cls.def(py::init([](S& sensor, int iterations, double alpha, const std::string& step, double fixed_step,
                       double tau, double delta, bool warm_start,
-                      const std::vector<std::pair<Arr<double>, double>>& bands) {
+                      const std::vector<std::pair<py::object, double>>& bands) {
             auto o = nope_options(iterations, alpha, step, fixed_step, tau, delta, warm_start);
+            const auto nn = static_cast<std::size_t>(sensor.n()) * sensor.n();
             for (const auto& [filter, weight] : bands) {
-              require_square(filter, sensor.n(), "bands");
-              o.bands.push_back({{filter.data(), filter.data() + filter.size()}, weight});
+              const double* f = checked<double>(filter, square(sensor.n()), "bands");
+              o.bands.push_back({{f, f + nn}, weight});
             }
             return new N(sensor, std::move(o));
           }),
@@ -321,18 +345,14 @@ void bind_command_nope(py::module_& m, const char* name) {
           py::arg("warm_start") = false, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
       .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
       .def("set_prior_centre",
-           [](C& c, const Arr<T>& c0) {
-             require_shape(c0, {static_cast<py::ssize_t>(c.model.unknowns())}, "c0");
-             c.model.set_prior_centre(c0.data());
+           [](C& c, const py::object& c0) {
+             c.model.set_prior_centre(checked<T>(c0, vec(static_cast<py::ssize_t>(c.model.unknowns())), "c0"));
            },
            py::arg("c0"))
       .def("frame",
-           [](C& c, const Arr<T>& commands, Arr<T>& out) {
-             const auto n = static_cast<py::ssize_t>(c.model.n());
-             require_shape(commands, {static_cast<py::ssize_t>(c.model.unknowns())}, "commands");
-             require_shape(out, {n, n}, "out");
-             const T* x = commands.data();
-             T* o = out.mutable_data();
+           [](C& c, const py::object& commands, const py::object& out) {
+             const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
+             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
              py::gil_scoped_release release;
              c.model.set_point(x);
              c.model.frame(o);
@@ -351,9 +371,10 @@ template <class T>
 void bind_mirror(py::module_& m, const char* name) {
   using M = fwfs::FriedDM<T>;
   py::class_<M>(m, name, "Fried-geometry deformable mirror (see fwfs/mirror.hpp); use fwfs_rt.FriedDM.")
-      .def(py::init([](int n, const Arr<T>& pupil, const std::string& influence, std::optional<double> coupling,
+      .def(py::init([](int n, const py::object& pupil, const std::string& influence, std::optional<double> coupling,
                        double regularisation, const std::vector<int>& active) {
-             const int g = square_size(pupil, "pupil");
+             const int g = square_size<T>(pupil, "pupil");
+             const T* pp = checked<T>(pupil, square(g), "pupil");
              fwfs::MirrorOptions o;
              if (influence == "bilinear")
                o.influence = fwfs::Influence::Bilinear;
@@ -365,7 +386,7 @@ void bind_mirror(py::module_& m, const char* name) {
              o.regularisation = regularisation;
              o.active = active;
              py::gil_scoped_release release;
-             return new M(n, g, pupil.data(), o);
+             return new M(n, g, pp, o);
            }),
            py::arg("n"), py::arg("pupil"), py::arg("influence"), py::arg("coupling"), py::arg("regularisation"),
            py::arg("active") = std::vector<int>{})
@@ -390,21 +411,17 @@ void bind_mirror(py::module_& m, const char* name) {
            },
            "The actuator Laplacian L as (rows, cols, values) (see FriedDM::laplacian).")
       .def("phase",
-           [](const M& dm, const Arr<T>& c, Arr<T>& out) {
-             if (c.ndim() != 1 || c.shape(0) != dm.actuators()) throw std::invalid_argument("commands: wrong length");
-             require_square(out, dm.grid(), "out");
-             const T* cp = c.data();
-             T* o = out.mutable_data();
+           [](const M& dm, const py::object& c, const py::object& out) {
+             const T* cp = checked<T>(c, vec(dm.actuators()), "commands");
+             T* o = checked<T>(out, square(dm.grid()), "out", Access::Write);
              py::gil_scoped_release release;
              dm.phase(cp, o);
            },
            py::arg("commands"), py::arg("out"))
       .def("fit",
-           [](M& dm, const Arr<T>& phase, Arr<T>& out) {
-             require_square(phase, dm.grid(), "phase");
-             if (out.ndim() != 1 || out.shape(0) != dm.actuators()) throw std::invalid_argument("out: wrong length");
-             const T* p = phase.data();
-             T* o = out.mutable_data();
+           [](M& dm, const py::object& phase, const py::object& out) {
+             const T* p = checked<T>(phase, square(dm.grid()), "phase");
+             T* o = checked<T>(out, vec(dm.actuators()), "out", Access::Write);
              py::gil_scoped_release release;
              dm.fit(p, o);
            },
@@ -434,38 +451,40 @@ void bind_mvm(py::module_& m, const char* name) {
            py::arg("n"), py::arg("signal"), py::arg("geometry") = nullptr)
       .def_property_readonly("signal_length", &V::signal_length)
       .def("signal",
-           [](V& v, const Arr<T>& frame, Arr<T>& out) {
-             square_size(frame, "frame");
-             if (out.ndim() != 1 || out.shape(0) != v.signal_length()) throw std::invalid_argument("out: wrong length");
-             const T* f = frame.data();
-             T* o = out.mutable_data();
+           [](V& v, const py::object& frame, const py::object& out) {
+             const T* f = checked<T>(frame, square(v.n()), "frame");
+             T* o = checked<T>(out, vec(v.signal_length()), "out", Access::Write);
              py::gil_scoped_release release;
              return v.signal(f, o);
            },
            py::arg("frame"), py::arg("out"))
       .def("set_reconstructor",
-           [](V& v, const Arr<T>& R, const Arr<T>& reference) {
-             if (R.ndim() != 2 || R.shape(1) != v.signal_length())
-               throw std::invalid_argument("R: expected shape (actuators, signal_length)");
-             if (reference.ndim() != 1 || reference.shape(0) != v.signal_length())
-               throw std::invalid_argument("reference: expected shape (signal_length,)");
-             v.set_reconstructor(R.data(), R.shape(0), reference.data());
+           [](V& v, const py::object& R, const py::object& reference) {
+             // R's row count (the actuators) is R's own; its width and the reference are the signal's
+             const py::ssize_t rows =
+                 py::isinstance<py::array>(R) && py::reinterpret_borrow<py::array>(R).ndim() == 2
+                     ? std::max<py::ssize_t>(1, py::reinterpret_borrow<py::array>(R).shape(0))
+                     : 1;
+             const T* r = checked<T>(R, {rows, v.signal_length()}, "R");
+             v.set_reconstructor(r, rows, checked<T>(reference, vec(v.signal_length()), "reference"));
            },
            py::arg("R"), py::arg("reference"))
       .def("reconstruct",
-           [](V& v, const Arr<T>& frame, Arr<T>& out) {
-             square_size(frame, "frame");
-             if (out.ndim() != 1 || out.shape(0) != v.actuators()) throw std::invalid_argument("out: wrong length");
-             const T* f = frame.data();
-             T* o = out.mutable_data();
-             py::gil_scoped_release release;
-             return v.reconstruct(f, o);
+           [](V& v, const py::object& frame, const py::object& out) {
+             const T* f = checked<T>(frame, square(v.n()), "frame");
+             T* o = checked<T>(out, vec(v.actuators()), "out", Access::Write);
+             fwfs::MvmStatus st;
+             {
+               py::gil_scoped_release release;
+               st = v.reconstruct(f, o);
+             }
+             return std::string(fwfs::to_string(st));
            },
            py::arg("frame"), py::arg("out"))
       .def("time_calls",
-           [](V& v, const Arr<T>& frame, int calls) {
+           [](V& v, const py::object& frame, int calls) {
+             const T* f = checked<T>(frame, square(v.n()), "frame");
              std::vector<T> out(static_cast<std::size_t>(v.actuators()));
-             const T* f = frame.data();
              return time_calls(calls, [&] { v.reconstruct(f, out.data()); });
            },
            py::arg("frame"), py::arg("calls"));
@@ -481,20 +500,23 @@ void bind_pcured(py::module_& m, const char* name) {
            py::arg("domains") = 1)
       .def_property_readonly("actuators", &P::actuators)
       .def("reconstruct",
-           [](P& p, const Arr<T>& sx, const Arr<T>& sy, Arr<T>& out) {
-             const int n = square_size(sx, "sx");
-             require_square(sy, n, "sy");
-             if (out.ndim() != 1 || out.shape(0) != p.actuators()) throw std::invalid_argument("out: wrong length");
-             const T *x = sx.data(), *y = sy.data();
-             T* o = out.mutable_data();
-             py::gil_scoped_release release;
-             p.reconstruct(x, y, o);
+           [](P& p, const py::object& sx, const py::object& sy, const py::object& out) {
+             const T* x = checked<T>(sx, square(p.n()), "sx");
+             const T* y = checked<T>(sy, square(p.n()), "sy");
+             T* o = checked<T>(out, vec(p.actuators()), "out", Access::Write);
+             fwfs::PCuReDStatus st;
+             {
+               py::gil_scoped_release release;
+               st = p.reconstruct(x, y, o);
+             }
+             return std::string(fwfs::to_string(st));
            },
            py::arg("sx"), py::arg("sy"), py::arg("out"))
       .def("time_calls",
-           [](P& p, const Arr<T>& sx, const Arr<T>& sy, int calls) {
+           [](P& p, const py::object& sx, const py::object& sy, int calls) {
+             const T* x = checked<T>(sx, square(p.n()), "sx");
+             const T* y = checked<T>(sy, square(p.n()), "sy");
              std::vector<T> out(static_cast<std::size_t>(p.actuators()));
-             const T *x = sx.data(), *y = sy.data();
              return time_calls(calls, [&] { p.reconstruct(x, y, out.data()); });
            },
            py::arg("sx"), py::arg("sy"), py::arg("calls"));
@@ -512,6 +534,7 @@ void bind_fft(py::module_& m, const char* name) {
   };
   py::class_<Holder>(m, name, "In-place N x N FFTW transform pair on an owned aligned buffer (benchmarks).")
       .def(py::init([](int n, int threads, const std::string& planner) {
+             if (n < 1 || n > 1 << 14) throw std::invalid_argument("n: must be in [1, 16384]");
              fwfs::FftOptions opt;
              opt.threads = threads;
              opt.planner = planner_from(planner);
@@ -567,7 +590,7 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   const std::size_t nn = static_cast<std::size_t>(c.n) * c.n;
   c.pupil = values<double>(d, "pupil", nn);
   c.masks.n = c.n;
-  for (const auto& m : d["masks"].cast<std::vector<CArr>>()) c.masks.masks.push_back(to_vector(m, c.n, "masks"));
+  for (const auto& m : d["masks"].cast<std::vector<py::object>>()) c.masks.masks.push_back(to_vector(m, c.n, "masks"));
   c.masks.weights = d["weights"].cast<std::vector<double>>();
   c.masks.name = d["mask_name"].cast<std::string>();
   for (auto [dy, dx] : d["images"].cast<std::vector<std::pair<double, double>>>()) c.masks.images.push_back({dy, dx});
@@ -665,12 +688,9 @@ void bind_pipeline(py::module_& m, const char* name) {
                              })
       .def("reset", &P::reset)
       .def("process",
-           [](P& p, const Arr<T>& frame, Arr<T>& out) {
-             const auto n = static_cast<py::ssize_t>(p.stages().n());
-             require_shape(frame, {n, n}, "frame");
-             require_shape(out, {static_cast<py::ssize_t>(p.actuators())}, "out");
-             const T* f = frame.data();
-             T* o = out.mutable_data();
+           [](P& p, const py::object& frame, const py::object& out) {
+             const T* f = checked<T>(frame, square(p.stages().n()), "frame");
+             T* o = checked<T>(out, vec(p.actuators()), "out", Access::Write);
              fwfs::PipelineStatus s;
              {
                py::gil_scoped_release release;
@@ -681,11 +701,9 @@ void bind_pipeline(py::module_& m, const char* name) {
            py::arg("frame"), py::arg("out"))
       .def("last_record", [](const P& p) { return record_dict(p.last_record()); })
       .def("time_calls",
-           [](P& p, const Arr<T>& frame, int calls) {
-             const auto n = static_cast<py::ssize_t>(p.stages().n());
-             require_shape(frame, {n, n}, "frame");
+           [](P& p, const py::object& frame, int calls) {
+             const T* f = checked<T>(frame, square(p.stages().n()), "frame");
              std::vector<T> out(static_cast<std::size_t>(p.actuators()));
-             const T* f = frame.data();
              return time_calls(calls, [&] { p.process(f, out.data()); });
            },
            py::arg("frame"), py::arg("calls"),
@@ -805,10 +823,14 @@ PYBIND11_MODULE(_core, m) {
   m.def("iquad", &mk::iquad, py::arg("n"));
   m.def("bio_edge", &mk::bio_edge, py::arg("n"), py::arg("d"), py::arg("offset"), py::arg("width"));
   m.def("deep_pyramid",
-        [](int n, double a, const CArr& d) { return mk::deep_pyramid(n, a, to_vector(d, n, "d")); },
+        [](int n, double a, const py::object& d) {
+          if (n < 2) throw std::invalid_argument("n: must be >= 2");
+          return mk::deep_pyramid(n, a, to_vector(d, n, "d"));
+        },
         py::arg("n"), py::arg("offset"), py::arg("d"));
   m.def("custom",
-        [](int n, const std::vector<CArr>& arrays, const std::vector<double>& weights) {
+        [](int n, const std::vector<py::object>& arrays, const std::vector<double>& weights) {
+          if (n < 2) throw std::invalid_argument("n: must be >= 2");
           std::vector<std::vector<std::complex<double>>> v;
           for (const auto& a : arrays) v.push_back(to_vector(a, n, "masks"));
           return mk::custom(n, std::move(v), weights);

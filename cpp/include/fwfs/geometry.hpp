@@ -66,6 +66,7 @@ class ImageGeometry {
     int row, col;  ///< top-left pixel of a pupil image on the detector
   };
 
+  int n() const noexcept { return n_; }          ///< the frame's grid [pixels]
   int rows() const noexcept { return rows_; }   ///< pupil bounding-box height [pixels]
   int cols() const noexcept { return cols_; }   ///< pupil bounding-box width [pixels]
   int pupil_row() const noexcept { return row0_; }

@@ -5,8 +5,9 @@
 // slope maps of a separated-image sensor (ImageGeometry), [sx; sy] on the pupil's
 // pixels. The same signal() serves calibration (push-pull interaction matrices, built
 // in Python) and real time. R is float (rows: actuators), applied as one Eigen gemv
-// into preallocated buffers; reconstruct() never allocates and leaves the commands
-// untouched when the frame is not finite or has no flux.
+// into preallocated buffers; reconstruct() never allocates, never throws and returns an
+// MvmStatus: a refused frame (not finite, no flux) or a non-finite result leaves the
+// commands untouched.
 #pragma once
 
 #include <Eigen/Core>
@@ -23,6 +24,26 @@
 namespace fwfs {
 
 enum class SignalKind { FullFrame, Slopes };
+
+/// How an MVM::reconstruct() call ended (the style of NopeStatus and PipelineStatus).
+enum class MvmStatus : int {
+  Ok = 0,               ///< commands written
+  NonFiniteFrame = 1,   ///< the frame (or its sum) had NaN/inf: commands untouched
+  NoFlux = 2,           ///< the frame's sum was not > 0, or no slopes (no flux in an image): untouched
+  NonFiniteResult = 3,  ///< R (signal - reference) was not finite: commands untouched
+  NotCalibrated = 4,    ///< set_reconstructor() was never called: commands untouched
+};
+
+inline const char* to_string(MvmStatus s) noexcept {
+  switch (s) {
+    case MvmStatus::Ok: return "ok";
+    case MvmStatus::NonFiniteFrame: return "non_finite_frame";
+    case MvmStatus::NoFlux: return "no_flux";
+    case MvmStatus::NonFiniteResult: return "non_finite_result";
+    case MvmStatus::NotCalibrated: return "not_calibrated";
+  }
+  return "unknown";
+}
 
 template <class T>
 class MVM {
@@ -48,26 +69,32 @@ class MVM {
     signal_.resize(length_);
   }
 
+  int n() const noexcept { return n_; }  ///< the frame's grid [pixels]
   SignalKind kind() const noexcept { return kind_; }
   Eigen::Index signal_length() const noexcept { return length_; }
   Eigen::Index actuators() const noexcept { return R_.rows(); }
 
   /// The signal of a frame into out (signal_length()); false (out untouched) when the
   /// frame is not finite or has no positive flux.
-  bool signal(const T* frame, T* out) noexcept {
+  bool signal(const T* frame, T* out) noexcept { return signal_status(frame, out) == MvmStatus::Ok; }
+
+  /// signal() with the reason of a refusal (NonFiniteFrame or NoFlux; out untouched).
+  /// A frame whose sum overflows counts as non-finite.
+  MvmStatus signal_status(const T* frame, T* out) noexcept {
     const std::size_t nn = static_cast<std::size_t>(n_) * n_;
     double total = 0;
     for (std::size_t i = 0; i < nn; ++i) total += frame[i];
-    if (!std::isfinite(total) || !(total > 0)) return false;
+    if (!std::isfinite(total)) return MvmStatus::NonFiniteFrame;
+    if (!(total > 0)) return MvmStatus::NoFlux;
     if (kind_ == SignalKind::FullFrame) {
       const T inv = static_cast<T>(1.0 / total);
       for (std::size_t i = 0; i < nn; ++i) out[i] = frame[i] * inv;
-      return true;
+      return MvmStatus::Ok;
     }
-    if (!geometry_->slopes(frame, sx_.data(), sy_.data())) return false;
+    if (!geometry_->slopes(frame, sx_.data(), sy_.data())) return MvmStatus::NoFlux;
     const std::size_t m = inside_.size();
     for (std::size_t k = 0; k < m; ++k) out[k] = sx_[inside_[k]], out[m + k] = sy_[inside_[k]];
-    return true;
+    return MvmStatus::Ok;
   }
 
   /// Sets R (actuators x signal_length(), row-major) and the reference signal.
@@ -75,14 +102,20 @@ class MVM {
     if (actuators < 1) throw std::invalid_argument("R: needs at least one actuator row");
     R_ = Eigen::Map<const Matrix>(R, actuators, length_);
     reference_ = Eigen::Map<const Vector>(reference, length_);
+    result_.resize(actuators);
   }
 
-  /// commands = R (signal(frame) - reference); false (commands untouched) for a bad frame.
-  bool reconstruct(const T* frame, T* commands) noexcept {
-    if (R_.size() == 0 || !signal(frame, signal_.data())) return false;
+  /// commands = R (signal(frame) - reference); any status but Ok leaves the commands
+  /// untouched (the product goes to an owned buffer, copied out once it is finite).
+  MvmStatus reconstruct(const T* frame, T* commands) noexcept {
+    if (R_.size() == 0) return MvmStatus::NotCalibrated;
+    const MvmStatus s = signal_status(frame, signal_.data());
+    if (s != MvmStatus::Ok) return s;
     signal_ -= reference_;
-    Eigen::Map<Vector>(commands, R_.rows()).noalias() = R_ * signal_;
-    return true;
+    result_.noalias() = R_ * signal_;
+    if (!result_.allFinite()) return MvmStatus::NonFiniteResult;
+    Eigen::Map<Vector>(commands, R_.rows()) = result_;
+    return MvmStatus::Ok;
   }
 
  private:
@@ -91,7 +124,7 @@ class MVM {
   std::unique_ptr<ImageGeometry<T>> geometry_;
   std::vector<std::size_t> inside_;
   Eigen::Index length_ = 0;
-  Vector sx_, sy_, signal_, reference_;
+  Vector sx_, sy_, signal_, reference_, result_;
   Matrix R_;
 };
 

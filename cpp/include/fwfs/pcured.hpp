@@ -25,16 +25,35 @@
 //    shifted so that its shared actuators match, on average, those already placed;
 //    shared actuators take the mean. Piston is removed at the end.
 // Everything is O(n_a) and runs in buffers made at construction.
+// reconstruct() never throws and returns a PCuReDStatus: slopes with NaN/inf on a valid
+// subaperture, or a non-finite result, leave the commands untouched.
 #pragma once
 
 #include <algorithm>
 #include <cmath>
 #include <cstddef>
+#include <limits>
 #include <stdexcept>
 #include <string>
 #include <vector>
 
 namespace fwfs {
+
+/// How a PCuReD::reconstruct() call ended (the style of NopeStatus and PipelineStatus).
+enum class PCuReDStatus : int {
+  Ok = 0,                ///< commands written
+  NonFiniteSlopes = 1,   ///< sx or sy had NaN/inf on a valid subaperture: commands untouched
+  NonFiniteResult = 2,   ///< a command would not be finite in T: commands untouched
+};
+
+inline const char* to_string(PCuReDStatus s) noexcept {
+  switch (s) {
+    case PCuReDStatus::Ok: return "ok";
+    case PCuReDStatus::NonFiniteSlopes: return "non_finite_slopes";
+    case PCuReDStatus::NonFiniteResult: return "non_finite_result";
+  }
+  return "unknown";
+}
 
 template <class T>
 class PCuReD {
@@ -60,9 +79,12 @@ class PCuReD {
   }
 
   int actuators() const noexcept { return static_cast<int>(active_.size()); }
+  int n() const noexcept { return n_; }  ///< subapertures across (sx, sy are n x n)
 
   /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference subtracted).
-  void reconstruct(const T* sx, const T* sy, T* commands) noexcept {
+  PCuReDStatus reconstruct(const T* sx, const T* sy, T* commands) noexcept {
+    for (std::size_t i = 0; i < valid_.size(); ++i)
+      if (valid_[i] && !(std::isfinite(sx[i]) && std::isfinite(sy[i]))) return PCuReDStatus::NonFiniteSlopes;
     preprocess(sx, sy);
     std::fill(acc_.begin(), acc_.end(), 0.0);
     std::fill(hits_.begin(), hits_.end(), 0);
@@ -70,14 +92,23 @@ class PCuReD {
     const int d = static_cast<int>(cuts_.size()) - 1;
     for (int bi = 0; bi < d; ++bi)
       for (int bj = 0; bj < d; ++bj) domain(cuts_[bi], cuts_[bi + 1], cuts_[bj], cuts_[bj + 1]);
+    // the per-actuator means in T, piston removed; checked in range before any write
+    const double top = std::numeric_limits<T>::max();
+    auto value = [&](std::size_t a) {
+      const int g = active_[a];
+      return hits_[g] ? acc_[g] / hits_[g] : 0.0;
+    };
     double mean = 0;
     for (std::size_t a = 0; a < active_.size(); ++a) {
-      const int g = active_[a];
-      commands[a] = static_cast<T>(hits_[g] ? acc_[g] / hits_[g] : 0.0);
-      mean += commands[a];
+      if (!(std::abs(value(a)) <= top)) return PCuReDStatus::NonFiniteResult;
+      mean += static_cast<T>(value(a));
     }
     mean /= static_cast<double>(std::max<std::size_t>(1, active_.size()));
-    for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
+    for (std::size_t a = 0; a < active_.size(); ++a)
+      if (!(std::abs(static_cast<T>(value(a)) - mean) <= top)) return PCuReDStatus::NonFiniteResult;
+    for (std::size_t a = 0; a < active_.size(); ++a)
+      commands[a] = static_cast<T>(static_cast<T>(value(a)) - mean);
+    return PCuReDStatus::Ok;
   }
 
  private:

@@ -237,19 +237,25 @@ class PipelineStages {
     rec.ns[static_cast<int>(Stage::Preprocess)] = elapsed(t0, t1);
     if (refused(pre)) return pre;
     // the seed
-    bool ok;
+    PipelineStatus seed = PipelineStatus::Ok;
     if (pcured_) {
-      ok = geometry_->slopes(pre_.data(), sx_.data(), sy_.data());
-      if (ok) {
+      if (geometry_->slopes(pre_.data(), sx_.data(), sy_.data())) {
         for (std::size_t i = 0; i < ref_x_.size(); ++i) sx_[i] -= ref_x_[i], sy_[i] -= ref_y_[i];
-        pcured_->reconstruct(sx_.data(), sy_.data(), c0_.data());
+        if (pcured_->reconstruct(sx_.data(), sy_.data(), c0_.data()) != PCuReDStatus::Ok)
+          seed = PipelineStatus::NonFiniteResult;
+      } else {
+        seed = PipelineStatus::NoFlux;
       }
     } else {
-      ok = mvm_->reconstruct(pre_.data(), c0_.data());
+      const MvmStatus s = mvm_->reconstruct(pre_.data(), c0_.data());
+      if (s == MvmStatus::NonFiniteFrame || s == MvmStatus::NonFiniteResult)
+        seed = PipelineStatus::NonFiniteResult;
+      else if (s != MvmStatus::Ok)
+        seed = PipelineStatus::NoFlux;
     }
     auto t2 = clock::now();
     rec.ns[static_cast<int>(Stage::Seed)] = elapsed(t1, t2);
-    if (!ok) return PipelineStatus::NoFlux;
+    if (seed != PipelineStatus::Ok) return seed;
     PipelineStatus status = PipelineStatus::Ok;
     const std::size_t na = static_cast<std::size_t>(dm_.actuators());
     if (!nope_) {

@@ -165,17 +165,19 @@ class MVM(Reconstructor):
     # ---- application ----------------------------------------------------------------
     def reconstruct(self, frame) -> np.ndarray:
         """Mirror commands (float32, actuators) for a frame (N, N). ValueError for a
-        frame that is not finite or has no flux."""
+        frame that is not finite or has no flux (the core's status, kept in
+        :attr:`last_status`: ``non_finite_frame``, ``no_flux``, ``non_finite_result``)."""
         f = np.asarray(frame)
         if f.shape != (self.sensor.N, self.sensor.N) or f.dtype.kind not in "fiu":
             raise ValueError(f"frame: expected a real array of shape {(self.sensor.N,) * 2}")
         f = np.ascontiguousarray(f, np.float32)
         out = np.empty(self.dm.actuators, np.float32)
         t0 = time.perf_counter()
-        if not self._core.reconstruct(f, out):
-            self.last_status = "bad_frame"
-            raise ValueError("frame: must be finite with positive flux")
-        self.last_status = "ok"
+        status = self._core.reconstruct(f, out)     # fwfs::MvmStatus: ok, non_finite_frame, ...
+        self.last_status = status
+        if status != "ok":
+            raise ValueError(f"frame: must be finite with positive flux and a finite "
+                             f"reconstruction (status {status})")
         self.last_timings = {"reconstruction": time.perf_counter() - t0}
         return out
 

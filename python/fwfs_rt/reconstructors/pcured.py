@@ -226,8 +226,11 @@ class PCuReD(Reconstructor):
         t0 = time.perf_counter()
         sx, sy = self._slopes(frame)
         out = np.empty(self.dm.actuators, np.float32)
-        self._core.reconstruct(np.ascontiguousarray(sx, np.float32), np.ascontiguousarray(sy, np.float32), out)
-        self.last_status = "ok"
+        status = self._core.reconstruct(np.ascontiguousarray(sx, np.float32),
+                                        np.ascontiguousarray(sy, np.float32), out)
+        self.last_status = "ok" if status is None else status   # the Taichi core has no status
+        if self.last_status != "ok":    # fwfs::PCuReDStatus: out untouched, nothing to return
+            raise ValueError(f"frame: gives slopes or commands that are not finite (status {status})")
         self.last_timings = {"reconstruction": time.perf_counter() - t0}
         return out
 
