@@ -561,22 +561,25 @@ void bind_fft(py::module_& m, const char* name) {
 
 // ---- the real-time pipeline ------------------------------------------------------------
 
-/// A numpy array of exactly `count` values (any shape) copied into a vector.
+/// A calibration entry: a numeric array of exactly `shape` (converted to E: the values
+/// are copied), as a vector.
 template <class E>
-std::vector<E> values(const py::dict& d, const char* key, std::size_t count) {
+std::vector<E> values(const py::dict& d, const char* key, const Shape& shape) {
   const auto a = py::array_t<E, py::array::c_style | py::array::forcecast>::ensure(d[key]);
-  if (!a) throw std::invalid_argument(std::string(key) + ": expected a numeric array");
-  if (static_cast<std::size_t>(a.size()) != count)
-    throw std::invalid_argument(std::string(key) + ": expected " + std::to_string(count) + " values, got " +
-                                std::to_string(a.size()));
+  if (!a) throw std::invalid_argument(std::string(key) + ": expected a numeric array of shape " + shape_text(shape));
+  const Shape got(a.shape(), a.shape() + a.ndim());
+  if (got != shape)
+    throw std::invalid_argument(std::string(key) + ": expected shape " + shape_text(shape) + ", got " +
+                                shape_text(got));
   return {a.data(), a.data() + a.size()};
 }
 
-/// The same, of whatever size the array has (sizes checked by the pipeline).
+/// The same of any shape with `ndim` dimensions (its sizes are checked by the pipeline).
 template <class E>
-std::vector<E> values(const py::dict& d, const char* key) {
+std::vector<E> values(const py::dict& d, const char* key, int ndim) {
   const auto a = py::array_t<E, py::array::c_style | py::array::forcecast>::ensure(d[key]);
-  if (!a) throw std::invalid_argument(std::string(key) + ": expected a numeric array");
+  if (!a || a.ndim() != ndim)
+    throw std::invalid_argument(std::string(key) + ": expected a " + std::to_string(ndim) + "-D numeric array");
   return {a.data(), a.data() + a.size()};
 }
 
@@ -587,7 +590,7 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   fwfs::Calibration<T> c;
   c.n = d["n"].cast<int>();
   if (c.n < 2) throw std::invalid_argument("n: must be >= 2");
-  const std::size_t nn = static_cast<std::size_t>(c.n) * c.n;
+  const Shape nn = square(c.n);
   c.pupil = values<double>(d, "pupil", nn);
   c.masks.n = c.n;
   for (const auto& m : d["masks"].cast<std::vector<py::object>>()) c.masks.masks.push_back(to_vector(m, c.n, "masks"));
@@ -625,12 +628,12 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   if (c.seed == fwfs::SeedKind::PCuReD) {
     c.taps_x = d["taps_x"].cast<std::vector<double>>();
     c.taps_y = d["taps_y"].cast<std::vector<double>>();
-    c.reference_x = values<T>(d, "reference_x");
-    c.reference_y = values<T>(d, "reference_y");
+    c.reference_x = values<T>(d, "reference_x", 2);
+    c.reference_y = values<T>(d, "reference_y", 2);
     c.domains = d["domains"].cast<int>();
   } else {
-    c.R = values<T>(d, "R");
-    c.reference = values<T>(d, "reference");
+    c.R = values<T>(d, "R", 2);
+    c.reference = values<T>(d, "reference", 1);
   }
   const py::dict o = d["options"].cast<py::dict>();
   c.options.iterations = o["iterations"].cast<int>();

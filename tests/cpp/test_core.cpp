@@ -7,6 +7,7 @@
 // Prints one line per check and "N passed, M failed"; exit status 1 on any failure.
 #include <fwfs/fwfs.hpp>
 
+#include <algorithm>
 #include <atomic>
 #include <cerrno>
 #include <cmath>
@@ -254,13 +255,69 @@ void mirror_and_mvm_no_allocation() {
       dm.phase(c.data(), phase.data());
       dm.fit(phase.data(), c.data());
       dm.phase_adjoint(phase.data(), c.data());
-      ok = ok && full.reconstruct(frame.data(), c.data()) && slopes.reconstruct(frame.data(), c.data());
-      pcured.reconstruct(sx.data(), sy.data(), c.data());
+      ok = ok && full.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::Ok &&
+           slopes.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::Ok;
+      ok = ok && pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::Ok;
     }
   });
   std::printf("  mirror phase/fit, MVM and PCuReD reconstruct (%d actuators): %ld allocations in 20 x 5 calls\n",
               na, count);
   check(count == 0 && ok, "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct");
+}
+
+// MVM and PCuReD refuse a non-finite input, a frame without flux and a result that does not
+// fit T with a status (noexcept), leaving the commands untouched; a good input is Ok.
+void mvm_and_pcured_statuses() {
+  const int n = 48;
+  const auto p64 = fwfs::disc_pupil(n, 12);
+  std::vector<float> pupil(p64.begin(), p64.end());
+  fwfs::FriedDM<float> dm(12, n, pupil.data());
+  const int na = dm.actuators();
+  fwfs::MVM<float> mvm(n, fwfs::SignalKind::FullFrame);
+  std::vector<float> frame(n * n, 1.0f), c(na, 5.0f);
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::NotCalibrated && c[0] == 5.0f,
+        "MVM: not calibrated -> not_calibrated, commands untouched");
+  std::vector<float> R(static_cast<std::size_t>(na) * mvm.signal_length(), 1e-3f), ref(mvm.signal_length());
+  mvm.set_reconstructor(R.data(), na, ref.data());
+  auto untouched = [&] { return std::all_of(c.begin(), c.end(), [](float v) { return v == 5.0f; }); };
+  frame[77] = std::numeric_limits<float>::quiet_NaN();
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::NonFiniteFrame && untouched(),
+        "MVM: a NaN pixel -> non_finite_frame, commands untouched");
+  frame[77] = std::numeric_limits<float>::infinity();
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::NonFiniteFrame && untouched(),
+        "MVM: an inf pixel -> non_finite_frame, commands untouched");
+  std::fill(frame.begin(), frame.end(), 0.0f);
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::NoFlux && untouched(),
+        "MVM: a dark frame -> no_flux, commands untouched");
+  // a frame of total 1 with +-3e38 pixels: finite signal, R s overflows float
+  frame[0] = 3e38f, frame[1] = -3e38f, frame[2] = 1.0f;
+  std::fill(R.begin(), R.end(), 1e3f);
+  mvm.set_reconstructor(R.data(), na, ref.data());
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::NonFiniteResult && untouched(),
+        "MVM: an overflowing product -> non_finite_result, commands untouched");
+  std::fill(frame.begin(), frame.end(), 1.0f);
+  check(mvm.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::Ok && !untouched(), "MVM: a good frame -> ok");
+
+  std::vector<int> valid(12 * 12);
+  for (int i = 0; i < 12; ++i)
+    for (int j = 0; j < 12; ++j) valid[i * 12 + j] = pupil[(i + 18) * n + (j + 18)] > 0;
+  fwfs::PCuReD<float> pcured(12, valid, dm.active(), {-0.2, 1.0, -0.2}, {-0.2, 1.0, -0.2}, 2);
+  std::vector<float> sx(144, 0.01f), sy(144, -0.02f);
+  std::fill(c.begin(), c.end(), 5.0f);
+  const int inside = static_cast<int>(std::find(valid.begin(), valid.end(), 1) - valid.begin());
+  sx[inside] = std::numeric_limits<float>::quiet_NaN();
+  check(pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::NonFiniteSlopes && untouched(),
+        "PCuReD: a NaN slope -> non_finite_slopes, commands untouched");
+  sx[inside] = 0.01f, sy[inside] = -std::numeric_limits<float>::infinity();
+  check(pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::NonFiniteSlopes && untouched(),
+        "PCuReD: an inf slope -> non_finite_slopes, commands untouched");
+  sy[inside] = -0.02f;
+  std::vector<float> big(144, 3e38f);   // finite slopes whose sums go beyond float
+  check(pcured.reconstruct(big.data(), big.data(), c.data()) == fwfs::PCuReDStatus::NonFiniteResult && untouched(),
+        "PCuReD: commands beyond float -> non_finite_result, commands untouched");
+  sx[0] = std::numeric_limits<float>::quiet_NaN();   // outside the pupil: never read
+  check(valid[0] == 0 && pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::Ok && !untouched(),
+        "PCuReD: NaN off the valid subapertures is not read -> ok");
 }
 
 // A pipeline on a 48 x 48 pyramid (12 subapertures): PCuReD-free calibration with a
@@ -446,6 +503,7 @@ int main() {
   command_nope_no_allocation<float>();
   command_nope_no_allocation<double>();
   mirror_and_mvm_no_allocation();
+  mvm_and_pcured_statuses();
   pipeline_no_allocation<float>();
   pipeline_no_allocation<double>();
   pipeline_swap_from_another_thread();
