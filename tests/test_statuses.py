@@ -1,0 +1,78 @@
+"""One status for every real-time object: MVM and PCuReD reconstruct (C++ noexcept,
+returning fwfs::MvmStatus / fwfs::PCuReDStatus) refuse a bad input with the reason and
+leave the commands untouched; the Python reconstructors raise ValueError."""
+
+import numpy as np
+import pytest
+
+import fwfs_rt
+from fwfs_rt import _core
+
+N, D = 32, 12
+SENTINEL = np.float32(5.0)
+
+
+@pytest.fixture(scope="module")
+def parts():
+    pupil = fwfs_rt.disc_pupil(N, D)
+    sensor = fwfs_rt.Sensor(pupil, fwfs_rt.masks.pyramid(N, offset=8), planner="estimate")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    return sensor, dm
+
+
+def test_mvm_statuses(parts):
+    sensor, dm = parts
+    na = dm.actuators
+    mvm = _core.MVMF32(N, "full-frame", None)
+    out = np.full(na, SENTINEL, np.float32)
+    assert mvm.reconstruct(np.ones((N, N), np.float32), np.full(0, SENTINEL, np.float32)) == "not_calibrated"
+    R = np.full((na, N * N), 1e-3, np.float32)
+    mvm.set_reconstructor(R, np.zeros(N * N, np.float32))
+    for value, status in ((np.nan, "non_finite_frame"), (np.inf, "non_finite_frame"), (-np.inf, "non_finite_frame")):
+        f = np.ones((N, N), np.float32)
+        f[3, 4] = value
+        assert mvm.reconstruct(f, out) == status and (out == SENTINEL).all()
+    assert mvm.reconstruct(np.zeros((N, N), np.float32), out) == "no_flux" and (out == SENTINEL).all()
+    assert mvm.reconstruct(-np.ones((N, N), np.float32), out) == "no_flux" and (out == SENTINEL).all()
+    # total flux 1 with +-3e38 pixels: a finite signal of ~3e38 whose product with R = 1e3
+    # overflows float (3e41 > 3.4e38)
+    f = np.zeros((N, N), np.float32)
+    f[0, 0], f[0, 1], f[0, 2] = 3e38, -3e38, 1.0
+    mvm.set_reconstructor(np.full((na, N * N), 1e3, np.float32), np.zeros(N * N, np.float32))
+    assert mvm.reconstruct(f, out) == "non_finite_result" and (out == SENTINEL).all()
+    assert mvm.reconstruct(np.ones((N, N), np.float32), out) == "ok" and np.isfinite(out).all()
+    # the frame's value 1/N^2 per pixel, R = 1e3: every command is 1e3 * sum(1/N^2) = 1e3
+    np.testing.assert_allclose(out, 1e3, rtol=1e-5)
+
+
+def test_pcured_statuses(parts):
+    sensor, dm = parts
+    pc = fwfs_rt.PCuReD(sensor, dm, taps="derived")
+    n, na = pc.n, dm.actuators
+    valid = pc._valid
+    i, j = np.argwhere(valid)[len(np.argwhere(valid)) // 2]
+    out = np.full(na, SENTINEL, np.float32)
+    for which in ("sx", "sy"):
+        for value in (np.nan, np.inf, -np.inf):
+            s = {"sx": np.zeros((n, n), np.float32), "sy": np.zeros((n, n), np.float32)}
+            s[which][i, j] = value
+            assert pc._core.reconstruct(s["sx"], s["sy"], out) == "non_finite_slopes", (which, value)
+            assert (out == SENTINEL).all()
+    big = np.full((n, n), 3e38, np.float32)      # finite slopes whose cumulative sums leave float
+    assert pc._core.reconstruct(big, big, out) == "non_finite_result" and (out == SENTINEL).all()
+    outside = np.argwhere(~valid)
+    sx = np.zeros((n, n), np.float32)
+    if len(outside):
+        sx[tuple(outside[0])] = np.nan          # never read: off the valid subapertures
+    assert pc._core.reconstruct(sx, np.zeros((n, n), np.float32), out) == "ok"
+    np.testing.assert_array_equal(out, 0.0)     # zero slopes: zero commands, piston removed
+
+
+def test_python_reconstructors_raise_on_a_refused_frame(parts):
+    sensor, dm = parts
+    mvm = fwfs_rt.MVM(sensor, dm, regularisation=1e-2)
+    with pytest.raises(ValueError, match="frame"):
+        mvm.reconstruct(np.zeros((N, N)))
+    assert mvm.last_status == "no_flux"
+    good = sensor.intensity(np.zeros((N, N)))
+    assert np.isfinite(mvm.reconstruct(good)).all() and mvm.last_status == "ok"
