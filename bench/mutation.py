@@ -9,7 +9,8 @@ what it models, the focused tests that should see it). For each mutant the harne
 2. applies the mutant to the copy, rebuilds the extension there (its own CMake/Ninja
    build in ``build/mutant/build``, incremental: one translation unit),
 3. runs the focused tests of the copy against the mutant extension (``-x``: the first
-   failure kills it) with the editable install of the working tree hidden (a
+   failure kills it; the Taichi prototype's cases are left out: they do not run the
+   core) with the editable install of the working tree hidden (a
    ``sitecustomize`` on PYTHONPATH removes its import hook, also in child processes),
 4. tabulates killed / survived / build error, and the kill ratio.
 
@@ -58,7 +59,7 @@ T_PIPE = ("tests/test_pipeline.py",)
 MUTANTS = [
     Mutant("nope-alpha", H + "nope.hpp", "(k - 1.0) / (k + opt_.alpha - 1.0)", "(k - 1.0) / (k + 3.0 - 1.0)",
            "NOPE ignores its Nesterov parameter alpha (always 3)", T_NOPE),
-    Mutant("nope-step-weights", H + "sensor.hpp", "c + 1 == nc, weights_px_.data(), nn_);", "c + 1 == nc, nullptr, nn_);",
+    Mutant("nope-step-weights", H + "sensor.hpp", "c + 1 == nc, weights_px_.data(), nn_);", "c + 1 == nc, static_cast<const T*>(nullptr), nn_);",
            "the step denominator ||I' g||_W^2 computed without the pixel weights", T_NOPE),
     Mutant("binding-sensor-shape", B, 'const T* hp = checked<T>(h, square(s.n()), "h");',
            "const T* hp = static_cast<const T*>(py::reinterpret_borrow<py::array>(h).data());",
@@ -119,7 +120,8 @@ def prepare():
     import pybind11
     BUILD.mkdir(parents=True, exist_ok=True)
     subprocess.run(["cmake", "-S", str(SRC), "-B", str(BUILD), "-G", "Ninja", "-DFWFS_RT_PYTHON=ON",
-                    "-DCMAKE_BUILD_TYPE=Release", f"-Dpybind11_DIR={pybind11.get_cmake_dir()}",
+                    "-DCMAKE_BUILD_TYPE=Release", "-DCMAKE_CXX_FLAGS_RELEASE=-O1 -DNDEBUG",   # quicker builds
+                    f"-Dpybind11_DIR={pybind11.get_cmake_dir()}",
                     f"-DPython_EXECUTABLE={sys.executable}"], check=True, capture_output=True)
 
 
@@ -135,7 +137,8 @@ def build() -> bool:
 def run_tests(tests) -> tuple[bool, float]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SITE), str(SRC / "python"), str(SRC)])}
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-k", "not taichi",
+                        *tests],
                        cwd=SRC, env=env, capture_output=True, text=True)
     return r.returncode == 0, time.perf_counter() - t0
 

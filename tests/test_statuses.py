@@ -76,3 +76,16 @@ def test_python_reconstructors_raise_on_a_refused_frame(parts):
     assert mvm.last_status == "no_flux"
     good = sensor.intensity(np.zeros((N, N)))
     assert np.isfinite(mvm.reconstruct(good)).all() and mvm.last_status == "ok"
+
+
+def test_huge_iteration_counts_are_refused_before_any_buffer_is_made(parts):
+    """NOPE sizes its buffers by the iteration count: a count past fwfs::kMaxNopeIterations
+    (10^5) is refused by the core itself (a direct call), not allocated (10^9 iterations
+    would be gigabytes of residual norms)."""
+    sensor, dm = parts
+    for it in (100_001, 10 ** 9):
+        with pytest.raises(ValueError, match="^iterations"):
+            _core.NopeF32(sensor._core, it, 3.0, "steepest", 1.0, 0.0, 0.0, False, [])
+        with pytest.raises(ValueError, match="^iterations"):
+            fwfs_rt.Nope(sensor, iterations=it)
+    assert _core.NopeF32(sensor._core, 100_000, 3.0, "steepest", 1.0, 0.0, 0.0, False, []) is not None

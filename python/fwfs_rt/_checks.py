@@ -10,6 +10,9 @@ import numpy as np
 __all__ = ["real_array", "out_array", "integer", "real_number"]
 
 
+MAX_ITERATIONS = 100_000   # NOPE's iteration cap (fwfs::kMaxNopeIterations): bounds its buffers
+
+
 def integer(name: str, value, minimum: int | None = None, maximum: int | None = None) -> int:
     """`value` as an int, else ValueError naming `name` and the allowed range."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._checks import integer, out_array, real_array, real_number
+from ._checks import MAX_ITERATIONS, integer, out_array, real_array, real_number
 from .sensor import Sensor
 
 __all__ = ["Nope", "NopeResult", "radial_bands", "STATUSES"]
@@ -99,7 +99,7 @@ class Nope:
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         self._sensor = sensor
-        self._iterations = integer("iterations", iterations, minimum=1)
+        self._iterations = integer("iterations", iterations, minimum=1, maximum=MAX_ITERATIONS)
         alpha = real_number("alpha", alpha, minimum=3.0)
         if isinstance(step, str):
             if step != "steepest":

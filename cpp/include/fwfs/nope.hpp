@@ -55,6 +55,10 @@
 
 namespace fwfs {
 
+/// The most iterations a NOPE call may be asked for (a real-time call runs a few tens):
+/// bounds the buffers made at construction.
+constexpr int kMaxNopeIterations = 100000;
+
 /// Step rule of NOPE.
 enum class StepRule { SteepestDescent, Fixed };
 
@@ -134,9 +138,10 @@ class Nope {
         warm_(nx_),
         r_(nd_),
         dg_(nd_),
-        residuals_(static_cast<std::size_t>(std::max(opt_.iterations, 0)), 0.0) {
-    if (opt_.iterations < 1)
-      throw std::invalid_argument("iterations: must be >= 1, got " + std::to_string(opt_.iterations));
+        residuals_(static_cast<std::size_t>(std::clamp(opt_.iterations, 0, kMaxNopeIterations)), 0.0) {
+    if (opt_.iterations < 1 || opt_.iterations > kMaxNopeIterations)
+      throw std::invalid_argument("iterations: must be in [1, " + std::to_string(kMaxNopeIterations) + "], got " +
+                                  std::to_string(opt_.iterations));
     if (!(opt_.alpha >= 3.0) || !std::isfinite(opt_.alpha))
       throw std::invalid_argument("alpha: must be finite and >= 3, got " + std::to_string(opt_.alpha));
     if (opt_.step == StepRule::Fixed && !(std::isfinite(opt_.fixed_step) && opt_.fixed_step > 0))

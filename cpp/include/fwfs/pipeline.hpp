@@ -305,7 +305,8 @@ class PipelineStages {
       if (!std::isfinite(v)) throw std::invalid_argument("background: must be finite");
     for (double v : cal.flat)
       if (!(std::isfinite(v) && v > 0)) throw std::invalid_argument("flat: gains must be finite and > 0");
-    if (o.iterations < 0) throw std::invalid_argument("iterations: must be >= 0");
+    if (o.iterations < 0 || o.iterations > kMaxNopeIterations)
+      throw std::invalid_argument("iterations: must be in [0, " + std::to_string(kMaxNopeIterations) + "]");
     if (!(std::isfinite(o.gain) && o.gain >= 0)) throw std::invalid_argument("gain: must be finite and >= 0");
     if (!(o.leak >= 0 && o.leak <= 1)) throw std::invalid_argument("leak: must be in [0, 1]");
     if (!(std::isfinite(o.clip) && o.clip >= 0)) throw std::invalid_argument("clip: must be finite and >= 0");

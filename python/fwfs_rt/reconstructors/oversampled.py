@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from .. import _core
-from .._checks import integer, real_array, real_number
+from .._checks import MAX_ITERATIONS, integer, real_array, real_number
 from ..masks import MaskSet
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
@@ -62,7 +62,7 @@ class OversampledNope(Reconstructor):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
         self.m = integer("m", m, minimum=1)
-        self.iterations = integer("iterations", iterations, minimum=1)
+        self.iterations = integer("iterations", iterations, minimum=1, maximum=MAX_ITERATIONS)
         self.prior = real_number("prior", prior, minimum=0.0)
         self.alpha = real_number("alpha", alpha, minimum=3.0)
         self.warm_after = deprecated_warm_after(warm_after, "OversampledNope")
