@@ -3,7 +3,7 @@ random shapes, dtypes, NaN/inf patterns, zeros, negative and huge counts, satura
 frames, random valid pupils and masks -- a call either raises a ValueError naming the
 argument or returns finite output, and an ``out=`` array is untouched on error.
 
-Profiles (``FWFS_RT_HYPOTHESIS_PROFILE``): ``default`` (a few tens of examples per
+Profiles (``FWFS_RT_HYPOTHESIS_PROFILE``): ``default`` (50 examples per
 property, ~1 min for the file), ``long`` (2000 per property, for a soak run:
 ``FWFS_RT_HYPOTHESIS_PROFILE=long .venv/bin/python -m pytest tests/test_hypothesis.py``).
 Deadlines are off: the first call of a shape plans its FFTs.
@@ -28,7 +28,7 @@ from hypothesis.extra import numpy as hnp  # noqa: E402
 
 import fwfs_rt  # noqa: E402
 
-settings.register_profile("default", max_examples=25, deadline=None, derandomize=True,
+settings.register_profile("default", max_examples=50, deadline=None, derandomize=True,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 settings.register_profile("long", max_examples=2000, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
