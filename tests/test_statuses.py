@@ -89,3 +89,20 @@ def test_huge_iteration_counts_are_refused_before_any_buffer_is_made(parts):
         with pytest.raises(ValueError, match="^iterations"):
             fwfs_rt.Nope(sensor, iterations=it)
     assert _core.NopeF32(sensor._core, 100_000, 3.0, "steepest", 1.0, 0.0, 0.0, False, []) is not None
+
+
+@pytest.mark.parametrize("domains", [1, 2])
+def test_pcured_removes_the_piston(parts, domains):
+    """Random slopes: PCuReD's commands have zero mean (its last step). Each command is
+    rounded to float32 once after the double-precision mean is subtracted, so the mean
+    of the output is within a few float32 epsilons (6e-8) of the largest command; 1e-5
+    leaves a wide margin and is far below the mean a kept piston has (~0.1-1 of it;
+    with 2 x 2 domains the pistons matched between domains leave one)."""
+    sensor, dm = parts
+    pc = fwfs_rt.PCuReD(sensor, dm, taps="derived", domains=domains)
+    rng = np.random.default_rng(3)
+    out = np.empty(dm.actuators, np.float32)
+    for _ in range(3):
+        sx, sy = (rng.normal(size=(pc.n, pc.n)).astype(np.float32) + 0.3 for _ in range(2))
+        assert pc._core.reconstruct(sx, sy, out) == "ok"
+        assert abs(out.astype(np.float64).mean()) <= 1e-5 * np.abs(out).max()
