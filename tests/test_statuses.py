@@ -106,3 +106,28 @@ def test_pcured_removes_the_piston(parts, domains):
         sx, sy = (rng.normal(size=(pc.n, pc.n)).astype(np.float32) + 0.3 for _ in range(2))
         assert pc._core.reconstruct(sx, sy, out) == "ok"
         assert abs(out.astype(np.float64).mean()) <= 1e-5 * np.abs(out).max()
+
+
+@pytest.mark.parametrize("signal", ["full-frame", "slopes"])
+def test_mvm_matches_numpy(parts, signal):
+    """The core's commands = R (signal(frame) - reference) against NumPy in float64 with
+    a random R and reference (the Python calibration never checks the core's product).
+    float32 gemv of length L <= N^2 = 1024 with |R| ~ 1, |s - ref| ~ 1/L..1: error
+    ~ sqrt(L) eps |R||s| ~ 1e-5 of the commands' scale; 1e-4 relative to the largest."""
+    sensor, dm = parts
+    rng = np.random.default_rng(5)
+    geometry = sensor.geometry_core(np.float32) if signal == "slopes" else None
+    mvm = _core.MVMF32(N, signal, geometry)
+    L, na = mvm.signal_length, dm.actuators
+    R = rng.normal(size=(na, L)).astype(np.float32)
+    frame = (sensor.intensity(0.2 * rng.normal(size=(N, N)) * sensor.pupil) + 0.01).astype(np.float32)
+    sig = np.empty(L, np.float32)
+    assert mvm.signal(frame, sig)
+    reference = (sig * (1 + 0.5 * rng.normal(size=L))).astype(np.float32)
+    mvm.set_reconstructor(R, reference)
+    out = np.empty(na, np.float32)
+    assert mvm.reconstruct(frame, out) == "ok"
+    if signal == "full-frame":
+        np.testing.assert_allclose(sig, (frame / frame.astype(np.float64).sum()).ravel(), rtol=1e-5)
+    want = R.astype(np.float64) @ (sig.astype(np.float64) - reference)
+    np.testing.assert_allclose(out, want, rtol=0, atol=1e-4 * np.abs(want).max())
