@@ -20,6 +20,7 @@ mean nothing). Usage::
     .venv/bin/python bench/mutation.py            # all mutants (~2 min each on 2 cores)
     .venv/bin/python bench/mutation.py nope-alpha mvm-reference   # some
     .venv/bin/python bench/mutation.py --list
+    FWFS_RT_MUTANT_DIR=mutant2 .venv/bin/python bench/mutation.py ...   # in build/mutant2
 
 Writes the table to stdout and to build/mutant/results.md.
 """
@@ -35,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-WORK = ROOT / "build" / "mutant"
+WORK = ROOT / "build" / os.environ.get("FWFS_RT_MUTANT_DIR", "mutant")   # another name: a second run beside
 SRC, BUILD, SITE = WORK / "src", WORK / "build", WORK / "site"
 
 
