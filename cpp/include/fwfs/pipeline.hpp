@@ -237,19 +237,25 @@ class PipelineStages {
     rec.ns[static_cast<int>(Stage::Preprocess)] = elapsed(t0, t1);
     if (refused(pre)) return pre;
     // the seed
-    bool ok;
+    PipelineStatus seed = PipelineStatus::Ok;
     if (pcured_) {
-      ok = geometry_->slopes(pre_.data(), sx_.data(), sy_.data());
-      if (ok) {
+      if (geometry_->slopes(pre_.data(), sx_.data(), sy_.data())) {
         for (std::size_t i = 0; i < ref_x_.size(); ++i) sx_[i] -= ref_x_[i], sy_[i] -= ref_y_[i];
-        pcured_->reconstruct(sx_.data(), sy_.data(), c0_.data());
+        if (pcured_->reconstruct(sx_.data(), sy_.data(), c0_.data()) != PCuReDStatus::Ok)
+          seed = PipelineStatus::NonFiniteResult;
+      } else {
+        seed = PipelineStatus::NoFlux;
       }
     } else {
-      ok = mvm_->reconstruct(pre_.data(), c0_.data());
+      const MvmStatus s = mvm_->reconstruct(pre_.data(), c0_.data());
+      if (s == MvmStatus::NonFiniteFrame || s == MvmStatus::NonFiniteResult)
+        seed = PipelineStatus::NonFiniteResult;
+      else if (s != MvmStatus::Ok)
+        seed = PipelineStatus::NoFlux;
     }
     auto t2 = clock::now();
     rec.ns[static_cast<int>(Stage::Seed)] = elapsed(t1, t2);
-    if (!ok) return PipelineStatus::NoFlux;
+    if (seed != PipelineStatus::Ok) return seed;
     PipelineStatus status = PipelineStatus::Ok;
     const std::size_t na = static_cast<std::size_t>(dm_.actuators());
     if (!nope_) {
@@ -299,7 +305,8 @@ class PipelineStages {
       if (!std::isfinite(v)) throw std::invalid_argument("background: must be finite");
     for (double v : cal.flat)
       if (!(std::isfinite(v) && v > 0)) throw std::invalid_argument("flat: gains must be finite and > 0");
-    if (o.iterations < 0) throw std::invalid_argument("iterations: must be >= 0");
+    if (o.iterations < 0 || o.iterations > kMaxNopeIterations)
+      throw std::invalid_argument("iterations: must be in [0, " + std::to_string(kMaxNopeIterations) + "]");
     if (!(std::isfinite(o.gain) && o.gain >= 0)) throw std::invalid_argument("gain: must be finite and >= 0");
     if (!(o.leak >= 0 && o.leak <= 1)) throw std::invalid_argument("leak: must be in [0, 1]");
     if (!(std::isfinite(o.clip) && o.clip >= 0)) throw std::invalid_argument("clip: must be finite and >= 0");
