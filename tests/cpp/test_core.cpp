@@ -7,6 +7,7 @@
 // Prints one line per check and "N passed, M failed"; exit status 1 on any failure.
 #include <fwfs/fwfs.hpp>
 
+#include <algorithm>
 #include <atomic>
 #include <cerrno>
 #include <cmath>
@@ -189,7 +190,7 @@ void command_nope_no_allocation() {
 // the detector instead: every plan that allocated must say may_allocate(); and estimated
 // (deterministic) single-precision plans at FFT-friendly sizes must not allocate.
 struct SweepResult {
-  std::string allocating, missed;
+  std::string allocating, missed, flagged;
 };
 
 template <class T>
@@ -200,15 +201,25 @@ SweepResult sweep(const std::vector<int>& sizes, int threads, fwfs::Planner plan
     opt.threads = threads;
     opt.planner = planner;
     fwfs::Fft2<T> fft(n, n, opt);
-    fwfs::AlignedBuffer<std::complex<T>> b(static_cast<std::size_t>(n) * n);
+    // a pupil-like box, as the sensors prune to (docs/spec.md section 7)
+    fwfs::PrunedFft2<T> pruned(n, n / 8, n - n / 8, n / 8 + 1, n - n / 8, opt);
+    fwfs::AlignedBuffer<std::complex<T>> b(static_cast<std::size_t>(n) * n), c(b.size());
     fft.forward(b.data());
-    const long c = allocations_during([&] {
-      for (int k = 0; k < 5; ++k) fft.forward(b.data()), fft.backward(b.data());
+    // every transform the chosen plans execute: in place forward and backward, out of
+    // place forward, the pruned forward and backward
+    const long count = allocations_during([&] {
+      for (int k = 0; k < 5; ++k) {
+        fft.forward(b.data()), fft.backward(b.data());
+        fft.forward(b.data(), c.data());
+        pruned.forward(b.data(), c.data()), pruned.backward_rows(c.data());
+      }
     });
-    if (c) r.allocating += " " + std::to_string(n) + "(" + std::to_string(c) + ")";
-    if (c && !fft.may_allocate()) r.missed += " " + std::to_string(n);
+    const bool flagged = fft.may_allocate() || pruned.may_allocate();
+    if (count) r.allocating += " " + std::to_string(n) + "(" + std::to_string(count) + ")";
+    if (count && !flagged) r.missed += " " + std::to_string(n);
+    if (flagged) r.flagged += " " + std::to_string(n);
   }
-  std::printf("  FFTW %s, %d thread(s), %s plans, sizes allocating in 10 executions:%s\n",
+  std::printf("  FFTW %s, %d thread(s), %s plans, sizes allocating in 5 x 5 executions:%s\n",
               sizeof(T) == 4 ? "float" : "double", threads, planner == fwfs::Planner::Estimate ? "estimated" : "measured",
               r.allocating.empty() ? " none" : r.allocating.c_str());
   return r;
@@ -220,9 +231,16 @@ void fft_sizes_allocation() {
   const auto e2 = sweep<float>(friendly, 2, fwfs::Planner::Estimate);
   check(e1.allocating.empty() && e2.allocating.empty(),
         "no allocation in estimated single-precision FFTW plans at FFT-friendly sizes");
+  // The measured plans are chosen as the fastest of candidates that do not allocate
+  // (fwfs/fft.hpp): at FFT-friendly sizes, the ELT's 160 and 128 included, they must
+  // make no allocation at all, in both precisions, and not be flagged.
+  const std::vector<int> rt = {96, 128, 160};
+  const auto m1 = sweep<float>(rt, 1, fwfs::Planner::Measure), m2 = sweep<double>(rt, 1, fwfs::Planner::Measure);
+  check(m1.allocating.empty() && m2.allocating.empty() && m1.flagged.empty() && m2.flagged.empty(),
+        "no allocation in the chosen measured plans (float and double, N = 96, 128, 160, every transform)");
   std::string missed;
-  for (const auto& r : {sweep<float>(friendly, 1, fwfs::Planner::Measure), sweep<double>(friendly, 1, fwfs::Planner::Measure),
-                        sweep<float>({74, 148}, 1, fwfs::Planner::Measure), e1, e2})
+  for (const auto& r : {sweep<float>({74, 148}, 1, fwfs::Planner::Measure), sweep<float>({77, 111}, 1, fwfs::Planner::Estimate),
+                        m1, m2, e1, e2})
     missed += r.missed;
   if (!missed.empty()) std::printf("  allocating plans not flagged by may_allocate():%s\n", missed.c_str());
   check(missed.empty(), "every FFTW plan that allocated is flagged by Fft2::may_allocate()");
@@ -379,8 +397,66 @@ void round_trips(const fwfs::Fft2<float>& fft, fwfs::AlignedBuffer<std::complex<
   }
 }
 
+// The plans the measuring planner chooses (FFTW's, row and column passes, stack-buffered
+// chunks) compute the same transforms as FFTW's estimated 2-D plan: forward, backward,
+// out of place, and the pruned pair on a box-supported field. Both are FFTs of the same
+// data, so they differ by rounding only: a few eps per butterfly level, log2(N^2)
+// levels; the bound 8 eps log2(N^2) max|X| is several times the expected max error
+// (random errors grow as sqrt of the levels) and far below any indexing or stride
+// mistake, which moves O(max|X|).
+template <class T>
+void chosen_plans_agree() {
+  using C = std::complex<T>;
+  bool ok = true;
+  double worst = 0;
+  for (int n : {74, 128, 160}) {
+    fwfs::FftOptions measured, estimated;
+    estimated.planner = fwfs::Planner::Estimate;
+    fwfs::Fft2<T> fm(n, n, measured), fe(n, n, estimated);
+    const int r0 = n / 8, r1 = n - n / 8, c0 = n / 8 + 1, c1 = n - n / 8;
+    fwfs::PrunedFft2<T> pm(n, r0, r1, c0, c1, measured);
+    const std::size_t nn = static_cast<std::size_t>(n) * n;
+    fwfs::AlignedBuffer<C> x(nn), a(nn), b(nn), c(nn);
+    std::mt19937 rng(n);
+    std::normal_distribution<double> g;
+    for (int y = 0; y < n; ++y)
+      for (int xx = 0; xx < n; ++xx)
+        x[y * n + xx] = (y >= r0 && y < r1 && xx >= c0 && xx < c1) ? C(T(g(rng)), T(g(rng))) : C(0);
+    const std::vector<C> x0(x.data(), x.data() + nn);
+    auto compare = [&](const C* u, const C* v, int row_from, int row_to) {
+      double err = 0, big = 0;
+      for (int y = row_from; y < row_to; ++y)
+        for (int xx = 0; xx < n; ++xx) {
+          err = std::max(err, static_cast<double>(std::abs(u[y * n + xx] - v[y * n + xx])));
+          big = std::max(big, static_cast<double>(std::abs(v[y * n + xx])));
+        }
+      const double bound = 8 * std::numeric_limits<T>::epsilon() * std::log2(double(nn)) * big;
+      worst = std::max(worst, err / bound);
+      ok = ok && err <= bound;
+    };
+    for (std::size_t i = 0; i < nn; ++i) a[i] = x[i], b[i] = x[i];
+    fm.forward(a.data()), fe.forward(b.data());
+    compare(a.data(), b.data(), 0, n);
+    fm.forward(x.data(), c.data());  // out of place, x kept
+    compare(c.data(), b.data(), 0, n);
+    pm.forward(x.data(), c.data());
+    compare(c.data(), b.data(), 0, n);
+    for (std::size_t i = 0; i < nn; ++i) a[i] = b[i], c[i] = b[i];
+    fm.backward(a.data()), fe.backward(b.data());
+    compare(a.data(), b.data(), 0, n);
+    pm.backward_rows(c.data());
+    compare(c.data(), b.data(), r0, r1);
+    ok = ok && std::equal(x.data(), x.data() + nn, x0.begin());  // out-of-place transforms kept their input
+  }
+  std::printf("  %s: largest error of the chosen plans / bound %.3f\n", sizeof(T) == 4 ? "float" : "double", worst);
+  check(ok, sizeof(T) == 4 ? "chosen measured plans equal FFTW's estimated 2-D plan, float"
+                           : "chosen measured plans equal FFTW's estimated 2-D plan, double");
+}
+
 void shared_plan_from_threads() {
-  const int n = 96, jobs = 4;
+  // N = 160, measured: the chosen plans include stack-buffered passes (fwfs/fft.hpp),
+  // whose buffer is on each calling thread's stack
+  const int n = 160, jobs = 4;
   fwfs::Fft2<float> fft(n, n, {});
   std::vector<fwfs::AlignedBuffer<std::complex<float>>> bufs;
   for (int j = 0; j < jobs; ++j) {
@@ -441,6 +517,8 @@ int main() {
   no_allocation<float>("no allocation after construction, float, measured plans", 1, fwfs::Planner::Measure);
   no_allocation<double>("no allocation after construction, double, measured plans", 1, fwfs::Planner::Measure);
   fft_sizes_allocation();
+  chosen_plans_agree<float>();
+  chosen_plans_agree<double>();
   nope_no_allocation<float>();
   nope_no_allocation<double>();
   command_nope_no_allocation<float>();

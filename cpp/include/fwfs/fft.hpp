@@ -9,6 +9,16 @@
 // backward the unnormalised inverse (exp(+...), no 1/N^2), as numpy's fft2 and
 // N^2 * ifft2. Arrays are row-major (C order), rows = y, columns = x.
 //
+// Plan choice (docs/architecture.md, "Latency"): with a measuring planner (Measure and
+// above) every transform is planned several ways and the fastest whose execution takes
+// no heap memory is kept, timed on the spot: FFTW's 2-D plan without buffering, FFTW's
+// unrestricted 2-D plan when none of its solvers allocates, and row and column passes
+// each chosen among an FFTW batch plan and a pass buffered on the stack (FFTW's
+// `dft-buffered` solver, often its fastest at N = 160, mallocs its buffer at every
+// execution whatever its size; the stack-buffered pass does the same work in a
+// fixed-size buffer of the caller's stack). Planner::Estimate plans once, without
+// buffering, and times nothing.
+//
 // Thread safety: FFTW's planner is not thread-safe, so plan creation, destruction,
 // thread set-up and wisdom I/O are serialised by one process-wide mutex; executing
 // plans is thread-safe, so one Fft2 may be executed from several threads on
@@ -20,7 +30,13 @@
 #include <complex>
 #include <cstddef>
 #include <algorithm>
+#include <chrono>
 #include <cstdlib>
+#include <cstring>
+#include <functional>
+#include <limits>
+#include <memory>
+#include <vector>
 #include <mutex>
 #include <new>
 #include <stdexcept>
@@ -161,9 +177,9 @@ unsigned begin_planning_locked(const FftOptions& opt) {
   if (opt.threads < 1) throw std::invalid_argument("FFT: threads must be >= 1, got " + std::to_string(opt.threads));
   if (!opt.wisdom_file.empty()) fftw<T>::import_wisdom(opt.wisdom_file.c_str());  // a missing file is fine
   if (threads_ready_locked<T>()) fftw<T>::plan_with_nthreads(opt.threads);
-  // FFTW_NO_BUFFERING: buffered solvers allocate scratch on every execution, which a
-  // real-time call must not do (seen with MEASURE plans in double precision).
-  return planner_flags(opt.planner) | FFTW_NO_BUFFERING;
+  // The flags of the planning effort alone: the callers add FFTW_NO_BUFFERING where a
+  // plan must be made without FFTW's buffered solvers (which malloc at execution).
+  return planner_flags(opt.planner);
 }
 
 /// See Fft2::may_allocate: does an FFTW plan description name a solver that may take
@@ -196,6 +212,285 @@ void describe(typename fftw<T>::plan p, std::string& text) {
 }
 }  // namespace detail
 
+namespace detail {
+
+/// Bytes of the buffer a stack-buffered pass takes on the caller's stack at execution
+/// (FFTW keeps its own stack buffers under 64 KiB; half of that here).
+constexpr std::size_t kStackBufferBytes = 32 * 1024;
+
+/// Fills p[0..count) with bounded values (the candidates' timing input: a repeated
+/// transform of garbage could reach denormals or overflow and time differently).
+template <class C>
+void fill_pattern(C* p, std::size_t count) noexcept {
+  using T = typename C::value_type;
+  for (std::size_t i = 0; i < count; ++i)
+    p[i] = C(T(static_cast<double>((i * 7919u) % 101u) * 1e-2 - 0.5), T(static_cast<double>((i * 104729u) % 89u) * 1e-2 - 0.4));
+}
+
+/// Index of the fastest of `runs` (0 when none is clearly faster): the candidates are
+/// timed interleaved, round after round, each round's runs after an untimed prepare(),
+/// and each candidate's fastest round counts (interruptions by other processes only
+/// add time, and hit all candidates alike). A later candidate replaces an earlier one
+/// only when at least 2 % faster, so that ties keep the first (FFTW's own plan).
+template <class Prepare>
+std::size_t fastest_of(const std::vector<std::function<void()>>& runs, Prepare&& prepare, int rounds = 9) {
+  using clock = std::chrono::steady_clock;
+  std::vector<double> best(runs.size(), std::numeric_limits<double>::infinity());
+  for (int r = 0; r < rounds; ++r)
+    for (std::size_t i = 0; i < runs.size(); ++i) {
+      prepare();
+      const auto t0 = clock::now();
+      runs[i]();
+      runs[i]();
+      best[i] = std::min(best[i], std::chrono::duration<double>(clock::now() - t0).count());
+    }
+  std::size_t k = 0;
+  for (std::size_t i = 1; i < runs.size(); ++i)
+    if (best[i] < 0.98 * best[k]) k = i;
+  return k;
+}
+
+/// One batch of `howmany` 1-D transforms of length n: element j of transform t at
+/// in[t * idist + j * istride] to out[t * odist + j * ostride] (in == out: in place).
+/// Executed either as one FFTW batch plan, or stack-buffered: chunks of B transforms
+/// transformed by an FFTW plan from the input straight into a buffer on the stack
+/// (B rows of n + skew elements), then copied to the output, which is what FFTW's
+/// dft-buffered solver does with a malloc'ed buffer.
+template <class T>
+class Pass {
+  using W = fftw<T>;
+  using C = std::complex<T>;
+  using WC = typename W::complex;
+
+ public:
+  Pass() = default;
+  Pass(const Pass&) = delete;
+  Pass& operator=(const Pass&) = delete;
+  ~Pass() { destroy(); }
+
+  /// Plans the pass on the scratch arrays in/out (caller holds planner_mutex()). With
+  /// `choose`, the candidates are timed and the fastest that does not allocate kept;
+  /// without, one FFTW plan without buffering. `preserve`: the input of an
+  /// out-of-place pass is left unchanged. Returns false when FFTW made no plan.
+  bool plan(int n, int howmany, C* in, int is, int id, C* out, int os, int od, int sign, unsigned flags, bool choose,
+            bool preserve) {
+    destroy();
+    n_ = n, howmany_ = howmany, is_ = is, id_ = id, os_ = os, od_ = od;
+    const bool in_place = in == out;
+    const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
+    const std::size_t in_extent = static_cast<std::size_t>(n - 1) * is + static_cast<std::size_t>(howmany - 1) * id + 1;
+    // candidate 0, the fallback: one batch plan without buffering
+    plan_ = many(n, howmany, in, is, id, out, os, od, sign, flags | FFTW_NO_BUFFERING | keep);
+    if (!plan_) return false;
+    if (choose) {
+      std::vector<std::unique_ptr<Pass>> candidates;
+      // FFTW's unrestricted batch plan, when none of its solvers allocates
+      if (auto p = many(n, howmany, in, is, id, out, os, od, sign, flags | keep)) {
+        std::string d;
+        describe<T>(p, d);
+        if (may_allocate(d, sizeof(T))) {
+          W::destroy(p);
+        } else {
+          candidates.push_back(std::make_unique<Pass>());
+          candidates.back()->layout(n, howmany, is, id, os, od);
+          candidates.back()->plan_ = p;
+        }
+      }
+      // stack-buffered chunks of b transforms, buffer rows of n + skew
+      for (int b : {4, 8, 16})
+        for (int skew : {0, 6}) {
+          const int d = n + skew;
+          if (b > howmany || static_cast<std::size_t>(b) * d * sizeof(C) > kStackBufferBytes) continue;
+          auto c = std::make_unique<Pass>();
+          c->layout(n, howmany, is, id, os, od);
+          if (c->plan_buffered(n, howmany, in, is, id, sign, flags, b, d)) candidates.push_back(std::move(c));
+        }
+      std::vector<std::function<void()>> runs{[&] { execute(in, out); }};
+      for (const auto& c : candidates) runs.push_back([&, p = c.get()] { p->execute(in, out); });
+      const std::size_t k = fastest_of(runs, [&] { fill_pattern(in, in_extent); });
+      if (k > 0) swap(*candidates[k - 1]);  // the loser is destroyed with the candidates
+    }
+    describe_self();
+    return true;
+  }
+
+  /// Runs the pass from in to out (the arrays' layout and alignment those of planning).
+  void execute(const C* in, C* out) const noexcept {
+    auto* i = const_cast<WC*>(reinterpret_cast<const WC*>(in));
+    if (!b_) {
+      W::execute(plan_, i, reinterpret_cast<WC*>(out));
+      return;
+    }
+    alignas(64) unsigned char raw[kStackBufferBytes];
+    C* buf = reinterpret_cast<C*>(raw);
+    int t = 0;
+    for (; t + b_ <= howmany_; t += b_) {
+      W::execute(chunk_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
+      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, b_);
+    }
+    if (t < howmany_) {
+      W::execute(rest_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
+      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, howmany_ - t);
+    }
+  }
+
+  const std::string& description() const noexcept { return description_; }
+
+  /// Destroys the plans (caller holds planner_mutex()).
+  void destroy() noexcept {
+    for (auto* p : {&plan_, &chunk_, &rest_}) {
+      if (*p) W::destroy(*p);
+      *p = nullptr;
+    }
+    b_ = 0;
+  }
+
+ private:
+  static typename W::plan many(int n, int howmany, C* in, int is, int id, C* out, int os, int od, int sign,
+                               unsigned flags) {
+    return W::plan_many(n, howmany, reinterpret_cast<WC*>(in), is, id, reinterpret_cast<WC*>(out), os, od, sign, flags);
+  }
+
+  void layout(int n, int howmany, int is, int id, int os, int od) {
+    n_ = n, howmany_ = howmany, is_ = is, id_ = id, os_ = os, od_ = od;
+  }
+
+  bool plan_buffered(int n, int howmany, C* in, int is, int id, int sign, unsigned flags, int b, int d) {
+    b_ = b, d_ = d;
+    // the plans are made on a heap buffer of the stack buffer's alignment (fftw_malloc
+    // aligns to at least 16 bytes, the stack buffer to 64) and layout
+    AlignedBuffer<C> buf(kStackBufferBytes / sizeof(C));
+    // out of place into the buffer: the input is never written (in-place passes copy
+    // back over it afterwards, out-of-place ones keep it)
+    chunk_ = many(n, b, in, is, id, buf.data(), 1, d, sign, flags | FFTW_NO_BUFFERING | FFTW_PRESERVE_INPUT);
+    const int rest = howmany % b;
+    if (rest)
+      rest_ = many(n, rest, in + static_cast<std::ptrdiff_t>(howmany - rest) * id, is, id, buf.data(), 1, d, sign,
+                   flags | FFTW_NO_BUFFERING | FFTW_PRESERVE_INPUT);
+    return chunk_ && (!rest || rest_);
+  }
+
+  void copy_out(const C* buf, C* out, int count) const noexcept {
+    if (od_ == 1) {  // adjacent transforms (columns of a row-major array): row by row
+      for (int j = 0; j < n_; ++j) {
+        C* o = out + static_cast<std::ptrdiff_t>(j) * os_;
+        for (int k = 0; k < count; ++k) o[k] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+      }
+    } else if (os_ == 1) {  // contiguous transforms (rows)
+      for (int k = 0; k < count; ++k)
+        std::memcpy(static_cast<void*>(out + static_cast<std::ptrdiff_t>(k) * od_), buf + static_cast<std::ptrdiff_t>(k) * d_,
+                    sizeof(C) * static_cast<std::size_t>(n_));
+    } else {
+      for (int k = 0; k < count; ++k)
+        for (int j = 0; j < n_; ++j)
+          out[static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_] =
+              buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+    }
+  }
+
+  void describe_self() {
+    description_.clear();
+    if (!b_) return describe<T>(plan_, description_);
+    description_ = "(fwfs-stack-chunks-" + std::to_string(n_) + "-x" + std::to_string(howmany_) + "/" +
+                   std::to_string(b_) + "-" + std::to_string(d_ - n_) + "\n";
+    describe<T>(chunk_, description_);
+    if (rest_) describe<T>(rest_, description_);
+    description_ += ")\n";
+  }
+
+  void swap(Pass& o) noexcept {
+    std::swap(plan_, o.plan_), std::swap(chunk_, o.chunk_), std::swap(rest_, o.rest_);
+    std::swap(n_, o.n_), std::swap(howmany_, o.howmany_), std::swap(is_, o.is_), std::swap(id_, o.id_);
+    std::swap(os_, o.os_), std::swap(od_, o.od_), std::swap(b_, o.b_), std::swap(d_, o.d_);
+  }
+
+  typename W::plan plan_ = nullptr, chunk_ = nullptr, rest_ = nullptr;
+  int n_ = 0, howmany_ = 0, is_ = 0, id_ = 0, os_ = 0, od_ = 0;
+  int b_ = 0, d_ = 0;  // chunk size and buffer row length of a stack-buffered pass (b_ = 0: one batch plan)
+  std::string description_;
+};
+
+/// One 2-D transform of n0 x n1 (rows x columns), in -> out (in == out: in place):
+/// FFTW's 2-D plan, or a row pass then a column pass in place on out (Pass).
+template <class T>
+class Plan2 {
+  using W = fftw<T>;
+  using C = std::complex<T>;
+  using WC = typename W::complex;
+
+ public:
+  Plan2() = default;
+  Plan2(const Plan2&) = delete;
+  Plan2& operator=(const Plan2&) = delete;
+  ~Plan2() { destroy(); }
+
+  /// Caller holds planner_mutex(). See Pass::plan for `choose` and `preserve`.
+  bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve) {
+    destroy();
+    const bool in_place = in == out;
+    const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
+    auto* i = reinterpret_cast<WC*>(in);
+    auto* o = reinterpret_cast<WC*>(out);
+    p2_ = W::plan_2d(n0, n1, i, o, sign, flags | FFTW_NO_BUFFERING | keep);
+    if (!p2_) return false;
+    if (choose) {
+      // FFTW's unrestricted 2-D plan, when no solver of it allocates
+      typename W::plan best2 = W::plan_2d(n0, n1, i, o, sign, flags | keep);
+      if (best2) {
+        std::string d;
+        describe<T>(best2, d);
+        if (may_allocate(d, sizeof(T))) W::destroy(best2), best2 = nullptr;
+      }
+      // a row pass, then a column pass in place, each the fastest of its candidates
+      auto rows = std::make_unique<Pass<T>>(), cols = std::make_unique<Pass<T>>();
+      const bool passes = rows->plan(n1, n0, in, 1, n1, out, 1, n1, sign, flags, true, preserve) &&
+                          cols->plan(n0, n1, out, n1, 1, out, n1, 1, sign, flags, true, false);
+      std::vector<std::function<void()>> runs{[&] { W::execute(p2_, i, o); }};
+      if (best2) runs.push_back([&] { W::execute(best2, i, o); });
+      if (passes) runs.push_back([&] { rows->execute(in, out), cols->execute(out, out); });
+      const std::size_t nn = static_cast<std::size_t>(n0) * n1;
+      const std::size_t k = fastest_of(runs, [&] { fill_pattern(in, nn); });
+      if (k > 0) W::destroy(p2_), p2_ = nullptr;
+      if (k == 1 && best2) {
+        p2_ = std::exchange(best2, nullptr);
+      } else if (k > 0) {
+        rows_ = std::move(rows), cols_ = std::move(cols);
+      }
+      if (best2) W::destroy(best2);
+    }
+    description_.clear();
+    if (p2_)
+      describe<T>(p2_, description_);
+    else
+      description_ = "(fwfs-row-column-passes\n" + rows_->description() + cols_->description() + ")\n";
+    return true;
+  }
+
+  void execute(const C* in, C* out) const noexcept {
+    if (p2_) {
+      W::execute(p2_, const_cast<WC*>(reinterpret_cast<const WC*>(in)), reinterpret_cast<WC*>(out));
+    } else {
+      rows_->execute(in, out);
+      cols_->execute(out, out);
+    }
+  }
+
+  const std::string& description() const noexcept { return description_; }
+
+  void destroy() noexcept {
+    if (p2_) W::destroy(p2_);
+    p2_ = nullptr;
+    rows_.reset(), cols_.reset();
+  }
+
+ private:
+  typename W::plan p2_ = nullptr;
+  std::unique_ptr<Pass<T>> rows_, cols_;
+  std::string description_;
+};
+
+}  // namespace detail
+
 /// In-place 2-D complex FFT of n0 x n1 (rows x columns), planned once.
 template <class T>
 class Fft2 {
@@ -207,22 +502,22 @@ class Fft2 {
   Fft2(int n0, int n1, const FftOptions& opt = {}) : n0_(n0), n1_(n1) {
     if (n0 < 1 || n1 < 1) throw std::invalid_argument("Fft2: sizes must be >= 1");
     AlignedBuffer<complex> scratch(static_cast<std::size_t>(n0) * n1), scratch2(static_cast<std::size_t>(n0) * n1);
-    auto* s = reinterpret_cast<typename W::complex*>(scratch.data());
-    auto* s2 = reinterpret_cast<typename W::complex*>(scratch2.data());
+    complex* s = scratch.data();
+    complex* s2 = scratch2.data();
     std::lock_guard<std::mutex> lock(detail::planner_mutex());
     // Planning with MEASURE and above overwrites the scratch array; that is why plans
     // are made on a scratch buffer and not on the caller's data.
     const unsigned flags = detail::begin_planning_locked<T>(opt);
-    fwd_ = W::plan_2d(n0, n1, s, s, FFTW_FORWARD, flags);
-    bwd_ = W::plan_2d(n0, n1, s, s, FFTW_BACKWARD, flags);
+    const bool choose = opt.planner != Planner::Estimate;
     // out of place, input preserved (FFTW's default for complex transforms)
-    fwd_oop_ = W::plan_2d(n0, n1, s, s2, FFTW_FORWARD, flags | FFTW_PRESERVE_INPUT);
-    if (!fwd_ || !bwd_ || !fwd_oop_) {
+    if (!fwd_.plan(n0, n1, s, s, FFTW_FORWARD, flags, choose, false) ||
+        !bwd_.plan(n0, n1, s, s, FFTW_BACKWARD, flags, choose, false) ||
+        !fwd_oop_.plan(n0, n1, s, s2, FFTW_FORWARD, flags, choose, true)) {
       destroy_locked();
       throw std::runtime_error("Fft2: FFTW could not make a plan");
     }
     if (!opt.wisdom_file.empty()) W::export_wisdom(opt.wisdom_file.c_str());
-    for (auto p : {fwd_, bwd_, fwd_oop_}) detail::describe<T>(p, description_);
+    for (const auto* p : {&fwd_, &bwd_, &fwd_oop_}) description_ += p->description();
   }
   Fft2(const Fft2&) = delete;
   Fft2& operator=(const Fft2&) = delete;
@@ -234,44 +529,36 @@ class Fft2 {
   int rows() const noexcept { return n0_; }
   int cols() const noexcept { return n1_; }
 
-  /// FFTW's description of the forward and backward plans (fftw_sprint_plan).
+  /// The description of the forward, backward and out-of-place forward plans: FFTW's
+  /// (fftw_sprint_plan), inside "(fwfs-row-column-passes ...)" and
+  /// "(fwfs-stack-chunks-n-xhowmany/B-skew ...)" where a plan is made of passes.
   const std::string& description() const noexcept { return description_; }
 
   /// True when a plan uses an FFTW solver that may take heap memory at execution: a
-  /// buffered direct codelet whose buffer exceeds FFTW's 64 KiB stack limit, the
+  /// buffered solver (dft-buffered mallocs its buffer at every execution, whatever its
+  /// size), a direct codelet whose buffer exceeds FFTW's 64 KiB stack limit, the
   /// generic, Rader and Bluestein solvers of large prime factors, the TOMS 513
-  /// transpose. FFTW_NO_BUFFERING removes the other buffered solvers; sizes with prime
-  /// factors > 7 and some measured plans (e.g. double 128^2) keep one. Real-time code
-  /// should pick N so that this is false (tests/cpp checks that every plan that
-  /// allocated is flagged here).
+  /// transpose. The planner never keeps such a plan at FFT-friendly sizes; sizes with
+  /// prime factors > 7 may keep one. Real-time code should pick N so that this is false
+  /// (tests/cpp counts the allocations of every plan's execution against this).
   bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
 
   /// Forward unnormalised DFT, in place. `data` must come from an AlignedBuffer.
-  void forward(complex* data) const noexcept { run(fwd_, data); }
+  void forward(complex* data) const noexcept { fwd_.execute(data, data); }
   /// Backward unnormalised DFT (no 1/N^2), in place.
-  void backward(complex* data) const noexcept { run(bwd_, data); }
+  void backward(complex* data) const noexcept { bwd_.execute(data, data); }
   /// Forward unnormalised DFT from `in` (left unchanged) to `out`, both AlignedBuffers.
-  void forward(const complex* in, complex* out) const noexcept {
-    W::execute(fwd_oop_, const_cast<typename W::complex*>(reinterpret_cast<const typename W::complex*>(in)),
-               reinterpret_cast<typename W::complex*>(out));
-  }
+  void forward(const complex* in, complex* out) const noexcept { fwd_oop_.execute(in, out); }
 
  private:
-  void run(typename W::plan p, complex* data) const noexcept {
-    auto* d = reinterpret_cast<typename W::complex*>(data);
-    W::execute(p, d, d);
-  }
   void destroy_locked() noexcept {
-    if (fwd_) W::destroy(fwd_);
-    if (bwd_) W::destroy(bwd_);
-    if (fwd_oop_) W::destroy(fwd_oop_);
-    fwd_ = bwd_ = fwd_oop_ = nullptr;
+    fwd_.destroy();
+    bwd_.destroy();
+    fwd_oop_.destroy();
   }
   int n0_, n1_;
   std::string description_;
-  typename W::plan fwd_ = nullptr;
-  typename W::plan bwd_ = nullptr;
-  typename W::plan fwd_oop_ = nullptr;
+  detail::Plan2<T> fwd_, bwd_, fwd_oop_;
 };
 
 /// The 2-D transforms of a field supported on a box (rows [r0, r1), columns
@@ -279,10 +566,9 @@ class Fft2 {
 /// the column transforms of the box's columns only, then every row; backward_rows()
 /// runs every column, then only the rows of the box, so its result is right on those
 /// rows alone. Equal to the full transform to rounding (tests compare both paths).
+/// Each pass is chosen as Fft2's passes are (detail::Pass).
 template <class T>
 class PrunedFft2 {
-  using W = detail::fftw<T>;
-
  public:
   using complex = std::complex<T>;
 
@@ -292,23 +578,23 @@ class PrunedFft2 {
       throw std::invalid_argument("PrunedFft2: the box must lie inside the grid");
     const std::size_t nn = static_cast<std::size_t>(n) * n;
     AlignedBuffer<complex> a(nn), b(nn);
-    auto* x = reinterpret_cast<typename W::complex*>(a.data());
-    auto* y = reinterpret_cast<typename W::complex*>(b.data());
+    complex* x = a.data();
+    complex* y = b.data();
     std::lock_guard<std::mutex> lock(detail::planner_mutex());
     const unsigned flags = detail::begin_planning_locked<T>(opt);
+    const bool choose = opt.planner != Planner::Estimate;
+    const std::size_t row0 = static_cast<std::size_t>(r0) * n;
     // forward: columns c0..c1 along y, out of place (input preserved), then all rows in place
-    cols_fwd_ = W::plan_many(n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags | FFTW_PRESERVE_INPUT);
-    rows_fwd_ = W::plan_many(n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags);
     // backward: all columns in place, then rows r0..r1 in place
-    cols_bwd_ = W::plan_many(n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags);
-    rows_bwd_ = W::plan_many(n, r1 - r0, y + static_cast<std::size_t>(r0) * n, 1, n,
-                             y + static_cast<std::size_t>(r0) * n, 1, n, FFTW_BACKWARD, flags);
-    if (!cols_fwd_ || !rows_fwd_ || !cols_bwd_ || !rows_bwd_) {
+    if (!cols_fwd_.plan(n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) ||
+        !rows_fwd_.plan(n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags, choose, false) ||
+        !cols_bwd_.plan(n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, false) ||
+        !rows_bwd_.plan(n, r1 - r0, y + row0, 1, n, y + row0, 1, n, FFTW_BACKWARD, flags, choose, false)) {
       destroy_locked();
       throw std::runtime_error("PrunedFft2: FFTW could not make a plan");
     }
-    if (!opt.wisdom_file.empty()) W::export_wisdom(opt.wisdom_file.c_str());
-    for (auto p : {cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_}) detail::describe<T>(p, description_);
+    if (!opt.wisdom_file.empty()) detail::fftw<T>::export_wisdom(opt.wisdom_file.c_str());
+    for (const auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) description_ += p->description();
   }
   PrunedFft2(const PrunedFft2&) = delete;
   PrunedFft2& operator=(const PrunedFft2&) = delete;
@@ -322,34 +608,29 @@ class PrunedFft2 {
 
   /// out = F(in) for `in` zero outside the box (in is left unchanged).
   void forward(const complex* in, complex* out) const noexcept {
-    auto* i = const_cast<typename W::complex*>(reinterpret_cast<const typename W::complex*>(in));
-    auto* o = reinterpret_cast<typename W::complex*>(out);
-    W::execute(cols_fwd_, i + c0_, o + c0_);
+    cols_fwd_.execute(in + c0_, out + c0_);
     for (int r = 0; r < n_; ++r) {  // the columns outside the box transform to zero
       complex* row = out + static_cast<std::size_t>(r) * n_;
       std::fill(row, row + c0_, complex(0));
       std::fill(row + c1_, row + n_, complex(0));
     }
-    W::execute(rows_fwd_, o, o);
+    rows_fwd_.execute(out, out);
   }
 
   /// data = F^-1(data) (unnormalised), in place, right on the box's rows only.
   void backward_rows(complex* data) const noexcept {
-    auto* d = reinterpret_cast<typename W::complex*>(data);
-    W::execute(cols_bwd_, d, d);
-    W::execute(rows_bwd_, d + static_cast<std::size_t>(r0_) * n_, d + static_cast<std::size_t>(r0_) * n_);
+    cols_bwd_.execute(data, data);
+    complex* rows = data + static_cast<std::size_t>(r0_) * n_;
+    rows_bwd_.execute(rows, rows);
   }
 
  private:
   void destroy_locked() noexcept {
-    for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) {
-      if (*p) W::destroy(*p);
-      *p = nullptr;
-    }
+    for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) p->destroy();
   }
   int n_, r0_, r1_, c0_, c1_;
   std::string description_;
-  typename W::plan cols_fwd_ = nullptr, rows_fwd_ = nullptr, cols_bwd_ = nullptr, rows_bwd_ = nullptr;
+  detail::Pass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
 };
 
 }  // namespace fwfs
