@@ -536,6 +536,27 @@ void bind_fft(py::module_& m, const char* name) {
            "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
 }
 
+// FFTW's own best plan (no flag restriction), the floor of the latency benchmarks.
+template <class T>
+void bind_fftw_reference(py::module_& m, const char* name) {
+  using F = fwfs::FftwReference<T>;
+  py::class_<F>(m, name, "FFTW's unrestricted in-place N x N plan pair (the benchmarks' floor; may allocate).")
+      .def(py::init([](int n, const std::string& planner) {
+             py::gil_scoped_release release;
+             return new F(n, planner_from(planner));
+           }),
+           py::arg("n"), py::arg("planner") = "measure")
+      .def_property_readonly("description", &F::description)
+      .def_property_readonly("allocates", &F::allocates)
+      .def("time_calls", [](F& f, int calls, int forward, int backward) {
+             return time_calls(calls, [&] {
+               for (int i = 0; i < forward; ++i) f.forward();
+               for (int i = 0; i < backward; ++i) f.backward();
+             });
+           }, py::arg("calls"), py::arg("forward"), py::arg("backward"),
+           "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
+}
+
 // ---- the real-time pipeline ------------------------------------------------------------
 
 /// A numpy array of exactly `count` values (any shape) copied into a vector.
@@ -863,4 +884,6 @@ PYBIND11_MODULE(_core, m) {
   }();
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
+  bind_fftw_reference<float>(m, "FftwBestF32");
+  bind_fftw_reference<double>(m, "FftwBestF64");
 }

@@ -633,4 +633,50 @@ class PrunedFft2 {
   detail::Pass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
 };
 
+/// FFTW's own best in-place 2-D plan of n x n for the planning effort, with no flag
+/// restriction: the floor the benchmarks compare the core's transforms with. Not for
+/// real-time use: its solvers may allocate at execution (allocates() says whether the
+/// description names one).
+template <class T>
+class FftwReference {
+  using W = detail::fftw<T>;
+  using WC = typename W::complex;
+
+ public:
+  using complex = std::complex<T>;
+  FftwReference(int n, Planner planner = Planner::Measure) : buf_(static_cast<std::size_t>(n) * n) {
+    if (n < 1) throw std::invalid_argument("FftwReference: n must be >= 1");
+    auto* b = reinterpret_cast<WC*>(buf_.data());
+    std::lock_guard<std::mutex> lock(detail::planner_mutex());
+    if (detail::threads_ready_locked<T>()) W::plan_with_nthreads(1);
+    fwd_ = W::plan_2d(n, n, b, b, FFTW_FORWARD, detail::planner_flags(planner));
+    bwd_ = W::plan_2d(n, n, b, b, FFTW_BACKWARD, detail::planner_flags(planner));
+    if (!fwd_ || !bwd_) {
+      if (fwd_) W::destroy(fwd_);
+      if (bwd_) W::destroy(bwd_);
+      throw std::runtime_error("FftwReference: FFTW could not make a plan");
+    }
+    detail::describe<T>(fwd_, description_);
+    detail::describe<T>(bwd_, description_);
+  }
+  FftwReference(const FftwReference&) = delete;
+  FftwReference& operator=(const FftwReference&) = delete;
+  ~FftwReference() {
+    std::lock_guard<std::mutex> lock(detail::planner_mutex());
+    W::destroy(fwd_);
+    W::destroy(bwd_);
+  }
+  /// The transforms in place on the owned buffer (zeros, as the core's benchmark
+  /// transforms: FFT time does not depend on the values short of denormals).
+  void forward() noexcept { W::execute(fwd_, reinterpret_cast<WC*>(buf_.data()), reinterpret_cast<WC*>(buf_.data())); }
+  void backward() noexcept { W::execute(bwd_, reinterpret_cast<WC*>(buf_.data()), reinterpret_cast<WC*>(buf_.data())); }
+  const std::string& description() const noexcept { return description_; }
+  bool allocates() const { return detail::may_allocate(description_, sizeof(T)); }
+
+ private:
+  AlignedBuffer<complex> buf_;
+  typename W::plan fwd_ = nullptr, bwd_ = nullptr;
+  std::string description_;
+};
+
 }  // namespace fwfs
