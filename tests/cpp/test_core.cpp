@@ -281,6 +281,60 @@ void mirror_and_mvm_no_allocation() {
   check(count == 0 && ok, "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct");
 }
 
+// PCuReD's replayed schedule (fwfs/pcured.hpp) against its reference algorithm: the
+// replay makes the same floating-point operations in the same order, so the commands
+// must be equal bit for bit, on pupils with a central obstruction and a spider-like gap
+// (broken lines, many segments), 1 to 4 domains per axis, taps of 1, 3 and 9, in float
+// and double. A replay that skipped or reordered a single step would differ.
+template <class T>
+bool pcured_replay_case(int n, double obstruction, int domains, int taps, unsigned seed) {
+  std::vector<int> valid(static_cast<std::size_t>(n) * n);
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j) {
+      const double y = i + 0.5 - n / 2.0, x = j + 0.5 - n / 2.0, r = std::hypot(x, y) / (n / 2.0);
+      valid[i * n + j] = r <= 1.0 && r >= obstruction && std::abs(x) > 0.6;  // a vertical spider
+    }
+  std::vector<int> active;  // every corner of a valid subaperture
+  for (int i = 0; i <= n; ++i)
+    for (int j = 0; j <= n; ++j) {
+      bool a = false;
+      for (int di : {-1, 0})
+        for (int dj : {-1, 0}) {
+          const int si = i + di, sj = j + dj;
+          a = a || (si >= 0 && sj >= 0 && si < n && sj < n && valid[si * n + sj]);
+        }
+      if (a) active.push_back(i * (n + 1) + j);
+    }
+  std::vector<double> h(static_cast<std::size_t>(taps));
+  for (int t = 0; t < taps; ++t) h[t] = t == taps / 2 ? 1.0 : -0.3 / (1 + std::abs(t - taps / 2));
+  fwfs::PCuReD<T> pc(n, valid, active, h, h, domains);
+  std::mt19937 rng(seed);
+  std::normal_distribution<double> g;
+  std::vector<T> sx(valid.size()), sy(valid.size()), a(active.size()), b(active.size());
+  for (std::size_t i = 0; i < valid.size(); ++i) sx[i] = T(g(rng)), sy[i] = T(g(rng));
+  pc.reconstruct(sx.data(), sy.data(), a.data());
+  pc.reconstruct_reference(sx.data(), sy.data(), b.data());
+  bool same = true;
+  for (std::size_t i = 0; i < a.size(); ++i) same = same && a[i] == b[i];
+  return same;
+}
+
+void pcured_replay_equals_reference() {
+  bool ok = true;
+  int cases = 0;
+  for (int n : {8, 17, 40})
+    for (double obstruction : {0.0, 0.3})
+      for (int domains : {1, 2, 3, 4})
+        for (int taps : {1, 3, 9}) {
+          if (domains > n / 2) continue;
+          ok = ok && pcured_replay_case<float>(n, obstruction, domains, taps, 7u + cases) &&
+               pcured_replay_case<double>(n, obstruction, domains, taps, 11u + cases);
+          ++cases;
+        }
+  std::printf("  %d geometries x 2 precisions\n", cases);
+  check(ok, "PCuReD's replayed schedule equals its reference algorithm bit for bit");
+}
+
 // A pipeline on a 48 x 48 pyramid (12 subapertures): PCuReD-free calibration with a
 // random reconstructor (the allocation and swap checks do not need an accurate one)
 template <class T>
@@ -524,6 +578,7 @@ int main() {
   command_nope_no_allocation<float>();
   command_nope_no_allocation<double>();
   mirror_and_mvm_no_allocation();
+  pcured_replay_equals_reference();
   pipeline_no_allocation<float>();
   pipeline_no_allocation<double>();
   pipeline_swap_from_another_thread();

@@ -25,9 +25,19 @@
 //    shifted so that its shared actuators match, on average, those already placed;
 //    shared actuators take the mean. Piston is removed at the end.
 // Everything is O(n_a) and runs in buffers made at construction.
+//
+// Speed: which actuators a step, a link, an anchor or a mean touches depends only on the
+// geometry (valid subapertures, domains), never on the slopes. The constructor runs the
+// algorithm once (reconstruct_reference(), the readable definition) and records every
+// arithmetic step it takes, in order, as flat index lists; reconstruct() replays them:
+// straight loops over contiguous op arrays, the preprocessing as masked, zero-padded
+// rows filtered tap by tap (vectorisable), no branch on the geometry. The replay makes the
+// same floating-point operations in the same order, so its commands equal the
+// reference's (tests/cpp compares them).
 #pragma once
 
 #include <algorithm>
+#include <cstdint>
 #include <cmath>
 #include <cstddef>
 #include <stdexcept>
@@ -57,12 +67,21 @@ class PCuReD {
     seg_set_.assign(kk, 0), seg_first_.assign(kk, 0);
     part_.assign(kk, 0), part2_.assign(kk, 0), count_.assign(kk, 0), count2_.assign(kk, 0);
     acc_.assign(kk, 0), hits_.assign(kk, 0), placed_.assign(kk, 0);
+    compile();
   }
 
   int actuators() const noexcept { return static_cast<int>(active_.size()); }
 
-  /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference subtracted).
+  /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference
+  /// subtracted): the recorded schedule replayed (see the file's header).
   void reconstruct(const T* sx, const T* sy, T* commands) noexcept {
+    replay_preprocess(sx, sy);
+    replay(commands);
+  }
+
+  /// The same commands by the readable algorithm, walking the geometry as it goes (the
+  /// definition the replay is recorded from and tested against; slower).
+  void reconstruct_reference(const T* sx, const T* sy, T* commands) noexcept {
     preprocess(sx, sy);
     std::fill(acc_.begin(), acc_.end(), 0.0);
     std::fill(hits_.begin(), hits_.end(), 0);
@@ -114,6 +133,8 @@ class PCuReD {
     auto b = [&](int i, int j) { return dx_[i * n_ + j] - dy_[i * n_ + j]; };
     const int lo = dir > 0 ? c0 - r1 : r0 + c0, hi = dir > 0 ? c1 - r0 : r1 + c1;
     int segments = 0;
+    PassRec rec;
+    rec.walk0 = steps_rec_.size(), rec.eval0 = evals_rec_.size();
     // walk every line: segments and their cumulative values
     for (int q = lo; q <= hi; ++q) {
       int ilo, ihi;
@@ -128,9 +149,11 @@ class PCuReD {
           const int pg = pi * k_ + pj;
           seg_[g] = seg_[pg];
           val_[g] = val_[pg] + (dir > 0 ? a(pi, pj) : -b(pi, j));
+          if (recording_) steps_rec_.push_back({g, pg, dir > 0 ? src(kA, pi, pj) : src(kNegB, pi, j)});
         } else {
           seg_[g] = segments;
           val_[g] = 0;
+          if (recording_) steps_rec_.push_back({g, zero_val(), zero_step()});
           seg_off_[segments] = 0;
           seg_set_[segments] = 0;
           ++segments;
@@ -141,23 +164,26 @@ class PCuReD {
     auto link = [&](int i, int j, bool forward, double& sum, int& m) {
       // dir > 0: Q = (i, j) and P = (i+1, j-1) with c(Q) = c(P) + b(i, j-1);
       // dir < 0: Q = (i, j) and P = (i-1, j-1) with c(Q) = c(P) + a(i-1, j-1)
-      int pi, pj;
+      int pi, pj, step;
       double d;
       if (dir > 0) {
         if (forward) pi = i + 1, pj = j - 1; else pi = i - 1, pj = j + 1;
         const int si = forward ? i : pi, sj = forward ? j - 1 : j;  // the subaperture
         if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
         d = forward ? b(si, sj) : -b(si, sj);
+        step = src(forward ? kB : kNegB, si, sj);
       } else {
         if (forward) pi = i - 1, pj = j - 1; else pi = i + 1, pj = j + 1;
         const int si = forward ? pi : i, sj = forward ? pj : j;
         if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
         d = forward ? a(si, sj) : -a(si, sj);
+        step = src(forward ? kA : kNegA, si, sj);
       }
       const int pg = pi * k_ + pj;
       if (!seg_set_[seg_[pg]]) return;
       sum += val_[pg] + seg_off_[seg_[pg]] + d - val_[i * k_ + j];
       ++m;
+      if (recording_) links_rec_.push_back({pg, seg_[pg], step, i * k_ + j});
     };
     for (int sweep = 0; sweep < 2; ++sweep) {
       const bool forward = sweep == 0;
@@ -172,6 +198,7 @@ class PCuReD {
           if (seg_set_[sgm] || seg_first_[sgm]) continue;
           double sum = 0;
           int m = 0;
+          const int first_link = static_cast<int>(links_rec_.size());
           for (int ii = i; ii <= ihi; ++ii) {  // the segment's points: a run from i on
             const int jj = dir > 0 ? ii + q : q - ii;
             if (seg_[ii * k_ + jj] != sgm) break;
@@ -179,6 +206,7 @@ class PCuReD {
           }
           seg_first_[sgm] = 1;  // visited in this sweep
           if (m) seg_off_[sgm] = sum / m, seg_set_[sgm] = 1;
+          if (recording_ && m) evals_rec_.push_back({sgm, first_link, m});
         }
         // reset the visit marks of line q for the next sweep
         for (int i = ilo; i <= ihi; ++i) seg_first_[seg_[i * k_ + (dir > 0 ? i + q : q - i)]] = 0;
@@ -188,12 +216,15 @@ class PCuReD {
             const int j = dir > 0 ? i + q : q - i;
             const int sgm = seg_[i * k_ + j];
             const int parity = ((i + j) % 2 + 2) % 2;
-            if (!seg_set_[sgm] && !anchored_[parity] && has_step(dir, i, j, r0, r1, c0, c1))
+            if (!seg_set_[sgm] && !anchored_[parity] && has_step(dir, i, j, r0, r1, c0, c1)) {
               seg_set_[sgm] = 1, anchored_[parity] = 1;
+              if (recording_) evals_rec_.push_back({sgm, 0, 0});  // anchored at offset 0
+            }
           }
       }
     }
     anchored_[0] = anchored_[1] = 0;
+    rec.walk1 = steps_rec_.size(), rec.eval1 = evals_rec_.size(), rec.emit0 = emits_rec_.size();
     // values, zero mean per sub-lattice; points of unplaced segments stay out
     double mean[2] = {0, 0};
     int m[2] = {0, 0};
@@ -204,7 +235,10 @@ class PCuReD {
         part[g] = val_[g] + seg_off_[seg_[g]];
         count[g] = 1;
         mean[(i + j) % 2] += part[g], m[(i + j) % 2] += 1;
+        if (recording_) emits_rec_.push_back({g, seg_[g], (i + j) % 2});
       }
+    rec.emit1 = emits_rec_.size(), rec.m[0] = m[0], rec.m[1] = m[1];
+    if (recording_) passes_rec_.push_back(rec);
     for (int p = 0; p < 2; ++p) mean[p] = m[p] ? mean[p] / m[p] : 0.0;
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j)
@@ -228,6 +262,7 @@ class PCuReD {
   }
 
   void domain(int r0, int r1, int c0, int c1) noexcept {
+    if (recording_) domains_rec_.push_back({merges_rec_.size(), 0});
     // the domain's corners: rows r0..r1, columns c0..c1 of the actuator grid
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j) {
@@ -244,6 +279,11 @@ class PCuReD {
       for (int j = c0; j <= c1; ++j) {
         const int g = i * k_ + j;
         const int c = (count_[g] ? 1 : 0) + (count2_[g] ? 1 : 0);
+        if (recording_ && c)
+          merges_rec_.push_back({g,
+                                 (count_[g] ? 1 : 0) | (count2_[g] ? 2 : 0) | (placed_[g] ? 4 : 0) |
+                                     (power_of_two(hits_[g]) ? 8 : 0),
+                                 (i + j) % 2, 1.0 / c, double(hits_[g]), hits_[g] ? 1.0 / hits_[g] : 0.0});
         part_[g] = c ? ((count_[g] ? part_[g] : 0.0) + (count2_[g] ? part2_[g] : 0.0)) / c : 0.0;
         count_[g] = c;
         if (c && placed_[g]) s[(i + j) % 2] += acc_[g] / hits_[g] - part_[g], ++m[(i + j) % 2];
@@ -257,7 +297,192 @@ class PCuReD {
         hits_[g] += 1;
         placed_[g] = 1;
       }
+    if (recording_) domains_rec_.back().merge1 = merges_rec_.size();
   }
+
+  // ---- the recorded schedule and its replay ----
+  enum StepBlock { kA = 0, kB = 1, kNegA = 2, kNegB = 3 };  // blocks of steps_: a, b, -a, -b
+  int src(StepBlock block, int i, int j) const noexcept { return static_cast<int>(block) * n_ * n_ + i * n_ + j; }
+  int zero_step() const noexcept { return 4 * n_ * n_; }  // steps_[zero_step()] = 0
+  int zero_val() const noexcept { return k_ * k_; }       // val_[zero_val()] = 0
+  struct Step { int g, pg, src; };           // val[g] = val[pg] + steps[src]
+  struct Link { int pg, spg, src, g; };      // sum += val[pg] + off[spg] + steps[src] - val[g]
+  struct Eval { int seg, first, count; };    // off[seg] = sum over count links / count; count 0: off[seg] = 0
+  struct Emit { int g, seg, parity; };       // part[g] = val[g] + off[seg], then minus its sub-lattice mean
+  struct PassRec {
+    std::size_t walk0 = 0, walk1 = 0, eval0 = 0, eval1 = 0, emit0 = 0, emit1 = 0;
+    int m[2] = {0, 0};
+  };
+  // flags: 1 pass 1 placed it, 2 pass 2 did, 4 placed by an earlier domain, 8 hits a power of two
+  struct Merge { int g, flags, parity; double inv_c, hits, inv_hits; };
+  struct DomainRec { std::size_t merge0, merge1; };
+
+  /// Runs the reference once on zero slopes, recording the schedule.
+  void compile() {
+    const std::size_t nn = static_cast<std::size_t>(n_) * n_, kk = static_cast<std::size_t>(k_) * k_;
+    std::vector<T> zeros(nn, T(0));
+    std::vector<T> out(active_.size());
+    recording_ = true;
+    reconstruct_reference(zeros.data(), zeros.data(), out.data());
+    recording_ = false;
+    final_hits_.assign(hits_.begin(), hits_.end());
+    final_pow2_.assign(active_.size(), 0);
+    final_inv_.assign(active_.size(), 0.0);
+    for (std::size_t a = 0; a < active_.size(); ++a) {
+      const int h = hits_[active_[a]];
+      final_pow2_[a] = power_of_two(h), final_inv_[a] = h ? 1.0 / h : 0.0;
+    }
+    // A line's walk is a running sum, a chain of dependent adds; lines are independent,
+    // and every step reads the point one row up. Ordered by row (stable: each line
+    // keeps its order), the steps of a row are independent of one another: the same
+    // operations, now free to overlap.
+    for (const auto& p : passes_rec_)
+      std::stable_sort(steps_rec_.begin() + static_cast<std::ptrdiff_t>(p.walk0),
+                       steps_rec_.begin() + static_cast<std::ptrdiff_t>(p.walk1),
+                       [&](const Step& x, const Step& y) { return x.g / k_ < y.g / k_; });
+    steps_.assign(4 * nn + 1, 0.0);
+    val_.resize(kk + 1);
+    val_[kk] = 0.0;
+    const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
+    rows_pad_.assign(static_cast<std::size_t>(n_) * (n_ + 2 * hx), 0.0);
+    cols_pad_.assign(static_cast<std::size_t>(n_ + 2 * hy) * n_, 0.0);
+    row_acc_.assign(static_cast<std::size_t>(n_), 0.0);
+  }
+
+  /// preprocess() as contiguous passes: the slopes of valid subapertures copied into
+  /// zero-padded maps (so that every tap can be applied, invalid ones adding +-0), then
+  /// each tap added over a whole row, in the reference's tap order. The values at
+  /// invalid subapertures (0 in the reference) are left as computed: the schedule never
+  /// reads them (steps and links only cross valid subapertures).
+  void replay_preprocess(const T* sx, const T* sy) noexcept {
+    const int n = n_, hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
+    const int wx = n + 2 * hx;
+    const int* valid = valid_.data();
+    double* __restrict rp = rows_pad_.data();
+    double* __restrict cp = cols_pad_.data();
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j) {
+        const std::size_t s = static_cast<std::size_t>(i) * n + j;
+        rp[static_cast<std::size_t>(i) * wx + hx + j] = valid[s] ? double(sx[s]) : 0.0;
+        cp[static_cast<std::size_t>(i + hy) * n + j] = valid[s] ? double(sy[s]) : 0.0;
+      }
+    const std::size_t nn = static_cast<std::size_t>(n) * n;
+    double* __restrict ax_all = dx_.data();
+    double* __restrict ay_all = dy_.data();
+    // blocks of kBlock outputs held in registers across the taps (one load, one
+    // multiply and one add per tap and output); a row's tail in a shorter block
+    constexpr int kBlock = 8;
+    const double* hxs = hx_.data();
+    const double* hys = hy_.data();
+    for (int i = 0; i < n; ++i) {
+      const double* __restrict r = rp + static_cast<std::size_t>(i) * wx;
+      const double* __restrict c = cp + static_cast<std::size_t>(i) * n;
+      double* __restrict ax = ax_all + static_cast<std::size_t>(i) * n;
+      double* __restrict ay = ay_all + static_cast<std::size_t>(i) * n;
+      int j = 0;
+      for (; j + kBlock <= n; j += kBlock) {
+        double vx[kBlock] = {}, vy[kBlock] = {};
+        for (int t = 0; t <= 2 * hx; ++t)
+          for (int q = 0; q < kBlock; ++q) vx[q] += hxs[t] * r[j + q + t];
+        for (int t = 0; t <= 2 * hy; ++t)
+          for (int q = 0; q < kBlock; ++q) vy[q] += hys[t] * c[static_cast<std::size_t>(t) * n + j + q];
+        for (int q = 0; q < kBlock; ++q) ax[j + q] = vx[q], ay[j + q] = vy[q];
+      }
+      for (; j < n; ++j) {
+        double vx = 0, vy = 0;
+        for (int t = 0; t <= 2 * hx; ++t) vx += hxs[t] * r[j + t];
+        for (int t = 0; t <= 2 * hy; ++t) vy += hys[t] * c[static_cast<std::size_t>(t) * n + j];
+        ax[j] = vx, ay[j] = vy;
+      }
+    }
+    double* __restrict st = steps_.data();
+    for (std::size_t s = 0; s < nn; ++s) {
+      const double a = ax_all[s] + ay_all[s], b = ax_all[s] - ay_all[s];
+      st[s] = a, st[nn + s] = b, st[2 * nn + s] = -a, st[3 * nn + s] = -b;
+    }
+  }
+
+  void replay_pass(const PassRec& p, double* part) noexcept {
+    double* val = val_.data();
+    double* off = seg_off_.data();
+    const double* st = steps_.data();
+    for (std::size_t k = p.walk0; k < p.walk1; ++k) {
+      const Step& w = steps_rec_[k];
+      val[w.g] = val[w.pg] + st[w.src];
+    }
+    for (std::size_t k = p.eval0; k < p.eval1; ++k) {
+      const Eval& e = evals_rec_[k];
+      if (!e.count) {
+        off[e.seg] = 0.0;
+        continue;
+      }
+      double sum = 0;
+      for (int l = e.first; l < e.first + e.count; ++l) {
+        const Link& x = links_rec_[static_cast<std::size_t>(l)];
+        sum += val[x.pg] + off[x.spg] + st[x.src] - val[x.g];
+      }
+      off[e.seg] = sum / e.count;
+    }
+    double mean[2] = {0, 0};
+    for (std::size_t k = p.emit0; k < p.emit1; ++k) {
+      const Emit& e = emits_rec_[k];
+      part[e.g] = val[e.g] + off[e.seg];
+      mean[e.parity] += part[e.g];
+    }
+    for (int q = 0; q < 2; ++q) mean[q] = p.m[q] ? mean[q] / p.m[q] : 0.0;
+    for (std::size_t k = p.emit0; k < p.emit1; ++k) part[emits_rec_[k].g] -= mean[emits_rec_[k].parity];
+  }
+
+  void replay(T* commands) noexcept {
+    std::fill(acc_.begin(), acc_.end(), 0.0);
+    double* acc = acc_.data();
+    double* p1 = part_.data();
+    double* p2 = part2_.data();
+    for (std::size_t d = 0; d < domains_rec_.size(); ++d) {
+      replay_pass(passes_rec_[2 * d], p1);
+      replay_pass(passes_rec_[2 * d + 1], p2);
+      const DomainRec& dr = domains_rec_[d];
+      double s[2] = {0, 0};
+      int m[2] = {0, 0};
+      for (std::size_t k = dr.merge0; k < dr.merge1; ++k) {
+        const Merge& x = merges_rec_[k];
+        const double v = ((x.flags & 1) ? p1[x.g] : 0.0) + ((x.flags & 2) ? p2[x.g] : 0.0);
+        p1[x.g] = v * x.inv_c;  // c is 1 or 2: the reciprocal is exact, the product equals v / c
+        if (x.flags & 4) {
+          const double mean = (x.flags & 8) ? acc[x.g] * x.inv_hits : acc[x.g] / x.hits;
+          s[x.parity] += mean - p1[x.g], ++m[x.parity];
+        }
+      }
+      for (std::size_t k = dr.merge0; k < dr.merge1; ++k) {
+        const Merge& x = merges_rec_[k];
+        acc[x.g] += p1[x.g] + (m[x.parity] ? s[x.parity] / m[x.parity] : 0.0);
+      }
+    }
+    double mean = 0;
+    for (std::size_t a = 0; a < active_.size(); ++a) {
+      const int g = active_[a];
+      // a division by a power of two is the product with its exact reciprocal
+      const double h = final_hits_[g];
+      commands[a] = static_cast<T>(h == 0 ? 0.0 : final_pow2_[a] ? acc[g] * final_inv_[a] : acc[g] / h);
+      mean += commands[a];
+    }
+    mean /= static_cast<double>(std::max<std::size_t>(1, active_.size()));
+    for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
+  }
+
+  static bool power_of_two(int h) noexcept { return h > 0 && (h & (h - 1)) == 0; }
+
+  bool recording_ = false;
+  std::vector<int> final_pow2_;
+  std::vector<double> final_inv_;
+  std::vector<Step> steps_rec_;
+  std::vector<Link> links_rec_;
+  std::vector<Eval> evals_rec_;
+  std::vector<Emit> emits_rec_;
+  std::vector<PassRec> passes_rec_;
+  std::vector<Merge> merges_rec_;
+  std::vector<DomainRec> domains_rec_;
+  std::vector<double> steps_, final_hits_, rows_pad_, cols_pad_, row_acc_;
 
   int n_, k_;
   std::vector<int> valid_, active_;
