@@ -711,6 +711,36 @@ void bind_pipeline(py::module_& m, const char* name) {
            },
            py::arg("frame"), py::arg("calls"),
            "Per-call wall time [ns] of process(frame), timed in C++ (the integrator runs: reset after).")
+      .def("time_frames",
+           [](P& p, const py::array_t<T, py::array::c_style | py::array::forcecast>& frames) {
+             // the latency harness (fwfs_rt.latency): each frame processed in turn, timed in C++
+             const auto n = static_cast<py::ssize_t>(p.stages().n());
+             if (frames.ndim() != 3 || frames.shape(1) != n || frames.shape(2) != n || frames.shape(0) < 1)
+               throw std::invalid_argument("frames: expected an array of shape (count >= 1, " + std::to_string(n) +
+                                           ", " + std::to_string(n) + ")");
+             const auto count = frames.shape(0);
+             std::vector<T> out(static_cast<std::size_t>(p.actuators()));
+             std::vector<std::int64_t> ns(static_cast<std::size_t>(count) * (fwfs::kStages + 1));
+             const T* f = frames.data();
+             {
+               py::gil_scoped_release release;
+               for (py::ssize_t k = 0; k < count; ++k) {
+                 const auto t0 = std::chrono::steady_clock::now();
+                 p.process(f + static_cast<std::size_t>(k) * n * n, out.data());
+                 const auto t1 = std::chrono::steady_clock::now();
+                 const auto& r = p.last_record();
+                 std::int64_t* row = ns.data() + static_cast<std::size_t>(k) * (fwfs::kStages + 1);
+                 row[0] = std::chrono::duration_cast<std::chrono::nanoseconds>(t1 - t0).count();
+                 for (int s = 0; s < fwfs::kStages; ++s) row[s + 1] = r.ns[s];
+               }
+             }
+             py::array_t<std::int64_t> a({static_cast<py::ssize_t>(count), static_cast<py::ssize_t>(fwfs::kStages + 1)});
+             std::copy(ns.begin(), ns.end(), a.mutable_data());
+             return a;
+           },
+           py::arg("frames"),
+           "Processes frames[k] (count x N x N) in turn; per frame [ns]: the call's wall time, then the "
+           "record's stages (preprocess, seed, nope, fit, control, total). The integrator runs.")
       .def("offer",
            [](P& p, const py::dict& d) {
              auto cal = calibration_from<T>(d);

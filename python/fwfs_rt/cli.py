@@ -297,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_e2e(subparsers)
     _add_telemetry(subparsers)
     _add_faults(subparsers)
+    _add_bench(subparsers)
     return parser
 
 
@@ -525,6 +526,68 @@ def _cmd_e2e(args, parser) -> int:
         for name, parts in result.seconds["per step"].items()))
     for p in paths:
         print(f"wrote {p}")
+    return 0
+
+
+
+# ---- fwfs-rt bench latency (the latency harness, fwfs_rt.latency) -----------------------
+
+def _add_bench(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="benchmarks of the real-time core",
+                              description="Benchmarks of the real-time core.")
+    sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    q = sub.add_parser(
+        "latency", help="per-frame latency of the float32 pipeline against FFTW's best-plan floor",
+        description="Times the float32 pipeline (PCuReD seed, k NOPE iterations, fit, integrator) frame "
+                    "by frame in C++ over simulated frames, in blocks alternating with the floor (6 k "
+                    "transforms of FFTW's best plan) measured in the same run; prints p50/p90/p99/p99.9/max "
+                    "and per-stage medians, writes <output>/latency.json and latency.png; with --baseline, "
+                    "exits 1 when a row's frame/floor ratio grew by more than 10 %.")
+    q.add_argument("--elt", action="store_true", help="the ELT case (N = 160, 74 x 74); default N = 64, 28 x 28")
+    q.add_argument("--iterations", type=int, nargs="+", default=[1, 3, 5], help="NOPE iterations per frame")
+    q.add_argument("--frames", type=int, default=2000, help="timed frames per row")
+    q.add_argument("--threads", type=int, nargs="+", default=[1], help="FFTW threads per transform")
+    q.add_argument("--pin", type=int, nargs="+", metavar="CPU", help="pin the process to these CPUs")
+    q.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
+    q.add_argument("--baseline", type=pathlib.Path, help="a latency.json to compare the ratios with")
+    _add_output(q)
+    q.set_defaults(func=_cmd_bench_latency, parser=q)
+
+
+def _cmd_bench_latency(args, parser) -> int:
+    import json
+
+    from . import latency
+
+    baseline = None
+    if args.baseline is not None:
+        try:
+            baseline = json.loads(args.baseline.read_text())
+        except (OSError, ValueError) as e:
+            parser.error(f"--baseline: {e}")
+    try:
+        env = latency.pin_and_lock(args.pin, args.mlock)
+        result = latency.measure(elt=args.elt, iterations=args.iterations, frames=args.frames,
+                                 threads=args.threads, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except ValueError as e:
+        parser.error(str(e))
+    result["environment"] = env
+    print(latency.table(result))
+    if env["pinned"] or args.mlock:
+        print(f"pinned to CPUs {env['pinned']}; memory locked: {env['mlocked']}"
+              + (f" ({env['mlock_error']})" if "mlock_error" in env else ""))
+    for path in latency.write_outputs(result, args.output):
+        print(f"wrote {path}")
+    if baseline is not None:
+        try:
+            ok, lines = latency.compare_to_baseline(result, baseline)
+        except ValueError as e:
+            parser.error(str(e))
+        print("\n".join(lines))
+        if not ok:
+            print(f"{PROG} bench latency: a frame / floor ratio regressed by more than 10 % against "
+                  f"{args.baseline}", file=sys.stderr)
+            return 1
     return 0
 
 
