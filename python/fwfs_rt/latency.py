@@ -174,8 +174,9 @@ def write_outputs(result: dict, output: pathlib.Path) -> list[pathlib.Path]:
     js = output / "latency.json"
     js.write_text(json.dumps(result, indent=1))
     paths = [js]
-    import matplotlib
+    from ._extras import require
 
+    matplotlib = require("matplotlib", "plots", "fwfs-rt bench latency's histogram")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
