@@ -559,6 +559,27 @@ void bind_fft(py::module_& m, const char* name) {
            "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
 }
 
+// FFTW's own best plan (no flag restriction), the floor of the latency benchmarks.
+template <class T>
+void bind_fftw_reference(py::module_& m, const char* name) {
+  using F = fwfs::FftwReference<T>;
+  py::class_<F>(m, name, "FFTW's unrestricted in-place N x N plan pair (the benchmarks' floor; may allocate).")
+      .def(py::init([](int n, const std::string& planner) {
+             py::gil_scoped_release release;
+             return new F(n, planner_from(planner));
+           }),
+           py::arg("n"), py::arg("planner") = "measure")
+      .def_property_readonly("description", &F::description)
+      .def_property_readonly("allocates", &F::allocates)
+      .def("time_calls", [](F& f, int calls, int forward, int backward) {
+             return time_calls(calls, [&] {
+               for (int i = 0; i < forward; ++i) f.forward();
+               for (int i = 0; i < backward; ++i) f.backward();
+             });
+           }, py::arg("calls"), py::arg("forward"), py::arg("backward"),
+           "Per-call wall time [ns] of `forward` + `backward` transforms, timed in C++.");
+}
+
 // ---- the real-time pipeline ------------------------------------------------------------
 
 /// A calibration entry: a numeric array of exactly `shape` (converted to E: the values
@@ -711,6 +732,36 @@ void bind_pipeline(py::module_& m, const char* name) {
            },
            py::arg("frame"), py::arg("calls"),
            "Per-call wall time [ns] of process(frame), timed in C++ (the integrator runs: reset after).")
+      .def("time_frames",
+           [](P& p, const py::array_t<T, py::array::c_style | py::array::forcecast>& frames) {
+             // the latency harness (fwfs_rt.latency): each frame processed in turn, timed in C++
+             const auto n = static_cast<py::ssize_t>(p.stages().n());
+             if (frames.ndim() != 3 || frames.shape(1) != n || frames.shape(2) != n || frames.shape(0) < 1)
+               throw std::invalid_argument("frames: expected an array of shape (count >= 1, " + std::to_string(n) +
+                                           ", " + std::to_string(n) + ")");
+             const auto count = frames.shape(0);
+             std::vector<T> out(static_cast<std::size_t>(p.actuators()));
+             std::vector<std::int64_t> ns(static_cast<std::size_t>(count) * (fwfs::kStages + 1));
+             const T* f = frames.data();
+             {
+               py::gil_scoped_release release;
+               for (py::ssize_t k = 0; k < count; ++k) {
+                 const auto t0 = std::chrono::steady_clock::now();
+                 p.process(f + static_cast<std::size_t>(k) * n * n, out.data());
+                 const auto t1 = std::chrono::steady_clock::now();
+                 const auto& r = p.last_record();
+                 std::int64_t* row = ns.data() + static_cast<std::size_t>(k) * (fwfs::kStages + 1);
+                 row[0] = std::chrono::duration_cast<std::chrono::nanoseconds>(t1 - t0).count();
+                 for (int s = 0; s < fwfs::kStages; ++s) row[s + 1] = r.ns[s];
+               }
+             }
+             py::array_t<std::int64_t> a({static_cast<py::ssize_t>(count), static_cast<py::ssize_t>(fwfs::kStages + 1)});
+             std::copy(ns.begin(), ns.end(), a.mutable_data());
+             return a;
+           },
+           py::arg("frames"),
+           "Processes frames[k] (count x N x N) in turn; per frame [ns]: the call's wall time, then the "
+           "record's stages (preprocess, seed, nope, fit, control, total). The integrator runs.")
       .def("offer",
            [](P& p, const py::dict& d) {
              auto cal = calibration_from<T>(d);
@@ -888,4 +939,6 @@ PYBIND11_MODULE(_core, m) {
   }();
   bind_fft<float>(m, "FftF32");
   bind_fft<double>(m, "FftF64");
+  bind_fftw_reference<float>(m, "FftwBestF32");
+  bind_fftw_reference<double>(m, "FftwBestF64");
 }
