@@ -24,11 +24,38 @@ def run_checked(cmd, **kw) -> str:
     return res.stdout
 
 
-def cmake_build(src, build, *defines, build_type="Release"):
-    """Configure (Ninja when available) and build a CMake project."""
+def cmake_build(src, build, *defines, build_type="Release", targets=()):
+    """Configure (Ninja when available) and build a CMake project (all of it, or `targets`)."""
     gen = ["-G", "Ninja"] if shutil.which("ninja") else []
     run_checked(["cmake", "-S", src, "-B", build, *gen, f"-DCMAKE_BUILD_TYPE={build_type}", *defines])
-    run_checked(["cmake", "--build", build, "--parallel", str(os.cpu_count() or 2)])
+    only = ["--target", *targets] if targets else []
+    run_checked(["cmake", "--build", build, *only, "--parallel", str(os.cpu_count() or 2)])
+
+
+#: Set to 1 to skip the clang-14 sanitizer and fuzzing tests on a machine without clang
+#: (they are a CI requirement: without it a missing compiler fails them).
+NO_SANITIZERS_ENV = "FWFS_RT_NO_SANITIZERS"
+CLANG = "clang++-14"
+
+
+def require_clang(runtime: str) -> str:
+    """clang++-14 with its sanitizer runtime `runtime` (e.g. "fuzzer", "tsan": the
+    libclang_rt.<runtime>-<arch>.a of libclang-rt-14-dev): the compiler's name. Fails the
+    test when either is missing (the README's set-up command installs both), unless
+    FWFS_RT_NO_SANITIZERS=1 asks to skip."""
+    why = None
+    if shutil.which(CLANG) is None:
+        why = f"{CLANG} is not on PATH"
+    else:
+        rt = subprocess.run([CLANG, "--print-runtime-dir"], capture_output=True, text=True).stdout.strip()
+        if not rt or not list(Path(rt).glob(f"libclang_rt.{runtime}-*.a")) + list(Path(rt).glob(f"libclang_rt.{runtime}.a")):
+            why = f"clang's {runtime} runtime (libclang_rt.{runtime}) is not in {rt or 'its runtime directory'}"
+    if why is None:
+        return CLANG
+    if os.environ.get(NO_SANITIZERS_ENV) == "1":
+        pytest.skip(f"{why}; skipped as {NO_SANITIZERS_ENV}=1 asks")
+    pytest.fail(f"{why}: the set-up command installs clang-14 and libclang-rt-14-dev "
+                f"(or set {NO_SANITIZERS_ENV}=1 to skip the sanitizer and fuzzing tests)")
 
 
 @pytest.fixture(scope="session")

@@ -491,6 +491,48 @@ def test_cpp_refuses_damaged_files(cpp, damaged, name):
         assert w in res.stdout, (w, res.stdout)
 
 
+def _set_array(hdu, index, value):
+    def edit(hdul):
+        data = hdul[hdu].data.copy()
+        data[index] = value
+        hdul[hdu].data = data
+    return edit
+
+
+# What the libFuzzer target tests/fuzz/fuzz_calibration found or probes (files with valid
+# checksums whose values the pipeline cannot run), refused by the C++ loader with a
+# message naming the file and the HDU or keyword. name -> (edit, words in the message)
+FUZZ_FOUND = {
+    # found: a NaN pupil pixel passed the loader and the pipeline refused it without
+    # naming the file ("pupil: must be finite")
+    "nan-in-pupil": (_set_array("PUPIL", (3, 3), np.nan), ["HDU PUPIL", "value 99", "not finite"]),
+    "inf-in-r": (_set_array("R", (0, 5), np.inf), ["HDU R", "value 5", "not finite"]),
+    # counts a damaged file must not make the loader obey (memory, threads, time)
+    "telemetry-huge": (_set_primary("TELEMTRY", 2**31 - 1), ["TELEMTRY", "MiB", "expected at most"]),
+    "iterations-huge": (_set_primary("ITERS", 10**6), ["ITERS", "[0, 10000]", "1000000"]),
+    "iterations-negative": (_set_primary("ITERS", -1), ["ITERS", "[0, 10000]", "-1"]),
+    "fft-threads-huge": (_set_primary("FFTTHRDS", 10**6), ["FFTTHRDS", "[1, 1024]"]),
+    # option ranges of fwfs::Pipeline, named by their keyword
+    "leak-out-of-range": (_set_primary("LEAK", 2.0), ["LEAK", "a leak in [0, 1]", "2.0"]),
+    "lock-factor-below-one": (_set_primary("LOCKFAC", 0.5), ["LOCKFAC", "0 (off) or a factor > 1"]),
+    "gain-negative": (_set_primary("GAIN", -0.1), ["GAIN", "a gain >= 0"]),
+    "telemetry-zero": (_set_primary("TELEMTRY", 0), ["TELEMTRY", "[1, "]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FUZZ_FOUND))
+def test_cpp_refuses_what_the_fuzzer_found(cpp, good_file, tmp_path, name):
+    edit, words = FUZZ_FOUND[name]
+    path = tmp_path / f"{name}.fits"
+    _rewrite(good_file, path, edit)
+    res = cpp("dump", path, "float")
+    assert res.returncode == 3 and res.stdout.startswith("refused: load_calibration"), \
+        res.stdout + res.stderr
+    assert str(path) in res.stdout
+    for w in words:
+        assert w in res.stdout, (w, res.stdout)
+
+
 CONSUMER_CMAKE = """cmake_minimum_required(VERSION 3.18)
 project(fits_consumer LANGUAGES CXX)
 find_package(fwfs_rt 0.1 REQUIRED COMPONENTS fits)

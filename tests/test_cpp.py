@@ -19,7 +19,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, cmake_build, run_checked
+from conftest import ROOT, cmake_build, require_clang, run_checked
 
 SANITIZERS = "-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all"
 ASAN_ENV = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=1")
@@ -70,6 +70,50 @@ def test_cpp_core_tests_under_undefined_sanitizer(workdir):
     _build(ROOT / "tests" / "cpp", workdir / "cpptests_ubsan", f"-DCMAKE_CXX_FLAGS={flags}")
     out = _run([str(workdir / "cpptests_ubsan" / "test_core")])
     assert "0 failed" in out, out
+
+
+# ---- ASan + UBSan and TSan builds of the C++ tests -------------------------------------
+# The allocation counter of test_core.cpp interposes malloc, which ASan and TSan interpose
+# themselves: these builds define FWFS_TEST_NO_ALLOCATION_COUNTER and run the same code
+# with the counts not measured (the plain and UBSan builds above check them).
+
+def test_cpp_core_tests_under_address_and_undefined_sanitizers(workdir):
+    """Every C++ core test (sensors, NOPE, mirror, MVM, PCuReD, the pipeline with refused
+    frames and swaps, the concurrency tests) under ASan + UBSan: no out-of-bounds
+    access, use after free, leak or undefined behaviour. -O1 keeps the build short."""
+    build = workdir / "cpptests_asan"
+    _build(ROOT / "tests" / "cpp", build, f"-DCMAKE_CXX_FLAGS={SANITIZERS} -DFWFS_TEST_NO_ALLOCATION_COUNTER",
+           "-DCMAKE_CXX_FLAGS_DEBUG=-O1 -g1", build_type="Debug", targets=["test_core"])
+    res = subprocess.run([str(build / "test_core")], capture_output=True, text=True, timeout=600, env=ASAN_ENV)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "allocation counting off" in res.stdout and "sanitizers: address" in res.stdout, res.stdout
+    assert res.stdout.rstrip().endswith(" 0 failed") and "FAIL" not in res.stdout, res.stdout
+
+
+# TSan and FFTW: libfftw3 is not instrumented, so TSan sees none of its own memory
+# accesses (no report can come from inside FFTW, and none is suppressed); what it does see
+# are the core's accesses around FFTW calls and the synchronisation the core relies on
+# (the planner mutex in fft.hpp, the pipeline's atomic pointer exchange, the telemetry
+# ring's acquire/release indices, thread start and join). No suppression file is needed:
+# the run below reports nothing, and any report fails it (halt_on_error).
+TSAN_ENV = dict(os.environ, TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1")
+
+
+def test_cpp_concurrency_tests_under_thread_sanitizer(workdir):
+    """The concurrency tests (`test_core concurrency`: a calibration swapped from another
+    thread while frames are processed, the telemetry ring drained by another thread, one
+    FFTW plan executed from 4 threads, 4 sensors planned concurrently) under TSan (clang-14):
+    no data race, no lock-order inversion."""
+    clang = require_clang("tsan")
+    build = workdir / "cpptests_tsan"
+    _build(ROOT / "tests" / "cpp", build, f"-DCMAKE_CXX_COMPILER={clang}",
+           "-DCMAKE_CXX_FLAGS=-fsanitize=thread -DFWFS_TEST_NO_ALLOCATION_COUNTER",
+           "-DCMAKE_CXX_FLAGS_DEBUG=-O1 -g", build_type="Debug", targets=["test_core"])
+    res = subprocess.run([str(build / "test_core"), "concurrency"], capture_output=True, text=True, timeout=600,
+                         env=TSAN_ENV)
+    assert res.returncode == 0 and "ThreadSanitizer" not in res.stderr, res.stdout + res.stderr
+    assert "sanitizers: thread" in res.stdout, res.stdout
+    assert res.stdout.rstrip().endswith("4 passed, 0 failed"), res.stdout
 
 
 # ---- the C API --------------------------------------------------------------------------

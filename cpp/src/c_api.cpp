@@ -21,6 +21,7 @@
 #include <initializer_list>
 #include <memory>
 #include <new>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -87,6 +88,23 @@ bool null_argument(const char* where, const void* p, const char* name) noexcept 
   return true;
 }
 
+// Builds what a loaded calibration describes (a Pipeline or PipelineStages); a
+// calibration the pipeline refuses (std::invalid_argument naming the field: a pupil
+// without light, pupil images that overlap; std::runtime_error: a mirror whose fit cannot
+// be factorised, ...) or that needs more memory than there is is reported with the
+// file's name (should that message itself not fit in memory, guarded() reports "out of
+// memory").
+template <class Built>
+std::unique_ptr<Built> build(const char* path, const fwfs::Calibration<float>& cal) {
+  try {
+    return std::make_unique<Built>(cal);
+  } catch (const std::bad_alloc&) {
+    throw std::runtime_error(std::string("calibration file '") + path + "': out of memory building the pipeline");
+  } catch (const std::exception& e) {
+    throw std::runtime_error(std::string("calibration file '") + path + "': refused by the pipeline: " + e.what());
+  }
+}
+
 // "%.17g" of a double, for messages.
 struct Number {
   char text[32];
@@ -116,7 +134,7 @@ fwfs_pipeline* fwfs_pipeline_load(const char* path) {
   return guarded(where, static_cast<fwfs_pipeline*>(nullptr), [&]() -> fwfs_pipeline* {
     const auto cal = fwfs::load_calibration<float>(path);
     auto p = std::make_unique<fwfs_pipeline>();
-    p->pipeline = std::make_unique<fwfs::Pipeline<float>>(cal);
+    p->pipeline = build<fwfs::Pipeline<float>>(path, cal);
     if (p->pipeline->frame_size() > static_cast<std::size_t>(INT_MAX)) {
       set_error({where, ": ", path, ": the frame (N*N values) is too large for the C API's int sizes"});
       return nullptr;
@@ -197,7 +215,7 @@ int fwfs_pipeline_reload(fwfs_pipeline* p, const char* path) {
   static const char where[] = "fwfs_pipeline_reload";
   if (null_argument(where, p, "pipeline") || null_argument(where, path, "path")) return FWFS_ERROR_ARGUMENT;
   return guarded(where, -1, [&] {
-    auto stages = std::make_unique<fwfs::PipelineStages<float>>(fwfs::load_calibration<float>(path));
+    auto stages = build<fwfs::PipelineStages<float>>(path, fwfs::load_calibration<float>(path));
     const auto& run = *p->pipeline;
     if (stages->frame_size() != run.frame_size() || stages->actuators() != run.actuators()) {
       const std::string got = std::to_string(stages->frame_size()) + " pixels and " +

@@ -20,6 +20,12 @@
 #include <thread>
 #include <vector>
 
+// The allocation counter interposes the C library's allocation functions, which the
+// address and thread sanitizers interpose themselves: a build for them defines
+// FWFS_TEST_NO_ALLOCATION_COUNTER, runs the same code and reports the counts as not
+// measured (the count checks are then left to the plain and UBSan builds).
+#ifndef FWFS_TEST_NO_ALLOCATION_COUNTER
+constexpr bool kCounting = true;
 extern "C" {
 void* __libc_malloc(std::size_t);
 void* __libc_calloc(std::size_t, std::size_t);
@@ -64,6 +70,13 @@ int posix_memalign(void** p, std::size_t al, std::size_t n) {
   return *p ? 0 : ENOMEM;
 }
 }
+#else
+constexpr bool kCounting = false;
+namespace {
+std::atomic<long> g_allocations{0};
+std::atomic<bool> g_counting{false};
+}  // namespace
+#endif
 
 namespace {
 
@@ -73,6 +86,8 @@ void check(bool ok, const char* what) {
   (ok ? g_passed : g_failed)++;
 }
 
+// The allocations f makes (0 when the counter is not built in: the checks below then
+// test everything but the count).
 long allocations_during(const std::function<void()>& f) {
   g_allocations = 0;
   g_counting = true;
@@ -360,7 +375,59 @@ void pipeline_swap_from_another_thread() {
   check(bad == 0 && offered == 8 && collected == 8, "calibrations swapped from another thread while frames are processed");
 }
 
+// A loop thread processes frames while a reader thread drains the telemetry ring: every
+// record is read once, in frame order, with the status and commands the loop returned,
+// and records read + dropped = frames
+void telemetry_drained_from_another_thread() {
+  auto cal = small_calibration<float>(fwfs::SeedKind::MvmSlopes, 5, 1);
+  cal.options.telemetry = 16;
+  fwfs::Pipeline<float> p(cal);
+  const std::size_t nn = p.frame_size(), na = static_cast<std::size_t>(p.actuators());
+  std::vector<float> frame(nn), zero(nn, 0.f);
+  const_cast<fwfs::Sensor<float>&>(p.stages().sensor()).intensity(zero.data(), frame.data());
+  const int frames = 400;
+  std::vector<std::vector<float>> sent(frames, std::vector<float>(na));
+  std::vector<int> statuses(frames);
+  // what the reader saw, compared with what the loop returned once both are done
+  std::vector<fwfs::TelemetryRecord> got;
+  std::vector<std::vector<float>> got_commands;
+  got.reserve(frames), got_commands.reserve(frames);
+  std::atomic<bool> done{false};
+  std::thread reader([&] {
+    fwfs::TelemetryRecord r;
+    std::vector<float> c(na);
+    for (;;) {
+      const bool finished = done.load(std::memory_order_acquire);
+      while (p.telemetry().pop(r, c.data(), nullptr)) got.push_back(r), got_commands.push_back(c);
+      if (finished) break;
+      std::this_thread::yield();
+    }
+  });
+  for (int k = 0; k < frames; ++k) {
+    std::vector<float> f = frame;
+    if (k % 9 == 4) f[nn / 2 + 5] = std::numeric_limits<float>::quiet_NaN();  // refused frames too
+    f[(static_cast<std::size_t>(k) * 7) % nn] *= 1.5f;
+    statuses[k] = static_cast<int>(p.process(f.data(), sent[k].data()));
+  }
+  done.store(true, std::memory_order_release);
+  reader.join();
+  long wrong = 0;
+  for (std::size_t i = 0; i < got.size(); ++i) {
+    const auto k = static_cast<std::size_t>(got[i].frame);
+    wrong += (k >= static_cast<std::size_t>(frames) || (i && got[i].frame <= got[i - 1].frame) ||
+              got[i].status != statuses[k] || got_commands[i] != sent[k]) ? 1 : 0;
+  }
+  const long read = static_cast<long>(got.size()), dropped = static_cast<long>(p.telemetry().dropped());
+  std::printf("  %d frames: %ld records drained by another thread, %ld dropped\n", frames, read, dropped);
+  check(wrong == 0 && read + dropped == frames && read > 0,
+        "telemetry drained from another thread: every record once, in order, as the loop wrote it");
+}
+
 void counter_sees_allocations() {
+  if (!kCounting) {
+    std::printf("  allocation counting off (FWFS_TEST_NO_ALLOCATION_COUNTER): counts are not measured\n");
+    return;
+  }
   const long count = allocations_during([] {
     std::vector<double> v(1000, 1.0);
     void* volatile p = fwfs::detail::fftw<float>::malloc(64);
@@ -433,7 +500,39 @@ void concurrent_planning() {
 
 }  // namespace
 
-int main() {
+// Which sanitizers the build has (the pytest drivers check that the run they ask for is
+// the one they get)
+#if defined(__has_feature)
+#define FWFS_TEST_HAS(x) __has_feature(x)
+#else
+#define FWFS_TEST_HAS(x) 0
+#endif
+constexpr const char* kSanitizers =
+#if defined(__SANITIZE_THREAD__) || FWFS_TEST_HAS(thread_sanitizer)
+    " thread"
+#endif
+#if defined(__SANITIZE_ADDRESS__) || FWFS_TEST_HAS(address_sanitizer)
+    " address"
+#endif
+    "";
+
+// The tests of concurrent use (run alone under TSan: `test_core concurrency`).
+void concurrency_tests() {
+  pipeline_swap_from_another_thread();
+  telemetry_drained_from_another_thread();
+  shared_plan_from_threads();
+  concurrent_planning();
+}
+
+int main(int argc, char** argv) {
+  if (argc > 1 && std::string(argv[1]) == "concurrency") {
+    std::printf("sanitizers:%s\n", kSanitizers);
+    concurrency_tests();
+    std::printf("%d passed, %d failed\n", g_passed, g_failed);
+    return g_failed == 0 ? 0 : 1;
+  }
+  std::printf("allocation counting %s\n", kCounting ? "on" : "off");
+  std::printf("sanitizers:%s\n", kSanitizers);
   counter_sees_allocations();
   no_allocation<float>("no allocation after construction, float", 1);
   no_allocation<double>("no allocation after construction, double", 1);
@@ -448,9 +547,7 @@ int main() {
   mirror_and_mvm_no_allocation();
   pipeline_no_allocation<float>();
   pipeline_no_allocation<double>();
-  pipeline_swap_from_another_thread();
-  shared_plan_from_threads();
-  concurrent_planning();
+  concurrency_tests();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);
   return g_failed == 0 ? 0 : 1;
 }

@@ -60,6 +60,13 @@ namespace calibration_detail {
 
 inline constexpr long long fits_block = 2880;  // FITS record [bytes]
 inline constexpr int max_grid = 65536, max_subapertures = 46339;
+// Bounds on what a file may ask the loader to allocate or run, so that a damaged count
+// is refused rather than obeyed: NOPE iterations per frame (a real-time frame runs a
+// handful; 10^4 already take tens of ms at the smallest grids, far beyond any loop's
+// frame), FFTW threads per transform, and the telemetry ring's memory (1 GiB: at the
+// ELT's 160^2 frames and 4453 actuators still 8900 records with frames, 58000 without).
+inline constexpr long long max_iterations = 10000, max_fft_threads = 1024;
+inline constexpr long long max_telemetry_bytes = 1LL << 30;
 
 // Comments of the primary header's keywords (identical to the Python writer's).
 struct KeyDoc {
@@ -364,6 +371,16 @@ class Reader {
     int st = 0;
     if (fits_read_key(file_.f, TDOUBLE, key, &x, nullptr, &st))
       fail(where(current_) + ": keyword " + key + ": expected a real number, got " + v);
+    if (!std::isfinite(x))  // 1E999 and the like overflow to inf
+      fail(where(current_) + ": keyword " + key + ": expected a finite number, got " + v);
+    return x;
+  }
+
+  /// A real keyword that must satisfy `ok`; `expected` says what it must be.
+  template <class Ok>
+  double real(const char* key, Ok ok, const char* expected) {
+    const double x = real(key);
+    if (!ok(x)) fail(where(current_) + ": keyword " + key + ": expected " + expected + ", got " + real_text(x));
     return x;
   }
 
@@ -427,6 +444,13 @@ class Reader {
     int anynul = 0;
     if (fits_read_img(file_.f, fits_type<E>::datatype, 1, count, nullptr, out.data(), &anynul, &st))
       fail("HDU " + hdu + ": cannot read its data: " + cfitsio_message(st));
+    if constexpr (std::is_floating_point_v<E>) {
+      // a value that does not fit E (a float64 > 3.4e38 read as float32) reads as inf
+      for (std::size_t i = 0; i < out.size(); ++i)
+        if (!std::isfinite(out[i]))
+          fail("HDU " + hdu + ": value " + std::to_string(i) + " (0-based, C order) is not finite (NaN or inf, or " +
+               "too large for " + (std::is_same_v<E, float> ? "float32" : "float64") + "); expected finite values");
+    }
     return out;
   }
 
@@ -731,7 +755,10 @@ Calibration<T> load_calibration(const std::string& path) {
   const std::string influence = r.choice("INFLUENC", {"bilinear", "gaussian"});
   cal.mirror.influence = influence == "gaussian" ? Influence::Gaussian : Influence::Bilinear;
   cal.mirror.coupling = r.real("COUPLING");
-  cal.mirror.regularisation = r.real("MIRREG");
+  if (cal.mirror.influence == Influence::Gaussian && !(cal.mirror.coupling > 0 && cal.mirror.coupling < 1))
+    r.fail("primary header: keyword COUPLING: expected a value in (0, 1) for the gaussian influence, got " +
+           real_text(cal.mirror.coupling));
+  cal.mirror.regularisation = r.real("MIRREG", [](double x) { return x >= 0; }, "a value >= 0");
   long long rows = 0, cols = 0, ntx = 0, nty = 0, siglen = 0;
   if (pcured) {
     rows = r.integer("BOXROWS", 1);
@@ -748,21 +775,33 @@ Calibration<T> load_calibration(const std::string& path) {
              " values, got " + std::to_string(siglen));
   }
   auto& o = cal.options;
-  constexpr long long int_min = std::numeric_limits<int>::min(), int_max = std::numeric_limits<int>::max();
-  o.iterations = static_cast<int>(r.integer("ITERS", int_min, int_max));
+  constexpr long long int_max = std::numeric_limits<int>::max();
+  // the ranges fwfs::Pipeline accepts, checked here so that the message names the keyword
+  const auto non_negative = [](double x) { return x >= 0; };
+  o.iterations = static_cast<int>(r.integer("ITERS", 0, max_iterations));
   o.alpha = r.real("ALPHA");
-  o.prior = r.real("PRIOR");
-  o.gain = r.real("GAIN");
-  o.leak = r.real("LEAK");
-  o.clip = r.real("CLIP");
-  o.saturation = r.real("SATURATE");
-  o.max_saturated = r.real("MAXSAT");
-  o.telemetry = static_cast<int>(r.integer("TELEMTRY", int_min, int_max));
+  o.prior = r.real("PRIOR", non_negative, "a weight >= 0");
+  o.gain = r.real("GAIN", non_negative, "a gain >= 0");
+  o.leak = r.real("LEAK", [](double x) { return x >= 0 && x <= 1; }, "a leak in [0, 1]");
+  o.clip = r.real("CLIP", non_negative, "a stroke >= 0 (0: no clipping)");
+  o.saturation = r.real("SATURATE", non_negative, "a level >= 0 (0: none)");
+  o.max_saturated = r.real("MAXSAT", [](double x) { return x >= 0 && x <= 1; }, "a fraction in [0, 1]");
+  o.telemetry = static_cast<int>(r.integer("TELEMTRY", 1, int_max));
   o.telemetry_frames = r.logical("TELFRAME");
-  o.lock_factor = r.real("LOCKFAC");
-  o.lock_frames = static_cast<int>(r.integer("LOCKFRM", int_min, int_max));
-  o.lock_memory = static_cast<int>(r.integer("LOCKMEM", int_min, int_max));
-  cal.fft.threads = static_cast<int>(r.integer("FFTTHRDS", 1, std::numeric_limits<int>::max()));
+  {
+    // the ring is allocated when the pipeline is built: bound it, so that a damaged
+    // count cannot ask for more memory than the machine has
+    const long long per_record = (nact + (o.telemetry_frames ? n * n : 0)) * 4 + 128;
+    if (o.telemetry > max_telemetry_bytes / per_record)
+      r.fail("primary header: keyword TELEMTRY: " + std::to_string(o.telemetry) + " records of " +
+             std::to_string(per_record) + " bytes exceed the telemetry ring's limit of " +
+             std::to_string(max_telemetry_bytes >> 20) + " MiB; expected at most " +
+             std::to_string(max_telemetry_bytes / per_record) + " records");
+  }
+  o.lock_factor = r.real("LOCKFAC", [](double x) { return x == 0 || x > 1; }, "0 (off) or a factor > 1");
+  o.lock_frames = static_cast<int>(r.integer("LOCKFRM", 1, int_max));
+  o.lock_memory = static_cast<int>(r.integer("LOCKMEM", 1, int_max));
+  cal.fft.threads = static_cast<int>(r.integer("FFTTHRDS", 1, max_fft_threads));
   const std::string planner = r.choice("FFTPLAN", {"estimate", "measure", "patient", "exhaustive"});
   cal.fft.planner = planner == "estimate"  ? Planner::Estimate
                     : planner == "measure" ? Planner::Measure
