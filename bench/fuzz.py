@@ -67,7 +67,10 @@ def run(build_dir: Path, target: str, seeds: Path, work: Path, *limits: str, tim
         "seconds": time.monotonic() - start,
         "seed_inputs": len(list(seed_dir.iterdir())), "corpus": len(list(corpus.iterdir())),
         "coverage": int(cov[-1]) if cov else 0,
-        "crashes": sorted(p.name for p in crashes.iterdir()),
+        # libFuzzer's artifacts: crash-, leak-, timeout-, oom- inputs fail; slow-unit- inputs
+        # (over 10 s, e.g. on a loaded machine) are reported but are not failures
+        "crashes": sorted(p.name for p in crashes.iterdir() if not p.name.startswith("slow-unit-")),
+        "slow_units": sorted(p.name for p in crashes.iterdir() if p.name.startswith("slow-unit-")),
     }
 
 
@@ -86,11 +89,11 @@ def main(argv=None):
         if r["crashes"] or r["returncode"]:
             print(r["output"][-4000:], file=sys.stderr)
     print(f"\nlibFuzzer, ASan + UBSan, {args.seconds} s per target ({os.cpu_count()} cores, one fuzzing process)\n")
-    print("| target | executions | executions/s | seed inputs | corpus after | coverage (cov) | crashes |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| target | executions | executions/s | seed inputs | corpus after | coverage (cov) | crashes | slow units |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| fuzz_{r['target']} | {r['executions']} | {r['executions'] / max(r['seconds'], 1e-9):.0f} | "
-              f"{r['seed_inputs']} | {r['corpus']} | {r['coverage']} | {len(r['crashes'])} |")
+              f"{r['seed_inputs']} | {r['corpus']} | {r['coverage']} | {len(r['crashes'])} | {len(r['slow_units'])} |")
     return 1 if any(r["crashes"] or r["returncode"] for r in rows) else 0
 
 

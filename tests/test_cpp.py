@@ -5,9 +5,11 @@ C++ example (find_package, and add_subdirectory), the C API test program
 (tests/cpp/test_c_api.c, a project with LANGUAGES C only) on inputs written by
 fwfs_rt.Pipeline, the library's exported symbols, and the RTC example on shared memory
 (examples/rtc: rtc_loop fed by producer.py's closed loop). The C++ tests (no allocation
-after construction, one plan from several threads, concurrent planning) build with
--Werror and pass, also under UBSan; the C++ example, and the C API test with the RTC
-example from one add_subdirectory build, under ASan + UBSan."""
+after construction, one plan from several threads, concurrent planning, a calibration
+swap and the telemetry drain from other threads) build with -Werror and pass, also under
+UBSan, under ASan + UBSan (without the allocation counter) and, the concurrency tests,
+under TSan (clang-14); the C++ example, and the C API test with the RTC example from one
+add_subdirectory build, under ASan + UBSan."""
 
 import os
 import platform

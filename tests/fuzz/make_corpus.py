@@ -76,7 +76,7 @@ def _regressions(data: bytes):
 
     # a NaN pupil pixel passed the loader; the pipeline refused it without naming the file.
     # MIRREG = 0: the mirror fit's normal matrix cannot be factorised, refused by the
-    # pipeline without naming the file. TELEMTRY = 2^31 - 1: a 170 GB telemetry ring.
+    # pipeline without naming the file. TELEMTRY = 2^31 - 1: a telemetry ring of hundreds of GB.
     return {"regress_nan_pupil": edited(nan_pupil), "regress_mirreg_zero": edited(no_mirror_regularisation),
             "regress_telemetry_huge": edited(huge_telemetry)}
 
