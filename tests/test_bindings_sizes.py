@@ -90,6 +90,7 @@ def _objects():
         o["Pipeline" + suf] = fwfs_rt.Pipeline(sensor, fwfs_rt.FriedDM(D, pupil), iterations=ITER,
                                                dtype=np.dtype(t).name)._core
         o["Fft" + suf] = getattr(_core, "Fft" + suf)(N)
+        o["FftwBest" + suf] = getattr(_core, "FftwBest" + suf)(N, "estimate")
         o["_sensor" + suf], o["_dm" + suf] = sensor, dm
     pc = PCuReD(o["_sensorF32"], fwfs_rt.FriedDM(D, pupil), taps="derived")
     o["_pcured_args"] = (pc.n, [int(v) for v in pc._valid.ravel()], [int(v) for v in pc._grid_index],
@@ -186,6 +187,11 @@ def _specs(o):
             "last_record": Spec([]),
             "set_controller": Spec([0.3, 0.0, 0.0]),
             "drain_telemetry": Spec([-1]),
+            "time_frames": Spec([A("frames", (2, N, N), t, free=(0,))]),
+        }
+        specs["FftwBest" + suf] = {
+            "__init__": Spec([N, "estimate"], kind="init"),
+            "time_calls": Spec([Count("calls"), 1, 1]),
         }
         specs["Fft" + suf] = {
             "__init__": Spec([N], kind="init"),

@@ -565,8 +565,10 @@ void bind_fftw_reference(py::module_& m, const char* name) {
   using F = fwfs::FftwReference<T>;
   py::class_<F>(m, name, "FFTW's unrestricted in-place N x N plan pair (the benchmarks' floor; may allocate).")
       .def(py::init([](int n, const std::string& planner) {
+             if (n < 1 || n > 1 << 14) throw std::invalid_argument("n: must be in [1, 16384]");
+             const auto plan = planner_from(planner);
              py::gil_scoped_release release;
-             return new F(n, planner_from(planner));
+             return new F(n, plan);
            }),
            py::arg("n"), py::arg("planner") = "measure")
       .def_property_readonly("description", &F::description)
@@ -733,16 +735,17 @@ void bind_pipeline(py::module_& m, const char* name) {
            py::arg("frame"), py::arg("calls"),
            "Per-call wall time [ns] of process(frame), timed in C++ (the integrator runs: reset after).")
       .def("time_frames",
-           [](P& p, const py::array_t<T, py::array::c_style | py::array::forcecast>& frames) {
+           [](P& p, const py::handle& frames) {
              // the latency harness (fwfs_rt.latency): each frame processed in turn, timed in C++
              const auto n = static_cast<py::ssize_t>(p.stages().n());
-             if (frames.ndim() != 3 || frames.shape(1) != n || frames.shape(2) != n || frames.shape(0) < 1)
-               throw std::invalid_argument("frames: expected an array of shape (count >= 1, " + std::to_string(n) +
-                                           ", " + std::to_string(n) + ")");
-             const auto count = frames.shape(0);
+             py::ssize_t count = 1;  // the frame count is the argument's own (>= 1); the rest is checked
+             if (py::isinstance<py::array>(frames)) {
+               const auto a = py::reinterpret_borrow<py::array>(frames);
+               if (a.ndim() == 3 && a.shape(0) >= 1) count = a.shape(0);
+             }
+             const T* f = checked<T>(frames, {count, n, n}, "frames");
              std::vector<T> out(static_cast<std::size_t>(p.actuators()));
              std::vector<std::int64_t> ns(static_cast<std::size_t>(count) * (fwfs::kStages + 1));
-             const T* f = frames.data();
              {
                py::gil_scoped_release release;
                for (py::ssize_t k = 0; k < count; ++k) {

@@ -11,6 +11,7 @@ __all__ = ["real_array", "out_array", "integer", "real_number"]
 
 
 MAX_ITERATIONS = 100_000   # NOPE's iteration cap (fwfs::kMaxNopeIterations): bounds its buffers
+MAX_PIPELINE_ITERATIONS = 10_000   # NOPE iterations per real-time frame: the calibration file's ITERS bound
 
 
 def integer(name: str, value, minimum: int | None = None, maximum: int | None = None) -> int:

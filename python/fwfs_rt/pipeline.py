@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._checks import MAX_ITERATIONS, integer, real_array, real_number
+from ._checks import MAX_PIPELINE_ITERATIONS, integer, real_array, real_number
 from .masks import MaskSet
 from .mirror import FriedDM
 from .reconstructors import DEFAULT_PRIOR, MVM, PCuReD
@@ -121,7 +121,7 @@ class Pipeline:
                 raise ValueError(f"bad_pixels: expected a boolean ({N}, {N}) map, got {b.shape} {b.dtype}")
             bad = b.astype(bool)
         options = dict(
-            iterations=integer("iterations", iterations, minimum=0, maximum=MAX_ITERATIONS),
+            iterations=integer("iterations", iterations, minimum=0, maximum=MAX_PIPELINE_ITERATIONS),
             alpha=real_number("alpha", alpha, minimum=3.0),
             prior=real_number("prior", prior, minimum=0.0),
             gain=real_number("gain", gain, minimum=0.0),

@@ -65,7 +65,7 @@ inline constexpr int max_grid = 65536, max_subapertures = 46339;
 // handful; 10^4 already take tens of ms at the smallest grids, far beyond any loop's
 // frame), FFTW threads per transform, and the telemetry ring's memory (1 GiB: at the
 // ELT's 160^2 frames and 4453 actuators still 8900 records with frames, 58000 without).
-inline constexpr long long max_iterations = 10000, max_fft_threads = 1024;
+inline constexpr long long max_iterations = 10000, max_fft_threads = 1024;  // ITERS: as Python's MAX_PIPELINE_ITERATIONS
 inline constexpr long long max_telemetry_bytes = 1LL << 30;
 
 // Comments of the primary header's keywords (identical to the Python writer's).
