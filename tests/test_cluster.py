@@ -5,8 +5,12 @@ nothing is allowed to differ, not even rounding); the command line runs on an ex
 cluster by its address."""
 
 import csv
+import json
 import functools
 import math
+import pickle
+import subprocess
+import sys
 
 import pytest
 
@@ -30,9 +34,27 @@ def cluster():
 CONFIG = quick_config(bands=("R",), r0s=(0.097,), seeds=(1,), workers=1)
 
 
+def in_fresh_interpreter(code: str, directory):
+    """What `code` (which assigns ``result``) gives in a fresh interpreter (pickled back).
+
+    The in-process references run there, not in this process: FFTW reuses the wisdom of
+    any plan measured earlier in a process for the same sizes, even for an estimated
+    plan, and a different plan rounds differently (measured: 1 ulp after this suite's
+    other tests). The simulator's and the studies' plans are estimated, so fresh
+    processes -- this one's reference and the cluster's workers -- agree exactly."""
+    path = directory / "result.pkl"
+    script = code + f"\nimport pickle\nwith open({str(path)!r}, 'wb') as f:\n    pickle.dump(result, f)\n"
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
 @pytest.fixture(scope="module")
-def in_process():
-    return run_e2e(CONFIG)
+def in_process(tmp_path_factory):
+    return in_fresh_interpreter("from fwfs_rt.sim.e2e import quick_config, run_e2e\n"
+                                "result = run_e2e(quick_config(bands=('R',), r0s=(0.097,), seeds=(1,), workers=1))",
+                                tmp_path_factory.mktemp("e2e"))
 
 
 def _content(runs):
@@ -48,7 +70,9 @@ def _content(runs):
 
 def test_e2e_on_a_local_cluster_equals_in_process(cluster, in_process):
     on_cluster = run_e2e(CONFIG, scheduler=cluster)
-    assert len(in_process.runs) == 5 and len(in_process.tuning_runs) > 10
+    # one table run per reconstructor of the table (one band, r0 and seed), tuning runs besides
+    assert {r["reconstructor"] for r in in_process.runs} >= set(CONFIG.reconstructors)
+    assert len(in_process.tuning_runs) > 10
     assert _content(on_cluster.runs) == _content(in_process.runs)        # exact, in order
     assert _content(on_cluster.tuning_runs) == _content(in_process.tuning_runs)
     assert on_cluster.tuned == in_process.tuned and on_cluster.gain_per_r0 == in_process.gain_per_r0
@@ -98,35 +122,31 @@ def test_sweep_bad_input():
     assert e.value.code == 2
 
 
-def test_sd_factor_on_a_local_cluster_equals_in_process(cluster):
-    # the in-process reference runs in a fresh interpreter: FFTW reuses the wisdom of any
-    # plan measured earlier in a process for the same sizes, even for estimated plans,
-    # and a different plan rounds differently (measured: 1 ulp after this suite's other
-    # tests); the study's own plans are estimated, so fresh processes agree exactly
-    import json
-    import subprocess
-    import sys
-
+def test_sd_factor_on_a_local_cluster_equals_in_process(cluster, tmp_path):
     from fwfs_rt.studies import sd_factor as sd
 
     kw = dict(N=48, D=12, names=["pyramid", "iquad"], modulations=(2.0,))
-    code = ("import json; from fwfs_rt.studies import sd_factor as sd; "
-            f"print(json.dumps(sd.sd_factor(workers=1, **{kw!r}).rows))")
-    here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                          timeout=600).stdout.strip()
-    there = json.dumps(sd.sd_factor(scheduler=cluster, **kw).rows)
-    assert there == here       # bit for bit: JSON writes every float exactly (nan as NaN)
+    here = in_fresh_interpreter(f"from fwfs_rt.studies import sd_factor as sd\nresult = sd.sd_factor(workers=1, **{kw!r}).rows",
+                                tmp_path)
+    there = sd.sd_factor(scheduler=cluster, **kw).rows
+    # bit for bit (JSON writes every float exactly, nan as NaN)
+    assert json.dumps(there) == json.dumps(here)
 
 
-def test_fault_table_on_a_local_cluster_equals_in_process(cluster):
-    from fwfs_rt.sim.faults import Fault, fault_table
-    from fwfs_rt.sim.loop import LoopConfig, LoopSystem, Telescope
+def test_fault_table_on_a_local_cluster_equals_in_process(cluster, tmp_path):
+    from fwfs_rt.sim.faults import fault_table
 
-    system = LoopSystem(Telescope(diameter=4.0, subapertures=8, os=4))
-    cfg = LoopConfig(r0=0.157, steps=150, settle=50, seed=1, supervise=True)
-    faults = (Fault("nan", 60, 10, region=(0, 16, 0, 16)), Fault("dead", 60, 0, count=5))
-    kw = dict(reconstructors=("mvm", "mvm+nope"), faults=faults, config=cfg)
-    here = fault_table(system, **kw)
+    # the same set-up here (for the cluster's run) and in the fresh interpreter
+    setup = ("from fwfs_rt.sim.faults import Fault, fault_table\n"
+             "from fwfs_rt.sim.loop import LoopConfig, LoopSystem, Telescope\n"
+             "system = LoopSystem(Telescope(diameter=4.0, subapertures=8, os=4))\n"
+             "cfg = LoopConfig(r0=0.157, steps=150, settle=50, seed=1, supervise=True)\n"
+             "faults = (Fault('nan', 60, 10, region=(0, 16, 0, 16)), Fault('dead', 60, 0, count=5))\n"
+             "kw = dict(reconstructors=('mvm', 'mvm+nope'), faults=faults, config=cfg)\n")
+    here = in_fresh_interpreter(setup + "result = fault_table(system, **kw)", tmp_path)
+    namespace = {}
+    exec(setup, namespace)      # noqa: S102 -- the literal above
+    system, kw = namespace["system"], namespace["kw"]
     with Sweep(scheduler=cluster) as sweep:
         there = fault_table(system, sweep=sweep, **kw)
     assert here["rows"] == there["rows"] and len(here["rows"]) == 4

@@ -318,6 +318,9 @@ def _add_faults(subparsers) -> None:
                    help="the pipeline's loss-of-lock detection factor (default: off)")
     p.add_argument("--no-supervisor", action="store_true",
                    help="without the supervisor (stuck-pixel map, recalibration when degraded)")
+    p.add_argument("--calibration", choices=("instrument", "model"), default="instrument",
+                   help="the MVM's calibration: push-pull frames of the truth sensor, or the detector "
+                        "model (default: %(default)s; the README's table: model)")
     _add_cluster(p)
     _add_output(p)
     p.set_defaults(func=_cmd_faults, parser=p)
@@ -345,7 +348,7 @@ def _cmd_faults(args, parser) -> int:
                          saturation=10 * bright, max_saturated=0.02,
                          lock_factor=None if args.lock_factor is None else
                          real_number("--lock-factor", args.lock_factor, minimum=1.0, strict_minimum=True),
-                         supervise=not args.no_supervisor)
+                         supervise=not args.no_supervisor, calibration=args.calibration)
     except ValueError as e:
         parser.error(str(e))
     faults = tuple(replace(f, value=20 * bright) if f.kind == "saturate" else f for f in DEFAULT_FAULTS)

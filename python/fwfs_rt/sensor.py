@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _core
 from ._checks import integer, out_array, real_array
-from ._extras import require
+from ._extras import available, require
 from .masks import MaskSet, custom
 
 __all__ = ["Sensor", "SensorImages"]
@@ -113,7 +113,8 @@ class Sensor:
             self._core = cls(self._pupil, mask_set.fft_order(), list(mask_set.weights), pw,
                              threads, planner, wisdom_file or "", bool(prune))
         elif backend == "taichi":
-            require("taichi", "taichi", "Sensor(backend='taichi') (the Taichi prototype)")
+            if not available("taichi"):   # taichi itself is imported quietly by taichi_kernels
+                require("taichi", "taichi", "Sensor(backend='taichi') (the Taichi prototype)")
             from taichi_kernels.sensor import TaichiSensorCore
 
             self._core = TaichiSensorCore(self._pupil, mask_set.fft_order(), mask_set.weights, pw,

@@ -72,7 +72,7 @@ class OversampledNope(Reconstructor):
         if not isinstance(ms, MaskSet) or ms.N != self.m * N:
             raise ValueError(f"masks: expected a factory masks(N, D) -> MaskSet or a MaskSet on the "
                              f"{self.m * N} x {self.m * N} fine grid")
-        self.fine_sensor = Sensor(fine, ms, dtype="float64")
+        self.fine_sensor = Sensor(fine, ms, dtype="float64", planner=self.sensor.planner)
         self.fine_dm = FriedDM(D, fine, active=self.dm.active)
         self._core = _core.CommandNopeF64(self.fine_dm._core, self.fine_sensor._core, self.m, self.prior,
                                           self.iterations, self.alpha)

@@ -214,11 +214,17 @@ class LoopSystem:
     its default parameters); default the 4-sided unmodulated pyramid of the paper.
     PCuReD needs a sensor with separated pupil images; the MVM and NOPE take any.
     mvm_signal: the MVM's signal, ``"full-frame"`` or ``"slopes"`` (pupils-only slopes,
-    separated-image sensors: a third of the full-frame matrix at the ELT scale)."""
+    separated-image sensors: a third of the full-frame matrix at the ELT scale). planner:
+    the FFTW planning of every sensor of the system (the model, the truth, the pipelines
+    and the fine model built from them); the default ``"estimate"`` fixes the plans by the
+    sizes alone, so that a loop is the same bit for bit in every process and a sweep's
+    results do not depend on where its loops ran (``"measure"`` plans are chosen by
+    timing, and two plans may round differently)."""
 
     def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid",
-                 mvm_signal: str = "full-frame", threads: int = 1):
+                 mvm_signal: str = "full-frame", threads: int = 1, planner: str = "estimate"):
         self.telescope = tel = telescope or Telescope()
+        self.planner = planner
         n, N, os = tel.subapertures, tel.N, tel.os
         names = sorted(masks_mod.catalogue(N, n))
         if sensor not in names:
@@ -230,9 +236,9 @@ class LoopSystem:
         self.mvm_signal = mvm_signal
         self.masks = _pyramid if sensor == "pyramid" else _from_catalogue(sensor)
         pupil = disc_pupil(N, n)
-        self.model = Sensor(pupil, self.masks(N, n), dtype="float64", threads=threads)
+        self.model = Sensor(pupil, self.masks(N, n), dtype="float64", threads=threads, planner=planner)
         self.dm = FriedDM(n, pupil)
-        self.truth = TruthSensor(self.masks, N, n, os=os, threads=threads)
+        self.truth = TruthSensor(self.masks, N, n, os=os, threads=threads, planner=planner)
         self.fine_pupil = self.truth.fine_pupil
         self.dm_fine = FriedDM(n, self.fine_pupil, active=self.dm.active)   # the same actuators
         self.pixel_scale = tel.diameter / (os * n)                          # [m / fine pixel]

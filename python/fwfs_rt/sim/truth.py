@@ -37,19 +37,20 @@ class TruthSensor:
     masks: a factory ``masks(N, D) -> MaskSet`` (e.g. ``lambda N, D: fwfs_rt.masks.pyramid(N,
     N // 4)``) called with the fine sizes. photons: per detector pupil pixel and frame for
     a model value of 1; read_noise [electrons rms per pixel, after binning]; background
-    [photons per pixel and frame].
+    [photons per pixel and frame]. planner: the fine sensor's FFTW planning
+    (:class:`fwfs_rt.Sensor`).
     """
 
     def __init__(self, masks: Callable[[int, float], MaskSet], N: int, D: float, os: int = 8,
                  photons: float | None = None, read_noise: float = 0.0, background: float = 0.0,
-                 threads: int = 1, seed: int = 0):
+                 threads: int = 1, seed: int = 0, planner: str = "measure"):
         self.N, self.D = integer("N", N, minimum=2), real_number("D", D, minimum=0.0, strict_minimum=True)
         self.os = integer("os", os, minimum=1)
         self.fine_pupil = disc_pupil(self.os * self.N, self.os * self.D)
         ms = masks(self.os * self.N, self.os * self.D)
         if not isinstance(ms, MaskSet):
             raise ValueError("masks: expected a factory returning a fwfs_rt.MaskSet")
-        self.sensor = Sensor(self.fine_pupil, ms, dtype="float64", threads=threads)
+        self.sensor = Sensor(self.fine_pupil, ms, dtype="float64", threads=threads, planner=planner)
         self.set_noise(photons, read_noise, background, seed)
 
     def set_noise(self, photons: float | None = None, read_noise: float = 0.0,
