@@ -494,7 +494,7 @@ class PCuReD {
       commands[a] = static_cast<T>(h == 0 ? 0.0 : final_pow2_[a] ? acc[g] * final_inv_[a] : acc[g] / h);
       mean += commands[a];
     }
-    mean /= static_cast<double>(std::max<std::size_t>(1, active_.size()));
+    mean /= static_cast<double>(active_.empty() ? std::size_t{1} : active_.size());  // the piston
     for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
   }
 
