@@ -136,7 +136,7 @@ def _cmd_sd_factor(args, parser) -> int:
 
 
 def _add_loop(subparsers) -> None:
-    from .sim.loop import BANDS, RECONSTRUCTORS, LoopConfig
+    from .sim.loop import BANDS, CALIBRATIONS, RECONSTRUCTORS, LoopConfig
 
     d = LoopConfig   # the one table of a loop's defaults
 
@@ -175,7 +175,7 @@ def _add_loop(subparsers) -> None:
                         "starts every frame; see the README for when a warm restart diverges)")
     p.add_argument("--regularisation", type=float, default=d.regularisation,
                    help="MVM's Laplacian regularisation (default: %(default)g)")
-    p.add_argument("--calibration", choices=("instrument", "model"), default=d.calibration,
+    p.add_argument("--calibration", choices=CALIBRATIONS, default=d.calibration,
                    help="where the MVM's, mvm-og's and PCuReD's interaction matrix and reference "
                         "come from: push-pull frames of the truth sensor through the loop's mirror "
                         "(instrument, as real systems calibrate) or the detector-sampled model "
@@ -220,7 +220,7 @@ def _sweep_options(args, parser):
 
 
 def _add_e2e(subparsers) -> None:
-    from .sim.loop import BANDS
+    from .sim.loop import BANDS, CALIBRATIONS
 
     p = subparsers.add_parser(
         "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, the paper's 4 reconstructors and mvm-og",
@@ -241,7 +241,7 @@ def _add_e2e(subparsers) -> None:
                         "the MVM (beyond the paper; ~0.1 s per step in R band)")
     p.add_argument("--retune-nope", action="store_true",
                    help="also retune the NOPE reconstructors' gain at every r0 (extra rows)")
-    p.add_argument("--calibration", choices=("instrument", "model"), default="instrument",
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="instrument",
                    help="the linear reconstructors' (and NOPE's seeds') calibration: push-pull "
                         "frames of the truth sensor (instrument) or the detector model; with "
                         "instrument, the MVM also gets a model-calibrated row (default: %(default)s)")
@@ -299,7 +299,7 @@ def _cmd_telemetry(args, parser) -> int:
 
 
 def _add_faults(subparsers) -> None:
-    from .sim.loop import BANDS
+    from .sim.loop import BANDS, CALIBRATIONS
 
     p = subparsers.add_parser(
         "faults", help="the closed loop through faults: frames refused, Strehl lost, frames to recover",
@@ -318,7 +318,7 @@ def _add_faults(subparsers) -> None:
                    help="the pipeline's loss-of-lock detection factor (default: off)")
     p.add_argument("--no-supervisor", action="store_true",
                    help="without the supervisor (stuck-pixel map, recalibration when degraded)")
-    p.add_argument("--calibration", choices=("instrument", "model"), default="instrument",
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="instrument",
                    help="the MVM's calibration: push-pull frames of the truth sensor, or the detector "
                         "model (default: %(default)s; the README's table: model)")
     _add_cluster(p)
