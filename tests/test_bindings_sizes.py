@@ -184,6 +184,7 @@ def _specs(o):
             "offer": Spec([pd]),
             "collect": Spec([]),
             "reset": Spec([]),
+            "set_commands": Spec([A("commands", (npl,), t)]),
             "last_record": Spec([]),
             "set_controller": Spec([0.3, 0.0, 0.0]),
             "drain_telemetry": Spec([-1]),

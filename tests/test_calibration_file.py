@@ -49,7 +49,8 @@ def make_cal(seed, dtype, n=N, full=True, rng_seed=0):
     active = np.flatnonzero(dm.active.ravel())
     cal = dict(dtype=dtype, n=n, pupil=pupil, masks=masks, subapertures=D, active=active,
                influence="bilinear" if full else "gaussian", coupling=0.15 if full else 0.2,
-               mirror_regularisation=1e-6, background=None, flat=None, bad_pixels=None, seed=seed,
+               mirror_regularisation=1e-6, mirror_shift=(0.0, 0.0), frozen=np.zeros(0, np.int64),
+               background=None, flat=None, bad_pixels=None, seed=seed,
                options=dict(OPTIONS), fft=dict(threads=1, planner="estimate"))
     if full:
         bg = rng.normal(scale=1e-3, size=(n, n))
@@ -59,6 +60,9 @@ def make_cal(seed, dtype, n=N, full=True, rng_seed=0):
         bp = np.zeros((n, n), bool)
         bp[0, 0] = bp[n // 2, n // 2 + 1] = True
         cal["bad_pixels"] = bp
+        # a re-registered mirror with a stuck actuator (fwfs_rt.registration)
+        cal["mirror_shift"] = (-0.125, 0.4987654321)
+        cal["frozen"] = active[[3, 10]].astype(np.int64)
     na = len(active)
     if seed == "pcured":
         cal["taps_x"] = rng.normal(size=5)
@@ -107,7 +111,7 @@ def assert_same(a, b):
                 u, v = getattr(x, f), getattr(y, f)
                 assert (u is None) == (v is None) and (u is None or same_bits(u, v)), f
         elif isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if k == "active":    # any integer type in, int64 out
+            if k in ("active", "frozen"):    # any integer type in, int64 out
                 assert same_bits(np.asarray(x, np.int64), y), k
             else:
                 assert same_bits(x, y), k
@@ -143,7 +147,7 @@ def test_opens_and_verifies_in_plain_astropy(tmp_path):
             hdul.verify("exception")
             assert all("CHECKSUM" in h.header and "DATASUM" in h.header for h in hdul)
             assert [h.name for h in hdul] == ["PRIMARY", "PUPIL", "MASK_RE", "MASK_IM", "WEIGHTS",
-                                             "IMAGES", "SLOPE_X", "SLOPE_Y", "ACTIVE", "BACKGRND",
+                                             "IMAGES", "SLOPE_X", "SLOPE_Y", "ACTIVE", "FROZEN", "BACKGRND",
                                              "FLAT", "BADPIX", "R", "REF"]
             h = hdul[0].header
             assert hdul[0].data is None
@@ -277,9 +281,9 @@ DAMAGE = {
     "no-checksums": (_no_checksums, ["(PRIMARY)", "DATASUM", "missing"]),
     "wrong-format": (lambda s, d: _rewrite(s, d, _set_primary("FWFSFMT", "something else")),
                      ["FWFSFMT", "fwfs_rt calibration", "something else"]),
-    "wrong-version": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", 2)),
-                      ["FWFSVER", "version 1", "version 2"]),
-    "version-as-text": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", "1")),
+    "wrong-version": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", 1)),
+                      ["FWFSVER", "version 2", "version 1"]),
+    "version-as-text": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", "2")),
                         ["FWFSVER", "expected an integer"]),
     "required-hdu-dropped": (lambda s, d: _rewrite(s, d, _drop("R")), ["missing HDU R"]),
     "optional-hdu-dropped": (lambda s, d: _rewrite(s, d, _drop("FLAT")),
@@ -374,6 +378,7 @@ def expected_summary(cal, T) -> dict:
         "slope_x": none if ms.slope_x is None else ms.slope_x,
         "slope_y": none if ms.slope_y is None else ms.slope_y,
         "pupil": cal["pupil"], "active": np.asarray(cal["active"], np.int32),
+        "frozen": np.asarray(cal["frozen"], np.int32),
         "background": none if cal["background"] is None else cal["background"],
         "flat": none if cal["flat"] is None else cal["flat"],
         "bad_pixels": none if cal["bad_pixels"] is None else cal["bad_pixels"].astype(np.uint8),
@@ -390,7 +395,8 @@ def expected_summary(cal, T) -> dict:
                telemetry=str(o["telemetry"]), telemetry_frames=str(int(o["telemetry_frames"])),
                lock_frames=str(o["lock_frames"]), lock_memory=str(o["lock_memory"]),
                fft_threads=str(cal["fft"]["threads"]), fft_planner=cal["fft"]["planner"])
-    reals = {"coupling": cal["coupling"], "mirror_regularisation": cal["mirror_regularisation"]}
+    reals = {"coupling": cal["coupling"], "mirror_regularisation": cal["mirror_regularisation"],
+             "mirror_shift_y": cal["mirror_shift"][0], "mirror_shift_x": cal["mirror_shift"][1]}
     reals.update({k: o[k] for k in ("alpha", "prior", "gain", "leak", "clip", "saturation",
                                     "max_saturated", "lock_factor")})
     return out, reals
@@ -517,7 +523,27 @@ FUZZ_FOUND = {
     "lock-factor-below-one": (_set_primary("LOCKFAC", 0.5), ["LOCKFAC", "0 (off) or a factor > 1"]),
     "gain-negative": (_set_primary("GAIN", -0.1), ["GAIN", "a gain >= 0"]),
     "telemetry-zero": (_set_primary("TELEMTRY", 0), ["TELEMTRY", "[1, "]),
+    "mirror-regularisation-negative": (_set_primary("MIRREG", -1.0), ["MIRREG", "a value >= 0"]),
+    # the mirror's registration and frozen actuators (format version 2)
+    "mirror-shift-huge": (_set_primary("MIRSHFTX", 1e5), ["MIRSHFTX", "a shift of at most 10000 pixels"]),
+    "frozen-not-active": (_set_array("FROZEN", 1, 0), ["HDU FROZEN", "indices of active actuators"]),
+    "frozen-count-too-large": (_set_primary("NFROZEN", 10**6), ["NFROZEN", "[0, 69]"]),
 }
+
+
+@pytest.mark.parametrize("name", sorted(FUZZ_FOUND))
+def test_python_refuses_what_the_fuzzer_found(good_file, tmp_path, name):
+    """The Python reader refuses the same files (valid checksums) as the C++ loader,
+    naming the file and the same HDU or keyword."""
+    edit, words = FUZZ_FOUND[name]
+    path = tmp_path / f"{name}.fits"
+    _rewrite(good_file, path, edit)
+    with pytest.raises(ValueError) as e:
+        read_calibration(path)
+    msg = str(e.value)
+    assert str(path) in msg
+    for w in words:
+        assert w in msg, (w, msg)
 
 
 @pytest.mark.parametrize("name", sorted(FUZZ_FOUND))

@@ -68,7 +68,8 @@ def test_supervisor_flags_dead_pixels_and_recalibrates(system, config):
     shifted = replace(cfg, faults=(Fault("pupil_shift", 100, 0),))
     alone = closed_loop(system, "mvm", config=shifted)
     helped = closed_loop(system, "mvm", config=replace(shifted, supervise=True))
-    assert any(w == "seed recalibrated on the instrument" for _, w in helped.actions), helped.actions
+    assert any(w.startswith("seed recalibrated on the instrument") and "mirror re-registered" in w
+               for _, w in helped.actions), helped.actions
     assert helped.strehl > alone.strehl + 0.1, (helped.strehl, alone.strehl)
     with pytest.raises(ValueError, match="supervise"):     # it reconfigures a pipeline only
         closed_loop(system, system.reconstructor("mvm", engine="python"),

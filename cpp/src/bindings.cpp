@@ -372,7 +372,8 @@ void bind_mirror(py::module_& m, const char* name) {
   using M = fwfs::FriedDM<T>;
   py::class_<M>(m, name, "Fried-geometry deformable mirror (see fwfs/mirror.hpp); use fwfs_rt.FriedDM.")
       .def(py::init([](int n, const py::object& pupil, const std::string& influence, std::optional<double> coupling,
-                       double regularisation, const std::vector<int>& active) {
+                       double regularisation, const std::vector<int>& active, double shift_y, double shift_x,
+                       const std::vector<int>& frozen) {
              const int g = square_size<T>(pupil, "pupil");
              const T* pp = checked<T>(pupil, square(g), "pupil");
              fwfs::MirrorOptions o;
@@ -385,12 +386,23 @@ void bind_mirror(py::module_& m, const char* name) {
              if (coupling) o.coupling = *coupling;  // else the one default, MirrorOptions::coupling
              o.regularisation = regularisation;
              o.active = active;
+             o.shift_y = shift_y, o.shift_x = shift_x;
+             o.frozen = frozen;
              py::gil_scoped_release release;
              return new M(n, g, pp, o);
            }),
            py::arg("n"), py::arg("pupil"), py::arg("influence"), py::arg("coupling"), py::arg("regularisation"),
-           py::arg("active") = std::vector<int>{})
+           py::arg("active") = std::vector<int>{}, py::arg("shift_y") = 0.0, py::arg("shift_x") = 0.0,
+           py::arg("frozen") = std::vector<int>{})
       .def_property_readonly("actuators", &M::actuators)
+      .def_property_readonly("shift_y", &M::shift_y)
+      .def_property_readonly("shift_x", &M::shift_x)
+      .def_property_readonly("frozen", [](const M& dm) {
+        std::vector<int> out;
+        for (std::size_t a = 0; a < dm.frozen().size(); ++a)
+          if (dm.frozen()[a]) out.push_back(dm.active()[a]);
+        return out;
+      })
       .def_property_readonly("pitch", &M::pitch)
       .def_property_readonly("active", &M::active)
       .def_property_readonly("positions_y", &M::positions_y)
@@ -636,6 +648,11 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
     throw std::invalid_argument("influence: expected 'bilinear' or 'gaussian', got '" + influence + "'");
   c.mirror.coupling = d["coupling"].cast<double>();
   c.mirror.regularisation = d["mirror_regularisation"].cast<double>();
+  if (d.contains("mirror_shift") && !d["mirror_shift"].is_none()) {
+    const auto s = d["mirror_shift"].cast<std::pair<double, double>>();
+    c.mirror.shift_y = s.first, c.mirror.shift_x = s.second;
+  }
+  if (d.contains("frozen") && !d["frozen"].is_none()) c.mirror.frozen = d["frozen"].cast<std::vector<int>>();
   if (!d["background"].is_none()) c.background = values<double>(d, "background", nn);
   if (!d["flat"].is_none()) c.flat = values<double>(d, "flat", nn);
   if (!d["bad_pixels"].is_none()) c.bad_pixels = values<std::uint8_t>(d, "bad_pixels", nn);
@@ -713,6 +730,12 @@ void bind_pipeline(py::module_& m, const char* name) {
                                return a;
                              })
       .def("reset", &P::reset)
+      .def("set_commands",
+           [](P& p, const py::object& commands) {
+             const T* c = checked<T>(commands, vec(p.actuators()), "commands");
+             if (!p.set_commands(c)) throw std::invalid_argument("commands: expected finite values");
+           },
+           py::arg("commands"))
       .def("process",
            [](P& p, const py::object& frame, const py::object& out) {
              const T* f = checked<T>(frame, square(p.stages().n()), "frame");
@@ -909,6 +932,7 @@ PYBIND11_MODULE(_core, m) {
   bind_pcured<float>(m, "PCuReDF32");
   bind_pcured<double>(m, "PCuReDF64");
   m.attr("DEFAULT_COUPLING") = fwfs::MirrorOptions{}.coupling;
+  m.attr("MAX_MIRROR_SHIFT") = fwfs::max_mirror_shift;
   bind_pipeline<float>(m, "PipelineF32");
   bind_pipeline<double>(m, "PipelineF64");
   m.attr("PIPELINE_STAGES") = [] {

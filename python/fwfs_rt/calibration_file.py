@@ -20,6 +20,10 @@ The dict has exactly these keys:
     influence    "bilinear" or "gaussian"
     coupling     Gaussian influence at the neighbouring actuator
     mirror_regularisation  the mirror fit's Tikhonov weight, relative to mean diag(H^T H)
+    mirror_shift (dy, dx) the mirror's registration shift [grid pixels]: where the sensor
+                 sees its actuators (a misregistration identified on the instrument)
+    frozen       int array: flat indices (as `active`, a strictly increasing subset) of
+                 the actuators that do not move (stuck): no increment from the seed or fit
     background   (n, n) float64 subtracted from frames [frame units], or None
     flat         (n, n) float64 gains frames are divided by, or None
     bad_pixels   (n, n) bool, True = bad, or None
@@ -61,7 +65,13 @@ __all__ = ["FORMAT", "VERSION", "write_calibration", "read_calibration"]
 FORMAT = "fwfs_rt calibration"
 #: Value of the primary header's FWFSVER keyword: the layout version this module
 #: writes and the only one it reads.
-VERSION = 1
+VERSION = 2
+
+# bounds shared with the C++ loader (fwfs/calibration_file.hpp), so that both refuse the
+# same damaged counts: NOPE iterations, FFTW threads, the telemetry ring's memory, the
+# mirror's registration shift
+_MAX_ITERATIONS, _MAX_FFT_THREADS, _MAX_TELEMETRY_BYTES = 10000, 1024, 1 << 30
+_MAX_MIRROR_SHIFT = 1e4
 
 _BLOCK = 2880                      # FITS record size [bytes]
 _SEEDS = ("mvm", "mvm-slopes", "pcured")
@@ -71,8 +81,8 @@ _PLANNERS = ("estimate", "measure", "patient", "exhaustive")
 _INT32 = (-(2 ** 31), 2 ** 31 - 1)
 
 _COMMON_KEYS = ("dtype", "n", "pupil", "masks", "subapertures", "active", "influence", "coupling",
-                "mirror_regularisation", "background", "flat", "bad_pixels", "seed", "options",
-                "fft")
+                "mirror_regularisation", "mirror_shift", "frozen", "background", "flat", "bad_pixels",
+                "seed", "options", "fft")
 _SEED_KEYS = {"mvm": ("R", "reference"), "mvm-slopes": ("R", "reference"),
               "pcured": ("taps_x", "taps_y", "reference_x", "reference_y", "domains")}
 
@@ -119,6 +129,9 @@ _COMMENTS = {
     "INFLUENC": "mirror influence: bilinear or gaussian",
     "COUPLING": "gaussian influence at the next actuator",
     "MIRREG": "mirror fit Tikhonov weight (rel.)",
+    "MIRSHFTY": "mirror registration shift y [pixels]",
+    "MIRSHFTX": "mirror registration shift x [pixels]",
+    "NFROZEN": "frozen (stuck) actuators (0 = none)",
     "FFTTHRDS": "FFTW threads per transform",
     "FFTPLAN": "FFTW planner effort",
 }
@@ -133,6 +146,7 @@ _HDUS = {
     "SLOPE_X": ("slope-map x coefficients (NIMAGES)", None, "f8"),
     "SLOPE_Y": ("slope-map y coefficients (NIMAGES)", None, "f8"),
     "ACTIVE": ("active actuators i*(NSUB+1)+j (NACT)", None, "i4"),
+    "FROZEN": ("frozen actuators i*(NSUB+1)+j (NFROZEN)", None, "i4"),
     "BACKGRND": ("background subtracted [frame units]", None, "f8"),
     "FLAT": ("flat-field gains frames are divided by", None, "f8"),
     "BADPIX": ("bad-pixel map (N, N), 1 = bad", None, "u1"),
@@ -280,6 +294,17 @@ def _validated(cal) -> dict:
     c["influence"] = _choice("influence", cal["influence"], _INFLUENCES)
     c["coupling"] = _real("coupling", cal["coupling"])
     c["mirror_regularisation"] = _real("mirror_regularisation", cal["mirror_regularisation"])
+    sh = cal["mirror_shift"]
+    if not isinstance(sh, (tuple, list, np.ndarray)) or len(sh) != 2:
+        raise ValueError(f"mirror_shift: expected (dy, dx) [grid pixels], got {sh!r}")
+    sh = tuple(_real("mirror_shift", v) for v in sh)
+    if max(abs(v) for v in sh) > _MAX_MIRROR_SHIFT:
+        raise ValueError(f"mirror_shift: expected values of at most {_MAX_MIRROR_SHIFT:g} pixels, got {sh}")
+    c["mirror_shift"] = sh
+    fr = np.asarray(cal["frozen"] if cal["frozen"] is not None else [], dtype=np.int64)
+    if fr.ndim != 1 or np.any(np.diff(fr) <= 0) or not np.isin(fr, act).all():
+        raise ValueError(f"frozen: expected strictly increasing indices of active actuators, got {fr!r}")
+    c["frozen"] = fr.astype(np.int32)
     c["background"] = _array("background", cal["background"], (n, n), np.float64, allow_none=True)
     c["flat"] = _array("flat", cal["flat"], (n, n), np.float64, allow_none=True)
     bp = cal["bad_pixels"]
@@ -365,6 +390,9 @@ def _primary(fits, c) -> "fits.PrimaryHDU":
     put("INFLUENC", c["influence"])
     put("COUPLING", c["coupling"])
     put("MIRREG", c["mirror_regularisation"])
+    put("MIRSHFTY", c["mirror_shift"][0])
+    put("MIRSHFTX", c["mirror_shift"][1])
+    put("NFROZEN", len(c["frozen"]))
     put("FFTTHRDS", c["fft"]["threads"])
     put("FFTPLAN", c["fft"]["planner"])
     for key, kw, kind, comment in _OPTIONS:
@@ -422,6 +450,8 @@ def write_calibration(path, cal: dict, overwrite: bool = False) -> None:
         if v is not None:
             hdus.append(_image(fits, name, np.ascontiguousarray(v, dtype=np.float64)))
     hdus.append(_image(fits, "ACTIVE", c["active"]))
+    if len(c["frozen"]):
+        hdus.append(_image(fits, "FROZEN", c["frozen"]))
     for name, key in (("BACKGRND", "background"), ("FLAT", "flat"), ("BADPIX", "bad_pixels")):
         if c[key] is not None:
             hdus.append(_image(fits, name, c[key]))
@@ -487,7 +517,27 @@ def _data(hdu, name, shape, etype, sizes):
     if got != tuple(shape):
         raise _Refused(f"HDU {name}: expected shape {tuple(shape)} {sizes}, got {got}")
     native = {"f8": np.float64, "i4": np.int32, "u1": np.uint8}.get(etype, etype)
-    return np.ascontiguousarray(d, dtype=native)
+    out = np.ascontiguousarray(d, dtype=native)
+    if out.dtype.kind == "f":
+        bad = np.flatnonzero(~np.isfinite(out.ravel()))
+        if bad.size:
+            raise _Refused(f"HDU {name}: value {bad[0]} (0-based, C order) is not finite (NaN or inf); "
+                           f"expected finite values")
+    return out
+
+
+def _finite(v, where, key):
+    if not np.isfinite(v):
+        raise _Refused(f"{where}: keyword {key}: expected a finite number, got {v!r}")
+    return v
+
+
+def _ranged(h, where, key, ok, expected):
+    """A real keyword that must be finite and satisfy `ok` (`expected` says what)."""
+    v = _finite(_keyword(h, where, key, float), where, key)
+    if not ok(v):
+        raise _Refused(f"{where}: keyword {key}: expected {expected}, got {v!r}")
+    return v
 
 
 def _read(fits, path) -> dict:
@@ -564,16 +614,19 @@ def _decode(fits, hdul) -> dict:
     nimg = _keyword(h, P, "NIMAGES", int, 0)
     nsub = _keyword(h, P, "NSUB", int, 1, 46339)
     nact = _keyword(h, P, "NACT", int, 1, (nsub + 1) ** 2)
+    nfrozen = _keyword(h, P, "NFROZEN", int, 0, nact)
     # the HDUs this header calls for
     flags = {hdu: _keyword(h, P, kw, bool) for hdu, kw in _OPTIONAL.items()}
     if nimg == 0 and (flags["SLOPE_X"] or flags["SLOPE_Y"]):
         raise _Refused(f"{P}: HASSLX/HASSLY = T need NIMAGES >= 1")
     want = ["PUPIL", "MASK_RE", "MASK_IM", "WEIGHTS", "ACTIVE"] + (["IMAGES"] if nimg else [])
+    want += ["FROZEN"] if nfrozen else []
     want += [hdu for hdu, on in flags.items() if on]
     want += ["TAPS_X", "TAPS_Y", "REF_X", "REF_Y"] if seed == "pcured" else ["R", "REF"]
     for name in want:
         if name not in names:
-            why = f" ({_OPTIONAL[name]} = T)" if name in _OPTIONAL else ""
+            why = f" ({_OPTIONAL[name]} = T)" if name in _OPTIONAL else \
+                f" (NFROZEN = {nfrozen})" if name == "FROZEN" else ""
             raise _Refused(f"missing HDU {name}{why}")
     extra = sorted(set(names) - set(want))
     if extra:
@@ -608,9 +661,25 @@ def _decode(fits, hdul) -> dict:
         raise _Refused(f"HDU ACTIVE: expected strictly increasing indices in [0, "
                        f"{(nsub + 1) ** 2}) ((NSUB + 1)^2)")
     cal["active"] = act.astype(np.int64)
+    fr = np.zeros(0, np.int64)
+    if nfrozen:
+        fr = _data(names["FROZEN"], "FROZEN", (nfrozen,), "i4", "(NFROZEN,)").astype(np.int64)
+        bad = np.flatnonzero(~np.isin(fr, act) | np.r_[False, np.diff(fr) <= 0])
+        if bad.size:
+            raise _Refused(f"HDU FROZEN: expected strictly increasing indices of active actuators "
+                           f"(HDU ACTIVE), got {fr[bad[0]]} at {bad[0]}")
+    cal["frozen"] = fr
+    # every keyword is checked against the ranges fwfs::Pipeline and the C++ loader accept,
+    # so that both readers refuse the same files, naming the keyword
     cal["influence"] = _keyword(h, P, "INFLUENC", _INFLUENCES)
-    cal["coupling"] = _keyword(h, P, "COUPLING", float)
-    cal["mirror_regularisation"] = _keyword(h, P, "MIRREG", float)
+    cal["coupling"] = _finite(_keyword(h, P, "COUPLING", float), P, "COUPLING")
+    if cal["influence"] == "gaussian" and not 0 < cal["coupling"] < 1:
+        raise _Refused(f"{P}: keyword COUPLING: expected a value in (0, 1) for the gaussian "
+                       f"influence, got {cal['coupling']!r}")
+    cal["mirror_regularisation"] = _ranged(h, P, "MIRREG", lambda x: x >= 0, "a value >= 0")
+    cal["mirror_shift"] = tuple(_ranged(h, P, k, lambda x: abs(x) <= _MAX_MIRROR_SHIFT,
+                                        f"a shift of at most {_MAX_MIRROR_SHIFT:g} pixels")
+                                for k in ("MIRSHFTY", "MIRSHFTX"))
     for hdu, key in (("BACKGRND", "background"), ("FLAT", "flat")):
         cal[key] = _data(names[hdu], hdu, (n, n), "f8", "(N, N)") if flags[hdu] else None
     bp = None
@@ -640,10 +709,41 @@ def _decode(fits, hdul) -> dict:
                            f"values, got {siglen}")
         cal["R"] = _data(names["R"], "R", (nact, siglen), dtype, "(NACT, SIGLEN)")
         cal["reference"] = _data(names["REF"], "REF", (siglen,), dtype, "(SIGLEN,)")
-    cal["options"] = {key: _keyword(h, P, kw, kind) for key, kw, kind, _ in _OPTIONS}
-    cal["fft"] = {"threads": _keyword(h, P, "FFTTHRDS", int, 1),
+    cal["options"] = _options(h, P, nact, n)
+    cal["fft"] = {"threads": _keyword(h, P, "FFTTHRDS", int, 1, _MAX_FFT_THREADS),
                   "planner": _keyword(h, P, "FFTPLAN", _PLANNERS)}
     return cal
+
+
+def _options(h, P, nact, n) -> dict:
+    """The pipeline options, each in the range the C++ loader accepts."""
+    int_max = _INT32[1]
+    non_negative = lambda x: x >= 0                          # noqa: E731
+    fraction = lambda x: 0 <= x <= 1                         # noqa: E731
+    reals = {"alpha": (lambda x: True, ""), "prior": (non_negative, "a weight >= 0"),
+             "gain": (non_negative, "a gain >= 0"), "leak": (fraction, "a leak in [0, 1]"),
+             "clip": (non_negative, "a stroke >= 0 (0: no clipping)"),
+             "saturation": (non_negative, "a level >= 0 (0: none)"),
+             "max_saturated": (fraction, "a fraction in [0, 1]"),
+             "lock_factor": (lambda x: x == 0 or x > 1, "0 (off) or a factor > 1")}
+    ints = {"iterations": (0, _MAX_ITERATIONS), "telemetry": (1, int_max), "lock_frames": (1, int_max),
+            "lock_memory": (1, int_max)}
+    opt = {}
+    for key, kw, kind, _ in _OPTIONS:
+        if kind is float:
+            ok, what = reals[key]
+            opt[key] = _ranged(h, P, kw, ok, what)
+        elif kind is int:
+            opt[key] = _keyword(h, P, kw, int, *ints[key])
+        else:
+            opt[key] = _keyword(h, P, kw, kind)
+    # the ring is allocated when the pipeline is built: bound it as the C++ loader does
+    per_record = (nact + (n * n if opt["telemetry_frames"] else 0)) * 4 + 128
+    if opt["telemetry"] > _MAX_TELEMETRY_BYTES // per_record:
+        raise _Refused(f"{P}: keyword TELEMTRY: {opt['telemetry']} records of {per_record} bytes exceed "
+                       f"the telemetry ring's limit of {_MAX_TELEMETRY_BYTES >> 20} MiB; expected at most "
+                       f"{_MAX_TELEMETRY_BYTES // per_record} records")
+    return opt
 
 
 def read_calibration(path) -> dict:

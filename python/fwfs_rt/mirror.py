@@ -27,11 +27,15 @@ class FriedDM:
     active: an (n+1, n+1) boolean map forcing the active actuators (e.g. another
     mirror's ``.active``, so that a fine-grid simulator mirror and the reconstructor's
     take the same commands); default: those whose footprint touches the pupil.
+    shift: (dy, dx) [grid pixels] moves every actuator (the mirror as a misregistered
+    sensor sees it; the active actuators stay those of the unshifted mirror).
+    frozen: flat indices i (n+1) + j of active actuators that do not move (stuck): the
+    pipeline's commands fit leaves them alone (:mod:`fwfs_rt.pipeline`).
     Phases in [rad] per unit command.
     """
 
     def __init__(self, n: int, pupil, influence: str = "bilinear", coupling: float | None = None,
-                 regularisation: float = 1e-6, dtype="float64", active=None):
+                 regularisation: float = 1e-6, dtype="float64", active=None, shift=(0.0, 0.0), frozen=None):
         n = integer("n", n, minimum=1)
         p = np.asarray(pupil)
         if p.ndim != 2 or p.shape[0] != p.shape[1] or p.shape[0] < 2:
@@ -59,8 +63,18 @@ class FriedDM:
             act = [int(v) for v in np.flatnonzero(a.ravel())]
             if not act:
                 raise ValueError("active: needs at least one active actuator")
+        if not isinstance(shift, (tuple, list, np.ndarray)) or len(shift) != 2:
+            raise ValueError(f"shift: expected (dy, dx) [grid pixels], got {shift!r}")
+        shift = tuple(real_number("shift", v, minimum=-_core.MAX_MIRROR_SHIFT, maximum=_core.MAX_MIRROR_SHIFT)
+                      for v in shift)
+        fro = []
+        if frozen is not None:
+            f = np.asarray(frozen)
+            if f.ndim != 1 or (f.size and f.dtype.kind not in "iu"):
+                raise ValueError(f"frozen: expected a 1-D array of actuator indices i (n+1) + j, got {frozen!r}")
+            fro = sorted({int(v) for v in f})
         cls = _core.FriedDMF32 if self._dtype == np.float32 else _core.FriedDMF64
-        self._core = cls(n, pupil, influence, coupling, regularisation, act)
+        self._core = cls(n, pupil, influence, coupling, regularisation, act, shift[0], shift[1], fro)
         self._n, self._M = n, p.shape[0]
         self.regularisation = regularisation
         self._pupil = pupil
@@ -86,6 +100,28 @@ class FriedDM:
         a = np.zeros((self._n + 1) ** 2, bool)
         a[np.asarray(self._core.active)] = True
         return a.reshape(self._n + 1, self._n + 1)
+
+    @property
+    def shift(self) -> tuple:
+        """The registration shift (dy, dx) [grid pixels]."""
+        return (self._core.shift_y, self._core.shift_x)
+
+    @property
+    def frozen(self) -> np.ndarray:
+        """Flat indices i (n+1) + j of the frozen actuators (increasing)."""
+        return np.asarray(self._core.frozen, dtype=np.int64)
+
+    def frozen_mask(self) -> np.ndarray:
+        """(actuators,) boolean, True for a frozen actuator (command order)."""
+        return np.isin(np.flatnonzero(self.active.ravel()), self.frozen)
+
+    def registered(self, shift=None, frozen=None) -> "FriedDM":
+        """The same mirror with another registration `shift` and/or `frozen` actuators
+        (None: this one's)."""
+        return FriedDM(self._n, self._pupil, influence=self.influence, coupling=self.coupling,
+                       regularisation=self.regularisation, dtype=self._dtype, active=self.active,
+                       shift=self.shift if shift is None else shift,
+                       frozen=self.frozen if frozen is None else frozen)
 
     @property
     def positions(self) -> np.ndarray:

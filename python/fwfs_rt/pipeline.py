@@ -144,6 +144,7 @@ class Pipeline:
             subapertures=dm.n, active=np.flatnonzero(dm.active.ravel()).astype(np.int64),
             influence=dm.influence, coupling=float(dm.coupling if dm.coupling is not None else _core.DEFAULT_COUPLING),
             mirror_regularisation=float(dm.regularisation),
+            mirror_shift=tuple(float(v) for v in dm.shift), frozen=dm.frozen.astype(np.int64),
             background=_optional_map("background", background, N), flat=flat, bad_pixels=bad,
             options=options, fft=dict(threads=sensor.threads, planner=sensor.planner))
         cal.update(self._seed_arrays(seed, dtype))
@@ -179,6 +180,8 @@ class Pipeline:
                     slope_x=[] if ms.slope_x is None else [float(v) for v in ms.slope_x],
                     slope_y=[] if ms.slope_y is None else [float(v) for v in ms.slope_y],
                     active=[int(a) for a in cal["active"]],
+                    mirror_shift=tuple(float(v) for v in cal.get("mirror_shift", (0.0, 0.0))),
+                    frozen=[int(a) for a in cal.get("frozen", ())],
                     bad_pixels=None if cal["bad_pixels"] is None else cal["bad_pixels"].astype(np.uint8))
         for key in ("taps_x", "taps_y"):
             if key in core:
@@ -198,7 +201,8 @@ class Pipeline:
         dm = FriedDM(cal["subapertures"], cal["pupil"], influence=cal["influence"],
                      coupling=cal["coupling"] if cal["influence"] == "gaussian" else None,
                      regularisation=cal["mirror_regularisation"],
-                     active=active.reshape(cal["subapertures"] + 1, -1))
+                     active=active.reshape(cal["subapertures"] + 1, -1),
+                     shift=tuple(cal.get("mirror_shift", (0.0, 0.0))), frozen=cal.get("frozen"))
         if sensor.N != N:
             raise ValueError(f"pupil: expected ({N}, {N}), got {sensor.pupil.shape}")
         self = cls.__new__(cls)
@@ -283,6 +287,13 @@ class Pipeline:
         """Zero the integrator (the loop closes afresh)."""
         self._core.reset()
 
+    def set_commands(self, commands) -> None:
+        """Set the integrator's state (the commands the next frame integrates on) to
+        `commands` ((actuators,) finite values; call between frames on the loop's thread,
+        e.g. after a recalibration: the state projected on what the new one senses)."""
+        c = real_array("commands", commands, (self.actuators,), self._dtype)
+        self._core.set_commands(np.ascontiguousarray(c, self._dtype))
+
     def time_calls(self, frame, calls: int) -> np.ndarray:
         """Per-call wall times [ns] (int64) of ``process(frame)``, timed in C++; the
         integrator runs through them and is reset afterwards."""
@@ -302,13 +313,49 @@ class Pipeline:
         return out
 
     # ---- reconfiguration ------------------------------------------------------------------
-    def reconfigure(self, seed=None, bad_pixels=None, **options) -> bool:
+    #: reconfigure()'s options and their ranges (those of the constructor and of the C++
+    #: pipeline, fwfs::PipelineStages::validated): (kind, minimum, maximum, what)
+    _RECONFIGURABLE = {
+        "iterations": (int, 0, MAX_PIPELINE_ITERATIONS, f"an integer in [0, {MAX_PIPELINE_ITERATIONS}]"),
+        "alpha": (float, 3.0, None, "a real number >= 3"),
+        "prior": (float, 0.0, None, "a real number >= 0"),
+        "saturation": (float, 0.0, None, "a level >= 0 (0: no check)"),
+        "max_saturated": (float, 0.0, 1.0, "a fraction in [0, 1]"),
+        "lock_factor": (float, 0.0, None, "0 (off) or a factor > 1"),
+        "lock_frames": (int, 1, None, "an integer >= 1"),
+        "lock_memory": (int, 1, None, "an integer >= 1"),
+    }
+
+    def reconfigure(self, seed=None, bad_pixels=None, mirror=None, **options) -> bool:
         """Build a new calibration — another calibrated `seed`, a new `bad_pixels` map
-        ((N, N) boolean) and/or new `options` (iterations, alpha, prior, saturation,
-        max_saturated, lock_factor, lock_frames, lock_memory) — and hand it to the loop,
-        which takes it at its next frame without waiting; the old one is freed on the
-        next call here (or by :meth:`collect`). Returns False when the loop has not taken
-        the previous one yet."""
+        ((N, N) boolean), a new `mirror` registration (a :class:`fwfs_rt.FriedDM` with
+        this one's actuators and another ``shift`` and/or ``frozen`` actuators, e.g.
+        ``pipe.dm.registered(shift=(0, 0.5), frozen=[...])``) and/or new `options`
+        (iterations, alpha, prior, saturation, max_saturated, lock_factor, lock_frames,
+        lock_memory; each checked against its range, ValueError naming it) — and hand it
+        to the loop, which takes it at its next frame without waiting; the old one is
+        freed on the next call here (or by :meth:`collect`). Returns False when the loop
+        has not taken the previous one yet."""
+        checked = {}
+        for k, v in options.items():
+            if k not in self._RECONFIGURABLE:
+                raise ValueError(f"{k}: not an option of reconfigure(); expected one of "
+                                 f"{tuple(self._RECONFIGURABLE)}")
+            kind, lo, hi, what = self._RECONFIGURABLE[k]
+            try:
+                x = integer(k, v, minimum=lo, maximum=hi) if kind is int else \
+                    real_number(k, v, minimum=lo, maximum=hi)
+            except ValueError:
+                raise ValueError(f"{k}: expected {what}, got {v!r}") from None
+            if k == "lock_factor" and 0 < x <= 1:
+                raise ValueError(f"{k}: expected {what}, got {v!r}")
+            checked[k] = x
+        if mirror is not None:
+            if not isinstance(mirror, FriedDM) or mirror.actuators != self.actuators or \
+                    mirror.n != self.dm.n or mirror.pupil.shape != (self.N, self.N) or \
+                    not np.array_equal(mirror.active, self.dm.active):
+                raise ValueError("mirror: expected a fwfs_rt.FriedDM with this pipeline's grid and active "
+                                 "actuators (e.g. pipe.dm.registered(shift=..., frozen=...))")
         if self._core.pending:
             return False
         self._core.collect()
@@ -318,12 +365,9 @@ class Pipeline:
             if b.shape != (self.N, self.N) or b.dtype.kind not in "biu":
                 raise ValueError(f"bad_pixels: expected a boolean ({self.N}, {self.N}) map, got {b.shape} {b.dtype}")
             cal["bad_pixels"] = b.astype(bool)
-        allowed = ("iterations", "alpha", "prior", "saturation", "max_saturated", "lock_factor",
-                   "lock_frames", "lock_memory")
-        for k, v in options.items():
-            if k not in allowed:
-                raise ValueError(f"{k}: not an option of reconfigure(); expected one of {allowed}")
-            cal["options"][k] = v
+        cal["options"].update(checked)
+        if mirror is not None:
+            cal.update(mirror_shift=tuple(float(v) for v in mirror.shift), frozen=mirror.frozen.astype(np.int64))
         if seed is not None:
             cal = {k: v for k, v in cal.items() if k not in ("R", "reference", "taps_x", "taps_y",
                                                               "reference_x", "reference_y", "domains")}
@@ -331,6 +375,8 @@ class Pipeline:
         if not self._core.offer(self._core_form(cal)):
             raise ValueError("seed: the new calibration's frame size or actuator count differs")
         self._cal, self.seed = cal, seed if seed is not None else self.seed
+        if mirror is not None:
+            self.dm = mirror
         return True
 
     def collect(self) -> int:
@@ -347,10 +393,18 @@ class Pipeline:
     @classmethod
     def load(cls, path) -> "Pipeline":
         """A pipeline from a calibration file written by :meth:`save` (or the C++
-        ``fwfs::save_calibration``)."""
+        ``fwfs::save_calibration``). A file the reader accepts but a pipeline cannot be
+        built from (e.g. MIRREG = 0: the mirror fit's normal matrix is singular) is
+        refused with a ValueError naming the file, as the C API's loader does."""
+        import os
+
         from .calibration_file import read_calibration
 
-        return cls.from_calibration(read_calibration(path))
+        cal = read_calibration(path)
+        try:
+            return cls.from_calibration(cal)
+        except (ValueError, RuntimeError) as e:
+            raise ValueError(f"calibration file {os.fspath(path)!r}: {e}") from None
 
     def __repr__(self) -> str:
         seed = self._cal["seed"]

@@ -75,9 +75,12 @@ void summary(const fwfs::Calibration<T>& c) {
   line("pupil", c.pupil);
   std::printf("subapertures %d\n", c.subapertures);
   line("active", c.mirror.active);
+  line("frozen", c.mirror.frozen);
   std::printf("influence %s\n", c.mirror.influence == fwfs::Influence::Gaussian ? "gaussian" : "bilinear");
   real("coupling", c.mirror.coupling);
   real("mirror_regularisation", c.mirror.regularisation);
+  real("mirror_shift_y", c.mirror.shift_y);
+  real("mirror_shift_x", c.mirror.shift_x);
   line("background", c.background);
   line("flat", c.flat);
   line("bad_pixels", c.bad_pixels);
@@ -168,6 +171,8 @@ bool equal(const fwfs::Calibration<T>& a, const fwfs::Calibration<U>& b) {
             same(a.masks.slope_y, b.masks.slope_y) && a.subapertures == b.subapertures &&
             a.mirror.influence == b.mirror.influence && a.mirror.coupling == b.mirror.coupling &&
             a.mirror.regularisation == b.mirror.regularisation && same(a.mirror.active, b.mirror.active) &&
+            a.mirror.shift_y == b.mirror.shift_y && a.mirror.shift_x == b.mirror.shift_x &&
+            same(a.mirror.frozen, b.mirror.frozen) &&
             same(a.background, b.background) && same(a.flat, b.flat) && same(a.bad_pixels, b.bad_pixels) &&
             a.seed == b.seed && same(conv(a.R), b.R) && same(conv(a.reference), b.reference) &&
             same(a.taps_x, b.taps_x) && same(a.taps_y, b.taps_y) && same(conv(a.reference_x), b.reference_x) &&

@@ -54,7 +54,7 @@ namespace fwfs {
 /// Value of the primary header's FWFSFMT keyword.
 inline constexpr const char* calibration_format = "fwfs_rt calibration";
 /// Value of FWFSVER: the layout version written, and the only one read.
-inline constexpr int calibration_version = 1;
+inline constexpr int calibration_version = 2;
 
 namespace calibration_detail {
 
@@ -98,6 +98,9 @@ inline constexpr KeyDoc primary_keys[] = {
     {"INFLUENC", "mirror influence: bilinear or gaussian"},
     {"COUPLING", "gaussian influence at the next actuator"},
     {"MIRREG", "mirror fit Tikhonov weight (rel.)"},
+    {"MIRSHFTY", "mirror registration shift y [pixels]"},
+    {"MIRSHFTX", "mirror registration shift x [pixels]"},
+    {"NFROZEN", "frozen (stuck) actuators (0 = none)"},
     {"FFTTHRDS", "FFTW threads per transform"},
     {"FFTPLAN", "FFTW planner effort"},
     {"ITERS", "NOPE iterations per frame (0: seed alone)"},
@@ -136,6 +139,7 @@ inline constexpr HduDoc hdus[] = {
     {"SLOPE_X", "slope-map x coefficients (NIMAGES)", ""},
     {"SLOPE_Y", "slope-map y coefficients (NIMAGES)", ""},
     {"ACTIVE", "active actuators i*(NSUB+1)+j (NACT)", ""},
+    {"FROZEN", "frozen actuators i*(NSUB+1)+j (NFROZEN)", ""},
     {"BACKGRND", "background subtracted [frame units]", ""},
     {"FLAT", "flat-field gains frames are divided by", ""},
     {"BADPIX", "bad-pixel map (N, N), 1 = bad", ""},
@@ -715,6 +719,7 @@ Calibration<T> load_calibration(const std::string& path) {
   const long long nsub = r.integer("NSUB", 1, max_subapertures);
   const long long grid = (nsub + 1) * (nsub + 1);
   const long long nact = r.integer("NACT", 1, grid);
+  const long long nfrozen = r.integer("NFROZEN", 0, nact);
   std::map<std::string, bool> flags;
   for (const auto& o : optional_hdus) flags[o.hdu] = r.logical(o.key);
   if (nimg == 0 && (flags["SLOPE_X"] || flags["SLOPE_Y"]))
@@ -722,6 +727,7 @@ Calibration<T> load_calibration(const std::string& path) {
   const bool pcured = seed == "pcured";
   std::vector<std::string> want = {"PUPIL", "MASK_RE", "MASK_IM", "WEIGHTS", "ACTIVE"};
   if (nimg) want.push_back("IMAGES");
+  if (nfrozen) want.push_back("FROZEN");
   for (const auto& o : optional_hdus)
     if (flags[o.hdu]) want.push_back(o.hdu);
   for (const char* h : pcured ? std::vector<const char*>{"TAPS_X", "TAPS_Y", "REF_X", "REF_Y"}
@@ -732,6 +738,7 @@ Calibration<T> load_calibration(const std::string& path) {
       std::string why;
       for (const auto& o : optional_hdus)
         if (h == o.hdu) why = std::string(" (") + o.key + " = T)";
+      if (h == "FROZEN") why = " (NFROZEN = " + std::to_string(nfrozen) + ")";
       r.fail("missing HDU " + h + why);
     }
   {
@@ -759,6 +766,13 @@ Calibration<T> load_calibration(const std::string& path) {
     r.fail("primary header: keyword COUPLING: expected a value in (0, 1) for the gaussian influence, got " +
            real_text(cal.mirror.coupling));
   cal.mirror.regularisation = r.real("MIRREG", [](double x) { return x >= 0; }, "a value >= 0");
+  {
+    const auto shift_ok = [](double x) { return std::abs(x) <= max_mirror_shift; };
+    const std::string what =
+        "a shift of at most " + std::to_string(static_cast<long long>(max_mirror_shift)) + " pixels";
+    cal.mirror.shift_y = r.real("MIRSHFTY", shift_ok, what.c_str());
+    cal.mirror.shift_x = r.real("MIRSHFTX", shift_ok, what.c_str());
+  }
   long long rows = 0, cols = 0, ntx = 0, nty = 0, siglen = 0;
   if (pcured) {
     rows = r.integer("BOXROWS", 1);
@@ -845,6 +859,16 @@ Calibration<T> load_calibration(const std::string& path) {
     if (a < 0 || a >= grid || (i && a <= cal.mirror.active[i - 1]))
       r.fail("HDU ACTIVE: expected strictly increasing indices in [0, " + std::to_string(grid) + ") ((NSUB + 1)^2)");
   }
+  if (nfrozen) {
+    cal.mirror.frozen = r.image<int>("FROZEN", {nfrozen}, LONG_IMG, "(NFROZEN,)");
+    for (std::size_t i = 0; i < cal.mirror.frozen.size(); ++i) {
+      const int a = cal.mirror.frozen[i];
+      if ((i && a <= cal.mirror.frozen[i - 1]) ||
+          !std::binary_search(cal.mirror.active.begin(), cal.mirror.active.end(), a))
+        r.fail("HDU FROZEN: expected strictly increasing indices of active actuators (HDU ACTIVE), got " +
+               std::to_string(a) + " at " + std::to_string(i));
+    }
+  }
   if (flags["BACKGRND"]) cal.background = r.image<double>("BACKGRND", {n, n}, f8, "(N, N)");
   if (flags["FLAT"]) cal.flat = r.image<double>("FLAT", {n, n}, f8, "(N, N)");
   if (flags["BADPIX"]) {
@@ -924,6 +948,14 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
       invalid("mirror.active: expected strictly increasing indices in [0, " + std::to_string(grid) +
               ") ((subapertures + 1)^2, the command order)");
   const long long nact = static_cast<long long>(active.size());
+  for (double v : {mo.shift_y, mo.shift_x})
+    if (!(std::abs(v) <= max_mirror_shift))
+      invalid("mirror.shift: expected finite values of at most " +
+              std::to_string(static_cast<long long>(max_mirror_shift)) + " pixels");
+  for (std::size_t i = 0; i < mo.frozen.size(); ++i)
+    if ((i && mo.frozen[i] <= mo.frozen[i - 1]) || !std::binary_search(active.begin(), active.end(), mo.frozen[i]))
+      invalid("mirror.frozen: expected strictly increasing indices of active actuators");
+  const long long nfrozen = static_cast<long long>(mo.frozen.size());
   for (const auto* v : {&cal.background, &cal.flat})
     if (!v->empty() && v->size() != nn)
       invalid(std::string(v == &cal.background ? "background" : "flat") + ": expected n*n = " + std::to_string(nn) +
@@ -1002,6 +1034,9 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
   w.key("INFLUENC", std::string(mo.influence == Influence::Gaussian ? "gaussian" : "bilinear"));
   w.real("COUPLING", mo.coupling);
   w.real("MIRREG", mo.regularisation);
+  w.real("MIRSHFTY", mo.shift_y);
+  w.real("MIRSHFTX", mo.shift_x);
+  w.key("NFROZEN", nfrozen);
   w.key("FFTTHRDS", cal.fft.threads);
   w.key("FFTPLAN", std::string(planner_name(cal.fft.planner)));
   w.key("ITERS", o.iterations);
@@ -1042,6 +1077,7 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
   if (!ms.slope_x.empty()) w.array("SLOPE_X", {nimg}, ms.slope_x);
   if (!ms.slope_y.empty()) w.array("SLOPE_Y", {nimg}, ms.slope_y);
   w.array("ACTIVE", {nact}, active);
+  if (nfrozen) w.array("FROZEN", {nfrozen}, mo.frozen);
   if (!cal.background.empty()) w.array("BACKGRND", {n, n}, cal.background);
   if (!cal.flat.empty()) w.array("FLAT", {n, n}, cal.flat);
   if (!cal.bad_pixels.empty()) w.array("BADPIX", {n, n}, cal.bad_pixels);

@@ -10,7 +10,9 @@
 // with r the mirror's own relative Tikhonov floor (with an actuator at every pixel
 // corner the waffle mode is invisible at pixel centres, so H_P^T H_P alone is
 // singular). The piston of d is removed: it is neither sensed nor commanded. The sparse
-// SPD system is factorised once; fit() does not allocate.
+// SPD system is factorised once; fit() does not allocate. The mirror's frozen actuators
+// (FriedDM's frozen(): stuck ones) keep c = c0: their rows and columns leave the system,
+// which is the same quadratic with c - c0 fixed at 0 there.
 #pragma once
 
 #include <Eigen/Core>
@@ -54,6 +56,14 @@ class CommandsFit {
     eps_ = std::max(dm.regularisation(), 1e-9) * trace_h / static_cast<double>(na);
     A += mu_ * LtL;
     for (Eigen::Index i = 0; i < na; ++i) A.coeffRef(i, i) += eps_;
+    const auto& frozen = dm.frozen();
+    if (std::find(frozen.begin(), frozen.end(), 1) != frozen.end()) {
+      const auto keep = [&](Eigen::Index i) { return frozen[static_cast<std::size_t>(i)] == 0; };
+      A.prune([&](Eigen::Index r, Eigen::Index c, double) { return keep(r) && keep(c); });
+      hpt_.prune([&](Eigen::Index r, Eigen::Index, double) { return keep(r); });
+      for (Eigen::Index i = 0; i < na; ++i)
+        if (!keep(i)) A.coeffRef(i, i) = 1.0;
+    }
     ldlt_.compute(A, "CommandsFit: the fit's normal matrix");
     delta_.resize(np);
     rhs_.resize(na);

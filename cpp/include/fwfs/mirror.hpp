@@ -12,6 +12,12 @@
 // phase_adjoint(phase) = H^T phase; laplacian() the discrete Laplacian on the actuator
 // grid (the prior of the MVM and of the commands fits). No call but laplacian()
 // allocates.
+//
+// Registration: shift_y, shift_x [grid pixels] move every actuator (the mirror as the
+// sensor sees it, e.g. a pupil misregistration identified on the instrument); the
+// active actuators are those of the unshifted mirror (the same command vector).
+// frozen: actuators (indices i (n+1) + j, a subset of the active ones) that do not
+// move (a stuck actuator): the commands fits leave them at their seed's value.
 #pragma once
 
 #include <Eigen/Core>
@@ -36,7 +42,13 @@ struct MirrorOptions {
   double coupling = 0.15;                      ///< Gaussian: influence at the neighbouring actuator, in (0, 1)
   double regularisation = 1e-6;                ///< fit: Tikhonov weight relative to mean diag(H^T H)
   std::vector<int> active;                     ///< indices i (n+1) + j of the active actuators; empty = from the pupil
+  double shift_y = 0, shift_x = 0;             ///< registration: every actuator moved by this [grid pixels]
+  std::vector<int> frozen;                     ///< indices i (n+1) + j of active actuators that do not move
 };
+
+/// The largest registration shift a mirror accepts [grid pixels] (a misregistration is a
+/// fraction of a pitch; this bound only keeps a damaged value from being obeyed).
+inline constexpr double max_mirror_shift = 1e4;
 
 template <class T>
 class FriedDM {
@@ -48,6 +60,10 @@ class FriedDM {
       throw std::invalid_argument("coupling: must be in (0, 1), got " + std::to_string(opt.coupling));
     if (!(opt.regularisation >= 0) || !std::isfinite(opt.regularisation))
       throw std::invalid_argument("regularisation: must be finite and >= 0");
+    for (double v : {opt.shift_y, opt.shift_x})
+      if (!(std::abs(v) <= max_mirror_shift))
+        throw std::invalid_argument("shift: expected finite values of at most " + std::to_string(max_mirror_shift) +
+                                    " pixels, got " + std::to_string(v));
     int r0 = grid, r1 = -1, c0 = grid, c1 = -1;
     for (int y = 0; y < grid; ++y)
       for (int x = 0; x < grid; ++x)
@@ -78,10 +94,18 @@ class FriedDM {
           touches = std::find(opt.active.begin(), opt.active.end(), i * (n + 1) + j) != opt.active.end();
         if (touches) {
           active_.push_back(i * (n + 1) + j);
-          pos_y_.push_back(ya);
-          pos_x_.push_back(xa);
+          pos_y_.push_back(ya + opt.shift_y);
+          pos_x_.push_back(xa + opt.shift_x);
         }
       }
+    shift_y_ = opt.shift_y, shift_x_ = opt.shift_x;
+    frozen_.assign(active_.size(), 0);
+    for (int f : opt.frozen) {
+      const auto it = std::find(active_.begin(), active_.end(), f);
+      if (it == active_.end())
+        throw std::invalid_argument("frozen: actuator " + std::to_string(f) + " is not an active one");
+      frozen_[static_cast<std::size_t>(it - active_.begin())] = 1;
+    }
     // influence matrix
     const double reach = opt.influence == Influence::Bilinear
                              ? pitch_
@@ -140,6 +164,11 @@ class FriedDM {
   const std::vector<Eigen::Index>& pupil_pixels() const noexcept { return pupil_; }
   /// The fit's Tikhonov weight relative to mean(diag(H_P^T H_P)).
   double regularisation() const noexcept { return regularisation_; }
+  /// The registration shift [grid pixels].
+  double shift_y() const noexcept { return shift_y_; }
+  double shift_x() const noexcept { return shift_x_; }
+  /// Per active actuator (command order): 1 when frozen.
+  const std::vector<unsigned char>& frozen() const noexcept { return frozen_; }
 
   /// Mirror phase H c on the whole grid (M*M) for commands c (actuators()).
   void phase(const T* commands, T* out) const noexcept {
@@ -197,6 +226,8 @@ class FriedDM {
   Eigen::SparseMatrix<T, Eigen::RowMajor> H_;
   Eigen::SparseMatrix<double> hpt_;
   double pupil_influence_norm2_ = 0, regularisation_ = 0;
+  double shift_y_ = 0, shift_x_ = 0;
+  std::vector<unsigned char> frozen_;
   SparseLdlt ldlt_;
   Eigen::VectorXd phase_p_, rhs_;
 };

@@ -8,7 +8,9 @@
 //      reference subtracted): commands c0;
 //   3. k NOPE iterations on the sensor model from the seed's mirror phase phi0 = H c0,
 //      on the frame scaled to the model's flux (0 iterations: the seed alone);
-//   4. the regularised commands fit of NOPE's phase (commands_fit.hpp): c;
+//   4. the regularised commands fit of NOPE's phase (commands_fit.hpp): c; the mirror's
+//      registration shift (MirrorOptions) places its influence where the sensor sees it,
+//      and its frozen (stuck) actuators get no increment from the seed or the fit;
 //   5. the controller: integrator u_t = clip((1 - leak) u_{t-1} + gain c), clipping to
 //      +-clip [rad] when clip > 0 (gain, leak and clip start from the calibration's
 //      options and may be changed from any thread with set_controller()); optionally
@@ -258,6 +260,10 @@ class PipelineStages {
     if (seed != PipelineStatus::Ok) return seed;
     PipelineStatus status = PipelineStatus::Ok;
     const std::size_t na = static_cast<std::size_t>(dm_.actuators());
+    // a frozen (stuck) actuator is not reconstructed: its increment is 0, so the
+    // integrator holds it, and the fit leaves it there
+    for (std::size_t a = 0; a < na; ++a)
+      if (dm_.frozen()[a]) c0_[a] = T(0);
     if (!nope_) {
       std::copy(c0_.data(), c0_.data() + na, c);
       rec.ns[static_cast<int>(Stage::Nope)] = rec.ns[static_cast<int>(Stage::Fit)] = 0;
@@ -427,6 +433,17 @@ class Pipeline {
     std::fill(u_.data(), u_.data() + na_, T(0));
     level_ = 0;
     level_frames_ = above_ = 0;
+  }
+
+  /// Sets the integrator's state to `commands` (actuators() values; call from the loop
+  /// thread, between frames, e.g. right after a new calibration was taken: the state
+  /// projected on what the new calibration senses). False, and nothing changed, when a
+  /// value is not finite.
+  bool set_commands(const T* commands) noexcept {
+    for (std::size_t a = 0; a < na_; ++a)
+      if (!std::isfinite(commands[a])) return false;
+    std::copy(commands, commands + na_, u_.data());
+    return true;
   }
 
   /// One frame (frame_size() values) in, the commands (actuators() values) out: the

@@ -5,7 +5,9 @@ sensor model, forms the Laplacian-regularised reconstructor
 ``R = (D^T D + a' L^T L)^-1 D^T`` (``a' = a trace(D^T D) / trace(L^T L)``, `a` the
 relative `regularisation`) and applies it in the C++ core as a float matrix-vector
 product (``cpp/include/fwfs/mvm.hpp``). Calibration takes 2 sensor evaluations per
-actuator; application is real time.
+actuator; application is real time. :meth:`MVM.without` removes actuators (stuck ones)
+from the reconstructor: it is solved on the others' columns of D, the removed ones'
+commands are 0 (the prior treats them as fixed).
 """
 
 from __future__ import annotations
@@ -108,6 +110,7 @@ class MVM(Reconstructor):
         self.regularisation = real_number("regularisation", regularisation, minimum=0.0)
         self.amplitude = real_number("amplitude", amplitude, minimum=0.0, strict_minimum=True)
         self.sensor, self.dm, self.signal_kind = sensor, dm, signal
+        self.excluded = np.zeros(dm.actuators, bool)
         if signal == "slopes":
             sensor.images  # ValueError when the images are not separated
         self._calib = self._make_core(np.float64)
@@ -135,9 +138,35 @@ class MVM(Reconstructor):
 
     def _solve(self, D, a) -> np.ndarray:
         L = self.dm.laplacian()
-        DtD, LtL = D.T @ D, L.T @ L
+        keep = ~getattr(self, "excluded", np.zeros(D.shape[1], bool))
+        if keep.all():
+            DtD, LtL = D.T @ D, L.T @ L
+            scale = np.trace(DtD) / np.trace(LtL)
+            return np.linalg.solve(DtD + a * scale * LtL, D.T)
+        # the excluded actuators' columns leave D, and the prior holds them at 0 (their
+        # columns of L leave it: c_j = 0 there); their rows of R are 0
+        Dk, Lk = D[:, keep], L[:, keep]
+        DtD, LtL = Dk.T @ Dk, Lk.T @ Lk
         scale = np.trace(DtD) / np.trace(LtL)
-        return np.linalg.solve(DtD + a * scale * LtL, D.T)
+        R = np.zeros((D.shape[1], D.shape[0]))
+        R[keep] = np.linalg.solve(DtD + a * scale * LtL, Dk.T)
+        return R
+
+    def without(self, actuators) -> "MVM":
+        """A new MVM (sharing this one's interaction matrix and reference) whose
+        reconstructor leaves out `actuators` (indices in command order, e.g. stuck ones:
+        their rows of R are 0, the others are solved without their columns of D)."""
+        idx = np.asarray(actuators, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.dm.actuators):
+            raise ValueError(f"actuators: expected indices in [0, {self.dm.actuators}), got {idx.tolist()}")
+        new = copy.copy(self)
+        new.excluded = np.zeros(self.dm.actuators, bool)
+        new.excluded[idx] = True
+        if new.excluded.all():
+            raise ValueError("actuators: cannot leave out every actuator")
+        new.R = new._solve(new.interaction, new.regularisation)
+        new._install()
+        return new
 
     def _make_core(self, dtype):
         """The C++ signal/MVM object in `dtype`, with the sensor's image geometry."""
@@ -185,7 +214,7 @@ class MVM(Reconstructor):
     def _arrays(self) -> dict:
         return dict(R=self.R, reference=self.reference, interaction=self.interaction,
                     regularisation=self.regularisation, amplitude=self.amplitude,
-                    signal=self.signal_kind, calibrated_on=self.calibrated_on)
+                    signal=self.signal_kind, calibrated_on=self.calibrated_on, excluded=self.excluded)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "MVM":
@@ -195,6 +224,7 @@ class MVM(Reconstructor):
         self.calibrated_on = str(z.get("calibrated_on", "model"))
         self.regularisation, self.amplitude = float(z["regularisation"]), float(z["amplitude"])
         self.R, self.reference, self.interaction = z["R"], z["reference"], z["interaction"]
+        self.excluded = np.asarray(z["excluded"], bool) if "excluded" in z else np.zeros(dm.actuators, bool)
         self._calib = self._make_core(np.float64)
         self._install()
         return self

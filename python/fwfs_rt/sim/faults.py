@@ -18,7 +18,7 @@ steps (0: until the end of the run, a permanent fault):
   along x (a misregistration of the sensor's pupil against the mirror; whole fine-grid
   pixels, so `shift * os` is rounded);
 - ``stuck_actuator``: actuator `actuator` (-1: the one nearest the pupil's centre) keeps
-  the command it had when the fault began.
+  the command it had when the fault began (or `stuck_at` [rad], when given).
 
 :func:`fault_table` runs every fault of a schedule, one per loop, against the same loop
 without it (the same seed: the same turbulence and noise), for each reconstructor, and
@@ -56,6 +56,7 @@ class Fault:
     count: int = 0                      # dead: how many pixels
     shift: float = 0.5                  # pupil_shift: [detector pixels] along x
     actuator: int = -1                  # stuck_actuator: its index (-1: the central one)
+    stuck_at: float | None = None       # stuck_actuator: its command [rad] (None: the one it had)
 
     def __post_init__(self):
         if self.kind not in FAULT_KINDS:
@@ -68,6 +69,8 @@ class Fault:
         integer("faults: count", self.count, minimum=0)
         real_number("faults: shift", self.shift)
         integer("faults: actuator", self.actuator, minimum=-1)
+        if self.stuck_at is not None:
+            real_number("faults: stuck_at", self.stuck_at)
         if self.kind == "cloud" and not 0 < self.value <= 1:
             raise ValueError(f"faults: a cloud keeps a flux fraction in (0, 1], got {self.value}")
 
@@ -125,6 +128,15 @@ class FaultInjector:
         self._os = system.telescope.os
         self._prev = None
 
+    def stuck(self) -> dict:
+        """{actuator index (command order): its stuck command [rad]} of the stuck faults
+        begun so far."""
+        return {self.actuator_of(self.faults[i]): v for i, v in self._stuck.items()}
+
+    def actuator_of(self, f: Fault) -> int:
+        """The actuator (command order) a stuck_actuator fault acts on."""
+        return self._centre if f.actuator < 0 else f.actuator
+
     def photons_scale(self, t: int) -> float:
         return float(np.prod([f.value for f in self.faults if f.kind == "cloud" and f.active(t)]))
 
@@ -142,7 +154,7 @@ class FaultInjector:
             if f.kind == "stuck_actuator" and f.active(t):
                 j = self._centre if f.actuator < 0 else f.actuator
                 if i not in self._stuck:
-                    self._stuck[i] = float(commands[j])
+                    self._stuck[i] = float(commands[j]) if f.stuck_at is None else float(f.stuck_at)
                 out = out.copy() if out is commands else out
                 out[j] = self._stuck[i]
         return out
@@ -181,36 +193,64 @@ class Supervisor:
       leaves it again;
     - **degradation**: when a signal of the loop's health, averaged over `window`
       frames, stays above `degraded` times its level before (the average over the
-      `window` frames up to `settle`) for `patience` frames, the seed is recalibrated on
-      the instrument. The signal is NOPE's first residual norm when the pipeline runs
+      `window` frames up to `settle`) for `patience` frames, the instrument is
+      recalibrated. The signal is NOPE's first residual norm when the pipeline runs
       NOPE (the seed's misfit to the model: measured 1.04x its level in a fault-free
       loop, 3x after a 0.5-pixel pupil shift), else the reconstruction's rms (which
-      turbulence alone moves by up to 1.8x, hence `degraded_increments`), and the seed
-      (push-pull frames of the real sensor through the real mirror, as it is now: e.g.
-      misregistered) and swapped in; the new calibration's level, measured over the
-      `window` frames from `rebase` frames after the swap, is the reference from then on.
-      The push-pull frames are taken noise-free and the time they would take is not
+      turbulence alone moves by up to 1.8x, hence `degraded_increments`);
+    - **wind-up**: when one actuator's integrated command stays beyond `windup` times
+      the median magnitude of the others' for `patience` frames (an integrator pushing
+      an actuator that does not answer), the instrument is recalibrated too;
+    - **recalibration**: push-pull frames of the real sensor through the real mirror,
+      as they are now (e.g. misregistered, an actuator stuck), give the new interaction
+      matrix D. Compared with the one measured before the faults (D_ref, at the
+      pipeline's registration; measured on the instrument here when the seed was
+      calibrated on the model), it tells (:mod:`fwfs_rt.registration`) which actuators
+      no longer answer (column response below `dead_ratio` of their reference) and the
+      mirror's shift as the sensor sees it (least-squares fit of D by D_ref's columns
+      interpolated to a moved mirror; never the injector's true shift). The
+      pipeline gets, in one reconfiguration, the new seed (the MVM of D, without the
+      stuck actuators' columns), and its mirror re-registered (moved by the identified
+      shift when it exceeds `min_shift` pixels, the stuck actuators frozen: NOPE's seed
+      phase and commands fit follow). The new calibration's level, measured over the
+      `window` frames from `rebase` frames after the swap, is the reference from then
+      on. The push-pull frames are taken noise-free and the time they would take is not
       simulated: an idealised operator.
 
     `measure(c)` gives the instrument's frame for commands c."""
 
     def __init__(self, pipeline, measure, settle: int, stuck_frames: int = 5, degraded: float = 1.5,
-                 degraded_increments: float = 2.5, window: int = 20, patience: int = 20, rebase: int = 50):
+                 degraded_increments: float = 2.5, window: int = 20, patience: int = 20, rebase: int = 50,
+                 windup: float = 8.0, dead_ratio: float = 0.1, min_shift: float = 0.05, reset: bool = True):
+        from ..reconstructors import MVM
+
         self.pipeline, self.measure = pipeline, measure
         self.settle, self.stuck_frames = settle, stuck_frames
         self.degraded = degraded if pipeline.iterations > 0 else degraded_increments
         self.window, self.patience, self.rebase = window, patience, rebase
+        self.windup, self.dead_ratio, self.min_shift, self.reset = windup, dead_ratio, min_shift, reset
+        self._answering = set()           # actuators that wound up but answered the push-pull
+        self._winding = None
         self._last = None
         self._same = self._moving = None
         self._bad = None
         self._rms, self._level, self._above = [], None, 0
+        self._wound = 0
         self._level_at = settle                     # the frame count at which the level is (re)measured
         self.actions: list = []           # (step, what) of every reconfiguration handed over
+        self.identified: list = []        # (step, identify_shift's dict, stuck actuators) of every recalibration
+        seed = pipeline.seed
+        self._reference = None            # D_ref: the interaction matrix at the pipeline's registration
+        self._reference_shift = np.asarray(pipeline.dm.shift, np.float64)
+        if isinstance(seed, MVM):
+            self._reference = seed.interaction if seed.calibrated_on == "measured" else MVM(
+                seed.sensor, seed.dm, regularisation=seed.regularisation, signal=seed.signal_kind,
+                amplitude=seed.amplitude, measure=measure).interaction
 
-    def after(self, t: int, frame, increment, misfit=None) -> None:
+    def after(self, t: int, frame, increment, misfit=None, commands=None) -> None:
         """Called after step t's frame (None when none came) with the reconstruction's
-        increment (the integrated commands' change over the gain; None when refused) and
-        NOPE's first residual norm (None without NOPE)."""
+        increment (the integrated commands' change over the gain; None when refused),
+        NOPE's first residual norm (None without NOPE) and the integrated commands."""
         if frame is not None and not (self._last is not None and np.array_equal(frame, self._last)):
             # (a frame equal to the last one in every pixel is a repeated frame, not stuck
             # pixels: it does not count)
@@ -235,39 +275,92 @@ class Supervisor:
             return
         self._rms.append(float(misfit) if misfit is not None else
                          float(np.sqrt(np.mean(np.asarray(increment, np.float64) ** 2))))
+        if commands is not None and len(self._rms) > self.settle:
+            u = np.abs(np.asarray(commands, np.float64))
+            u[self.pipeline.dm.frozen_mask()] = 0.0     # a frozen actuator is held, not wound up
+            u[list(self._answering)] = 0.0              # ... nor one found alive (an unsensed edge one)
+            j = int(np.argmax(u))
+            others = np.median(np.delete(u, j))
+            self._wound = self._wound + 1 if u[j] > self.windup * max(others, 1e-12) else 0
+            self._winding = j if self._wound else None
         if len(self._rms) == self._level_at:
             self._level = float(np.mean(self._rms[-self.window:]))
             self._above = 0
-        if self._level is None or len(self._rms) < self._level_at + self.window:
+        degraded = False
+        if self._level is not None and len(self._rms) >= self._level_at + self.window:
+            now = float(np.mean(self._rms[-self.window:]))
+            self._above = self._above + 1 if now > self.degraded * self._level else 0
+            degraded = self._above >= self.patience
+        if degraded or self._wound >= self.patience:
+            self._recalibrate(t, "wind-up" if not degraded else "degraded")
+
+    def _recalibrate(self, t: int, why: str) -> None:
+        from ..reconstructors import MVM
+        from ..registration import identify_shift, unresponsive
+
+        old = self.pipeline.seed
+        if not isinstance(old, MVM) or self.pipeline._core.pending:   # only an MVM seed is recalibrated here
             return
-        now = float(np.mean(self._rms[-self.window:]))
-        self._above = self._above + 1 if now > self.degraded * self._level else 0
-        if self._above >= self.patience:
-            from ..reconstructors import MVM
+        seed = MVM(old.sensor, old.dm, regularisation=old.regularisation, signal=old.signal_kind,
+                   amplitude=old.amplitude, measure=self.measure)
+        dm = self.pipeline.dm
+        stuck = unresponsive(seed.interaction, self._reference, old.dm, self.dead_ratio)
+        found = identify_shift(seed.interaction, self._reference, old.dm, exclude=stuck)
+        self.identified.append((t, found, stuck.tolist()))
+        if why == "wind-up" and self._winding is not None and self._winding not in stuck:
+            self._answering.add(self._winding)
+        shift = np.asarray(found["shift"])
+        # D_ref was measured at the registration the pipeline had then: the shift found is
+        # relative to that one
+        registration = self._reference_shift + (shift if np.max(np.abs(shift)) > self.min_shift else 0.0)
+        grid = np.flatnonzero(dm.active.ravel())
+        frozen = np.union1d(dm.frozen, grid[stuck])
+        mirror = dm.registered(shift=tuple(registration), frozen=frozen)
+        if len(frozen):
+            seed = seed.without(np.flatnonzero(np.isin(grid, frozen)))
+        if self.pipeline.reconfigure(seed=seed, mirror=mirror):
+            what = [f"seed recalibrated on the instrument ({why})"]
+            moved = bool(np.any(registration != np.asarray(dm.shift)))
+            if moved:
+                what.append(f"mirror re-registered by ({shift[0]:+.3f}, {shift[1]:+.3f}) px")
+            new = np.setdiff1d(grid[stuck], dm.frozen)
+            if len(new):
+                what.append(f"actuator{'s' * (len(new) > 1)} {', '.join(map(str, new))} frozen")
+            if self.reset and moved and t > 0:
+                # re-registered: the integrator's state is projected on what the new
+                # calibration senses, u <- R D u. What it holds was integrated through the
+                # wrong registration, partly on actuators the sensor no longer sees (the
+                # strip of the pupil the shift took out of its view), which the new
+                # calibration would never take back (measured on the small telescope: the
+                # residual stayed 1.6x the level of a loop registered from the start, 0.55
+                # rad against 0.34); a plain reset re-closes the unmodulated pyramid's
+                # loop on the whole turbulence, which took over 100 frames
+                u = np.asarray(self.pipeline.commands, np.float64)
+                self.pipeline.set_commands(seed.R @ (seed.interaction @ u))
+                what.append("integrator projected")
+            self.actions.append((t, "; ".join(what)))
+            self._above, self._level, self._wound = 0, None, 0
+            self._level_at = len(self._rms) + self.rebase + self.window   # a new reference level
 
-            old = self.pipeline.seed
-            if not isinstance(old, MVM):          # only an MVM seed is recalibrated here
-                return
-            seed = MVM(old.sensor, old.dm, regularisation=old.regularisation, signal=old.signal_kind,
-                       amplitude=old.amplitude, measure=self.measure)
-            if self.pipeline.reconfigure(seed=seed):
-                self.actions.append((t, "seed recalibrated on the instrument"))
-                self._above, self._level = 0, None
-                self._level_at = len(self._rms) + self.rebase + self.window   # a new reference level
 
-
-def _recovery(residual, fault: Fault, window: int = 10, margin: float = 1.1) -> int | None:
+def _recovery(residual, fault: Fault, window: int = 10, margin: float = 1.1, reachable=None) -> int | None:
     """Steps after the fault's end (its start for a permanent one) until the residual is
     back for good: from then to the end of the run its average over every `window`
     steps stays under `margin` times its mean over the 50 steps before the fault (0: it
-    never left that level); None when the run ends above it (or too soon to tell)."""
+    never left that level); None when the run ends above it (or too soon to tell).
+    reachable: the residual per step of the paired loop that had the fault's lasting
+    state from the start and knew it (a stuck actuator: its neighbours cannot make up
+    for it, so the level before the fault is out of reach): the level is then that
+    loop's own average over the same `window` steps."""
     residual = np.asarray(residual, dtype=np.float64)
     pre = float(np.mean(residual[max(0, fault.start - 50):fault.start]))
     begin = fault.start if fault.end is None else fault.end
     if len(residual) - begin < window:
         return None                      # the run ends before a window after the fault
     means = np.convolve(residual[begin:], np.ones(window) / window, mode="valid")
-    above = np.flatnonzero(means > margin * pre)
+    level = pre if reachable is None else \
+        np.convolve(np.asarray(reachable, np.float64)[begin:], np.ones(window) / window, mode="valid")
+    above = np.flatnonzero(means > margin * level)
     if not len(above):
         return 0
     last = int(above[-1]) + 1            # the first window start after the last one above
@@ -297,7 +390,8 @@ def _loop_system(key):
 def _summary(res) -> dict:
     """What the table keeps of a loop."""
     return dict(residual_rms=res.residual_rms, statuses=res.statuses or {}, actions=list(res.actions),
-                strehl=res.strehl, non_finite_commands=res.non_finite_commands)
+                strehl=res.strehl, non_finite_commands=res.non_finite_commands, stuck=dict(res.stuck),
+                identified=[(t, f, list(st)) for t, f, st in res.identified])
 
 
 def _fault_loop(key, task) -> dict:
@@ -333,10 +427,10 @@ def fault_table(system, reconstructors=None, faults=DEFAULT_FAULTS, config=None,
         base = cfg.replace(**changes)
         tasks.append((kind, replace(base, faults=())))
         tasks += [(kind, replace(base, faults=(f,))) for f in faults]
-    if sweep is not None:
-        import functools
+    import functools
 
-        key = (system.telescope, system.sensor_name, system.mvm_signal)
+    key = (system.telescope, system.sensor_name, system.mvm_signal)
+    if sweep is not None:
         results = sweep.map(functools.partial(_fault_loop, key), tasks, progress=progress,
                             label="faults", unit="loop")
     else:
@@ -353,20 +447,58 @@ def fault_table(system, reconstructors=None, faults=DEFAULT_FAULTS, config=None,
         if bar is not None:
             bar.close()
     it = iter(results)
+    done = {}
     for kind in reconstructors:
-        ref = next(it)
+        done[(kind, "none")] = next(it)
+        for f in faults:
+            done[(kind, f)] = next(it)
+    # a stuck actuator cannot be made up for, and a pupil shift leaves a strip of the
+    # science pupil unsensed: the reachable level of a lasting fault is the paired loop
+    # that has it from the start (the actuator stuck at the same command) and knows it
+    # (the supervisor's recalibration, identification and re-registration before the
+    # first frame)
+    known = []
+    for kind, changes in reconstructors.items():
+        base = cfg.replace(**changes)
+        for f in faults:
+            if f.kind == "stuck_actuator" and done[(kind, f)]["stuck"]:
+                (j, v), = done[(kind, f)]["stuck"].items()
+                known.append(((kind, f), (kind, replace(base, faults=(replace(f, start=0, stuck_at=v),),
+                                                         known_faults=True))))
+            elif f.kind == "pupil_shift" and f.duration == 0:
+                known.append(((kind, f), (kind, replace(base, faults=(replace(f, start=0),), known_faults=True))))
+    if known:
+        if sweep is not None:
+            more = sweep.map(functools.partial(_fault_loop, key), [t for _, t in known], progress=progress,
+                             label="reachable", unit="loop")
+        else:
+            more = [_summary(closed_loop(system, k, config=c)) for _, (k, c) in known]
+        reach = {what: r for (what, _), r in zip(known, more)}
+    else:
+        reach = {}
+    for kind in reconstructors:
+        ref = done[(kind, "none")]
         runs[(kind, "none")] = ref["residual_rms"]
         for f in faults:
-            res = next(it)
+            res = done[(kind, f)]
             runs[(kind, f.kind)] = res["residual_rms"]
             statuses = res["statuses"]
+            known_run = reach.get((kind, f))
+            if known_run is not None:
+                runs[(kind, f.kind + " (known from the start)")] = known_run["residual_rms"]
             rows.append(dict(fault=f.kind, label=f.label(), reconstructor=kind,
                              actions="; ".join(f"{w} (step {s})" for s, w in res["actions"]) or "-",
                              refused=int(sum(v for s, v in statuses.items() if s in REFUSED)),
                              lock_resets=int(statuses.get("lock_reset", 0)), strehl=res["strehl"],
                              strehl_lost=ref["strehl"] - res["strehl"],
-                             recover=_recovery(res["residual_rms"], f),
-                             non_finite_commands=res["non_finite_commands"]))
+                             recover=_recovery(res["residual_rms"], f,
+                                               reachable=None if known_run is None else known_run["residual_rms"]),
+                             reachable_strehl=None if known_run is None else known_run["strehl"],
+                             identified=[dict(step=t, shift=fi["shift"], misfit=fi["misfit"],
+                                              misfit_zero=fi["misfit_zero"], stuck=st)
+                                         for t, fi, st in res["identified"]],
+                             non_finite_commands=res["non_finite_commands"] +
+                             (0 if known_run is None else known_run["non_finite_commands"])))
     return {"config": {k: v for k, v in asdict(cfg).items() if k != "layers"},
             "reconstructors": dict(reconstructors), "faults": [asdict(f) for f in faults],
             "rows": rows, "runs": {f"{k}|{f}": v for (k, f), v in runs.items()},
@@ -379,6 +511,8 @@ def fault_markdown(table: dict) -> str:
              "|---|---|---:|---:|---:|---:|---:|---|"]
     for r in table["rows"]:
         rec = "never" if r["recover"] is None else str(r["recover"])
+        if r.get("reachable_strehl") is not None:
+            rec += f" (to the reachable level, Strehl {r['reachable_strehl']:.3f})"
         lines.append(f"| {r['label']} | {r['reconstructor']} | {r['refused']} | {r['lock_resets']} | "
                      f"{r['strehl']:.3f} | {r['strehl_lost']:+.3f} | {rec} | {r['actions']} |")
     return "\n".join(lines)
@@ -391,9 +525,9 @@ def write_fault_outputs(table: dict, out_dir) -> list:
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     keys = ["fault", "label", "reconstructor", "refused", "lock_resets", "strehl", "strehl_lost", "recover",
-            "non_finite_commands", "actions"]
+            "reachable_strehl", "non_finite_commands", "actions"]
     with open(out / "faults.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(table["rows"])
     (out / "faults.md").write_text(fault_markdown(table) + "\n")

@@ -92,6 +92,7 @@ class LoopConfig:
     lock_factor: float | None = None  # pipeline: loss-of-lock detection (None: off)
     faults: tuple = ()                # faults injected (fwfs_rt.sim.faults.Fault)
     supervise: bool = False           # pipeline: a supervisor flags stuck pixels, recalibrates when degraded
+    known_faults: bool = False        # pipeline: recalibrated, re-registered, stuck actuators frozen, before the first frame
     seed: int = 0                     # seeds the atmosphere, the detector noise and the faults
 
     def __post_init__(self):
@@ -366,6 +367,8 @@ class LoopResult:
     statuses: dict | None = None                  # the pipeline's frame statuses, counted
     non_finite_commands: int = 0                  # steps whose commands were not finite
     actions: list = field(default_factory=list)   # the supervisor's reconfigurations: (step, what)
+    stuck: dict = field(default_factory=dict)     # stuck actuators (command order) -> their command [rad]
+    identified: list = field(default_factory=list)  # the supervisor's recalibrations: (step, shift fit, stuck)
     og_updates: list | None = None                # mvm-og: each optical-gain update (frame, probed gains)
 
     def to_json(self) -> dict:
@@ -494,18 +497,29 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         params.update(og_amplitude=recon.amplitude, og_window=recon.estimator.window)
     og_updates = None
     supervisor, step = None, [0]
+    def instrument(c):
+        """The real sensor's noise-free frame for commands c, as the system is now."""
+        c = faults.applied(step[0], c) if faults is not None else c
+        phase = system.dm_fine.phase(c)
+        return truth.clean_frame(faults.sensor_phase(step[0], phase) if faults is not None else phase)
+
     if cfg.supervise:
         if not pipeline:
             raise ValueError("supervise: the supervisor reconfigures a pipeline; this reconstructor is not one")
         from .faults import Supervisor
 
-        def instrument(c):
-            """The real sensor's noise-free frame for commands c, as the system is now."""
-            c = faults.applied(step[0], c) if faults is not None else c
-            phase = system.dm_fine.phase(c)
-            return truth.clean_frame(faults.sensor_phase(step[0], phase) if faults is not None else phase)
         supervisor = Supervisor(recon, instrument, settle=cfg.settle)
         params["supervise"] = True
+    if cfg.known_faults:
+        # the lasting faults are there from the start and known: what the supervisor does
+        # on a recalibration, before the first frame (the reachable level of such a loop)
+        from .faults import Supervisor
+        from ..reconstructors import MVM as _MVM
+
+        if not pipeline or not isinstance(recon.seed, _MVM) or faults is None:
+            raise ValueError("known_faults: needs faults and a pipeline with an MVM seed")
+        (supervisor or Supervisor(recon, instrument, settle=cfg.settle))._recalibrate(0, "known from the start")
+        params["known_faults"] = True
     statuses, non_finite = {}, 0
     on, dm_fine = system.on, system.dm_fine
     steps, settle, gain, leak = cfg.steps, cfg.settle, cfg.gain, cfg.leak
@@ -553,7 +567,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                 c = recon.controller()
                 ok = recon.last_status in ("ok", "seed_only") and c["gain"] > 0
                 supervisor.after(t, frame, (commands - (1 - c["leak"]) * before) / c["gain"] if ok else None,
-                                 out.residual_norms[0] if ok and recon.iterations > 0 else None)
+                                 out.residual_norms[0] if ok and recon.iterations > 0 else None, commands)
         else:
             if warm is not None:                # a warm restart follows the mirror
                 warm.mirror_moved(applied - last_applied)
@@ -610,4 +624,6 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                       residual_map=residual_map, statuses=statuses if pipeline else None,
                       non_finite_commands=non_finite,
                       actions=[] if supervisor is None else list(supervisor.actions),
+                      stuck={} if faults is None else faults.stuck(),
+                      identified=[] if supervisor is None else list(supervisor.identified),
                       og_updates=og_updates)
