@@ -81,6 +81,27 @@ T* checked(const py::handle& o, const Shape& shape, const char* name, Access acc
   return static_cast<T*>(const_cast<void*>(a.data()));
 }
 
+/// Refuses an output `out_name` whose memory overlaps an input's (the call would read
+/// what it writes): std::invalid_argument (ValueError) naming both. Call after checked()
+/// (every argument is then a C-contiguous array, or None: skipped).
+void separate(const py::handle& out, const char* out_name,
+              std::initializer_list<std::pair<py::handle, const char*>> inputs) {
+  if (out.is_none()) return;
+  const auto o = py::reinterpret_borrow<py::array>(out);
+  const char* a0 = static_cast<const char*>(o.data());
+  const char* a1 = a0 + o.nbytes();
+  for (const auto& [h, name] : inputs) {
+    if (h.is_none()) continue;
+    const auto in = py::reinterpret_borrow<py::array>(h);
+    const char* b0 = static_cast<const char*>(in.data());
+    const char* b1 = b0 + in.nbytes();
+    if (a0 < b1 && b0 < a1)
+      throw std::invalid_argument(std::string(out_name) + ": shares memory with " + name +
+                                  "; expected an output array separate from the inputs (" + out_name + " aliases " +
+                                  name + ")");
+  }
+}
+
 /// checked() of an optional argument: nullptr for None.
 template <class T>
 T* checked_or_null(const py::handle& o, const Shape& shape, const char* name, Access access = Access::Read) {
@@ -177,6 +198,7 @@ void bind_sensor(py::module_& m, const char* name) {
            [](S& s, const py::object& phi, const py::object& out) {
              const T* p = checked<T>(phi, square(s.n()), "phi");
              T* o = checked<T>(out, square(s.n()), "out", Access::Write);
+             separate(out, "out", {{phi, "phi"}});
              py::gil_scoped_release release;
              s.intensity(p, o);
            },
@@ -186,6 +208,7 @@ void bind_sensor(py::module_& m, const char* name) {
              const T* p = checked<T>(phi, square(s.n()), "phi");
              const T* hp = checked<T>(h, square(s.n()), "h");
              T* o = checked<T>(out, square(s.n()), "out", Access::Write);
+             separate(out, "out", {{phi, "phi"}, {h, "h"}});
              py::gil_scoped_release release;
              s.derivative(p, hp, o);
            },
@@ -195,6 +218,7 @@ void bind_sensor(py::module_& m, const char* name) {
              const T* p = checked<T>(phi, square(s.n()), "phi");
              const T* rp = checked<T>(r, square(s.n()), "r");
              T* o = checked<T>(out, square(s.n()), "out", Access::Write);
+             separate(out, "out", {{phi, "phi"}, {r, "r"}});
              py::gil_scoped_release release;
              s.adjoint(p, rp, o);
            },
@@ -228,7 +252,9 @@ void bind_geometry(py::module_& m, const char* name) {
              const Shape box{g.rows(), g.cols()};
              const T* f = checked<T>(frame, square(g.n()), "frame");
              T* x = checked<T>(sx, box, "sx", Access::Write);
+             separate(sx, "sx", {{frame, "frame"}});
              T* y = checked<T>(sy, box, "sy", Access::Write);
+             separate(sy, "sy", {{frame, "frame"}, {sx, "sx"}});
              py::gil_scoped_release release;
              return g.slopes(f, x, y);
            },
@@ -273,7 +299,9 @@ void def_nope_calls(Cls& cls, Solver solver, DataShape data_shape, XShape x_shap
              const T* f = checked<T>(frame, data_shape(self), "frame");
              const T* p0 = checked_or_null<T>(x0, x_shape(self), "phi0");
              T* o = checked<T>(out, x_shape(self), "out", Access::Write);
+             separate(out, "out", {{frame, "frame"}, {x0, "phi0"}});
              T* h = checked_or_null<T>(history, hs, "history", Access::Write);
+             separate(history, "history", {{frame, "frame"}, {x0, "phi0"}, {out, "out"}});
              fwfs::NopeReport rep;
              {
                py::gil_scoped_release release;
@@ -353,6 +381,7 @@ void bind_command_nope(py::module_& m, const char* name) {
            [](C& c, const py::object& commands, const py::object& out) {
              const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
              T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
+             separate(out, "out", {{commands, "commands"}});
              py::gil_scoped_release release;
              c.model.set_point(x);
              c.model.frame(o);
@@ -426,6 +455,7 @@ void bind_mirror(py::module_& m, const char* name) {
            [](const M& dm, const py::object& c, const py::object& out) {
              const T* cp = checked<T>(c, vec(dm.actuators()), "commands");
              T* o = checked<T>(out, square(dm.grid()), "out", Access::Write);
+             separate(out, "out", {{c, "commands"}});
              py::gil_scoped_release release;
              dm.phase(cp, o);
            },
@@ -434,6 +464,7 @@ void bind_mirror(py::module_& m, const char* name) {
            [](M& dm, const py::object& phase, const py::object& out) {
              const T* p = checked<T>(phase, square(dm.grid()), "phase");
              T* o = checked<T>(out, vec(dm.actuators()), "out", Access::Write);
+             separate(out, "out", {{phase, "phase"}});
              py::gil_scoped_release release;
              dm.fit(p, o);
            },
@@ -466,6 +497,7 @@ void bind_mvm(py::module_& m, const char* name) {
            [](V& v, const py::object& frame, const py::object& out) {
              const T* f = checked<T>(frame, square(v.n()), "frame");
              T* o = checked<T>(out, vec(v.signal_length()), "out", Access::Write);
+             separate(out, "out", {{frame, "frame"}});
              py::gil_scoped_release release;
              return v.signal(f, o);
            },
@@ -485,6 +517,7 @@ void bind_mvm(py::module_& m, const char* name) {
            [](V& v, const py::object& frame, const py::object& out) {
              const T* f = checked<T>(frame, square(v.n()), "frame");
              T* o = checked<T>(out, vec(v.actuators()), "out", Access::Write);
+             separate(out, "out", {{frame, "frame"}});
              fwfs::MvmStatus st;
              {
                py::gil_scoped_release release;
@@ -516,6 +549,7 @@ void bind_pcured(py::module_& m, const char* name) {
              const T* x = checked<T>(sx, square(p.n()), "sx");
              const T* y = checked<T>(sy, square(p.n()), "sy");
              T* o = checked<T>(out, vec(p.actuators()), "out", Access::Write);
+             separate(out, "out", {{sx, "sx"}, {sy, "sy"}});
              fwfs::PCuReDStatus st;
              {
                py::gil_scoped_release release;
@@ -740,6 +774,7 @@ void bind_pipeline(py::module_& m, const char* name) {
            [](P& p, const py::object& frame, const py::object& out) {
              const T* f = checked<T>(frame, square(p.stages().n()), "frame");
              T* o = checked<T>(out, vec(p.actuators()), "out", Access::Write);
+             separate(out, "out", {{frame, "frame"}});
              fwfs::PipelineStatus s;
              {
                py::gil_scoped_release release;

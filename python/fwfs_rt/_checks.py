@@ -59,9 +59,12 @@ def real_array(name: str, value, shape: tuple[int, ...], dtype) -> np.ndarray:
     return a
 
 
-def out_array(name: str, out, shape: tuple[int, ...], dtype) -> np.ndarray:
+def out_array(name: str, out, shape: tuple[int, ...], dtype, inputs: dict | None = None) -> np.ndarray:
     """A caller's output array: must be a writable C-contiguous ndarray of exactly
-    `shape` and `dtype` (it is written in place, never replaced)."""
+    `shape` and `dtype` (it is written in place, never replaced), sharing no memory with
+    any of `inputs` ({argument name: the caller's value}; the bounds test of
+    ``np.may_share_memory``, as the bindings' pointer-range test): an output that aliases
+    an input would be read while it is written."""
     if not isinstance(out, np.ndarray):
         raise ValueError(f"{name}: expected a numpy.ndarray, got {type(out).__name__}")
     if out.shape != tuple(shape) or out.dtype != np.dtype(dtype):
@@ -69,4 +72,8 @@ def out_array(name: str, out, shape: tuple[int, ...], dtype) -> np.ndarray:
                          f"got shape {out.shape} and dtype {out.dtype}")
     if not out.flags.c_contiguous or not out.flags.writeable:
         raise ValueError(f"{name}: expected a writable C-contiguous array")
+    for other, value in (inputs or {}).items():
+        if isinstance(value, np.ndarray) and np.may_share_memory(out, value):
+            raise ValueError(f"{name}: shares memory with {other}; expected an output array separate "
+                             f"from the inputs ({name} aliases {other})")
     return out

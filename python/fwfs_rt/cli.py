@@ -320,7 +320,7 @@ def _add_faults(subparsers) -> None:
                    help="without the supervisor (stuck-pixel map, recalibration when degraded)")
     p.add_argument("--calibration", choices=CALIBRATIONS, default="instrument",
                    help="the MVM's calibration: push-pull frames of the truth sensor, or the detector "
-                        "model (default: %(default)s; the README's table: model)")
+                        "model (default: %(default)s, as the README's table)")
     _add_cluster(p)
     _add_output(p)
     p.set_defaults(func=_cmd_faults, parser=p)

@@ -141,7 +141,7 @@ class FriedDM:
         """Mirror phase on the whole (M, M) grid [rad] for `commands` (actuators,)."""
         c = real_array("commands", commands, (self.actuators,), self._dtype)
         out = np.empty((self._M, self._M), self._dtype) if out is None else \
-            out_array("out", out, (self._M, self._M), self._dtype)
+            out_array("out", out, (self._M, self._M), self._dtype, {"commands": commands})
         self._core.phase(c, out)
         return out
 

@@ -185,7 +185,8 @@ class Nope:
         if phi0 is None and self._seed is not None and np.all(np.isfinite(f)):
             phi0 = self._seed.phase(f)
         p0 = None if phi0 is None else real_array("phi0", phi0, shape, s.dtype)
-        res = np.empty(shape, s.dtype) if out is None else out_array("out", out, shape, s.dtype)
+        res = np.empty(shape, s.dtype) if out is None else out_array("out", out, shape, s.dtype,
+                                                                      {"frame": frame, "phi0": phi0})
         hist = np.zeros((self._iterations, *shape), s.dtype) if record else None
         iters, status, norms = self._core.reconstruct(f, p0, res, hist)
         if hist is not None:

@@ -275,6 +275,9 @@ class Pipeline:
         elif not (isinstance(out, np.ndarray) and out.shape == (self.actuators,) and out.dtype == self._dtype
                   and out.flags.c_contiguous and out.flags.writeable):
             raise ValueError(f"out: expected a writable ({self.actuators},) {self._dtype} array")
+        elif isinstance(frame, np.ndarray) and np.may_share_memory(out, frame):
+            raise ValueError("out: shares memory with frame; expected an output array separate from the "
+                             "inputs (out aliases frame)")
         status = self._core.process(f, out)
         rec = self._core.last_record()
         us = {k: v / 1e3 for k, v in rec["ns"].items()}

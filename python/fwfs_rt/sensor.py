@@ -185,31 +185,31 @@ class Sensor:
     def _in(self, name, x):
         return real_array(name, x, self._shape(), self._dtype)
 
-    def _out(self, out):
+    def _out(self, out, **inputs):
         if out is None:
             return np.empty(self._shape(), dtype=self._dtype)
-        return out_array("out", out, self._shape(), self._dtype)
+        return out_array("out", out, self._shape(), self._dtype, inputs)
 
     def intensity(self, phi, out=None) -> np.ndarray:
         """Detector frame ``I(phi)`` for the phase `phi` [rad], (N, N)."""
+        out = self._out(out, phi=phi)
         phi = self._in("phi", phi)
-        out = self._out(out)
         self._core.intensity(phi, out)
         return out
 
     def derivative(self, phi, h, out=None) -> np.ndarray:
         """Frechet derivative ``I'(phi) h`` (a frame) for a phase perturbation `h` [rad]."""
+        out = self._out(out, phi=phi, h=h)
         phi = self._in("phi", phi)
         h = self._in("h", h)
-        out = self._out(out)
         self._core.derivative(phi, h, out)
         return out
 
     def adjoint(self, phi, r, out=None) -> np.ndarray:
         """Adjoint ``I'(phi)^* r`` (a phase-grid array, zero off the pupil) of a frame `r`."""
+        out = self._out(out, phi=phi, r=r)
         phi = self._in("phi", phi)
         r = self._in("r", r)
-        out = self._out(out)
         self._core.adjoint(phi, r, out)
         return out
 
@@ -271,13 +271,14 @@ class Sensor:
         g = self._geom()
         if not g.has_slopes:
             raise ValueError(f"{self._masks.name}: has no two-axis slope signal")
+        given = frame
         frame = self._in("frame", frame)
         shape = (g.rows, g.cols)
         if out is not None:
             if not isinstance(out, (tuple, list)) or len(out) != 2:
                 raise ValueError("out: expected a pair (sx, sy) of arrays")
-            out = (out_array("out[0]", out[0], shape, self._dtype),
-                   out_array("out[1]", out[1], shape, self._dtype))
+            out = (out_array("out[0]", out[0], shape, self._dtype, {"frame": given}),
+                   out_array("out[1]", out[1], shape, self._dtype, {"frame": given, "out[0]": out[0]}))
         # computed in fresh arrays, so that a caller's `out` is untouched on failure
         sx, sy = np.empty(shape, self._dtype), np.empty(shape, self._dtype)
         if not g.slopes(frame, sx, sy):
