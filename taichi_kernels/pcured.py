@@ -31,6 +31,30 @@ def preprocess(valid: nd, sx: nd, sy: nd, hx: nd, hy: nd, dx: nd, dy: nd):
         dx[i, j], dy[i, j] = vx, vy
 
 
+@ti.kernel
+def preprocess_rows(valid: nd, sx: nd, sy: nd, wx: nd, wy: nd, dx: nd, dy: nd):
+    """The row-global preprocessing (docs/spec.md 9.2): dx(c, t) = sum wx[c, t, m, k, u]
+    s_m(c + k - w, u) over valid inputs (m = 0: sx, 1: sy), dy(t, c) = sum wy[c, t, m, k, u]
+    s_m(u, c + k - w); in parallel over chords and positions, each sum in the C++
+    reference's (m, k, u) order."""
+    n = valid.shape[0]
+    w = wx.shape[3] // 2
+    for c, t in ti.ndrange(n, n):
+        vx, vy = 0.0, 0.0
+        if valid[c, t]:
+            for m, k, u in ti.ndrange(2, 2 * w + 1, n):
+                cc = c + k - w
+                if 0 <= cc < n and valid[cc, u]:
+                    vx += wx[c, t, m, k, u] * (sx[cc, u] if m == 0 else sy[cc, u])
+        if valid[t, c]:
+            for m, k, u in ti.ndrange(2, 2 * w + 1, n):
+                cc = c + k - w
+                if 0 <= cc < n and valid[u, cc]:
+                    vy += wy[c, t, m, k, u] * (sx[u, cc] if m == 0 else sy[u, cc])
+        dx[c, t] = vx
+        dy[t, c] = vy
+
+
 @ti.func
 def sub(valid: nd, i: ti.i32, j: ti.i32, r0: ti.i32, r1: ti.i32, c0: ti.i32, c1: ti.i32) -> ti.i32:
     res = 0
@@ -169,6 +193,25 @@ class TaichiPCuReD:
         self.dx, self.dy = np.zeros((n, n)), np.zeros((n, n))
         self.seg, self.val = np.zeros((k, k), np.int32), np.zeros((k, k))
         self.seg_off, self.seg_set, self.seg_first = np.zeros(k * k), np.zeros(k * k, np.int32), np.zeros(k * k, np.int32)
+        self.wx = self.wy = None
+
+    def set_row_operators(self, wx, wy):
+        """The row-global preprocessing in place of the taps (the core's method: wx, wy of
+        shape (n, n, 2, 2w + 1, n), float64)."""
+        n = self.n
+        wx, wy = np.asarray(wx), np.asarray(wy)
+        for name, a in (("wx", wx), ("wy", wy)):
+            if a.dtype != np.float64 or a.ndim != 5 or a.shape[:3] != (n, n, 2) or a.shape[4] != n \
+                    or a.shape[3] % 2 == 0 or a.shape != wx.shape:
+                raise ValueError(f"{name}: expected a float64 array of shape ({n}, {n}, 2, 2w + 1, {n}), "
+                                 f"got {a.dtype} {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name}: has a non-finite coefficient")
+        self.wx, self.wy = np.ascontiguousarray(wx), np.ascontiguousarray(wy)
+
+    @property
+    def row_width(self) -> int:
+        return -1 if self.wx is None else self.wx.shape[3] // 2
 
     @property
     def actuators(self) -> int:
@@ -181,8 +224,12 @@ class TaichiPCuReD:
         return part, count
 
     def reconstruct(self, sx, sy, out):
-        preprocess(self.valid, np.asarray(sx, np.float64), np.asarray(sy, np.float64), self.hx, self.hy,
-                   self.dx, self.dy)
+        if self.wx is None:
+            preprocess(self.valid, np.asarray(sx, np.float64), np.asarray(sy, np.float64), self.hx, self.hy,
+                       self.dx, self.dy)
+        else:
+            preprocess_rows(self.valid, np.ascontiguousarray(sx, np.float64), np.ascontiguousarray(sy, np.float64),
+                            self.wx, self.wy, self.dx, self.dy)
         k = self.k
         acc, hits, placed = np.zeros((k, k)), np.zeros((k, k), np.int32), np.zeros((k, k), bool)
         parity = np.add.outer(np.arange(k), np.arange(k)) % 2

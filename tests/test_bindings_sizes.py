@@ -170,6 +170,9 @@ def _specs(o):
             "__init__": Spec(list(pa), kind="init"),
             "reconstruct": Spec([A("sx", (pn, pn), t), A("sy", (pn, pn), t), A("out", (npc,), t, out=True)]),
             "time_calls": Spec([A("sx", (pn, pn), t), A("sy", (pn, pn), t), Count("calls")]),
+            # the width (axis 3, 2w + 1 chords) is wx's own: free there; wy must match it
+            "set_row_operators": Spec([A("wx", (pn, pn, 2, 3, pn), np.float64, free=(3,)),
+                                       A("wy", (pn, pn, 2, 3, pn), np.float64)]),
         }
         pd = dict(o["_pipeline_dict"])
         pd["pupil"] = A("pupil", sq, np.float64, convert=True, valid=o["_pupil"])

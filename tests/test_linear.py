@@ -230,6 +230,62 @@ def test_pcured_within_twice_the_mvm_for_a_modulated_pyramid(pupil):
     assert e_pc <= 1.4 * e_mvm, (e_pc, e_mvm)
 
 
+def test_row_global_pcured_unmodulated_within_twice_the_mvm(setup, pupil):
+    """Unmodulated, where the local taps give ~6x the MVM's error, the row-global
+    preprocessing (docs/spec.md 9.2; each chord's differences from its own and the
+    neighbouring rows of sx and sy) comes within 2x of a noise-tuned MVM (issue 14's
+    target). Measured on these 4 phases (median): MVM (a = 3e-3, the best of 1e-3..1e-1)
+    0.073, row-global 0.093 (1.26x), taps 0.44. Everything is seeded (training draws,
+    noise), so only rounding moves the figures; the 1.5x bound leaves room for a
+    different BLAS, and still fails a fit that lost the noise samples (0.142: 1.93x) or
+    the neighbouring rows (w = 0: 0.123, 1.68x)."""
+    sensor, dm, _ = setup
+    mvm = fwfs_rt.MVM(sensor, dm, regularisation=3e-3)
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global")
+    assert rows.row_width == 1 and rows._core.row_width == 1
+    rng = np.random.default_rng(2)
+    truths = [truth(pupil, 1000 + s) for s in range(4)]
+    noisy = [add_photon_noise(sensor.intensity(t), 1e4, rng) for t in truths]
+
+    def err(rec, frames):
+        return float(np.median([relative_rms_error(rec.phase(f), t, pupil) for f, t in zip(frames, truths)]))
+
+    e_mvm, e_rows = err(mvm, noisy), err(rows, noisy)
+    assert e_rows < 1.5 * e_mvm, (e_rows, e_mvm)
+    # noise-free: measured 0.043 (an operator fitted with the noise samples trades some
+    # noise-free accuracy for noise rejection; the noise-free fit gives 0.017)
+    e_clean = err(rows, [sensor.intensity(t) for t in truths])
+    assert e_clean < 0.06, e_clean
+    with pytest.raises(ValueError, match="preprocessing"):
+        fwfs_rt.PCuReD(sensor, dm, preprocessing="global")
+    with pytest.raises(ValueError, match="row_width"):
+        fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=D)
+
+
+def test_row_global_core_equals_the_numpy_reference(setup, pupil):
+    """The core's packed per-chord products against PCuReD.row_differences (NumPy, the
+    dense operators' definition) fed to CuReD through unit taps: the same linear map,
+    summed in another order, so float64 commands agree to ~1e-15 x sqrt(terms) relative
+    (asserted 1e-10); the class's float32 core to float rounding (1e-5)."""
+    sensor, dm, _ = setup
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=1, training=300, domains=2)
+    sx, sy = rows._slopes(sensor.intensity(truth(pupil, 5)))
+    args = (D, [int(v) for v in rows._valid.ravel()], [int(v) for v in rows._grid_index], [1.0], [1.0], 2)
+    core = fwfs_rt._core.PCuReDF64(*args)
+    core.set_row_operators(rows.wx, rows.wy)
+    a, b = np.empty(dm.actuators), np.empty(dm.actuators)
+    assert core.reconstruct(np.ascontiguousarray(sx, np.float64), np.ascontiguousarray(sy, np.float64), a) == "ok"
+    dx, dy = rows.row_differences(sx, sy)
+    fwfs_rt._core.PCuReDF64(*args).reconstruct(np.ascontiguousarray(dx), np.ascontiguousarray(dy), b)
+    scale = np.max(np.abs(b))
+    assert scale > 0 and np.max(np.abs(a - b)) < 1e-10 * scale
+    c32 = rows.reconstruct(sensor.intensity(truth(pupil, 5)))
+    assert np.max(np.abs(c32 - b)) < 1e-5 * scale
+    # the operators' coefficients off the valid subapertures are zero (never read)
+    off = ~rows._valid
+    assert np.all(rows.wx[off] == 0) and np.all(rows.wy[off.T] == 0)
+
+
 def test_influence_matrix_is_the_mirror_phase(setup, pupil, rng):
     sensor, dm, mvm = setup
     H = dm.influence_matrix()

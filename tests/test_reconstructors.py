@@ -29,6 +29,7 @@ def parts():
         "mvm-slopes": MVM(sensor, dm, signal="slopes", regularisation=3e-2),
         "pcured": PCuReD(sensor, dm, training=training, domains=2),
         "pcured-derived": PCuReD(sensor, dm, taps="derived", training=training, photons=None),
+        "pcured-rows": PCuReD(sensor, dm, preprocessing="row-global", training=200, domains=2),
         "nope": NopeReconstructor(mvm, iterations=3, prior=0.3,
                                   bands=fwfs_rt.nope.radial_bands(N, D, [3.0], [1.0, 0.5])),
         "oversampled": OversampledNope(mvm, pyramid, m=2, iterations=3, prior=0.1),
@@ -37,7 +38,8 @@ def parts():
     return sensor, dm, made, frame
 
 
-@pytest.mark.parametrize("name", ["mvm", "mvm-slopes", "pcured", "pcured-derived", "nope", "oversampled"])
+@pytest.mark.parametrize("name", ["mvm", "mvm-slopes", "pcured", "pcured-derived", "pcured-rows", "nope",
+                                  "oversampled"])
 def test_interface_and_save_load_round_trip(parts, name, tmp_path):
     sensor, dm, made, frame = parts
     rec = made[name]

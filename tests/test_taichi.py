@@ -402,6 +402,38 @@ def test_pcured_agrees_between_backends(pupil, domains):
     assert err < 1e-12, f"PCuReD commands differ by {err:.1e} (domains={domains})"
 
 
+@pytest.mark.parametrize("width", [0, 1])
+def test_pcured_row_global_agrees_between_backends(pupil, width):
+    """The row-global preprocessing (docs/spec.md 9.2) in Taichi against the C++ core:
+    the same sums in the same order in float64, then the same CuReD, so the commands
+    agree to rounding (1e-12 relative, as the taps' test above)."""
+    from taichi_kernels.pcured import TaichiPCuReD
+
+    from conftest import D
+
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float64")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    pc = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=width, training=300,
+                        domains=2)
+    frame = sensor.intensity(smooth_phase(pupil, 0.2, seed=36))
+    sx, sy = (np.ascontiguousarray(s, np.float64) for s in pc._slopes(frame))
+    args = (D, [int(v) for v in pc._valid.ravel()], [int(v) for v in pc._grid_index], [1.0], [1.0], 2)
+    cpp, tai = np.empty(dm.actuators), np.empty(dm.actuators)
+    core = fwfs_rt._core.PCuReDF64(*args)
+    core.set_row_operators(pc.wx, pc.wy)
+    core.reconstruct(sx, sy, cpp)
+    t = TaichiPCuReD(*args)
+    t.set_row_operators(pc.wx, pc.wy)
+    assert t.row_width == core.row_width == width
+    t.reconstruct(sx, sy, tai)
+    err = np.max(np.abs(cpp - tai)) / np.max(np.abs(cpp))
+    assert err < 1e-12, f"row-global PCuReD commands differ by {err:.1e} (width={width})"
+    with pytest.raises(ValueError, match="wx"):
+        t.set_row_operators(np.zeros(pc.wx.shape[:3] + (2, D)), pc.wy)     # an even band
+    with pytest.raises(ValueError, match="wy"):
+        t.set_row_operators(pc.wx, np.full_like(pc.wy, np.nan))
+
+
 def test_pcured_class_follows_the_sensor_backend(pupil):
     from conftest import D
 

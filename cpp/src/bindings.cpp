@@ -499,6 +499,20 @@ void bind_pcured(py::module_& m, const char* name) {
            py::arg("n"), py::arg("valid"), py::arg("active"), py::arg("taps_x"), py::arg("taps_y"),
            py::arg("domains") = 1)
       .def_property_readonly("actuators", &P::actuators)
+      .def_property_readonly("row_width", &P::row_width)
+      .def_property_readonly("row_operator_size", &P::row_operator_size)
+      .def("set_row_operators",
+           [](P& p, const py::object& wx, const py::object& wy) {
+             // the width w is wx's own (its 4th axis, 2w + 1 chords); every other size is p's
+             const auto a = py::isinstance<py::array>(wx) ? py::reinterpret_borrow<py::array>(wx) : py::array();
+             const py::ssize_t band = a && a.ndim() == 5 && a.shape(3) % 2 == 1 ? a.shape(3) : 1;
+             const py::ssize_t n = p.n();
+             const Shape shape{n, n, 2, band, n};
+             const double* x = checked<double>(wx, shape, "wx");
+             const double* y = checked<double>(wy, shape, "wy");
+             p.set_row_operators(static_cast<int>(band / 2), x, y);
+           },
+           py::arg("wx"), py::arg("wy"))
       .def("reconstruct",
            [](P& p, const py::object& sx, const py::object& sy, const py::object& out) {
              const T* x = checked<T>(sx, square(p.n()), "sx");

@@ -280,6 +280,11 @@ void mirror_and_mvm_no_allocation() {
   for (int i = 0; i < 12; ++i)
     for (int j = 0; j < 12; ++j) valid[i * 12 + j] = pupil[(i + 18) * n + (j + 18)] > 0;
   fwfs::PCuReD<float> pcured(12, valid, dm.active(), {-0.2, 1.0, -0.2}, {-0.2, 1.0, -0.2}, 2);
+  fwfs::PCuReD<float> rows(12, valid, dm.active(), {1.0}, {1.0}, 2);
+  {
+    std::vector<double> w(12 * 12 * 2 * 3 * 12, 1e-2);
+    rows.set_row_operators(1, w.data(), w.data());
+  }
   std::vector<float> sx(144, 0.01f), sy(144, -0.02f);
   bool ok = true;
   const long count = allocations_during([&] {
@@ -290,11 +295,13 @@ void mirror_and_mvm_no_allocation() {
       ok = ok && full.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::Ok &&
            slopes.reconstruct(frame.data(), c.data()) == fwfs::MvmStatus::Ok;
       ok = ok && pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::Ok;
+      ok = ok && rows.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::Ok;
     }
   });
   std::printf("  mirror phase/fit, MVM and PCuReD reconstruct (%d actuators): %ld allocations in 20 x 5 calls\n",
               na, count);
-  check(count == 0 && ok, "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct");
+  check(count == 0 && ok,
+        "no allocation in FriedDM::phase/fit/phase_adjoint, MVM::reconstruct and PCuReD::reconstruct (taps and row-global)");
 }
 
 // MVM and PCuReD refuse a non-finite input, a frame without flux and a result that does not
@@ -350,6 +357,29 @@ void mvm_and_pcured_statuses() {
   sx[0] = std::numeric_limits<float>::quiet_NaN();   // outside the pupil: never read
   check(valid[0] == 0 && pcured.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::Ok && !untouched(),
         "PCuReD: NaN off the valid subapertures is not read -> ok");
+  // the row-global preprocessing keeps the statuses; a bad operator is refused, unchanged
+  fwfs::PCuReD<float> rows(12, valid, dm.active(), {1.0}, {1.0}, 1);
+  std::vector<double> w(12 * 12 * 2 * 1 * 12, 0.1);
+  rows.set_row_operators(0, w.data(), w.data());
+  std::fill(c.begin(), c.end(), 5.0f);
+  sx[inside] = std::numeric_limits<float>::quiet_NaN();
+  check(rows.reconstruct(sx.data(), sy.data(), c.data()) == fwfs::PCuReDStatus::NonFiniteSlopes && untouched(),
+        "PCuReD row-global: a NaN slope -> non_finite_slopes, commands untouched");
+  check(rows.reconstruct(big.data(), big.data(), c.data()) == fwfs::PCuReDStatus::NonFiniteResult && untouched(),
+        "PCuReD row-global: commands beyond float -> non_finite_result, commands untouched");
+  bool refused = false;
+  w[static_cast<std::size_t>(inside) * 24 + 12 + inside % 12] = std::numeric_limits<double>::quiet_NaN();
+  try {
+    rows.set_row_operators(0, w.data(), w.data());
+  } catch (const std::invalid_argument&) {
+    refused = true;
+  }
+  try {
+    rows.set_row_operators(12, w.data(), w.data());
+    refused = false;
+  } catch (const std::invalid_argument&) {
+  }
+  check(refused && rows.row_width() == 0, "PCuReD row-global: a non-finite coefficient or a width >= n is refused");
 }
 
 // PCuReD's replayed schedule (fwfs/pcured.hpp) against its reference algorithm: the
@@ -358,7 +388,7 @@ void mvm_and_pcured_statuses() {
 // (broken lines, many segments), 1 to 4 domains per axis, taps of 1, 3 and 9, in float
 // and double. A replay that skipped or reordered a single step would differ.
 template <class T>
-bool pcured_replay_case(int n, double obstruction, int domains, int taps, unsigned seed) {
+bool pcured_replay_case(int n, double obstruction, int domains, int taps, unsigned seed, int row_width = -1) {
   std::vector<int> valid(static_cast<std::size_t>(n) * n);
   for (int i = 0; i < n; ++i)
     for (int j = 0; j < n; ++j) {
@@ -381,6 +411,12 @@ bool pcured_replay_case(int n, double obstruction, int domains, int taps, unsign
   fwfs::PCuReD<T> pc(n, valid, active, h, h, domains);
   std::mt19937 rng(seed);
   std::normal_distribution<double> g;
+  if (row_width >= 0) {  // random dense row operators (every coefficient read or skipped by the geometry)
+    std::vector<double> wx(static_cast<std::size_t>(n) * n * 2 * (2 * row_width + 1) * n), wy(wx.size());
+    for (auto& v : wx) v = g(rng);
+    for (auto& v : wy) v = g(rng);
+    pc.set_row_operators(row_width, wx.data(), wy.data());
+  }
   std::vector<T> sx(valid.size()), sy(valid.size()), a(active.size()), b(active.size());
   for (std::size_t i = 0; i < valid.size(); ++i) sx[i] = T(g(rng)), sy[i] = T(g(rng));
   pc.reconstruct(sx.data(), sy.data(), a.data());
@@ -404,6 +440,18 @@ void pcured_replay_equals_reference() {
         }
   std::printf("  %d geometries x 2 precisions\n", cases);
   check(ok, "PCuReD's replayed schedule equals its reference algorithm bit for bit");
+  // the row-global preprocessing: packed chords against the dense operators
+  int row_cases = 0;
+  bool row_ok = true;
+  for (int n : {8, 17, 40})
+    for (double obstruction : {0.0, 0.3})
+      for (int w : {0, 1, 2}) {
+        row_ok = row_ok && pcured_replay_case<float>(n, obstruction, 2, 1, 101u + row_cases, w) &&
+                 pcured_replay_case<double>(n, obstruction, 1, 1, 131u + row_cases, w);
+        ++row_cases;
+      }
+  std::printf("  row-global: %d geometries x widths x 2 precisions\n", row_cases);
+  check(row_ok, "PCuReD's row-global preprocessing (packed chords) equals its dense definition bit for bit");
 }
 
 // A pipeline on a 48 x 48 pyramid (12 subapertures): PCuReD-free calibration with a

@@ -26,6 +26,14 @@
 //    shared actuators take the mean. Piston is removed at the end.
 // Everything is O(n_a) and runs in buffers made at construction.
 //
+// Row-global preprocessing (docs/spec.md section 9.2), set by set_row_operators() in
+// place of the taps: each x-chord (subaperture row i) gets its differences dx(i, :) as a
+// dense linear function of the rows i - w .. i + w of sx and sy, each y-chord (column j)
+// its dy(:, j) from the columns j - w .. j + w of sx and sy; only valid subapertures are
+// read and written. The operators are fitted elsewhere (fwfs_rt.PCuReD, least squares
+// on training phases); here they are packed per chord (valid outputs x valid inputs)
+// and applied as one small dense product per chord, O(w n^3) for n chords of n pixels.
+//
 // Speed: which actuators a step, a link, an anchor or a mean touches depends only on the
 // geometry (valid subapertures, domains), never on the slopes. The constructor runs the
 // algorithm once (reconstruct_reference(), the readable definition) and records every
@@ -94,12 +102,79 @@ class PCuReD {
   int actuators() const noexcept { return static_cast<int>(active_.size()); }
   int n() const noexcept { return n_; }  ///< subapertures across (sx, sy are n x n)
 
+  /// Row-global preprocessing in place of the taps (see the file's header). width w >= 0
+  /// neighbouring chords on each side; wx and wy: n * n * 2 * (2w + 1) * n doubles each,
+  /// row-major (chord c, position t along it, map m (0 sx, 1 sy), chord offset k - w, pixel
+  /// u along the neighbour chord): dx(c, t) = sum wx[c][t][m][k][u] s_m(c + k - w, u) and
+  /// dy(t, c) = sum wy[c][t][m][k][u] s_m(u, c + k - w), over valid in-range inputs.
+  /// Coefficients on invalid or out-of-range inputs and outputs are never read. Not real
+  /// time (allocates); throws std::invalid_argument on a negative or too large width or a
+  /// non-finite coefficient that would be read, leaving the preprocessing unchanged.
+  void set_row_operators(int width, const double* wx, const double* wy) {
+    if (width < 0 || width >= n_) throw std::invalid_argument("width: must be in [0, n - 1]");
+    const std::size_t band = static_cast<std::size_t>(2) * (2 * width + 1) * n_;
+    const std::size_t total = static_cast<std::size_t>(n_) * n_ * band;
+    std::vector<RowChord> chords;
+    std::vector<int> outs, ins;
+    std::vector<double> mats;
+    std::size_t widest_in = 0, widest_out = 0;
+    for (int axis = 0; axis < 2; ++axis) {
+      const double* w = axis == 0 ? wx : wy;
+      for (int c = 0; c < n_; ++c) {
+        RowChord ch;
+        ch.out0 = outs.size(), ch.in0 = ins.size(), ch.mat0 = mats.size(), ch.axis = axis;
+        std::vector<int> in_pos;  // offsets within the band, in (m, k, u) order
+        for (int m = 0; m < 2; ++m)
+          for (int k = 0; k <= 2 * width; ++k)
+            for (int u = 0; u < n_; ++u) {
+              const int cc = c + k - width;
+              const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
+              if (!ok(i, j)) continue;
+              ins.push_back(m * n_ * n_ + i * n_ + j);
+              in_pos.push_back((m * (2 * width + 1) + k) * n_ + u);
+            }
+        std::vector<int> out_pos;
+        for (int t = 0; t < n_; ++t) {
+          const int i = axis == 0 ? c : t, j = axis == 0 ? t : c;
+          if (!ok(i, j)) continue;
+          outs.push_back(i * n_ + j);
+          out_pos.push_back(t);
+        }
+        ch.outs = out_pos.size(), ch.ins = in_pos.size();
+        // stored input-major (ins x outs): the product runs as axpys over the outputs
+        for (std::size_t p = 0; p < in_pos.size(); ++p)
+          for (std::size_t r = 0; r < out_pos.size(); ++r) {
+            const double v = w[(static_cast<std::size_t>(c) * n_ + out_pos[r]) * band + in_pos[p]];
+            if (!std::isfinite(v)) throw std::invalid_argument(axis == 0 ? "wx: has a non-finite coefficient"
+                                                                         : "wy: has a non-finite coefficient");
+            mats.push_back(v);
+          }
+        widest_in = std::max(widest_in, ch.ins), widest_out = std::max(widest_out, ch.outs);
+        chords.push_back(ch);
+      }
+    }
+    rows_dense_x_.assign(wx, wx + total);
+    rows_dense_y_.assign(wy, wy + total);
+    row_chords_ = std::move(chords), row_outs_ = std::move(outs), row_ins_ = std::move(ins);
+    row_mats_ = std::move(mats);
+    row_in_buf_.assign(widest_in, 0.0), row_out_buf_.assign(widest_out, 0.0);
+    row_width_ = width;
+  }
+
+  /// -1 while the taps preprocess, else the row-global operators' width w.
+  int row_width() const noexcept { return row_width_; }
+  /// multiply-adds of one row-global preprocessing (0 with taps).
+  std::size_t row_operator_size() const noexcept { return row_mats_.size(); }
+
   /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference
   /// subtracted): the recorded schedule replayed (see the file's header).
   PCuReDStatus reconstruct(const T* sx, const T* sy, T* commands) noexcept {
     for (std::size_t i = 0; i < valid_.size(); ++i)
       if (valid_[i] && !(std::isfinite(sx[i]) && std::isfinite(sy[i]))) return PCuReDStatus::NonFiniteSlopes;
-    replay_preprocess(sx, sy);
+    if (row_width_ >= 0)
+      replay_rows(sx, sy);
+    else
+      replay_preprocess(sx, sy);
     replay(out_.data());
     for (const T v : out_)
       if (!std::isfinite(v)) return PCuReDStatus::NonFiniteResult;
@@ -110,7 +185,10 @@ class PCuReD {
   /// The same commands by the readable algorithm, walking the geometry as it goes (the
   /// definition the replay is recorded from and tested against; slower).
   void reconstruct_reference(const T* sx, const T* sy, T* commands) noexcept {
-    preprocess(sx, sy);
+    if (row_width_ >= 0)
+      preprocess_rows(sx, sy);
+    else
+      preprocess(sx, sy);
     std::fill(acc_.begin(), acc_.end(), 0.0);
     std::fill(hits_.begin(), hits_.end(), 0);
     std::fill(placed_.begin(), placed_.end(), 0);
@@ -143,6 +221,64 @@ class PCuReD {
         }
         dx_[i * n_ + j] = vx, dy_[i * n_ + j] = vy;
       }
+  }
+
+  // The row-global preprocessing, read off the dense operators (the definition).
+  void preprocess_rows(const T* sx, const T* sy) noexcept {
+    const int w = row_width_;
+    const std::size_t band = static_cast<std::size_t>(2) * (2 * w + 1) * n_;
+    std::fill(dx_.begin(), dx_.end(), 0.0);
+    std::fill(dy_.begin(), dy_.end(), 0.0);
+    for (int axis = 0; axis < 2; ++axis)
+      for (int c = 0; c < n_; ++c)
+        for (int t = 0; t < n_; ++t) {
+          const int oi = axis == 0 ? c : t, oj = axis == 0 ? t : c;
+          if (!ok(oi, oj)) continue;
+          const double* row = (axis == 0 ? rows_dense_x_ : rows_dense_y_).data() + (static_cast<std::size_t>(c) * n_ + t) * band;
+          double v = 0;
+          for (int m = 0; m < 2; ++m)
+            for (int k = 0; k <= 2 * w; ++k)
+              for (int u = 0; u < n_; ++u) {
+                const int cc = c + k - w;
+                const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
+                if (ok(i, j)) v += row[(m * (2 * w + 1) + k) * n_ + u] * double((m ? sy : sx)[i * n_ + j]);
+              }
+          (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = v;
+        }
+  }
+
+  // The same from the packed chords: gather each chord's valid inputs, then one axpy per
+  // input over its outputs (the reference's order of additions for every output).
+  void replay_rows(const T* sx, const T* sy) noexcept {
+    const std::size_t nn = static_cast<std::size_t>(n_) * n_;
+    double* __restrict in = row_in_buf_.data();
+    double* __restrict acc = row_out_buf_.data();
+    for (const RowChord& ch : row_chords_) {
+      const int* ins = row_ins_.data() + ch.in0;
+      for (std::size_t p = 0; p < ch.ins; ++p) {
+        const std::size_t g = static_cast<std::size_t>(ins[p]);
+        in[p] = g < nn ? double(sx[g]) : double(sy[g - nn]);
+      }
+      const std::size_t q = ch.outs;
+      for (std::size_t r = 0; r < q; ++r) acc[r] = 0.0;
+      const double* __restrict mat = row_mats_.data() + ch.mat0;
+      for (std::size_t p = 0; p < ch.ins; ++p) {
+        const double b = in[p];
+        const double* __restrict col = mat + p * q;
+        for (std::size_t r = 0; r < q; ++r) acc[r] += col[r] * b;
+      }
+      double* d = ch.axis == 0 ? dx_.data() : dy_.data();
+      const int* outs = row_outs_.data() + ch.out0;
+      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
+    }
+    const std::size_t nn2 = nn;
+    double* __restrict st = steps_.data();
+    const double* ax_all = dx_.data();
+    const double* ay_all = dy_.data();
+    for (std::size_t s = 0; s < nn2; ++s) {
+      const double a = ax_all[s] + ay_all[s], b = ax_all[s] - ay_all[s];
+      st[s] = a, st[nn2 + s] = b, st[2 * nn2 + s] = -a, st[3 * nn2 + s] = -b;
+    }
   }
 
   // The rows i of line q (dir > 0: j = i + q; dir < 0: j = q - i) inside the corner box.
@@ -520,6 +656,12 @@ class PCuReD {
   std::vector<double> dx_, dy_, part_, part2_, acc_, val_, seg_off_;
   std::vector<int> count_, count2_, hits_, placed_, seg_, seg_set_, seg_first_;
   int anchored_[2] = {0, 0};
+  // row-global preprocessing (set_row_operators); row_width_ < 0: the taps
+  struct RowChord { std::size_t out0, in0, mat0, outs, ins; int axis; };
+  int row_width_ = -1;
+  std::vector<RowChord> row_chords_;
+  std::vector<int> row_outs_, row_ins_;
+  std::vector<double> row_mats_, row_in_buf_, row_out_buf_, rows_dense_x_, rows_dense_y_;
 };
 
 /// Former name, kept for source compatibility.

@@ -4,7 +4,11 @@ section 5); the derivation of its preprocessing kernel is in :class:`PCuReD`'s d
 The C++ core (``cpp/include/fwfs/pcured.hpp``) runs the preprocessing and the CuReD
 line integrations with domain decomposition in O(n_a); this module calibrates the taps
 (derived from the roof model and scaled, or fitted by least squares on training phases
-pushed through the sensor model) and applies the reconstructor frame by frame.
+pushed through the sensor model) and applies the reconstructor frame by frame. The
+row-global preprocessing (``preprocessing="row-global"``, docs/spec.md section 9.2)
+replaces the taps by one dense operator per chord, fitted here by ridge least squares
+on von Karman phases through the linearised sensor with photon-noise samples, applied
+by the same core.
 """
 
 from __future__ import annotations
@@ -88,16 +92,50 @@ class PCuReD(Reconstructor):
     ``sim`` extra). seed: seeds the drawn phases and the training frames' photon noise.
     reference_frame: the flat frame whose slopes are the reference (measured on the
     instrument, as real systems calibrate); default the model's, ``sensor.intensity(0)``.
+
+    **Row-global preprocessing** (``preprocessing="row-global"``, docs/spec.md 9.2). An
+    unmodulated pyramid's response is not local: a local kernel explains about half of
+    the Fried differences whatever its taps (5.6), because a chord's slopes carry the
+    Hilbert transform of the phase along the *whole* chord, cut at the pupil's edge, plus
+    the four-sided pyramid's cross terms, which couple sx and sy and neighbouring chords
+    (the cross term is a Hilbert transform along both axes, so it reaches across chords
+    too). So each x-chord (subaperture row i) gets its differences ``dx(i, :)`` as a
+    dense linear function of the rows ``i - w .. i + w`` of *both* sx and sy, and each
+    y-chord (column j) its ``dy(:, j)`` from the columns ``j - w .. j + w`` of both,
+    ``w = row_width``. The operators are an MMSE estimate, fitted by ridge least squares
+    chord by chord: `training` von Karman phases (default 2000) of `training_rms`
+    pushed through the sensor linearised about the flat frame (its derivative, exact,
+    then the slopes' own linearisation), plus photon-noise samples of the flat frame at
+    `photons` per pupil pixel (None: noise-free operators), targets the Fried differences
+    of the mirror's fit; ``row_regularisation`` (relative to the mean diagonal of each
+    chord's normal matrix) only conditions the solve, the noise samples regularise.
+    Measured (N = 64, D = 16 and N = 128, D = 32, 1e4 photons per pupil pixel; see the
+    README): noisy errors within 1.3x the noise-tuned MVM's where the taps give 6x; with
+    ``w = 1`` 10-30 % better than ``w = 0``, little more from ``w = 2``. Cost ``2 (2w + 1)``
+    multiply-adds per input pixel and chord, ``O(w n^3)``: at 74 subapertures still a
+    small fraction of the MVM's (bench/bench_pcured.py). The taps stay the default: they
+    cost ``O(n_a)``, need no training set of thousands of phases and are within 1.3x the
+    MVM with modulation (where the roof model holds); row-global is the choice for an
+    unmodulated pyramid. `taps` and `half_length` are unused with row-global.
     """
 
     FILE_KIND = "pcured"
     TAPS = ("calibrated", "derived")
+    PREPROCESSING = ("taps", "row-global")
 
     def __init__(self, sensor: Sensor, dm: FriedDM, taps: str = "calibrated",
-                 half_length: int = 4, domains: int = 1, training=20,
+                 half_length: int = 4, domains: int = 1, training=None,
                  training_rms: float = 0.1, photons: float | None = 1e4, seed: int = 12345,
-                 reference_frame=None):
+                 reference_frame=None, preprocessing: str = "taps", row_width: int = 1,
+                 row_regularisation: float = 1e-6):
+        if preprocessing not in self.PREPROCESSING:
+            raise ValueError(f"preprocessing: expected one of {self.PREPROCESSING}, got {preprocessing!r}")
+        self.preprocessing = preprocessing
+        if training is None:
+            training = 2000 if preprocessing == "row-global" else 20
         self._set_up(sensor, dm, taps, half_length, domains, reference_frame)
+        self.row_width = integer("row_width", row_width, minimum=0, maximum=self.n - 1)
+        self.row_regularisation = real_number("row_regularisation", row_regularisation, minimum=0.0)
         if photons is not None:
             photons = real_number("photons", photons, minimum=0.0, strict_minimum=True)
         rng = np.random.default_rng(integer("seed", seed, minimum=0))
@@ -112,6 +150,16 @@ class PCuReD(Reconstructor):
                                  f"of phases [rad], got shape {t.shape}")
             phases = (real_array(f"training[{i}]", t[i], (sensor.N, sensor.N), np.float64)
                       for i in range(t.shape[0]))
+        if preprocessing == "row-global":
+            if isinstance(training, (int, np.integer)):
+                pix = self._von_karman_pupil(int(training), float(training_rms), rng)
+            else:
+                pix = np.asarray([p[self.sensor.pupil > 0] for p in phases])
+            self.taps_x = self.taps_y = np.ones(1)
+            self.wx, self.wy = self._fit_rows(self._linear_training(pix, photons, rng))
+            self._install()
+            return
+        self.wx = self.wy = None
         train = self._training(phases, photons, rng)
         if taps == "calibrated":
             self.taps_x = self._fit_taps(train, axis=1)
@@ -152,6 +200,8 @@ class PCuReD(Reconstructor):
         self._core = core_cls(self.n, [int(v) for v in self._valid.ravel()],
                               [int(v) for v in self._grid_index], list(self.taps_x),
                               list(self.taps_y), self.domains)
+        if self.preprocessing == "row-global":
+            self._core.set_row_operators(self.wx, self.wy)
 
     # ---- calibration --------------------------------------------------------------
     def _slopes(self, frame):
@@ -190,6 +240,131 @@ class PCuReD(Reconstructor):
                 frame = add_photon_noise(frame, photons, rng)
             out.append((self._slopes(frame), self._fried_differences(phi)))
         return out
+
+    # ---- row-global preprocessing (docs/spec.md 9.2) ------------------------------------
+    def _von_karman_pupil(self, count, rms, rng):
+        """(count, n_p) von Karman phases on the pupil's pixels: Gaussian with the exact
+        piston-free covariance ``-P Dphi P / 2`` (``Dphi`` the von Karman structure
+        function between pixel centres, L0 = 25 m on an 8 m pupil as
+        :func:`fwfs_rt.sim.atmosphere.von_karman_phase`; ``P`` removes the mean over the
+        pupil), each scaled to `rms` over the pupil. Thousands cost one eigendecomposition
+        of n_p x n_p and a product (an infinite-screen draw per phase costs ~0.7 s)."""
+        from ..sim.atmosphere import von_karman_structure_function
+
+        on = self.sensor.pupil > 0
+        yx = np.argwhere(on).astype(np.float64) * (8.0 / self.n)     # [m]
+        r = np.sqrt(((yx[:, None, :] - yx[None, :, :]) ** 2).sum(-1))
+        Dphi = von_karman_structure_function(r, 0.15, 25.0)
+        C = -0.5 * (Dphi - Dphi.mean(0, keepdims=True) - Dphi.mean(1, keepdims=True) + Dphi.mean())
+        lam, V = np.linalg.eigh(C)
+        L = V * np.sqrt(np.maximum(lam, 0.0))
+        phi = rng.standard_normal((count, lam.size)) @ L.T
+        phi -= phi.mean(1, keepdims=True)
+        return phi * (rms / np.sqrt(np.mean(phi ** 2, axis=1, keepdims=True)))
+
+    def _linear_training(self, phases, photons, rng):
+        """(slopes, targets), each (k, 2 n^2): the phases (k, n_p) on the pupil's pixels
+        through the sensor linearised about the flat frame, plus one photon-noise sample
+        of the flat frame each (photons None: none); the targets the Fried differences
+        (dx, dy) of the mirror's fit. Both maps are linear in the phase, so both are
+        built once, pixel by pixel (n_p derivative calls and fits), then applied to every
+        phase as one product."""
+        from ..metrics import add_photon_noise
+
+        N, n = self.sensor.N, self.n
+        on = self.sensor.pupil > 0
+        index = np.flatnonzero(on.ravel())
+        zero = np.zeros((N, N))
+        flat = self.sensor.intensity(zero).astype(np.float64)
+        geo = self.sensor.geometry_core(np.float64)
+        sx, sy = np.empty((n, n)), np.empty((n, n))
+        valid = np.concatenate([self._valid.ravel()] * 2)
+
+        def slopes(frame):
+            if not geo.slopes(np.ascontiguousarray(frame, np.float64), sx, sy):
+                raise ValueError("frame: has no positive flux in the pupil images")
+            return np.concatenate([sx.ravel(), sy.ravel()])
+
+        s0 = slopes(flat)
+        # the slopes are a ratio of two linear functions of the frame: the central
+        # difference is exact up to O(e^2) (relative ~1e-8 here: e dI is ~1e-3 of the
+        # flat frame's pupil flux for a unit-radian pixel)
+        e = 1e-3
+        Js = np.empty((index.size, 2 * n * n))
+        F = np.empty((index.size, 2 * n * n))
+        h = np.zeros((N, N))
+        for j, p in enumerate(index):
+            h.flat[p] = 1.0
+            dI = self.sensor.derivative(zero, h).astype(np.float64)
+            Js[j] = (slopes(flat + e * dI) - slopes(flat - e * dI)) / (2 * e) * valid
+            F[j] = np.concatenate([d.ravel() for d in self._fried_differences(h)]) * valid
+            h.flat[p] = 0.0
+        S, T = phases @ Js, phases @ F
+        if photons is not None:
+            for k in range(S.shape[0]):
+                S[k] += (slopes(add_photon_noise(flat, photons, rng)) - s0) * valid
+        return S, T
+
+    def _chord_inputs(self, c, axis):
+        """Flat indices into (2, n, n) [sx; sy] of chord c's inputs, in the core's (map,
+        chord offset, pixel) order, valid pixels only; and their offsets in the band."""
+        n, w = self.n, self.row_width
+        flat, band = [], []
+        for m in range(2):
+            for k in range(2 * w + 1):
+                cc = c + k - w
+                if not 0 <= cc < n:
+                    continue
+                for u in range(n):
+                    i, j = (cc, u) if axis == 0 else (u, cc)
+                    if self._valid[i, j]:
+                        flat.append(m * n * n + i * n + j)
+                        band.append((m * (2 * w + 1) + k) * n + u)
+        return np.asarray(flat, np.int64), np.asarray(band, np.int64)
+
+    def _chord_outputs(self, c, axis):
+        t = np.flatnonzero(self._valid[c, :] if axis == 0 else self._valid[:, c])
+        return t, (c * self.n + t if axis == 0 else t * self.n + c)
+
+    def _fit_rows(self, train):
+        """Dense row operators (wx, wy), each (n, n, 2, 2w + 1, n) (the core's layout),
+        fitted chord by chord by ridge least squares."""
+        S, T = train
+        k = S.shape[0]
+        n, w = self.n, self.row_width
+        T = T.reshape(k, 2, n * n)
+        ops = []
+        for axis in (0, 1):
+            W = np.zeros((n, n, 2 * (2 * w + 1) * n))
+            target = T[:, axis].reshape(k, -1)
+            for c in range(n):
+                t, out = self._chord_outputs(c, axis)
+                flat, band = self._chord_inputs(c, axis)
+                if t.size == 0 or flat.size == 0:
+                    continue
+                X, Y = S[:, flat], target[:, out]
+                G = X.T @ X
+                G[np.diag_indices_from(G)] += self.row_regularisation * np.trace(G) / G.shape[0] + 1e-300
+                W[c][np.ix_(t, band)] = np.linalg.solve(G, X.T @ Y).T
+            ops.append(np.ascontiguousarray(W.reshape(n, n, 2, 2 * w + 1, n)))
+        return ops[0], ops[1]
+
+    def row_differences(self, sx, sy):
+        """(dx, dy) of the row-global preprocessing of slope maps (n, n), in NumPy: the
+        reference the cores are tested against (zero off the valid subapertures)."""
+        if self.preprocessing != "row-global":
+            raise ValueError("row_differences: needs preprocessing='row-global'")
+        s = np.stack([np.asarray(sx, np.float64), np.asarray(sy, np.float64)]) * self._valid
+        s = s.reshape(-1)
+        out = [np.zeros(self.n * self.n), np.zeros(self.n * self.n)]
+        for axis, W in ((0, self.wx), (1, self.wy)):
+            Wf = W.reshape(self.n, self.n, -1)
+            for c in range(self.n):
+                t, flat_out = self._chord_outputs(c, axis)
+                flat, band = self._chord_inputs(c, axis)
+                if t.size and flat.size:
+                    out[axis][flat_out] = Wf[c][np.ix_(t, band)] @ s[flat]
+        return out[0].reshape(self.n, self.n), out[1].reshape(self.n, self.n)
 
     def _design(self, slope, axis):
         """Columns: the slope map shifted by k along `axis`, valid pixels only."""
@@ -236,19 +411,35 @@ class PCuReD(Reconstructor):
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
-        return dict(taps_x=self.taps_x, taps_y=self.taps_y, reference_x=self.reference[0],
-                    reference_y=self.reference[1], taps=self.taps_kind,
-                    half_length=self.half_length, domains=self.domains)
+        out = dict(taps_x=self.taps_x, taps_y=self.taps_y, reference_x=self.reference[0],
+                   reference_y=self.reference[1], taps=self.taps_kind,
+                   half_length=self.half_length, domains=self.domains,
+                   preprocessing=self.preprocessing)
+        if self.preprocessing == "row-global":
+            out.update(row_x=self.wx, row_y=self.wy)
+        return out
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "PCuReD":
         self = cls.__new__(cls)
         self._set_up(sensor, dm, str(z["taps"]), int(z["half_length"]), int(z["domains"]))
+        # files written before the row-global preprocessing carry taps only
+        self.preprocessing = str(z["preprocessing"]) if "preprocessing" in z else "taps"
+        if self.preprocessing not in cls.PREPROCESSING:
+            raise ValueError(f"preprocessing: expected one of {cls.PREPROCESSING}, got {self.preprocessing!r}")
         self.reference = [np.asarray(z["reference_x"]), np.asarray(z["reference_y"])]
         self.taps_x, self.taps_y = np.asarray(z["taps_x"]), np.asarray(z["taps_y"])
+        self.wx = self.wy = None
+        if self.preprocessing == "row-global":
+            self.wx = np.ascontiguousarray(z["row_x"], np.float64)
+            self.wy = np.ascontiguousarray(z["row_y"], np.float64)
+            self.row_width = (self.wx.shape[3] - 1) // 2 if self.wx.ndim == 5 else -1
         self._install()
         return self
 
     def __repr__(self) -> str:
+        if self.preprocessing == "row-global":
+            return (f"PCuReD(preprocessing='row-global', row_width={self.row_width}, "
+                    f"domains={self.domains}, actuators={self.dm.actuators})")
         return (f"PCuReD(taps={self.taps_kind!r}, half_length={self.half_length}, "
                 f"domains={self.domains}, actuators={self.dm.actuators})")
