@@ -107,6 +107,11 @@ def test_pcured_seed_equals_the_core_pcured(parts):
         got = pipe.process(frame).commands
         pipe.reset()
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+    # a row-global PCuReD is refused (the calibration carries taps only), not run with
+    # its placeholder unit taps
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=0, training=50, photons=None)
+    with pytest.raises(ValueError, match="seed: a row-global PCuReD"):
+        fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0)
 
 
 def test_preprocessing(parts):

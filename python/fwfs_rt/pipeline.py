@@ -114,6 +114,11 @@ class Pipeline:
                              f"{type(seed).__name__}")
         if seed.sensor.N != N or seed.dm.actuators != dm.actuators:
             raise ValueError("seed: calibrated for another grid or mirror than this sensor and dm")
+        if isinstance(seed, PCuReD) and getattr(seed, "preprocessing", "taps") != "taps":
+            # the calibration (and its file format) carries taps only: a row-global seed
+            # would run with its unit placeholder taps
+            raise ValueError("seed: a row-global PCuReD cannot seed the pipeline yet (its calibration "
+                             "carries the taps only); use preprocessing='taps' or an MVM")
         bad = None
         if bad_pixels is not None:
             b = np.asarray(bad_pixels)

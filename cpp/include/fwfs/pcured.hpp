@@ -32,7 +32,9 @@
 // its dy(:, j) from the columns j - w .. j + w of sx and sy; only valid subapertures are
 // read and written. The operators are fitted elsewhere (fwfs_rt.PCuReD, least squares
 // on training phases); here they are packed per chord (valid outputs x valid inputs)
-// and applied as one small dense product per chord, O(w n^3) for n chords of n pixels.
+// and applied as one small dense product per chord, O(w n^3) for n chords of n pixels,
+// in T (float: half the memory traffic of double; its rounding, ~1e-7 relative, is far
+// below the reconstruction's error).
 //
 // Speed: which actuators a step, a link, an anchor or a mean touches depends only on the
 // geometry (valid subapertures, domains), never on the slopes. The constructor runs the
@@ -116,7 +118,7 @@ class PCuReD {
     const std::size_t total = static_cast<std::size_t>(n_) * n_ * band;
     std::vector<RowChord> chords;
     std::vector<int> outs, ins;
-    std::vector<double> mats;
+    std::vector<T> mats;
     std::size_t widest_in = 0, widest_out = 0;
     for (int axis = 0; axis < 2; ++axis) {
       const double* w = axis == 0 ? wx : wy;
@@ -147,17 +149,18 @@ class PCuReD {
             const double v = w[(static_cast<std::size_t>(c) * n_ + out_pos[r]) * band + in_pos[p]];
             if (!std::isfinite(v)) throw std::invalid_argument(axis == 0 ? "wx: has a non-finite coefficient"
                                                                          : "wy: has a non-finite coefficient");
-            mats.push_back(v);
+            mats.push_back(static_cast<T>(v));
           }
         widest_in = std::max(widest_in, ch.ins), widest_out = std::max(widest_out, ch.outs);
         chords.push_back(ch);
       }
     }
-    rows_dense_x_.assign(wx, wx + total);
-    rows_dense_y_.assign(wy, wy + total);
+    rows_dense_x_.resize(total), rows_dense_y_.resize(total);
+    for (std::size_t i = 0; i < total; ++i)
+      rows_dense_x_[i] = static_cast<T>(wx[i]), rows_dense_y_[i] = static_cast<T>(wy[i]);
     row_chords_ = std::move(chords), row_outs_ = std::move(outs), row_ins_ = std::move(ins);
     row_mats_ = std::move(mats);
-    row_in_buf_.assign(widest_in, 0.0), row_out_buf_.assign(widest_out, 0.0);
+    row_in_buf_.assign(widest_in, T(0)), row_out_buf_.assign(widest_out, T(0));
     row_width_ = width;
   }
 
@@ -234,50 +237,67 @@ class PCuReD {
         for (int t = 0; t < n_; ++t) {
           const int oi = axis == 0 ? c : t, oj = axis == 0 ? t : c;
           if (!ok(oi, oj)) continue;
-          const double* row = (axis == 0 ? rows_dense_x_ : rows_dense_y_).data() + (static_cast<std::size_t>(c) * n_ + t) * band;
-          double v = 0;
+          const T* row = (axis == 0 ? rows_dense_x_ : rows_dense_y_).data() + (static_cast<std::size_t>(c) * n_ + t) * band;
+          T v = 0;
           for (int m = 0; m < 2; ++m)
             for (int k = 0; k <= 2 * w; ++k)
               for (int u = 0; u < n_; ++u) {
                 const int cc = c + k - w;
                 const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
-                if (ok(i, j)) v += row[(m * (2 * w + 1) + k) * n_ + u] * double((m ? sy : sx)[i * n_ + j]);
+                if (ok(i, j)) v += row[(m * (2 * w + 1) + k) * n_ + u] * (m ? sy : sx)[i * n_ + j];
               }
-          (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = v;
+          (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = double(v);
         }
   }
 
-  // The same from the packed chords: gather each chord's valid inputs, then one axpy per
-  // input over its outputs (the reference's order of additions for every output).
+  // The same from the packed chords: gather each chord's valid inputs, then axpys over
+  // the chord's outputs, four inputs per sweep; each output still adds its terms one by
+  // one in the reference's order (so the result is the same, bit for bit), while its
+  // running sum stays in a register across the four.
   void replay_rows(const T* sx, const T* sy) noexcept {
     const std::size_t nn = static_cast<std::size_t>(n_) * n_;
-    double* __restrict in = row_in_buf_.data();
-    double* __restrict acc = row_out_buf_.data();
+    T* __restrict in = row_in_buf_.data();
+    T* __restrict acc = row_out_buf_.data();
     for (const RowChord& ch : row_chords_) {
       const int* ins = row_ins_.data() + ch.in0;
-      for (std::size_t p = 0; p < ch.ins; ++p) {
+      const std::size_t P = ch.ins, q = ch.outs;
+      for (std::size_t p = 0; p < P; ++p) {
         const std::size_t g = static_cast<std::size_t>(ins[p]);
-        in[p] = g < nn ? double(sx[g]) : double(sy[g - nn]);
+        in[p] = g < nn ? sx[g] : sy[g - nn];
       }
-      const std::size_t q = ch.outs;
-      for (std::size_t r = 0; r < q; ++r) acc[r] = 0.0;
-      const double* __restrict mat = row_mats_.data() + ch.mat0;
-      for (std::size_t p = 0; p < ch.ins; ++p) {
-        const double b = in[p];
-        const double* __restrict col = mat + p * q;
+      for (std::size_t r = 0; r < q; ++r) acc[r] = T(0);
+      const T* __restrict mat = row_mats_.data() + ch.mat0;
+      std::size_t p = 0;
+      for (; p + 4 <= P; p += 4) {
+        const T b0 = in[p], b1 = in[p + 1], b2 = in[p + 2], b3 = in[p + 3];
+        const T* __restrict c0 = mat + p * q;
+        const T* __restrict c1 = c0 + q;
+        const T* __restrict c2 = c1 + q;
+        const T* __restrict c3 = c2 + q;
+        for (std::size_t r = 0; r < q; ++r) {
+          T v = acc[r];
+          v += c0[r] * b0;
+          v += c1[r] * b1;
+          v += c2[r] * b2;
+          v += c3[r] * b3;
+          acc[r] = v;
+        }
+      }
+      for (; p < P; ++p) {
+        const T b = in[p];
+        const T* __restrict col = mat + p * q;
         for (std::size_t r = 0; r < q; ++r) acc[r] += col[r] * b;
       }
       double* d = ch.axis == 0 ? dx_.data() : dy_.data();
       const int* outs = row_outs_.data() + ch.out0;
-      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
+      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = double(acc[r]);
     }
-    const std::size_t nn2 = nn;
     double* __restrict st = steps_.data();
     const double* ax_all = dx_.data();
     const double* ay_all = dy_.data();
-    for (std::size_t s = 0; s < nn2; ++s) {
+    for (std::size_t s = 0; s < nn; ++s) {
       const double a = ax_all[s] + ay_all[s], b = ax_all[s] - ay_all[s];
-      st[s] = a, st[nn2 + s] = b, st[2 * nn2 + s] = -a, st[3 * nn2 + s] = -b;
+      st[s] = a, st[nn + s] = b, st[2 * nn + s] = -a, st[3 * nn + s] = -b;
     }
   }
 
@@ -661,7 +681,7 @@ class PCuReD {
   int row_width_ = -1;
   std::vector<RowChord> row_chords_;
   std::vector<int> row_outs_, row_ins_;
-  std::vector<double> row_mats_, row_in_buf_, row_out_buf_, rows_dense_x_, rows_dense_y_;
+  std::vector<T> row_mats_, row_in_buf_, row_out_buf_, rows_dense_x_, rows_dense_y_;  // in T: half the memory traffic in float
 };
 
 /// Former name, kept for source compatibility.
