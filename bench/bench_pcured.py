@@ -118,12 +118,12 @@ def main(argv=None) -> int:
         cells = " | ".join(f"{med(n, k):.1f}" for k in SUBJECTS)
         print(f"| {n} | {N} | {na} | {cells} | {macs[0]} / {macs[1]} | {med(n, 'rows w=1') * 1e3 / na:.0f} |")
     print("\n### Ratios (median over rounds, min - max)\n")
-    print("| n | taps / MVM slopes | rows w=0 / MVM slopes | rows w=1 / MVM slopes | rows w=1 / taps "
-          "| taps / FFT | rows w=0 / FFT | rows w=1 / FFT | MVM slopes / FFT |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| n | taps / MVM slopes | rows w=0 / MVM slopes | rows w=1 / MVM slopes | rows w=1 / MVM full-frame "
+          "| rows w=1 / taps | taps / FFT | rows w=0 / FFT | rows w=1 / FFT | MVM slopes / FFT |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n, *_ in cases:
         pairs = [("taps", "mvm slopes"), ("rows w=0", "mvm slopes"), ("rows w=1", "mvm slopes"),
-                 ("rows w=1", "taps"), ("taps", "fft"), ("rows w=0", "fft"), ("rows w=1", "fft"),
+                 ("rows w=1", "mvm full"), ("rows w=1", "taps"), ("taps", "fft"), ("rows w=0", "fft"), ("rows w=1", "fft"),
                  ("mvm slopes", "fft")]
         cells = " | ".join("{:.3f} ({:.3f} - {:.3f})".format(*ratio(n, a, b)) for a, b in pairs)
         print(f"| {n} | {cells} |")

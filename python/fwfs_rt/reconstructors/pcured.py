@@ -109,14 +109,16 @@ class PCuReD(Reconstructor):
     `photons` per pupil pixel (None: noise-free operators), targets the Fried differences
     of the mirror's fit; ``row_regularisation`` (relative to the mean diagonal of each
     chord's normal matrix) only conditions the solve, the noise samples regularise.
-    Measured (N = 64, D = 16 and N = 128, D = 32, 1e4 photons per pupil pixel; see the
-    README): noisy errors within 1.3x the noise-tuned MVM's where the taps give 6x; with
-    ``w = 1`` 10-30 % better than ``w = 0``, little more from ``w = 2``. Cost ``2 (2w + 1)``
-    multiply-adds per input pixel and chord, ``O(w n^3)``: at 74 subapertures still a
-    small fraction of the MVM's (bench/bench_pcured.py). The taps stay the default: they
-    cost ``O(n_a)``, need no training set of thousands of phases and are within 1.3x the
-    MVM with modulation (where the roof model holds); row-global is the choice for an
-    unmodulated pyramid. `taps` and `half_length` are unused with row-global.
+    Measured (docs/results/pcured_row_global.py, unmodulated, 1e4 photons per pupil
+    pixel): at N = 64, D = 16 the noise-tuned MVM 0.074, the taps 0.447 (6x), row-global
+    ``w = 0`` 0.123, ``w = 1`` (the default) 0.093 (1.25x), ``w = 2`` 0.083; at N = 128,
+    D = 32 the MVM 0.065, ``w = 0`` 0.122, ``w = 1`` 0.085 (1.31x), ``w = 2`` 0.084. Cost
+    about ``(8/3) (2w + 1) n^3`` multiply-adds (3.2 M at 74 subapertures for ``w = 1``),
+    against the slopes MVM's 38 M and the full-frame MVM's 114 M (bench/bench_pcured.py).
+    The taps stay the default: they cost ``O(n_a)``, need no training set of thousands of
+    phases and are within 1.3x the MVM with modulation (where the roof model holds);
+    row-global is better wherever the pyramid is unmodulated. `taps` and `half_length`
+    are unused with row-global; the pipeline does not take a row-global seed yet.
     """
 
     FILE_KIND = "pcured"
