@@ -115,10 +115,14 @@ class PCuReD(Reconstructor):
     D = 32 the MVM 0.065, ``w = 0`` 0.122, ``w = 1`` 0.085 (1.31x), ``w = 2`` 0.084. Cost
     about ``(8/3) (2w + 1) n^3`` multiply-adds (3.2 M at 74 subapertures for ``w = 1``),
     against the slopes MVM's 38 M and the full-frame MVM's 114 M (bench/bench_pcured.py).
-    The taps stay the default: they cost ``O(n_a)``, need no training set of thousands of
-    phases and are within 1.3x the MVM with modulation (where the roof model holds);
-    row-global is better wherever the pyramid is unmodulated. `taps` and `half_length`
-    are unused with row-global; the pipeline does not take a row-global seed yet.
+    With a 2 lambda/D modulation (N = 64, D = 16, same phases) it is more accurate too:
+    0.143 against the taps' 0.202 and the MVM's 0.131. The taps stay the default all the
+    same, because row-global is not better everywhere: its cost grows as ``n^3`` where
+    the taps' is ``O(n_a)`` (at 74 subapertures 1.8 ms against 0.1 ms, about two NOPE
+    iterations of the ELT frame's budget), it needs thousands of training phases and a
+    linearised sensor model where the taps need 20 frames, and with modulation the
+    taps' roof model already holds (1.3-1.5x the MVM). `taps` and `half_length` are
+    unused with row-global; the pipeline does not take a row-global seed yet.
     """
 
     FILE_KIND = "pcured"
