@@ -152,3 +152,17 @@ def test_fault_table_on_a_local_cluster_equals_in_process(cluster, tmp_path):
     assert here["rows"] == there["rows"] and len(here["rows"]) == 4
     assert here["runs"].keys() == there["runs"].keys()
     assert all((here["runs"][k] == there["runs"][k]).all() for k in here["runs"])
+
+
+def test_stopping_table_on_a_local_cluster_equals_in_process(cluster, tmp_path):
+    """The stopping sweep and its "auto" comparison: the same loops, table and picks."""
+    from fwfs_rt.studies.stopping import quick_config, run_stopping, table
+
+    here = in_fresh_interpreter("from fwfs_rt.studies.stopping import quick_config, run_stopping\n"
+                                "result = run_stopping(quick_config(workers=1))", tmp_path)
+    there = run_stopping(quick_config(), scheduler=cluster)
+    assert len(here.runs) == 12 and len(here.auto_runs) == 4
+    assert _content(there.runs) == _content(here.runs)               # exact, in order
+    assert _content(there.auto_runs) == _content(here.auto_runs)      # the seeing estimates too
+    assert there.table.conditions == here.table.conditions
+    assert table(there) == table(here)

@@ -391,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_e2e(subparsers)
     _add_telemetry(subparsers)
     _add_faults(subparsers)
+    _add_sweep(subparsers)
     _add_bench(subparsers)
     return parser
 
@@ -634,6 +635,87 @@ def _cmd_e2e(args, parser) -> int:
 
 
 
+# ---- fwfs-rt sweep stopping (the stopping-index table, fwfs_rt.studies.stopping) -------
+
+def _add_sweep(subparsers) -> None:
+    from .sim.loop import BANDS
+
+    p = subparsers.add_parser("sweep", help="closed-loop sweeps beyond the paper's table (on the Dask sweep)",
+                              description="Closed-loop sweeps; each loop a work unit of the Dask sweep.")
+    sub = p.add_subparsers(dest="sweep", metavar="SWEEP", required=True)
+    q = sub.add_parser(
+        "stopping", help="stopping-index table of NOPE's iteration count (and prior) per r0, band, flux",
+        description="MVM+NOPE in closed loop (the real-time pipeline) at every NOPE iteration count "
+                    "(0: the MVM seed alone) and prior, per sensing band, r0 and photon flux, on "
+                    "paired seeds; the table of mean Strehls, each condition's best count and its "
+                    "stopping index (the fewest iterations within --tolerance of the best); then "
+                    "iterations='auto' (count from this table and the pipeline's own seeing "
+                    "estimate) against the fixed default count at --auto-r0s. Writes stopping.csv, "
+                    "stopping.json (the table, for iterations='auto'), stopping.md and stopping.png.")
+    q.add_argument("--bands", nargs="+", choices=sorted(BANDS), default=None, help="sensing bands (default: K R)")
+    q.add_argument("--r0s", nargs="+", type=float, default=None, metavar="R0",
+                   help="r0 values [m at 500 nm] (default: 0.234 0.157 0.097)")
+    q.add_argument("--photons", nargs="+", type=float, default=None, metavar="N",
+                   help="photon fluxes [photons per pupil pixel and frame] (default: 1e4 1e3 1e2)")
+    q.add_argument("--iterations", nargs="+", type=int, default=None, metavar="K",
+                   help="NOPE iteration counts for every band (default: K 0 1 2 3 5 10 20, R 0 2 5 10 20 40)")
+    q.add_argument("--priors", nargs="+", type=float, default=None, metavar="P",
+                   help="priors of NOPE's commands fit (default: 0.1 0.3)")
+    q.add_argument("--seeds", type=int, default=None, help="seeds 1..S (default: 2)")
+    q.add_argument("--steps", type=int, default=None, help="steps per loop (default: 200, settle 60; given: settle a third)")
+    q.add_argument("--auto-r0s", nargs="*", type=float, default=None, metavar="R0",
+                   help="r0 values of the auto-against-fixed comparison (default: 0.2 0.157 0.12 0.097)")
+    q.add_argument("--tolerance", type=float, default=0.01,
+                   help="Strehl tolerance of the stopping index (default: %(default)g)")
+    q.add_argument("--quick", action="store_true",
+                   help="a small, fast sweep (4 m, 8 x 8, os 4, K band, 60-step loops): a smoke test")
+    _add_cluster(q)
+    _add_output(q)
+    q.set_defaults(func=_cmd_sweep_stopping, parser=q)
+
+
+def _cmd_sweep_stopping(args, parser) -> int:
+    from ._checks import integer, real_number
+    from .studies import stopping as st
+
+    workers, scheduler = _sweep_options(args, parser)
+    try:
+        extra = dict(workers=workers, tolerance=real_number("--tolerance", args.tolerance, minimum=0.0, maximum=1.0))
+        if args.bands:
+            extra["bands"] = tuple(args.bands)
+        if args.r0s:
+            extra["r0s"] = tuple(real_number("--r0s", r, minimum=0.01, maximum=2.0) for r in args.r0s)
+        if args.auto_r0s is not None:
+            extra["auto_r0s"] = tuple(real_number("--auto-r0s", r, minimum=0.01, maximum=2.0) for r in args.auto_r0s)
+        if args.photons:
+            extra["photons"] = tuple(real_number("--photons", n, minimum=0.0, strict_minimum=True) for n in args.photons)
+        if args.iterations:
+            its = tuple(sorted({integer("--iterations", k, minimum=0, maximum=1000) for k in args.iterations}))
+            extra["iterations"] = {"K": its, "R": its}
+        if args.priors:
+            extra["priors"] = tuple(real_number("--priors", p, minimum=0.0) for p in args.priors)
+        if args.seeds is not None:
+            extra["seeds"] = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
+        if args.steps is not None:
+            steps = integer("--steps", args.steps, minimum=20)
+            extra.update(steps=steps, settle=steps // 3)
+        config = st.quick_config(**extra) if args.quick else st.StoppingConfig(**extra)
+    except ValueError as e:
+        parser.error(str(e))
+    if args.output.exists() and not args.output.is_dir():
+        parser.error(f"--output: {str(args.output)!r} exists and is not a folder")
+    try:
+        res = st.run_stopping(config, progress=True, scheduler=scheduler)
+    except ValueError as e:
+        if not str(e).startswith("scheduler:"):
+            raise
+        parser.error(f"--{e}")
+    import shlex
+
+    command = " ".join([PROG] + [shlex.quote(a) for a in args.argv])
+    return _report(st.table(res), st.write_outputs(res, args.output, command=command))
+
+
 # ---- fwfs-rt bench latency (the latency harness, fwfs_rt.latency) -----------------------
 
 def _add_bench(subparsers) -> None:
@@ -700,6 +782,7 @@ def main(argv: list[str] | None = None) -> int:
     Invalid arguments raise SystemExit(2) after printing the usage and the error."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)    # the command line, for the outputs
     try:
         return args.func(args, args.parser)
     except ImportError as e:           # an optional extra is missing: say which

@@ -84,6 +84,20 @@ class Pipeline:
     `lock_factor` (> 1) times its running level (averaged over `lock_memory` accepted
     frames, after as many) for `lock_frames` frames in a row, the integrator is reset to 0
     (status ``"lock_reset"``) and the loop closes again.
+
+    ``iterations="auto"`` (docs/spec.md section 4.9): the count and the prior come from a
+    stopping-index table and the seeing estimated from the pipeline's own data. `auto`:
+    a :class:`fwfs_rt.stopping.AutoIterations` on this `dm`, or the dict of its other
+    arguments (``table``, ``band``, ``photons``, ``diameter``, ``wavelength``, and
+    optionally ``L0``, ``window``, ``r0``). Each accepted frame's reconstruction
+    ``(u_t - (1 - leak) u_{t-1}) / gain`` plus the commands applied while it was taken
+    (the pipeline's output `delay` frames earlier: the loop's latency in frames) is its
+    pseudo-open-loop commands; when the estimate is renewed (once per window) and the
+    table's choice differs from the running one, :meth:`reconfigure` hands the new count
+    and prior to the loop (lock-free; retried at the next frame if the loop has not taken
+    the previous calibration yet). The chain starts with the table's choice at the
+    estimator's initial r0. With a `clip` the reconstruction so derived is that of the
+    clipped commands. :attr:`auto` keeps the estimates and choices (``auto.history``).
     """
 
     def __init__(self, sensor: Sensor, dm: FriedDM, seed="mvm", iterations: int = _DEFAULTS["iterations"],
@@ -93,7 +107,7 @@ class Pipeline:
                  saturation: float | None = None, max_saturated: float = _DEFAULTS["max_saturated"],
                  dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False,
                  lock_factor: float | None = None, lock_frames: int = _DEFAULTS["lock_frames"],
-                 lock_memory: int = _DEFAULTS["lock_memory"]):
+                 lock_memory: int = _DEFAULTS["lock_memory"], auto=None, delay: int = 2):
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         if not isinstance(dm, FriedDM) or dm.pupil.shape != (sensor.N, sensor.N):
@@ -101,6 +115,12 @@ class Pipeline:
         if dtype not in ("float32", "float64"):
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         N = sensor.N
+        self.auto, self._delay = None, integer("delay", delay, minimum=1)
+        if isinstance(iterations, str) and iterations == "auto":
+            self.auto = self._make_auto(auto, dm)
+            iterations, prior = self.auto.choice()
+        elif auto is not None:
+            raise ValueError("auto: only with iterations='auto'")
         if isinstance(seed, str):
             if seed not in _SEEDS:
                 raise ValueError(f"seed: expected one of {_SEEDS} or a calibrated MVM or PCuReD, got {seed!r}")
@@ -151,6 +171,23 @@ class Pipeline:
 
     # ---- construction ---------------------------------------------------------------------
     @staticmethod
+    def _make_auto(auto, dm):
+        from .stopping import AutoIterations
+
+        if isinstance(auto, AutoIterations):
+            if auto.seeing.dm is not dm:
+                raise ValueError("auto: expected an AutoIterations made on this pipeline's dm")
+            return auto
+        if not isinstance(auto, dict):
+            raise ValueError("auto: expected a fwfs_rt.stopping.AutoIterations or a dict of its arguments "
+                             "(table, band, photons, diameter, wavelength[, L0, window, r0]) with "
+                             f"iterations='auto', got {type(auto).__name__}")
+        try:
+            return AutoIterations(dm=dm, **auto)
+        except TypeError as e:
+            raise ValueError(f"auto: {e}") from e
+
+    @staticmethod
     def _seed_arrays(seed, dtype) -> dict:
         if isinstance(seed, PCuReD):
             return dict(seed="pcured", taps_x=np.asarray(seed.taps_x, np.float64),
@@ -166,6 +203,10 @@ class Pipeline:
         self._dtype = np.dtype(cal["dtype"])
         cls = _core.PipelineF32 if self._dtype == np.float32 else _core.PipelineF64
         self._core = cls(self._core_form(cal))
+        self.auto = getattr(self, "auto", None)
+        self._delay = getattr(self, "_delay", 2)
+        self._history = [np.zeros(self._core.actuators) for _ in range(self._delay)]
+        self._wanted = None
         self.last_status, self.last_iterations = "ok", 0
         self.last_timings = dict.fromkeys(STAGES[:-1], 0.0)
 
@@ -271,7 +312,10 @@ class Pipeline:
         elif not (isinstance(out, np.ndarray) and out.shape == (self.actuators,) and out.dtype == self._dtype
                   and out.flags.c_contiguous and out.flags.writeable):
             raise ValueError(f"out: expected a writable ({self.actuators},) {self._dtype} array")
+        before = self._core.commands if self.auto is not None else None
         status = self._core.process(f, out)
+        if self.auto is not None:
+            self._observe(status, before, out)
         rec = self._core.last_record()
         us = {k: v / 1e3 for k, v in rec["ns"].items()}
         self.last_status, self.last_iterations = status, rec["nope_iterations"]
@@ -279,9 +323,24 @@ class Pipeline:
         return PipelineResult(commands=out, status=status, nope_iterations=rec["nope_iterations"],
                               residual_norms=(rec["residual_first"], rec["residual_last"]), microseconds=us)
 
+    def _observe(self, status, before, out) -> None:
+        """iterations="auto": feed the seeing estimator, reconfigure on a new choice."""
+        c = self.controller()
+        applied = self._history[0]
+        if status in ("ok", "seed_only") and c["gain"] > 0:
+            r = (out.astype(np.float64) - (1 - c["leak"]) * before.astype(np.float64)) / c["gain"]
+            choice = self.auto.observe(r, applied)
+            if choice is not None and choice != (self.iterations, self.prior):
+                self._wanted = choice
+        self._history = self._history[1:] + [out.astype(np.float64)]
+        if self._wanted is not None and self.reconfigure(iterations=self._wanted[0], prior=self._wanted[1]):
+            self._wanted = None
+
     def reset(self) -> None:
-        """Zero the integrator (the loop closes afresh)."""
+        """Zero the integrator (the loop closes afresh); with iterations="auto" the
+        applied-commands history too (the seeing estimate is kept)."""
         self._core.reset()
+        self._history = [np.zeros(self._core.actuators) for _ in range(self._delay)]
 
     def time_calls(self, frame, calls: int) -> np.ndarray:
         """Per-call wall times [ns] (int64) of ``process(frame)``, timed in C++; the

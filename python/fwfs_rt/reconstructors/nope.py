@@ -84,6 +84,14 @@ class NopeReconstructor(Reconstructor):
     :meth:`estimate_shift`); by default NOPE starts from the seed's phase every frame.
     When NOPE stops on a guard (non-finite step, non-finite frame) the seed's commands
     are returned unchanged and :attr:`last_status` says which guard.
+
+    ``iterations="auto"`` (docs/spec.md section 4.9): `auto` is a
+    :class:`fwfs_rt.stopping.AutoIterations` on the seed's mirror (or the dict of its
+    other arguments); each ``reconstruct(frame, applied=a)`` (a: the commands on the
+    mirror while the frame was taken; the loop passes them) feeds the seeing estimator
+    with the pseudo-open-loop commands ``c + a``, and a renewed estimate sets the count
+    and prior of the next frames from the table (0 iterations: the seed alone). Without
+    `applied` the count stays.
     """
 
     FILE_KIND = "nope"
@@ -91,33 +99,51 @@ class NopeReconstructor(Reconstructor):
 
     def __init__(self, seed, iterations: int = DEFAULT_ITERATIONS, prior: float = DEFAULT_PRIOR,
                  alpha: float = 3.0, step="steepest", bands=None, background: float = 0.0,
-                 warm_after: int | None = None):
+                 warm_after: int | None = None, auto=None):
+        if not isinstance(seed, (MVM, PCuReD)):
+            raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
+        self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
+        self.auto = None
+        if isinstance(iterations, str) and iterations == "auto":
+            from ..pipeline import Pipeline
+
+            self.auto = Pipeline._make_auto(auto, self.dm)
+            iterations, prior = self.auto.choice()
+        elif auto is not None:
+            raise ValueError("auto: only with iterations='auto'")
+        self.background = real_number("background", background, minimum=0.0)
+        self.warm_after = deprecated_warm_after(warm_after, "NopeReconstructor")
+        self._options = dict(alpha=alpha, step=step, bands=bands)
+        self._on = self.dm.pupil > 0             # the rows of the influence matrix
+        self._H = self.dm.influence_matrix()
+        self._set(integer("iterations", iterations, minimum=0 if self.auto is not None else 1),
+                  real_number("prior", prior, minimum=0.0))
+        self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
+        self.last_timings = dict.fromkeys(self.PARTS, 0.0)
+
+    def _set(self, iterations: int, prior: float) -> None:
+        """Count and prior (the fit's sparse system factorised again when the prior changes)."""
         import scipy.sparse as sp
         from scipy.sparse.linalg import factorized
 
         from ..nope import Nope
 
-        if not isinstance(seed, (MVM, PCuReD)):
-            raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
-        self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
-        self.prior = real_number("prior", prior, minimum=0.0)
-        self.background = real_number("background", background, minimum=0.0)
-        self.warm_after = deprecated_warm_after(warm_after, "NopeReconstructor")
-        self.nope = Nope(self.sensor, iterations=iterations, alpha=alpha, step=step, bands=bands)
-        self._options = dict(alpha=alpha, step=step, bands=bands)
-        self._on = self.dm.pupil > 0             # the rows of the influence matrix
-        H = self.dm.influence_matrix()
-        HtH = (H.T @ H).tocsc()
-        LtL, mu = laplacian_prior(self.dm, float(HtH.diagonal().sum()), self.prior)
-        eps = max(self.dm.regularisation, 1e-9) * HtH.diagonal().mean()
-        self._H = H
-        self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
-        self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
-        self.last_timings = dict.fromkeys(self.PARTS, 0.0)
+        self._iterations = iterations
+        if iterations > 0 and (getattr(self, "nope", None) is None or self.nope.iterations != iterations):
+            self.nope = Nope(self.sensor, iterations=iterations, **self._options)
+        elif not hasattr(self, "nope"):
+            self.nope = None
+        if getattr(self, "prior", None) != prior:
+            self.prior = prior
+            H = self._H
+            HtH = (H.T @ H).tocsc()
+            LtL, mu = laplacian_prior(self.dm, float(HtH.diagonal().sum()), prior)
+            eps = max(self.dm.regularisation, 1e-9) * HtH.diagonal().mean()
+            self._solve = factorized((HtH + mu * LtL + eps * sp.identity(H.shape[1], format="csc")).tocsc())
 
     @property
     def iterations(self) -> int:
-        return self.nope.iterations
+        return self._iterations
 
     def estimate_shift(self, delta_commands) -> np.ndarray:
         """How :attr:`last_estimate` (a phase on the model grid) moves when the applied
@@ -125,11 +151,20 @@ class NopeReconstructor(Reconstructor):
         d = real_array("delta_commands", delta_commands, (self.dm.actuators,), self.dm.dtype)
         return self.dm.phase(d)
 
-    def reconstruct(self, frame, start=None) -> np.ndarray:
+    def reconstruct(self, frame, start=None, applied=None) -> np.ndarray:
         """Mirror commands (float64, actuators) for a frame (N, N); `start`: NOPE's start
-        phase (N, N) [rad] instead of the seed's."""
+        phase (N, N) [rad] instead of the seed's; `applied`: the commands on the mirror
+        while the frame was taken (``iterations="auto"``'s seeing estimate)."""
+        if applied is not None:
+            applied = real_array("applied", applied, (self.dm.actuators,), np.float64)
         t0 = time.perf_counter()
         c0 = self.seed.reconstruct(frame).astype(np.float64)
+        if self._iterations == 0:
+            self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
+            t1 = time.perf_counter()
+            self.last_timings = dict(zip(self.PARTS, (t1 - t0, 0.0, 0.0)))
+            self._observe(c0, applied)
+            return c0
         phi_seed = self.dm.phase(c0)
         t1 = time.perf_counter()
         f = np.asarray(frame, dtype=np.float64) - self.background
@@ -145,7 +180,14 @@ class NopeReconstructor(Reconstructor):
             c0 = c0 + self._solve(self._H.T @ delta)
         t3 = time.perf_counter()
         self.last_timings = dict(zip(self.PARTS, (t1 - t0, t2 - t1, t3 - t2)))
+        self._observe(c0, applied)
         return c0
+
+    def _observe(self, commands, applied) -> None:
+        if self.auto is not None and applied is not None and np.all(np.isfinite(commands)):
+            choice = self.auto.observe(commands, applied)
+            if choice is not None:
+                self._set(*choice)
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:

@@ -557,7 +557,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         else:
             if warm is not None:                # a warm restart follows the mirror
                 warm.mirror_moved(applied - last_applied)
-                r = recon.reconstruct(frame, start=warm.start())
+                auto = {"applied": applied} if getattr(recon, "auto", None) is not None else {}
+                r = recon.reconstruct(frame, start=warm.start(), **auto)   # iterations="auto" sees the mirror
                 warm.record()
                 starts[warm.last_start] = starts.get(warm.last_start, 0) + 1
             elif probing:
