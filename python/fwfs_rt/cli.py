@@ -250,6 +250,10 @@ def _add_e2e(subparsers) -> None:
     p.add_argument("--quick", action="store_true",
                    help="a small, fast run (4 m, 8 x 8, os 4, its own short loops: --steps "
                         "does not apply): a smoke test")
+    p.add_argument("--elt", action="store_true",
+                   help="the paper's scale: 37 m, 74 x 74, 75 x 75 mirror, 160^2 detector, truth "
+                        "oversampled 5 times (hours of CPU per band: see bench/elt_cost.py; "
+                        "meant for a cluster, --scheduler)")
     _add_output(p)
     p.set_defaults(func=_cmd_e2e, parser=p)
 
@@ -609,8 +613,14 @@ def _cmd_e2e(args, parser) -> int:
             extra["reconstructors"] = DEFAULT_RECONSTRUCTORS + ("mvm+nope-fine",)
         if args.retune_nope:
             extra["retune_per_r0"] = ("mvm", "mvm-og", "mvm+nope", "pcured+nope")
+        if args.quick and args.elt:
+            raise ValueError("--elt: not with --quick (one telescope per run)")
         if args.quick:
             config = quick_config(**extra)
+        elif args.elt:
+            from .sim.loop import Telescope
+
+            config = E2EConfig(telescope=Telescope.elt(), steps=steps, settle=min(100, steps // 4), **extra)
         else:
             config = E2EConfig(steps=steps, settle=min(100, steps // 4), **extra)
     except ValueError as e:
