@@ -224,3 +224,23 @@ def test_sweep_stopping_bad_arguments(argv, what, capsys):
         fwfs_rt.cli.main(["sweep", "stopping", "--quick"] + argv)
     assert e.value.code == 2
     assert what in capsys.readouterr().err
+
+
+def test_closed_loop_feeds_an_auto_nope_reconstructor():
+    """closed_loop passes the applied commands to an iterations="auto" reconstructor: one
+    estimate per window, each a plausible r0 (30 frames from a closing loop at 12 cm; one
+    aperture's variance scatters by tens of percent frame to frame, so only a factor-3
+    band is asserted), and the count the loop ran is the table's last pick."""
+    from fwfs_rt.reconstructors import NopeReconstructor
+    from fwfs_rt.sim.loop import LoopSystem, Telescope, closed_loop
+
+    system = LoopSystem(Telescope(diameter=4.0, subapertures=8, os=4))
+    t = _table()
+    rec = NopeReconstructor(system.linear("mvm"), iterations="auto",
+                            auto=dict(table=t, band="K", photons=1e4, diameter=4.0, wavelength=2.2e-6,
+                                      window=10, r0=0.2))
+    res = closed_loop(system, rec, r0=0.12, steps=30, settle=10, seed=1, gain=0.4)
+    assert len(rec.auto.history) == 3
+    assert all(0.04 < h["r0"] < 0.36 for h in rec.auto.history)
+    assert rec.iterations == t.pick("K", rec.auto.history[-1]["r0"], 1e4)[0]
+    assert np.isfinite(res.strehl)

@@ -89,7 +89,7 @@ class Pipeline:
     stopping-index table and the seeing estimated from the pipeline's own data. `auto`:
     a :class:`fwfs_rt.stopping.AutoIterations` on this `dm`, or the dict of its other
     arguments (``table``, ``band``, ``photons``, ``diameter``, ``wavelength``, and
-    optionally ``L0``, ``window``, ``r0``). Each accepted frame's reconstruction
+    optionally ``L0``, ``window``, ``r0``, ``memory``). Each accepted frame's reconstruction
     ``(u_t - (1 - leak) u_{t-1}) / gain`` plus the commands applied while it was taken
     (the pipeline's output `delay` frames earlier: the loop's latency in frames) is its
     pseudo-open-loop commands; when the estimate is renewed (once per window) and the
@@ -180,7 +180,7 @@ class Pipeline:
             return auto
         if not isinstance(auto, dict):
             raise ValueError("auto: expected a fwfs_rt.stopping.AutoIterations or a dict of its arguments "
-                             "(table, band, photons, diameter, wavelength[, L0, window, r0]) with "
+                             "(table, band, photons, diameter, wavelength[, L0, window, r0, memory]) with "
                              f"iterations='auto', got {type(auto).__name__}")
         try:
             return AutoIterations(dm=dm, **auto)
