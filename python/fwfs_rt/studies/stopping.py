@@ -285,7 +285,7 @@ def figure(res: StoppingResult, path) -> pathlib.Path:
     from matplotlib.figure import Figure
 
     cfg = res.config
-    fig = Figure(figsize=(5.2 * len(cfg.bands), 4.2))
+    fig = Figure(figsize=(6.0 * len(cfg.bands), 7.0))
     axes = np.atleast_1d(fig.subplots(1, len(cfg.bands)))
     for ax, band in zip(axes, cfg.bands):
         for i, c in enumerate(c for c in res.table.conditions if c["band"] == band):
@@ -310,7 +310,7 @@ def figure(res: StoppingResult, path) -> pathlib.Path:
         ax.set_ylabel("long-exposure Strehl")
         ax.set_title(f"{band}-band sensing: star = best, ring = stopping index")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6.5, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.14))   # below: off the data
     fig.tight_layout()
     path = pathlib.Path(path)
     fig.savefig(path, dpi=110)
