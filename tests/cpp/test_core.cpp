@@ -618,6 +618,23 @@ void chosen_plans_agree() {
     compare(c.data(), b.data(), 0, n);
     pm.forward(x.data(), c.data());
     compare(c.data(), b.data(), 0, n);
+    // the fused products out = m . F(x) (each plan's last pass, stack-buffered or not,
+    // and FFTW's 2-D plan of the estimated planner) against F(x) times m afterwards:
+    // the product adds one rounding of |m| |F(x)| to the transform's error
+    fwfs::AlignedBuffer<C> m(nn), ref(nn);
+    for (std::size_t i = 0; i < nn; ++i) m[i] = C(T(g(rng)), T(g(rng))), ref[i] = m[i] * b[i];
+    for (std::size_t i = 0; i < nn; ++i) a[i] = x[i];
+    fm.forward_times(a.data(), m.data());
+    compare(a.data(), ref.data(), 0, n);
+    for (std::size_t i = 0; i < nn; ++i) a[i] = x[i];
+    fe.forward_times(a.data(), m.data());
+    compare(a.data(), ref.data(), 0, n);
+    fm.forward_times(x.data(), c.data(), m.data());
+    compare(c.data(), ref.data(), 0, n);
+    fe.forward_times(x.data(), c.data(), m.data());
+    compare(c.data(), ref.data(), 0, n);
+    pm.forward(x.data(), c.data(), m.data());
+    compare(c.data(), ref.data(), 0, n);
     for (std::size_t i = 0; i < nn; ++i) a[i] = b[i], c[i] = b[i];
     fm.backward(a.data()), fe.backward(b.data());
     compare(a.data(), b.data(), 0, n);
@@ -626,8 +643,8 @@ void chosen_plans_agree() {
     ok = ok && std::equal(x.data(), x.data() + nn, x0.begin());  // out-of-place transforms kept their input
   }
   std::printf("  %s: largest error of the chosen plans / bound %.3f\n", sizeof(T) == 4 ? "float" : "double", worst);
-  check(ok, sizeof(T) == 4 ? "chosen measured plans equal FFTW's estimated 2-D plan, float"
-                           : "chosen measured plans equal FFTW's estimated 2-D plan, double");
+  check(ok, sizeof(T) == 4 ? "chosen measured plans (and their fused products) equal FFTW's estimated 2-D plan, float"
+                           : "chosen measured plans (and their fused products) equal FFTW's estimated 2-D plan, double");
 }
 
 void shared_plan_from_threads() {

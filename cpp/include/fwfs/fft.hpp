@@ -315,22 +315,28 @@ class Pass {
   }
 
   /// Runs the pass from in to out (the arrays' layout and alignment those of planning).
-  void execute(const C* in, C* out) const noexcept {
+  /// With `mul` (an array of out's layout), out = mul . pass(in) elementwise: a
+  /// stack-buffered pass multiplies while it copies its buffer out (no extra pass over
+  /// the array); a batch plan multiplies its output afterwards.
+  void execute(const C* in, C* out, const C* mul = nullptr) const noexcept {
     auto* i = const_cast<WC*>(reinterpret_cast<const WC*>(in));
     if (!b_) {
       W::execute(plan_, i, reinterpret_cast<WC*>(out));
+      if (mul) multiply(out, mul);
       return;
     }
     alignas(64) unsigned char raw[kStackBufferBytes];
     C* buf = reinterpret_cast<C*>(raw);
     int t = 0;
     for (; t + b_ <= howmany_; t += b_) {
+      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
       W::execute(chunk_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, b_);
+      copy_out(buf, out + at, mul ? mul + at : nullptr, b_);
     }
     if (t < howmany_) {
+      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
       W::execute(rest_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, howmany_ - t);
+      copy_out(buf, out + at, mul ? mul + at : nullptr, howmany_ - t);
     }
   }
 
@@ -370,21 +376,69 @@ class Pass {
     return chunk_ && (!rest || rest_);
   }
 
-  void copy_out(const C* buf, C* out, int count) const noexcept {
+  // o = m b for n complex values, in real arithmetic (std::complex's operator* checks
+  // for NaN and does not vectorise)
+  static void mul_row(C* o, const C* m, const C* b, int n) noexcept {
+    T* op = reinterpret_cast<T*>(o);
+    const T* mp = reinterpret_cast<const T*>(m);
+    const T* bp = reinterpret_cast<const T*>(b);
+    for (int j = 0; j < n; ++j) {
+      const T mr = mp[2 * j], mi = mp[2 * j + 1], br = bp[2 * j], bi = bp[2 * j + 1];
+      op[2 * j] = mr * br - mi * bi;
+      op[2 * j + 1] = mr * bi + mi * br;
+    }
+  }
+
+  // out = mul . out over the pass's output elements (a batch plan's multiplier)
+  void multiply(C* out, const C* mul) const noexcept {
+    if (os_ == 1) {
+      for (int k = 0; k < howmany_; ++k) {
+        const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_;
+        mul_row(out + at, mul + at, out + at, n_);
+      }
+    } else if (od_ == 1) {
+      for (int j = 0; j < n_; ++j) {
+        const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(j) * os_;
+        mul_row(out + at, mul + at, out + at, howmany_);
+      }
+    } else {
+      for (int k = 0; k < howmany_; ++k)
+        for (int j = 0; j < n_; ++j) {
+          const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
+          mul_row(out + at, mul + at, out + at, 1);
+        }
+    }
+  }
+
+  // the buffer's `count` transforms to out, times mul (of out's layout) when given
+  void copy_out(const C* buf, C* out, const C* mul, int count) const noexcept {
     if (od_ == 1) {  // adjacent transforms (columns of a row-major array): row by row
       for (int j = 0; j < n_; ++j) {
         C* o = out + static_cast<std::ptrdiff_t>(j) * os_;
-        for (int k = 0; k < count; ++k) o[k] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+        const C* m = mul ? mul + static_cast<std::ptrdiff_t>(j) * os_ : nullptr;
+        if (m)
+          for (int k = 0; k < count; ++k) mul_row(o + k, m + k, buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1);
+        else
+          for (int k = 0; k < count; ++k) o[k] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
       }
     } else if (os_ == 1) {  // contiguous transforms (rows)
-      for (int k = 0; k < count; ++k)
-        std::memcpy(static_cast<void*>(out + static_cast<std::ptrdiff_t>(k) * od_), buf + static_cast<std::ptrdiff_t>(k) * d_,
-                    sizeof(C) * static_cast<std::size_t>(n_));
+      for (int k = 0; k < count; ++k) {
+        C* o = out + static_cast<std::ptrdiff_t>(k) * od_;
+        const C* b = buf + static_cast<std::ptrdiff_t>(k) * d_;
+        if (mul)
+          mul_row(o, mul + static_cast<std::ptrdiff_t>(k) * od_, b, n_);
+        else
+          std::memcpy(static_cast<void*>(o), b, sizeof(C) * static_cast<std::size_t>(n_));
+      }
     } else {
       for (int k = 0; k < count; ++k)
-        for (int j = 0; j < n_; ++j)
-          out[static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_] =
-              buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+        for (int j = 0; j < n_; ++j) {
+          const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
+          if (mul)
+            mul_row(out + at, mul + at, buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1);
+          else
+            out[at] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+        }
     }
   }
 
@@ -427,6 +481,7 @@ class Plan2 {
   /// Caller holds planner_mutex(). See Pass::plan for `choose` and `preserve`.
   bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve) {
     destroy();
+    nn_ = static_cast<std::size_t>(n0) * n1;
     const bool in_place = in == out;
     const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
     auto* i = reinterpret_cast<WC*>(in);
@@ -466,12 +521,22 @@ class Plan2 {
     return true;
   }
 
-  void execute(const C* in, C* out) const noexcept {
+  /// out = transform(in), times mul elementwise when given (see Pass::execute).
+  void execute(const C* in, C* out, const C* mul = nullptr) const noexcept {
     if (p2_) {
       W::execute(p2_, const_cast<WC*>(reinterpret_cast<const WC*>(in)), reinterpret_cast<WC*>(out));
+      if (mul) {
+        T* o = reinterpret_cast<T*>(out);
+        const T* m = reinterpret_cast<const T*>(mul);
+        for (std::size_t j = 0; j < nn_; ++j) {
+          const T mr = m[2 * j], mi = m[2 * j + 1], br = o[2 * j], bi = o[2 * j + 1];
+          o[2 * j] = mr * br - mi * bi;
+          o[2 * j + 1] = mr * bi + mi * br;
+        }
+      }
     } else {
       rows_->execute(in, out);
-      cols_->execute(out, out);
+      cols_->execute(out, out, mul);
     }
   }
 
@@ -486,6 +551,7 @@ class Plan2 {
  private:
   typename W::plan p2_ = nullptr;
   std::unique_ptr<Pass<T>> rows_, cols_;
+  std::size_t nn_ = 0;
   std::string description_;
 };
 
@@ -544,11 +610,19 @@ class Fft2 {
   bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
 
   /// Forward unnormalised DFT, in place. `data` must come from an AlignedBuffer.
+  /// forward_times: data = mul . F(data), `mul` (rows() * cols(), an AlignedBuffer): the product is
+  /// taken in the last pass's copy out of its stack buffer when the plan is made of
+  /// stack-buffered passes, else in a pass after the transform.
   void forward(complex* data) const noexcept { fwd_.execute(data, data); }
+  void forward_times(complex* data, const complex* mul) const noexcept { fwd_.execute(data, data, mul); }
   /// Backward unnormalised DFT (no 1/N^2), in place.
   void backward(complex* data) const noexcept { bwd_.execute(data, data); }
   /// Forward unnormalised DFT from `in` (left unchanged) to `out`, both AlignedBuffers.
   void forward(const complex* in, complex* out) const noexcept { fwd_oop_.execute(in, out); }
+  /// out = mul . F(in), `in` left unchanged (see forward_times(data, mul)).
+  void forward_times(const complex* in, complex* out, const complex* mul) const noexcept {
+    fwd_oop_.execute(in, out, mul);
+  }
 
  private:
   void destroy_locked() noexcept {
@@ -606,15 +680,17 @@ class PrunedFft2 {
   const std::string& description() const noexcept { return description_; }
   bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
 
-  /// out = F(in) for `in` zero outside the box (in is left unchanged).
-  void forward(const complex* in, complex* out) const noexcept {
+  /// out = F(in) for `in` zero outside the box (in is left unchanged); with `mul` (n*n,
+  /// an AlignedBuffer), out = mul . F(in), the product taken in the row pass's copy out
+  /// of its stack buffer when the pass is stack-buffered (no pass of its own).
+  void forward(const complex* in, complex* out, const complex* mul = nullptr) const noexcept {
     cols_fwd_.execute(in + c0_, out + c0_);
     for (int r = 0; r < n_; ++r) {  // the columns outside the box transform to zero
       complex* row = out + static_cast<std::size_t>(r) * n_;
       std::fill(row, row + c0_, complex(0));
       std::fill(row + c1_, row + n_, complex(0));
     }
-    rows_fwd_.execute(out, out);
+    rows_fwd_.execute(out, out, mul);
   }
 
   /// data = F^-1(data) (unnormalised), in place, right on the box's rows only.

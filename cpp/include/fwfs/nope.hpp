@@ -52,6 +52,7 @@
 #include <Eigen/Core>
 
 #include "fft.hpp"
+#include "reduce.hpp"
 
 namespace fwfs {
 
@@ -229,8 +230,7 @@ class Nope {
         if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
       double omega = opt_.fixed_step;
       if (opt_.step == StepRule::SteepestDescent) {
-        double num = 0;
-        for (std::size_t j = 0; j < ns; ++j) num += double(g[sup[j]]) * g[sup[j]];
+        const double num = detail::lane_sum(0, ns, [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
         const double den = model_.derivative(g, dg_.data());  // ||F'(psi) g||_W^2
         if (!std::isfinite(num) || !std::isfinite(den)) {
           rep.status = NopeStatus::NonFiniteStep;
@@ -244,12 +244,13 @@ class Nope {
       }
       // x_{k+1} = psi + omega g, written over x_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
-      double bad = 0;  // sum of (v - v): 0 while every v is finite, NaN otherwise
-      for (std::size_t j = 0; j < ns; ++j) {
+      // sum of (v - v): 0 while every v is finite, NaN otherwise
+      const double bad = detail::lane_sum(0, ns, [&](std::size_t j) {
         const auto i = sup[j];
-        prev[i] = psi[i] + om * g[i];
-        bad += double(prev[i] - prev[i]);
-      }
+        const T v = psi[i] + om * g[i];
+        prev[i] = v;
+        return v - v;
+      });
       if (!std::isfinite(om) || bad != 0.0) {
         // only x_{k-1} was overwritten: the call ends with x_k, intact
         rep.status = NopeStatus::NonFiniteStep;

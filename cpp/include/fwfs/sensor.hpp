@@ -33,6 +33,7 @@
 
 #include "fft.hpp"
 #include "masks.hpp"
+#include "reduce.hpp"
 
 namespace fwfs {
 
@@ -74,20 +75,15 @@ inline double real_conj_product(T* out, const std::complex<T>* a, const std::com
       for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
     return 0.0;
   }
-  // one pass: the product and the weighted square sum, accumulated in T over blocks of
-  // 1024 added to a double (vectorisable and accurate)
-  double total = 0;
-  for (std::size_t i0 = 0; i0 < n; i0 += 1024) {
-    const std::size_t i1 = std::min(n, i0 + 1024);
-    T sum = 0;
-    for (std::size_t i = i0; i < i1; ++i) {
-      const T v = (accumulate ? out[i] : T(0)) + w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
-      out[i] = v;
-      sum += (pw ? pw[i] : T(1)) * v * v;
-    }
-    total += sum;
-  }
-  return total;
+  // the product and the weighted square sum, block by block (reduce.hpp)
+  auto write = [&](std::size_t b0, std::size_t b1) {
+    if (accumulate)
+      for (std::size_t i = b0; i < b1; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    else
+      for (std::size_t i = b0; i < b1; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+  };
+  if (pw) return blocked_sum(n, write, [&](std::size_t i) { return double(pw[i] * out[i]) * out[i]; });
+  return blocked_sum(n, write, [&](std::size_t i) { return double(out[i]) * out[i]; });
 }
 
 }  // namespace detail
@@ -159,6 +155,10 @@ class Sensor {
       channel_weights_.push_back(static_cast<T>(masks.weights[c]));
       fields_.emplace_back(nn_);
     }
+    if (masks_.size() == 1) {
+      adjoint_mask_ = AlignedBuffer<Complex>(nn_);
+      for (std::size_t i = 0; i < nn_; ++i) adjoint_mask_[i] = channel_weights_[0] * std::conj(masks_[0][i]);
+    }
   }
 
   int n() const noexcept { return n_; }
@@ -188,6 +188,11 @@ class Sensor {
       u_[j] = Complex(a * support_cos_[j], -a * support_sin_[j]);
       on_pupil_[i] = u_[j];
     }
+    if (masks_.size() == 1) {  // A = F^-1(M . F(u)): the product fused into the forward transform
+      forward_on_pupil(fields_[0].data(), masks_[0].data());
+      fft_.backward(fields_[0].data());
+      return;
+    }
     forward_on_pupil(spectrum_.data());
     for (std::size_t c = 0; c < masks_.size(); ++c) {
       cmap(fields_[c]) = cmap(masks_[c]) * cmap(spectrum_);
@@ -214,13 +219,19 @@ class Sensor {
       const T* base = c == 0 ? frame : rw;
       if (c + 1 < nc) {
         for (std::size_t i = 0; i < nn_; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
-      } else {
-        for (std::size_t i = 0; i < nn_; ++i) {
-          const T r = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
-          const T wr = w ? w[i] * r : r;
-          rr += double(wr) * r;
-          rw[i] = wr;
-        }
+      } else {  // the last channel's pass, with the norm, block by block (reduce.hpp)
+        auto write = [&](std::size_t b0, std::size_t b1) {
+          for (std::size_t i = b0; i < b1; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+        };
+        if (w)  // r into rw, the block's sum of (W r) r, then rw = W r
+          rr = detail::blocked_sum(nn_, write, [&](std::size_t i) {
+            const T wr = w[i] * rw[i];
+            const double term = double(wr) * rw[i];
+            rw[i] = wr;  // rw[i] is read by this term alone: weighting it here is safe
+            return term;
+          });
+        else
+          rr = detail::blocked_sum(nn_, write, [&](std::size_t i) { return double(rw[i]) * rw[i]; });
       }
     }
     return rr;
@@ -234,11 +245,14 @@ class Sensor {
       const auto i = support_[j];
       on_pupil_[i] = Complex(h[i] * u_[j].imag(), -h[i] * u_[j].real());
     }
-    forward_on_pupil(acc_.data());
     const std::size_t nc = masks_.size();
+    if (nc == 1)  // the mask product fused into the forward transform
+      forward_on_pupil(work_.data(), masks_[0].data());
+    else
+      forward_on_pupil(acc_.data());
     double norm2 = 0;
     for (std::size_t c = 0; c < nc; ++c) {
-      cmap(work_) = cmap(masks_[c]) * cmap(acc_);
+      if (nc > 1) cmap(work_) = cmap(masks_[c]) * cmap(acc_);
       fft_.backward(work_.data());
       // the last channel's pass also accumulates ||I'h||_W^2
       norm2 = detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0,
@@ -296,9 +310,20 @@ class Sensor {
   Eigen::Map<const RArr> rmap(const T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
 
   // acc = sum_c w_c conj(M_c) F(A_c . (W) r), then acc = F^-1(acc)
+  // (the result is left in adjoint_out_: acc_, or work_ with one channel)
   void adjoint_impl(const T* r, bool apply_weights) noexcept {
     auto rv = rmap(r);
-    for (std::size_t c = 0; c < masks_.size(); ++c) {
+    if (masks_.size() == 1) {  // the product with w conj(M) fused into the forward transform
+      if (apply_weights)
+        cmap(work_) = cmap(fields_[0]) * (rv * rmap(weights_px_.data()));
+      else
+        cmap(work_) = cmap(fields_[0]) * rv;
+      fft_.forward_times(work_.data(), adjoint_mask_.data());
+      adjoint_out_ = work_.data();
+    } else {
+      adjoint_out_ = acc_.data();
+    }
+    for (std::size_t c = 0; masks_.size() > 1 && c < masks_.size(); ++c) {
       if (apply_weights)
         cmap(work_) = cmap(fields_[c]) * (rv * rmap(weights_px_.data()));
       else
@@ -307,23 +332,27 @@ class Sensor {
       detail::conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], c > 0, nn_);
     }
     if (pruned_)
-      pruned_->backward_rows(acc_.data());  // only the pupil's rows are read afterwards
+      pruned_->backward_rows(adjoint_out_);  // only the pupil's rows are read afterwards
     else
-      fft_.backward(acc_.data());
+      fft_.backward(adjoint_out_);
   }
 
-  void forward_on_pupil(Complex* out) const noexcept {
+  // out = F(on_pupil_), times mul elementwise when given
+  void forward_on_pupil(Complex* out, const Complex* mul = nullptr) const noexcept {
     if (pruned_)
-      pruned_->forward(on_pupil_.data(), out);
+      pruned_->forward(on_pupil_.data(), out, mul);
+    else if (mul)
+      fft_.forward_times(on_pupil_.data(), out, mul);
     else
       fft_.forward(on_pupil_.data(), out);
   }
 
-  // out = 2 Re(i conj(u) z) = -2 Im(conj(u) z) on the pupil, z = acc
+  // out = 2 Re(i conj(u) z) = -2 Im(conj(u) z) on the pupil, z = adjoint_impl's result
   void scatter_adjoint(T* out) const noexcept {
+    const Complex* acc = adjoint_out_;
     for (std::size_t j = 0; j < support_.size(); ++j) {
       const auto i = support_[j];
-      const Complex z = acc_[i], u = u_[j];
+      const Complex z = acc[i], u = u_[j];
       out[i] = T(-2) * (u.real() * z.imag() - u.imag() * z.real());
     }
   }
@@ -342,6 +371,8 @@ class Sensor {
   std::vector<T> channel_weights_;
   std::vector<AlignedBuffer<Complex>> fields_;  // A_c at the current phase
   AlignedBuffer<Complex> spectrum_, work_, acc_;
+  AlignedBuffer<Complex> adjoint_mask_;  // one channel: w conj(M), the adjoint's fused product
+  Complex* adjoint_out_ = nullptr;       // where adjoint_impl left F^-1(...): acc_ or work_
   AlignedBuffer<Complex> u_;         // chi exp(-i phi) on the support (compact)
   AlignedBuffer<Complex> on_pupil_;  // FFT input; zero off the pupil, always
   std::unique_ptr<PrunedFft2<T>> pruned_;  // null when FftOptions::prune is off

@@ -1,0 +1,58 @@
+// fwfs/reduce.hpp -- sums of the real-time kernels over independent partial sums.
+//
+// A sum s += x_i in one accumulator is a chain of dependent additions: each waits for
+// the previous one (4 cycles of latency for addsd, addss), so the pointwise passes that
+// also return a norm (the residual's ||s - I||_W^2, the derivative's ||I'h||_W^2, NOPE's
+// ||g||^2) ran at a quarter of the machine's throughput or less, and the compiler may
+// not reorder them itself (that would change the rounding). lane_sum keeps kLanes
+// independent double accumulators, lane j summing the terms i = j mod kLanes, and adds
+// them at the end: the chains interleave and vectorise; blocked_sum splits a pass that
+// writes an array and sums over it into a plain vectorised pass and such a sum, block
+// by block, while the block is in L1. The result is the same sum in
+// another order, in double: it differs from a left-to-right double sum by rounding only
+// (at most ~ n eps_64 sum |x_i| either way).
+#pragma once
+
+#include <cstddef>
+
+namespace fwfs::detail {
+
+/// Independent partial sums of lane_sum.
+constexpr std::size_t kLanes = 8;
+
+/// sum_{i0 <= i < i1} term(i) in double over kLanes partial sums, lane j summing the
+/// terms i - i0 = j mod kLanes. term should only read (the compiler vectorises such a
+/// sum; one that also stores may alias its inputs and stays scalar: see blocked_sum).
+template <class Term>
+inline double lane_sum(std::size_t i0, std::size_t i1, Term&& term) noexcept {
+  double lanes[kLanes] = {};
+  std::size_t i = i0;
+  for (; i + kLanes <= i1; i += kLanes)
+    for (std::size_t j = 0; j < kLanes; ++j) lanes[j] += double(term(i + j));
+  double tail = 0;
+  for (; i < i1; ++i) tail += double(term(i));
+  // pairwise: ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7))
+  for (std::size_t w = kLanes / 2; w > 0; w /= 2)
+    for (std::size_t j = 0; j < w; ++j) lanes[j] += lanes[j + w];
+  return lanes[0] + tail;
+}
+
+/// Elements per block of blocked_sum: its outputs are read back from L1 (4 KiB of float).
+constexpr std::size_t kSumBlock = 1024;
+
+/// A pointwise pass with a sum of its outputs, block by block: write(b0, b1) computes
+/// elements [b0, b1) of the pass (a plain loop, vectorised with the compiler's alias
+/// checks), then lane_sum adds term(i) over the block (term reads what write wrote,
+/// still in L1). Returns the sum in double.
+template <class Write, class Term>
+inline double blocked_sum(std::size_t n, Write&& write, Term&& term) noexcept {
+  double total = 0;
+  for (std::size_t b0 = 0; b0 < n; b0 += kSumBlock) {
+    const std::size_t b1 = b0 + kSumBlock < n ? b0 + kSumBlock : n;
+    write(b0, b1);
+    total += lane_sum(b0, b1, term);
+  }
+  return total;
+}
+
+}  // namespace fwfs::detail
