@@ -416,9 +416,16 @@ class Pass {
       for (int j = 0; j < n_; ++j) {
         C* o = out + static_cast<std::ptrdiff_t>(j) * os_;
         const C* m = mul ? mul + static_cast<std::ptrdiff_t>(j) * os_ : nullptr;
-        if (m)
-          for (int k = 0; k < count; ++k) mul_row(o + k, m + k, buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1);
-        else
+        if (m) {  // element j of each of the `count` transforms, times m, into o[0, count)
+          T* op = reinterpret_cast<T*>(o);
+          const T* mp = reinterpret_cast<const T*>(m);
+          for (int k = 0; k < count; ++k) {
+            const C b = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+            const T mr = mp[2 * k], mi = mp[2 * k + 1];
+            op[2 * k] = mr * b.real() - mi * b.imag();
+            op[2 * k + 1] = mr * b.imag() + mi * b.real();
+          }
+        } else
           for (int k = 0; k < count; ++k) o[k] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
       }
     } else if (os_ == 1) {  // contiguous transforms (rows)
