@@ -23,14 +23,16 @@ constexpr std::size_t kLanes = 8;
 /// sum_{i0 <= i < i1} term(i) in double over kLanes partial sums, lane j summing the
 /// terms i - i0 = j mod kLanes. term should only read (the compiler vectorises such a
 /// sum; one that also stores may alias its inputs and stays scalar: see blocked_sum).
-template <class Term>
-inline double lane_sum(std::size_t i0, std::size_t i1, Term&& term) noexcept {
-  double lanes[kLanes] = {};
+/// Acc: the lanes' type (double by default; blocked_sum<float> keeps a float pass's
+/// overflow behaviour: its block sums overflow to inf as a float sum does).
+template <class Acc = double, class Term>
+inline Acc lane_sum(std::size_t i0, std::size_t i1, Term&& term) noexcept {
+  Acc lanes[kLanes] = {};
   std::size_t i = i0;
   for (; i + kLanes <= i1; i += kLanes)
-    for (std::size_t j = 0; j < kLanes; ++j) lanes[j] += double(term(i + j));
-  double tail = 0;
-  for (; i < i1; ++i) tail += double(term(i));
+    for (std::size_t j = 0; j < kLanes; ++j) lanes[j] += Acc(term(i + j));
+  Acc tail = 0;
+  for (; i < i1; ++i) tail += Acc(term(i));
   // pairwise: ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7))
   for (std::size_t w = kLanes / 2; w > 0; w /= 2)
     for (std::size_t j = 0; j < w; ++j) lanes[j] += lanes[j + w];
@@ -44,13 +46,14 @@ constexpr std::size_t kSumBlock = 1024;
 /// elements [b0, b1) of the pass (a plain loop, vectorised with the compiler's alias
 /// checks), then lane_sum adds term(i) over the block (term reads what write wrote,
 /// still in L1). Returns the sum in double.
-template <class Write, class Term>
+/// Acc: the type of the block sums' lanes (see lane_sum); the blocks add up in double.
+template <class Acc = double, class Write, class Term>
 inline double blocked_sum(std::size_t n, Write&& write, Term&& term) noexcept {
   double total = 0;
   for (std::size_t b0 = 0; b0 < n; b0 += kSumBlock) {
     const std::size_t b1 = b0 + kSumBlock < n ? b0 + kSumBlock : n;
     write(b0, b1);
-    total += lane_sum(b0, b1, term);
+    total += double(lane_sum<Acc>(b0, b1, term));
   }
   return total;
 }

@@ -82,8 +82,10 @@ inline double real_conj_product(T* out, const std::complex<T>* a, const std::com
     else
       for (std::size_t i = b0; i < b1; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
   };
-  if (pw) return blocked_sum(n, write, [&](std::size_t i) { return double(pw[i] * out[i]) * out[i]; });
-  return blocked_sum(n, write, [&](std::size_t i) { return double(out[i]) * out[i]; });
+  // the squares and the block sums in T, as before the partial sums: in float32 a
+  // derivative too large for the precision overflows to inf, and NOPE's step guard stops
+  if (pw) return blocked_sum<T>(n, write, [&](std::size_t i) { return pw[i] * out[i] * out[i]; });
+  return blocked_sum<T>(n, write, [&](std::size_t i) { return out[i] * out[i]; });
 }
 
 }  // namespace detail
