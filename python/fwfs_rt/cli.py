@@ -136,7 +136,7 @@ def _cmd_sd_factor(args, parser) -> int:
 
 
 def _add_loop(subparsers) -> None:
-    from .sim.loop import BANDS, CALIBRATIONS, RECONSTRUCTORS, LoopConfig
+    from .sim.loop import BANDS, CALIBRATIONS, MODELS, RECONSTRUCTORS, LoopConfig
 
     d = LoopConfig   # the one table of a loop's defaults
 
@@ -180,6 +180,11 @@ def _add_loop(subparsers) -> None:
                         "come from: push-pull frames of the truth sensor through the loop's mirror "
                         "(instrument, as real systems calibrate) or the detector-sampled model "
                         "(default: %(default)s)")
+    p.add_argument("--model", choices=MODELS, default=d.model,
+                   help="NOPE's forward model (mvm+nope, pcured+nope): the detector-sampled model, "
+                        "the real-time model calibrated on the instrument's flat and push-pull "
+                        "frames, or the truth's oversampled optics in command space (~300x the "
+                        "cost; as mvm+nope-fine) (default: %(default)s)")
     p.add_argument("--og-amplitude", type=float, default=d.og_amplitude,
                    help="mvm-og: each probe's peak, pupil-rms phase [rad at the sensing "
                         "wavelength] (default: %(default)g)")
@@ -220,7 +225,7 @@ def _sweep_options(args, parser):
 
 
 def _add_e2e(subparsers) -> None:
-    from .sim.loop import BANDS, CALIBRATIONS
+    from .sim.loop import BANDS, CALIBRATIONS, MODELS
 
     p = subparsers.add_parser(
         "e2e", help="the paper's experiment: Strehl against r0, K and R sensing, the paper's 4 reconstructors and mvm-og",
@@ -245,6 +250,11 @@ def _add_e2e(subparsers) -> None:
                    help="the linear reconstructors' (and NOPE's seeds') calibration: push-pull "
                         "frames of the truth sensor (instrument) or the detector model; with "
                         "instrument, the MVM also gets a model-calibrated row (default: %(default)s)")
+    p.add_argument("--models", nargs="+", choices=MODELS, default=["detector"],
+                   help="NOPE's forward models: each NOPE reconstructor gets a row per model, "
+                        "tuned alike (detector: the plain name; calibrated: fitted to the "
+                        "instrument's flat and push-pull frames; fine: the truth's oversampled "
+                        "optics, ~300x the cost) (default: detector)")
     p.add_argument("--expansions", type=int, default=3,
                    help="how many times a tuning grid may grow past an edge optimum (default: %(default)s)")
     p.add_argument("--quick", action="store_true",
@@ -544,7 +554,7 @@ def _cmd_loop(args, parser) -> int:
                   iterations=integer("--iterations", args.iterations, minimum=1),
                   prior=real_number("--prior", args.prior, minimum=0.0),
                   regularisation=real_number("--regularisation", args.regularisation, minimum=0.0),
-                  calibration=args.calibration,
+                  calibration=args.calibration, model=args.model,
                   og_amplitude=real_number("--og-amplitude", args.og_amplitude, minimum=0.0),
                   og_window=integer("--og-window", args.og_window, minimum=4),
                   warm_after=None if args.warm_after is None else integer("--warm-after", args.warm_after, minimum=1),
@@ -597,6 +607,7 @@ def _cmd_e2e(args, parser) -> int:
         seeds = tuple(range(1, integer("--seeds", args.seeds, minimum=1, maximum=50) + 1))
         steps = integer("--steps", args.steps, minimum=20)
         extra = dict(bands=tuple(args.bands), workers=workers, seeds=seeds, calibration=args.calibration,
+                     models=tuple(dict.fromkeys(args.models)),
                      expansions=integer("--expansions", args.expansions, minimum=0, maximum=10))
         if args.calibration == "model":
             extra["model_calibrated"] = ()

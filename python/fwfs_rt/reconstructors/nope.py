@@ -74,7 +74,8 @@ class NopeReconstructor(Reconstructor):
     """NOPE seeded by a linear reconstructor, commands out (see the module docstring).
 
     seed: an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD`; NOPE runs on its sensor
-    model and mirror. prior: the relative weight of the fit's Laplacian prior; ``0`` is
+    model and mirror, or on `model` (a :class:`fwfs_rt.Sensor` on the same grid, e.g. a
+    calibrated model, :mod:`fwfs_rt.calibrated`). prior: the relative weight of the fit's Laplacian prior; ``0`` is
     the plain least-squares fit. background: subtracted from frames before NOPE's flux
     normalisation (the seed sees the frame as given). Other arguments as
     :class:`fwfs_rt.Nope`. The fit's sparse system is factorised once (SuperLU).
@@ -91,7 +92,7 @@ class NopeReconstructor(Reconstructor):
 
     def __init__(self, seed, iterations: int = DEFAULT_ITERATIONS, prior: float = DEFAULT_PRIOR,
                  alpha: float = 3.0, step="steepest", bands=None, background: float = 0.0,
-                 warm_after: int | None = None):
+                 warm_after: int | None = None, model=None):
         import scipy.sparse as sp
         from scipy.sparse.linalg import factorized
 
@@ -100,6 +101,13 @@ class NopeReconstructor(Reconstructor):
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
+        if model is not None:
+            from ..sensor import Sensor
+
+            if not isinstance(model, Sensor) or model.N != seed.sensor.N:
+                raise ValueError(f"model: expected a fwfs_rt.Sensor on the seed's {seed.sensor.N} x "
+                                 f"{seed.sensor.N} grid (NOPE's forward model), got {type(model).__name__}")
+            self.sensor = model
         self.prior = real_number("prior", prior, minimum=0.0)
         self.background = real_number("background", background, minimum=0.0)
         self.warm_after = deprecated_warm_after(warm_after, "NopeReconstructor")

@@ -8,7 +8,10 @@ Calibration (``calibration``, default ``"instrument"``): the MVM's, the OG-compe
 MVM's and PCuReD's interaction matrices and references come from push-pull frames of the
 truth sensor through the loop's mirror, as real systems calibrate; the reconstructors of
 ``model_calibrated`` also get a row calibrated on the detector-sampled model, labelled
-``"... (model calibration)"`` and tuned alike. NOPE's model stays the detector model.
+``"... (model calibration)"`` and tuned alike. NOPE's forward model (``models``, default
+the detector model): every model of the list gives each ``+nope`` reconstructor a row,
+``"mvm+nope"`` for the detector model and ``"mvm+nope (calibrated model)"`` /
+``"mvm+nope (fine model)"`` for the others (:data:`fwfs_rt.sim.loop.MODELS`), tuned alike.
 
 Tuning (per sensing band, on the tuning seed, `tuning_steps` long), every parameter to
 an interior optimum:
@@ -52,8 +55,8 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from ..cluster import Sweep
-from .loop import BANDS, CALIBRATIONS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopConfig, LoopSystem, Telescope, \
-    closed_loop
+from .loop import BANDS, CALIBRATIONS, MODELS, PAPER_RECONSTRUCTORS, RECONSTRUCTORS, LoopConfig, LoopSystem, \
+    Telescope, closed_loop
 
 __all__ = ["R0S", "E2EConfig", "E2EResult", "run_e2e", "MVM_PER_R0", "per_r0", "model_calibrated",
            "EXPANSION", "DEFAULT_RECONSTRUCTORS"]
@@ -65,6 +68,19 @@ R0S = (0.234, 0.178, 0.157, 0.139, 0.097)
 def per_r0(kind: str) -> str:
     """The table's name of a reconstructor whose gain is retuned at each r0."""
     return f"{kind} (per-r0 gain)"
+
+
+def model_row(kind: str, model: str) -> str:
+    """The table's name of a NOPE reconstructor on NOPE's forward model `model`."""
+    return kind if model == "detector" else f"{kind} ({model} model)"
+
+
+def _split_row(name: str) -> tuple:
+    """(reconstructor, model) of a table name of :func:`model_row`."""
+    for m in MODELS:
+        if m != "detector" and name.endswith(f" ({m} model)"):
+            return name[:-len(f" ({m} model)")], m
+    return name, "detector"
 
 
 def model_calibrated(kind: str) -> str:
@@ -92,6 +108,7 @@ class E2EConfig:
     bands: tuple = ("K", "R")
     reconstructors: tuple = DEFAULT_RECONSTRUCTORS
     calibration: str = "instrument"   # the linear reconstructors' (and the NOPE seeds') calibration
+    models: tuple = ("detector",)     # NOPE's forward models: one row per model for each "+nope" reconstructor
     model_calibrated: tuple = ("mvm",)   # linear reconstructors with an extra model-calibrated row
     seeds: tuple = (1, 2, 3)
     tuning_seed: int = 0
@@ -129,6 +146,8 @@ class E2EConfig:
             raise ValueError("reconstructors: a NOPE reconstructor needs its linear seed in the list")
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {self.calibration!r}")
+        if not self.models or any(m not in MODELS for m in self.models) or len(set(self.models)) != len(self.models):
+            raise ValueError(f"models: expected distinct names from {MODELS}, got {self.models!r}")
         for k in self.model_calibrated:
             if k not in self.reconstructors or k not in LINEAR_KINDS:
                 raise ValueError(f"model_calibrated: {k!r} is not a linear reconstructor among the reconstructors")
@@ -143,9 +162,10 @@ class E2EConfig:
             raise ValueError("seeds, r0s, gains, r0_gains: expected at least one value each")
         if not 0 <= self.settle < self.steps or not 0 <= self.tuning_settle < self.tuning_steps:
             raise ValueError("settle: expected 0 <= settle < steps (and the same for tuning)")
+        rows = [model_row(k, m) if k.endswith("+nope") else k for k in self.reconstructors for m in self.models]
         for k in self.retune_per_r0:
-            if k not in self.reconstructors:
-                raise ValueError(f"retune_per_r0: {k!r} is not among the reconstructors")
+            if k not in rows:
+                raise ValueError(f"retune_per_r0: {k!r} is not among the reconstructors (or their model rows)")
         if self.workers < 1:
             raise ValueError(f"workers: expected at least 1, got {self.workers}")
 
@@ -208,11 +228,12 @@ class E2EResult:
     def names(self) -> list[str]:
         names = []
         for k in self.config.reconstructors:
-            names.append(k)
-            if k in self.config.model_calibrated:
-                names.append(model_calibrated(k))
-            if k in self.config.retune_per_r0:
-                names.append(per_r0(k))
+            for row in ([model_row(k, m) for m in self.config.models] if k.endswith("+nope") else [k]):
+                names.append(row)
+                if row in self.config.model_calibrated:
+                    names.append(model_calibrated(row))
+                if row in self.config.retune_per_r0:
+                    names.append(per_r0(row))
         return names
 
     def table(self) -> str:
@@ -286,6 +307,7 @@ def _run(telescope: Telescope, task: dict) -> dict:
     kw = {k: task[k] for k in ("gain", "steps", "settle", "photons", "read_noise", "background",
                                "regularisation", "iterations", "prior", "calibration", "og_amplitude",
                                "og_window")}
+    kw["model"] = task.get("model", "detector")
     res = closed_loop(system, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
                       sensing=BANDS[task["band"]], seed=seed, **kw)
     tail = res.residual_rms[task["settle"]:]
@@ -420,10 +442,13 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=N
                 if kind not in cfg.reconstructors:
                     continue
                 seed_reg = tuned[band][kind.split("+")[0]].get("regularisation", base["regularisation"])
-                priors = cfg.fine_priors if kind.endswith("-fine") else cfg.priors
-                specs.append(dict(band=band, name=kind, grid={"gain": cfg.gains, "prior": priors},
-                                  base=dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, name=kind,
-                                            regularisation=seed_reg, iterations=it)))
+                for model in (cfg.models if kind.endswith("+nope") else ("detector",)):
+                    name = model_row(kind, model)
+                    fine = kind.endswith("-fine") or model == "fine"
+                    priors = cfg.fine_priors if fine else cfg.priors
+                    specs.append(dict(band=band, name=name, grid={"gain": cfg.gains, "prior": priors},
+                                      base=dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, name=name,
+                                                model=model, regularisation=seed_reg, iterations=it)))
             for kind in LINEAR_KINDS:
                 if kind in cfg.retune_per_r0:
                     p = {k: v for k, v in tuned[band][kind].items() if k not in ("gain", "edge")}
@@ -451,7 +476,8 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=N
         # 2b. the NOPE reconstructors' gain at every r0 (their prior kept), if asked
         t0 = time.perf_counter()
         r0_specs = [dict(band=band, name=kind, r0=r0, grid={"gain": cfg.r0_gains},
-                         base=dict(tune, band=band, r0=r0, reconstructor=kind, name=kind, per_r0=True,
+                         base=dict(tune, band=band, r0=r0, reconstructor=_split_row(kind)[0], name=kind,
+                                   model=_split_row(kind)[1], per_r0=True,
                                    **{k: v for k, v in tuned[band][kind].items() if k not in ("gain", "edge")}))
                     for kind in cfg.retune_per_r0 if "+nope" in kind
                     for band in cfg.bands for r0 in cfg.r0s]
@@ -463,23 +489,26 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=N
         # 3. the table
         t0 = time.perf_counter()
         table = dict(base, steps=cfg.steps, settle=cfg.settle)
+        rows = [model_row(k, m) for k in cfg.reconstructors
+                for m in (cfg.models if k.endswith("+nope") else ("detector",))]
         tasks = []
         for band in cfg.bands:
             for r0 in cfg.r0s:
                 for seed in cfg.seeds:
-                    for kind in cfg.reconstructors:
-                        p = {k: v for k, v in tuned[band][kind].items() if k != "edge"}
+                    for row in rows:
+                        kind, model = _split_row(row)
+                        p = {k: v for k, v in tuned[band][row].items() if k != "edge"}
                         tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
-                                          name=kind, **p))
-                        if kind in cfg.model_calibrated:
+                                          name=row, model=model, **p))
+                        if kind in cfg.model_calibrated and model == "detector":
                             name = model_calibrated(kind)
                             pm = {k: v for k, v in tuned[band][name].items() if k != "edge"}
                             tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
                                               name=name, **dict(pm, calibration="model")))
-                        if kind in cfg.retune_per_r0:
+                        if row in cfg.retune_per_r0:
                             tasks.append(dict(table, band=band, r0=r0, seed=seed, reconstructor=kind,
-                                              name=per_r0(kind),
-                                              **dict(p, gain=gain_per_r0[kind][band][r0])))
+                                              name=per_r0(row), model=model,
+                                              **dict(p, gain=gain_per_r0[row][band][r0])))
         runs = _map(tasks, progress, "table", executor)
         seconds["table"] = time.perf_counter() - t0
     finally:
@@ -506,7 +535,7 @@ def write_outputs(result: E2EResult, out_dir) -> list:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / "e2e.csv"
-    keys = ["band", "r0", "reconstructor", "seed", "calibration", "gain", "regularisation", "prior", "iterations",
+    keys = ["band", "r0", "reconstructor", "seed", "calibration", "model", "gain", "regularisation", "prior", "iterations",
             "strehl", "marechal", "residual_rms", "open_loop_rms"]
     with open(csv_path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")

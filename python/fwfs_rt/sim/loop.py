@@ -42,7 +42,7 @@ from ..sensor import Sensor
 from .atmosphere import FrozenFlowAtmosphere, Layer
 from .truth import TruthSensor
 
-__all__ = ["BANDS", "RECONSTRUCTORS", "CALIBRATIONS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopConfig",
+__all__ = ["BANDS", "RECONSTRUCTORS", "CALIBRATIONS", "MODELS", "PAPER_RECONSTRUCTORS", "DEFAULT_LAYERS", "Telescope", "LoopConfig",
            "LoopSystem", "LoopResult", "WarmRestart", "closed_loop", "fft_size"]
 
 #: Sensing bands [m].
@@ -57,6 +57,11 @@ PAPER_RECONSTRUCTORS = RECONSTRUCTORS[:4]
 #: push-pull frames of the truth sensor through the loop's mirror, as real systems
 #: calibrate ("instrument"), or the detector-sampled model ("model").
 CALIBRATIONS = ("instrument", "model")
+#: NOPE's forward model: the detector-sampled model ("detector"), the real-time model
+#: fitted to instrument frames (:mod:`fwfs_rt.calibrated`, "calibrated"), or the
+#: truth's own oversampled optics in command space ("fine": OversampledNope, a study
+#: tool at ~300x the cost).
+MODELS = ("detector", "calibrated", "fine")
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -82,6 +87,7 @@ class LoopConfig:
     background: float = 0.000321      # [photons per pixel and frame]
     regularisation: float = 1e-2      # the MVM's relative Laplacian regularisation
     calibration: str = "instrument"   # the MVM's and PCuReD's calibration: "instrument" or "model"
+    model: str = "detector"           # NOPE's forward model: "detector", "calibrated" or "fine"
     og_amplitude: float = 0.05        # mvm-og: each probe's peak, pupil rms [rad at the sensing wavelength]
     og_window: int = 100              # mvm-og: frames per optical-gain estimate (the update period)
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
@@ -115,6 +121,8 @@ class LoopConfig:
         real_number("regularisation", self.regularisation, minimum=0.0)
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {self.calibration!r}")
+        if self.model not in MODELS:
+            raise ValueError(f"model: expected one of {MODELS}, got {self.model!r}")
         real_number("og_amplitude", self.og_amplitude, minimum=0.0)
         integer("og_window", self.og_window, minimum=4)
         integer("iterations", self.iterations, minimum=1)
@@ -251,6 +259,7 @@ class LoopSystem:
         self._box_pupil = self.fine_pupil[self._box, self._box]
         self.peak0 = float(self._psf(np.zeros_like(self._box_pupil)).max())
         self._linear: dict = {}
+        self._calibrated = None
 
     # ---- science ------------------------------------------------------------------------
     def _psf(self, phase_box) -> np.ndarray:
@@ -276,6 +285,29 @@ class LoopSystem:
         mirror on the fine grid, [rad at the sensing wavelength]): what a calibration on
         the instrument measures (a long average of push-pull frames on a bright source)."""
         return self.truth.clean_frame(self.dm_fine.phase(np.asarray(commands, dtype=np.float64)))
+
+    def calibrated_model(self):
+        """NOPE's calibrated real-time model (:func:`fwfs_rt.calibrated.fit_model`), fitted
+        on first use to the instrument's frames alone (:meth:`instrument_frame`: the flat
+        frame and push-pull frames through the loop's mirror) and cached: a
+        :class:`fwfs_rt.calibrated.CalibratedModel`."""
+        if self._calibrated is None:
+            from ..calibrated import fit_model
+
+            self._calibrated = fit_model(self.instrument_frame, self.model, self.dm)
+        return self._calibrated
+
+    def nope_sensor(self, model: str = "detector") -> Sensor:
+        """The detector-grid sensor NOPE iterates on: the detector-sampled model or the
+        calibrated one (``"fine"`` is not a detector-grid sensor: :meth:`reconstructor`)."""
+        if model == "detector":
+            return self.model
+        if model == "calibrated":
+            if not hasattr(self, "_calibrated_sensor"):
+                self._calibrated_sensor = self.calibrated_model().sensor(
+                    dtype="float64", threads=self.model.threads, planner=self.planner)
+            return self._calibrated_sensor
+        raise ValueError(f"model: expected 'detector' or 'calibrated' for a detector-grid sensor, got {model!r}")
 
     def linear(self, kind: str, regularisation: float = 1e-2, photons: float | None = 1e4,
                calibration: str = "instrument"):
@@ -312,7 +344,7 @@ class LoopSystem:
                       photons: float | None = LoopConfig.photons, warm_after: int | None = None,
                       engine: str = "pipeline", calibration: str = LoopConfig.calibration,
                       og_amplitude: float = LoopConfig.og_amplitude, og_window: int = LoopConfig.og_window,
-                      **pipeline_options):
+                      model: str = LoopConfig.model, **pipeline_options):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The paper's four run
         through the real-time pipeline in float32 (:class:`fwfs_rt.Pipeline`: the seed
         alone, or `iterations` NOPE iterations per frame from the seed's phase and the fit
@@ -326,9 +358,16 @@ class LoopSystem:
         max_saturated, lock_factor, ...). calibration: the linear reconstructors'
         (:meth:`linear`). ``"mvm-og"``: :class:`fwfs_rt.reconstructors.OGMVM` on the MVM,
         probes of `og_amplitude`, an estimate every `og_window` frames (the loop
-        integrates and adds its probes)."""
+        integrates and adds its probes). model: NOPE's forward model for ``"mvm+nope"`` and
+        ``"pcured+nope"`` (:data:`MODELS`): the detector-sampled model, the calibrated one
+        (:meth:`calibrated_model`; the same pipeline on the fitted sensor) or ``"fine"``
+        (command space on the truth's oversampling, as ``"mvm+nope-fine"``)."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
+        if model not in MODELS:
+            raise ValueError(f"model: expected one of {MODELS}, got {model!r}")
+        if kind.endswith("+nope") and model == "fine":
+            kind = kind + "-fine"
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
         linear = self.linear(kind.split("+")[0].split("-")[0], regularisation, photons, calibration)
@@ -339,10 +378,12 @@ class LoopSystem:
         if engine == "pipeline" and warm_after is None and kind in PAPER_RECONSTRUCTORS:
             from ..pipeline import Pipeline
 
-            return Pipeline(self.model, self.dm, seed=linear, iterations=iterations if "+nope" in kind else 0,
+            sensor = self.nope_sensor(model) if kind.endswith("+nope") else self.model
+            return Pipeline(sensor, self.dm, seed=linear, iterations=iterations if "+nope" in kind else 0,
                             prior=prior, dtype="float32", **pipeline_options)
         if kind.endswith("+nope"):
-            return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after)
+            return NopeReconstructor(linear, iterations=iterations, prior=prior, warm_after=warm_after,
+                                     model=None if model == "detector" else self.nope_sensor(model))
         if kind.endswith("+nope-fine"):
             from ..reconstructors import OversampledNope
 
@@ -441,7 +482,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         kind = reconstructor
         recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
                                      prior=cfg.prior, photons=cfg.photons, calibration=cfg.calibration,
-                                     og_amplitude=cfg.og_amplitude, og_window=cfg.og_window,
+                                     og_amplitude=cfg.og_amplitude, og_window=cfg.og_window, model=cfg.model,
                                      engine="python" if cfg.warm_after is not None else "pipeline",
                                      saturation=cfg.saturation, max_saturated=cfg.max_saturated,
                                      lock_factor=cfg.lock_factor)
@@ -463,7 +504,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
                   L0=atmosphere.L0, layers=[asdict(la) for la in atmosphere.layers],
                   **{k: getattr(cfg, k) for k in ("sensing", "science", "gain", "leak", "steps", "settle",
                                                   "photons", "read_noise", "background", "regularisation",
-                                                  "calibration", "seed")})
+                                                  "calibration", "model", "seed")})
     # a pipeline integrates itself; the iterative Python reconstructors (NopeReconstructor,
     # OversampledNope) may start from the loop's warm state; both report NOPE's work
     pipeline = isinstance(recon, Pipeline)

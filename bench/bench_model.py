@@ -1,0 +1,69 @@
+"""Cost per NOPE iteration of the calibrated real-time model against the detector model,
+measured in one run (docs/spec.md section 4.9).
+
+The real-time path is the pipeline (float32): ``Pipeline.process(frame)`` with K NOPE
+iterations per frame, on the detector-sampled model and on a calibrated model
+(:mod:`fwfs_rt.calibrated`) of 1, 2 and 4 channels (the cost depends on the channel
+count, not on the fitted values: the 2- and 4-channel models here are the fit's
+sub-pixel start). Per-iteration time = (median time at K - median time at 0) / K, so the
+seed, the preprocessing and Python's call overhead cancel. Rounds interleave the models
+(the machine is shared: timings are noisy); medians over rounds, and the spread.
+Printed: microseconds per iteration and the ratio to the detector model (target <= 2.5).
+
+Run::
+
+    .venv/bin/python bench/bench_model.py [--rounds 15] [--calls 200] [--subapertures 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from fwfs_rt.calibrated import CalibratedModel, subpixel_start
+from fwfs_rt.pipeline import Pipeline
+from fwfs_rt.sim.loop import LoopSystem, Telescope
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--calls", type=int, default=200)
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--subapertures", type=int, default=16)
+    a = ap.parse_args()
+    system = LoopSystem(Telescope(subapertures=a.subapertures))
+    mvm = system.linear("mvm", 3e-2, calibration="model")
+    T0 = np.fft.ifftshift(system.model.mask_set.masks[0])
+    sensors = {"detector": system.model}
+    for nc in (1, 2, 4):
+        T = np.fft.fftshift(subpixel_start(T0, nc), axes=(1, 2))
+        sensors[f"calibrated, {nc} channel{'s' if nc > 1 else ''}"] = CalibratedModel(T, system.model.pupil).sensor()
+    rng = np.random.default_rng(0)
+    frames = [system.instrument_frame(rng.normal(size=system.dm.actuators) * 0.5) for _ in range(8)]
+    pipes = {(name, k): Pipeline(s, system.dm, seed=mvm, iterations=k, dtype="float32")
+             for name, s in sensors.items() for k in (0, a.iterations)}
+    times = {key: [] for key in pipes}
+    for _ in range(a.rounds):
+        for key, p in pipes.items():
+            t0 = time.perf_counter()
+            for i in range(a.calls):
+                p.process(frames[i % len(frames)])
+            times[key].append((time.perf_counter() - t0) / a.calls)
+    per_it = {name: (np.median(times[(name, a.iterations)]) - np.median(times[(name, 0)])) / a.iterations
+              for name in sensors}
+    spread = {name: (np.percentile(times[(name, a.iterations)], 90) - np.percentile(times[(name, a.iterations)], 10))
+              / a.iterations for name in sensors}
+    print(f"N = {system.telescope.N}, D = {a.subapertures}, float32 pipeline, {a.iterations} iterations, "
+          f"{a.rounds} rounds x {a.calls} calls")
+    print("| model | us per NOPE iteration (median) | 10-90 % spread [us] | ratio to detector |")
+    print("|---|---|---|---|")
+    for name in sensors:
+        print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
+              f"{per_it[name] / per_it['detector']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
