@@ -10,6 +10,12 @@ seed, the preprocessing and Python's call overhead cancel. Rounds interleave the
 (the machine is shared: timings are noisy); medians over rounds, and the spread.
 Printed: microseconds per iteration and the ratio to the detector model (target <= 2.5).
 
+A second table puts the design that the measured mismatch points to (docs/spec.md 4.9:
+the mirror's phase on a finer grid) beside it: NOPE in command space on the optics at
+``m = 1`` and ``m = 2`` times the detector sampling (``OversampledNope``, float64, its
+C++ ``CommandModel``), against detector-model NOPE through the same Python API
+(``NopeReconstructor``, float64), per iteration = (t(20) - t(2)) / 18.
+
 Run::
 
     .venv/bin/python bench/bench_model.py [--rounds 15] [--calls 200] [--subapertures 16]
@@ -63,6 +69,29 @@ def main() -> None:
     for name in sensors:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
               f"{per_it[name] / per_it['detector']:.2f} |")
+
+    from fwfs_rt.reconstructors import NopeReconstructor, OversampledNope
+
+    lo, hi = 2, a.iterations
+    recs = {"detector (NopeReconstructor)": lambda k: NopeReconstructor(mvm, iterations=k, prior=0.1)}
+    for m in (1, 2):
+        recs[f"command space, m = {m} (OversampledNope)"] = \
+            lambda k, m=m: OversampledNope(mvm, system.masks, m=m, iterations=k)
+    built = {(name, k): make(k) for name, make in recs.items() for k in (lo, hi)}
+    times = {key: [] for key in built}
+    for _ in range(a.rounds):
+        for key, r in built.items():
+            t0 = time.perf_counter()
+            for i in range(max(1, a.calls // 10)):
+                r.reconstruct(frames[i % len(frames)])
+            times[key].append((time.perf_counter() - t0) / max(1, a.calls // 10))
+    per_it = {name: (np.median(times[(name, hi)]) - np.median(times[(name, lo)])) / (hi - lo) for name in recs}
+    print()
+    print("| model (Python API, float64) | us per NOPE iteration (median) | ratio to detector |")
+    print("|---|---|---|")
+    base = per_it["detector (NopeReconstructor)"]
+    for name in recs:
+        print(f"| {name} | {per_it[name] * 1e6:.1f} | {per_it[name] / base:.2f} |")
 
 
 if __name__ == "__main__":

@@ -15,8 +15,8 @@ CAL = "mvm+nope (calibrated model)"
 #: detector-model NOPE and mvm-og rows of the same seeds and loops are in
 #: docs/results/e2e_fair_{R,K}.*).
 BANDS = {
-    "R": dict(r0s=(0.157, 0.097), retune_per_r0=("mvm",), gains=(0.2, 0.45, 0.7),
-              r0_gains=(0.45, 1.0, 1.4), regularisations=(3e-2,), workers=2),
+    "R": dict(r0s=(0.157, 0.097), retune_per_r0=("mvm",), gains=(0.2, 0.35, 0.5),
+              r0_gains=(0.7, 1.0, 1.4), regularisations=(3e-2,), workers=2),
     "K": dict(r0s=(0.157,), retune_per_r0=(), gains=(0.3, 0.45, 0.6), r0_gains=(0.3, 0.45, 0.6),
               regularisations=(1e-2,), workers=1),
 }

@@ -130,7 +130,7 @@ class CalibratedModel:
         return Sensor(self.pupil, self.mask_set, dtype=dtype, threads=threads, planner=planner)
 
 
-def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: int = 300,
+def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: int = 150,
               fit_pupil: bool = True, channels: int = 1) -> CalibratedModel:
     """Fit the transfer function and pupil amplitude of `sensor` (a one-channel detector
     model on the mirror `dm`'s grid: the start) to frames ``measure(c) -> (N, N)`` of the
