@@ -120,3 +120,32 @@ def test_bad_input():
         cm.fit_model(s.instrument_frame, s.model, s.dm, commands=np.zeros((2, 3)))
     with pytest.raises(ValueError, match="measure"):
         cm.fit_model("frames", s.model, s.dm)
+    with pytest.raises(ValueError, match="signal_weight"):
+        cm.fit_model(s.instrument_frame, s.model, s.dm, signal_weight=-1.0)
+
+
+def test_the_signal_term_fits_the_push_pull_signals_closer():
+    # a tiny system (4 x 4, os 2): the same data with and without the signals' term; the
+    # term's own measure (the relative error of the push-pull signals) must fall with it.
+    # Both fits start from the same model and stop at the same iteration count, and the
+    # term adds weight only on that measure, so a fit with it ending worse would mean a
+    # wrong gradient or wrong pairs. Measured at 60 iterations: 0.51 at the start, 0.80
+    # after the frames-only fit (it trades the response for the frames' level), 0.48 with
+    # the term: the bound (below the frames-only fit) leaves a 1.7x margin.
+    s = LoopSystem(Telescope(diameter=4.0, subapertures=4, os=2))
+    C = cm.calibration_commands(s.dm, amplitudes=(0.05, 0.3), shapes=4)
+    pairs = [(1 + j, 1 + s.dm.actuators + j) for j in range(s.dm.actuators)]
+
+    def signal_error(fit):
+        sen = fit.sensor()
+        num = den = 0.0
+        for i, j in pairs:
+            d = (s.instrument_frame(C[i]) - s.instrument_frame(C[j])) / 0.1
+            m = (sen.intensity(s.dm.phase(C[i])) - sen.intensity(s.dm.phase(C[j]))) / 0.1
+            num, den = num + np.sum((m - d) ** 2), den + np.sum(d ** 2)
+        return np.sqrt(num / den)
+
+    plain = cm.fit_model(s.instrument_frame, s.model, s.dm, commands=C, iterations=60)
+    signal = cm.fit_model(s.instrument_frame, s.model, s.dm, commands=C, iterations=60, signal_weight=1.0)
+    assert signal.report["pairs"] == (len(C) - 1) // 2
+    assert signal_error(signal) < signal_error(plain), (signal_error(signal), signal_error(plain))

@@ -131,14 +131,17 @@ class CalibratedModel:
 
 
 def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: int = 150,
-              fit_pupil: bool = True, channels: int = 1) -> CalibratedModel:
+              fit_pupil: bool = True, channels: int = 1, signal_weight: float = 0.0) -> CalibratedModel:
     """Fit the transfer function and pupil amplitude of `sensor` (a one-channel detector
     model on the mirror `dm`'s grid: the start) to frames ``measure(c) -> (N, N)`` of the
     instrument for the rows of `commands` (default :func:`calibration_commands`).
     Only `measure` is called: the instrument's internals are never read. iterations:
     the L-BFGS limit. fit_pupil: fit chi too (else the transfer function alone).
     channels: transfer functions fitted (1, 2 or 4; :func:`subpixel_start`): the real-time
-    cost per NOPE iteration grows as ``3 + 3 channels`` FFTs."""
+    cost per NOPE iteration grows as ``3 + 3 channels`` FFTs. signal_weight: the weight
+    of a second term, the push-pull signals ``(I(c) - I(-c)) / 2|c|`` of every pair of
+    opposite commands against the measured ones, relative to their energy (0: the frames
+    alone, the default of the loops measured so far)."""
     from scipy.optimize import minimize
 
     if not isinstance(sensor, Sensor):
@@ -169,6 +172,19 @@ def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: i
     nc, NN = channels, N * N
     chi0 = sensor.pupil.astype(np.float64)
     scale = 1.0 / np.sum(data ** 2)        # the cost relative to the frames' energy
+    signal_weight = real_number("signal_weight", signal_weight, minimum=0.0)
+    # pairs of opposite commands (push, pull) and their 1 / (2 |c|): the signals' term
+    key = {C[i].tobytes(): i for i in range(len(C))}
+    plus, minus, inv = [], [], []
+    for i in range(len(C)):
+        j = key.get((-C[i]).tobytes())
+        amp = np.max(np.abs(C[i]))
+        if j is not None and j > i and amp > 0:
+            plus.append(i), minus.append(j), inv.append(1.0 / (2 * amp))
+    plus, minus = np.array(plus, int), np.array(minus, int)
+    inv = np.array(inv)[:, None, None]
+    signals = (data[plus] - data[minus]) * inv
+    scale_s = signal_weight / np.sum(signals ** 2) if signal_weight > 0 and len(plus) else 0.0
 
     def unpack(x):
         T = (x[:nc * NN] + 1j * x[nc * NN:2 * nc * NN]).reshape(nc, N, N)
@@ -184,6 +200,12 @@ def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: i
         R = sum(np.abs(Ac) ** 2 for Ac in A) - data
         L = 0.5 * scale * np.sum(R ** 2)
         Q = scale * R                                          # dL/dI
+        if scale_s:
+            I = R + data
+            D = (I[plus] - I[minus]) * inv - signals
+            L += 0.5 * scale_s * np.sum(D ** 2)
+            Q[plus] += scale_s * D * inv
+            Q[minus] -= scale_s * D * inv
         gT, Y = np.empty((nc, N, N), complex), 0.0
         for c in range(nc):
             FB = np.fft.fft2(Q * A[c])
@@ -199,6 +221,6 @@ def fit_model(measure, sensor: Sensor, dm: FriedDM, commands=None, iterations: i
     L0, _ = cost(x0)
     res = minimize(cost, x0, jac=True, method="L-BFGS-B", options=dict(maxiter=iterations, maxcor=20, gtol=1e-14, ftol=1e-15))
     T, chi = unpack(res.x)
-    report = dict(frames=len(C), channels=nc, cost_start=float(2 * L0), cost_end=float(2 * res.fun),
+    report = dict(frames=len(C), channels=nc, signal_weight=signal_weight, pairs=len(plus), cost_start=float(2 * L0), cost_end=float(2 * res.fun),
                   iterations=int(res.nit), message=str(res.message), support=ns)
     return CalibratedModel(transfer=np.fft.fftshift(T, axes=(1, 2)), pupil=chi, report=report)
