@@ -149,3 +149,18 @@ def test_the_signal_term_fits_the_push_pull_signals_closer():
     signal = cm.fit_model(s.instrument_frame, s.model, s.dm, commands=C, iterations=60, signal_weight=1.0)
     assert signal.report["pairs"] == (len(C) - 1) // 2
     assert signal_error(signal) < signal_error(plain), (signal_error(signal), signal_error(plain))
+
+
+def test_loop_command_takes_the_model(tmp_path, capsys):
+    import json
+
+    import fwfs_rt.cli
+
+    args = ["loop", "--reconstructor", "mvm+nope", "--diameter", "4", "--subapertures", "4", "--os", "2",
+            "--band", "R", "--iterations", "2", "--steps", "10", "--settle", "2", "--output", str(tmp_path)]
+    assert fwfs_rt.cli.main(args + ["--model", "calibrated"]) == 0
+    assert "long-exposure Strehl" in capsys.readouterr().out
+    assert json.loads((tmp_path / "loop.json").read_text())["parameters"]["model"] == "calibrated"
+    with pytest.raises(SystemExit) as exc:
+        fwfs_rt.cli.main(args + ["--model", "truth"])
+    assert exc.value.code == 2
