@@ -16,17 +16,23 @@ BANDS = {
               gains=(0.3, 0.45, 0.6), r0_gains=(0.3, 0.45, 0.6), regularisations=(1e-2,)),
 }
 
-if __name__ == "__main__":
-    if len(sys.argv) != 3 or sys.argv[1] not in BANDS:
-        sys.exit("usage: python docs/results/e2e_fair.py R|K OUTPUT_DIR")
+
+def main(bands: dict, script: str, **common) -> None:
+    """Run the reduced table of ``sys.argv``'s band (`bands[band]` and `common` over the
+    shared settings below) and write it to the output directory."""
+    if len(sys.argv) != 3 or sys.argv[1] not in bands:
+        sys.exit(f"usage: python docs/results/{script} {'|'.join(bands)} OUTPUT_DIR")
     band, out = sys.argv[1], sys.argv[2]
-    cfg = E2EConfig(bands=(band,), seeds=(1, 2), tuning_seed=0, tuning_r0=0.157,
-                    reconstructors=("mvm", "mvm+nope", "mvm-og"), steps=300, settle=100,
-                    tuning_steps=220, tuning_settle=100, priors=(0.1,), expansions=2, workers=2,
-                    **BANDS[band])
+    settings = dict(bands=(band,), seeds=(1, 2), tuning_seed=0, tuning_r0=0.157, steps=300,
+                    settle=100, tuning_steps=220, tuning_settle=100, priors=(0.1,))
+    cfg = E2EConfig(**{**settings, **common, **bands[band]})
     t0 = time.time()
     res = run_e2e(cfg, progress=True)
     write_outputs(res, out)
     print(res.table())
     print("tuned:", json.dumps(res.tuned))
     print(f"wall {time.time() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main(BANDS, "e2e_fair.py", reconstructors=("mvm", "mvm+nope", "mvm-og"), expansions=2, workers=2)

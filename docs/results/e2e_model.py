@@ -4,13 +4,8 @@ OUTPUT_DIR`` writes e2e.* for that sensing band. Instrument calibration, 2 table
 300-step loops, tuning on seed 0 at 15.7 cm as docs/results/e2e_fair.py: the MVM (its gain
 also retuned at every r0 in R band) and MVM+NOPE on the calibrated model, tuned alike."""
 
-import json
-import sys
-import time
+from e2e_fair import main     # the shared run (this script's directory is on sys.path)
 
-from fwfs_rt.sim.e2e import E2EConfig, run_e2e, write_outputs
-
-CAL = "mvm+nope (calibrated model)"
 #: What differs between the two bands' runs (reduced to fit a shared 2-core machine: the
 #: detector-model NOPE and mvm-og rows of the same seeds and loops are in
 #: docs/results/e2e_fair_{R,K}.*).
@@ -22,16 +17,5 @@ BANDS = {
 }
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3 or sys.argv[1] not in BANDS:
-        sys.exit("usage: python docs/results/e2e_model.py R|K OUTPUT_DIR")
-    band, out = sys.argv[1], sys.argv[2]
-    cfg = E2EConfig(bands=(band,), seeds=(1, 2), tuning_seed=0, tuning_r0=0.157,
-                    reconstructors=("mvm", "mvm+nope"), models=("calibrated",), model_calibrated=(),
-                    steps=300, settle=100, tuning_steps=220, tuning_settle=100, priors=(0.1,),
-                    expansions=1, **BANDS[band])
-    t0 = time.time()
-    res = run_e2e(cfg, progress=True)
-    write_outputs(res, out)
-    print(res.table())
-    print("tuned:", json.dumps(res.tuned))
-    print(f"wall {time.time() - t0:.0f} s")
+    main(BANDS, "e2e_model.py", reconstructors=("mvm", "mvm+nope"), models=("calibrated",),
+         model_calibrated=(), expansions=1)
