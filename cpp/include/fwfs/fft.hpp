@@ -319,25 +319,10 @@ class Pass {
   /// stack-buffered pass multiplies while it copies its buffer out (no extra pass over
   /// the array); a batch plan multiplies its output afterwards.
   void execute(const C* in, C* out, const C* mul = nullptr) const noexcept {
-    auto* i = const_cast<WC*>(reinterpret_cast<const WC*>(in));
-    if (!b_) {
-      W::execute(plan_, i, reinterpret_cast<WC*>(out));
-      if (mul) multiply(out, mul);
-      return;
-    }
-    alignas(64) unsigned char raw[kStackBufferBytes];
-    C* buf = reinterpret_cast<C*>(raw);
-    int t = 0;
-    for (; t + b_ <= howmany_; t += b_) {
-      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
-      W::execute(chunk_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out(buf, out + at, mul ? mul + at : nullptr, b_);
-    }
-    if (t < howmany_) {
-      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
-      W::execute(rest_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out(buf, out + at, mul ? mul + at : nullptr, howmany_ - t);
-    }
+    if (mul)
+      run<true>(in, out, mul);
+    else
+      run<false>(in, out, nullptr);
   }
 
   const std::string& description() const noexcept { return description_; }
@@ -410,13 +395,38 @@ class Pass {
     }
   }
 
-  // the buffer's `count` transforms to out, times mul (of out's layout) when given
+  // execute(), with the product compiled in or out (the plain path has no test per element)
+  template <bool Mul>
+  void run(const C* in, C* out, const C* mul) const noexcept {
+    auto* i = const_cast<WC*>(reinterpret_cast<const WC*>(in));
+    if (!b_) {
+      W::execute(plan_, i, reinterpret_cast<WC*>(out));
+      if constexpr (Mul) multiply(out, mul);
+      return;
+    }
+    alignas(64) unsigned char raw[kStackBufferBytes];
+    C* buf = reinterpret_cast<C*>(raw);
+    int t = 0;
+    for (; t + b_ <= howmany_; t += b_) {
+      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
+      W::execute(chunk_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
+      copy_out<Mul>(buf, out + at, Mul ? mul + at : nullptr, b_);
+    }
+    if (t < howmany_) {
+      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
+      W::execute(rest_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
+      copy_out<Mul>(buf, out + at, Mul ? mul + at : nullptr, howmany_ - t);
+    }
+  }
+
+  // the buffer's `count` transforms to out, times mul (of out's layout) when Mul
+  template <bool Mul>
   void copy_out(const C* buf, C* out, const C* mul, int count) const noexcept {
     if (od_ == 1) {  // adjacent transforms (columns of a row-major array): row by row
       for (int j = 0; j < n_; ++j) {
         C* o = out + static_cast<std::ptrdiff_t>(j) * os_;
-        const C* m = mul ? mul + static_cast<std::ptrdiff_t>(j) * os_ : nullptr;
-        if (m) {  // element j of each of the `count` transforms, times m, into o[0, count)
+        if constexpr (Mul) {  // element j of each of the `count` transforms, times mul, into o[0, count)
+          const C* m = mul + static_cast<std::ptrdiff_t>(j) * os_;
           T* op = reinterpret_cast<T*>(o);
           const T* mp = reinterpret_cast<const T*>(m);
           for (int k = 0; k < count; ++k) {
@@ -432,7 +442,7 @@ class Pass {
       for (int k = 0; k < count; ++k) {
         C* o = out + static_cast<std::ptrdiff_t>(k) * od_;
         const C* b = buf + static_cast<std::ptrdiff_t>(k) * d_;
-        if (mul)
+        if constexpr (Mul)
           mul_row(o, mul + static_cast<std::ptrdiff_t>(k) * od_, b, n_);
         else
           std::memcpy(static_cast<void*>(o), b, sizeof(C) * static_cast<std::size_t>(n_));
@@ -441,7 +451,7 @@ class Pass {
       for (int k = 0; k < count; ++k)
         for (int j = 0; j < n_; ++j) {
           const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
-          if (mul)
+          if constexpr (Mul)
             mul_row(out + at, mul + at, buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1);
           else
             out[at] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
