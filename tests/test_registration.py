@@ -88,6 +88,38 @@ def test_pipeline_holds_frozen_actuators_and_mvm_without_matches_numpy(system):
         assert list(pipe.calibration["frozen"]) == [grid[j]]
 
 
+def test_mvm_without_held_columns_matches_numpy_and_survives_a_file(system, tmp_path):
+    """`without(j, held=D0)`: actuator j reconstructed with D0's column (its response
+    before it stuck), its row of R zero. Independent reference: the full regularised
+    solve on D with column j replaced, row j zeroed (NumPy; float64 solves of the same
+    system agree to rounding). With D0 = D itself it is the full MVM with row j zeroed,
+    so the others' rows do not depend on whether j's response is still there."""
+    dm = system.dm
+    mvm = system.linear("mvm", calibration="model")
+    j = dm.actuators // 2
+    rng = np.random.default_rng(3)
+    D0 = mvm.interaction * (1 + 0.1 * rng.normal(size=mvm.interaction.shape))
+    held = mvm.without([j], held=D0)
+    D = mvm.interaction.copy()
+    D[:, j] = D0[:, j]
+    L = dm.laplacian()
+    a = mvm.regularisation * np.trace(D.T @ D) / np.trace(L.T @ L)
+    want = np.linalg.solve(D.T @ D + a * L.T @ L, D.T)
+    want[j] = 0
+    np.testing.assert_allclose(held.R, want, rtol=1e-9, atol=1e-12)
+    same = mvm.without([j], held=mvm.interaction)
+    full = mvm.R.copy()
+    full[j] = 0
+    np.testing.assert_allclose(same.R, full, rtol=1e-9, atol=1e-12)
+    assert np.max(np.abs(held.R - mvm.without([j]).R)) > 1e-6    # not the other scheme
+    with pytest.raises(ValueError, match="held"):
+        mvm.without([j], held=D0[:, :-1])
+    held.save(tmp_path / "held.npz")
+    back = MVM.load(tmp_path / "held.npz", system.model, dm)
+    np.testing.assert_array_equal(back.held_columns, held.held_columns)
+    np.testing.assert_allclose(back.retuned(2e-2).R, held.retuned(2e-2).R, rtol=1e-12, atol=1e-15)
+
+
 def test_reconfigure_checks_its_options_and_mirror(system):
     pipe = fwfs_rt.Pipeline(system.model, system.dm, seed=system.linear("mvm", calibration="model"),
                             iterations=2)

@@ -6,8 +6,9 @@ sensor model, forms the Laplacian-regularised reconstructor
 relative `regularisation`) and applies it in the C++ core as a float matrix-vector
 product (``cpp/include/fwfs/mvm.hpp``). Calibration takes 2 sensor evaluations per
 actuator; application is real time. :meth:`MVM.without` removes actuators (stuck ones)
-from the reconstructor: it is solved on the others' columns of D, the removed ones'
-commands are 0 (the prior treats them as fixed).
+from the reconstructor: their commands are 0, the others solved either on the others'
+columns of D (the prior treats the removed ones as fixed) or with the removed ones'
+columns held at a given response (the one they had before they stuck).
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ class MVM(Reconstructor):
         self.amplitude = real_number("amplitude", amplitude, minimum=0.0, strict_minimum=True)
         self.sensor, self.dm, self.signal_kind = sensor, dm, signal
         self.excluded = np.zeros(dm.actuators, bool)
+        self.held_columns = None
         if signal == "slopes":
             sensor.images  # ValueError when the images are not separated
         self._calib = self._make_core(np.float64)
@@ -143,6 +145,16 @@ class MVM(Reconstructor):
             DtD, LtL = D.T @ D, L.T @ L
             scale = np.trace(DtD) / np.trace(LtL)
             return np.linalg.solve(DtD + a * scale * LtL, D.T)
+        held = getattr(self, "held_columns", None)
+        if held is not None:
+            # the excluded actuators are reconstructed with the response they had (their
+            # part of the signal is not put on their neighbours) and their rows of R are 0
+            D = D.copy()
+            D[:, ~keep] = held
+            DtD, LtL = D.T @ D, L.T @ L
+            R = np.linalg.solve(DtD + a * np.trace(DtD) / np.trace(LtL) * LtL, D.T)
+            R[~keep] = 0.0
+            return R
         # the excluded actuators' columns leave D, and the prior holds them at 0 (their
         # columns of L leave it: c_j = 0 there); their rows of R are 0
         Dk, Lk = D[:, keep], L[:, keep]
@@ -152,10 +164,15 @@ class MVM(Reconstructor):
         R[keep] = np.linalg.solve(DtD + a * scale * LtL, Dk.T)
         return R
 
-    def without(self, actuators) -> "MVM":
+    def without(self, actuators, held=None) -> "MVM":
         """A new MVM (sharing this one's interaction matrix and reference) whose
-        reconstructor leaves out `actuators` (indices in command order, e.g. stuck ones:
-        their rows of R are 0, the others are solved without their columns of D)."""
+        reconstructor leaves out `actuators` (indices in command order, e.g. stuck ones):
+        their rows of R are 0. held: None (the others are solved without their columns of
+        D, so their part of the signal goes to their neighbours) or an interaction matrix
+        of D's shape, e.g. the one measured before they stuck: they are then reconstructed
+        with its columns, so their part of the signal stays theirs and is not applied
+        (measured on the default loop with a stuck actuator, README "The loop through
+        faults": the neighbours' compensation raised the residual from 0.49 to 0.52 rad)."""
         idx = np.asarray(actuators, dtype=np.int64).ravel()
         if idx.size and (idx.min() < 0 or idx.max() >= self.dm.actuators):
             raise ValueError(f"actuators: expected indices in [0, {self.dm.actuators}), got {idx.tolist()}")
@@ -164,6 +181,10 @@ class MVM(Reconstructor):
         new.excluded[idx] = True
         if new.excluded.all():
             raise ValueError("actuators: cannot leave out every actuator")
+        new.held_columns = None
+        if held is not None:
+            h = real_array("held", held, self.interaction.shape, np.float64)
+            new.held_columns = np.array(h[:, new.excluded])
         new.R = new._solve(new.interaction, new.regularisation)
         new._install()
         return new
@@ -214,7 +235,8 @@ class MVM(Reconstructor):
     def _arrays(self) -> dict:
         return dict(R=self.R, reference=self.reference, interaction=self.interaction,
                     regularisation=self.regularisation, amplitude=self.amplitude,
-                    signal=self.signal_kind, calibrated_on=self.calibrated_on, excluded=self.excluded)
+                    signal=self.signal_kind, calibrated_on=self.calibrated_on, excluded=self.excluded,
+                    **({} if getattr(self, "held_columns", None) is None else {"held_columns": self.held_columns}))
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "MVM":
@@ -225,6 +247,7 @@ class MVM(Reconstructor):
         self.regularisation, self.amplitude = float(z["regularisation"]), float(z["amplitude"])
         self.R, self.reference, self.interaction = z["R"], z["reference"], z["interaction"]
         self.excluded = np.asarray(z["excluded"], bool) if "excluded" in z else np.zeros(dm.actuators, bool)
+        self.held_columns = np.asarray(z["held_columns"], np.float64) if "held_columns" in z else None
         self._calib = self._make_core(np.float64)
         self._install()
         return self

@@ -209,8 +209,9 @@ class Supervisor:
       no longer answer (column response below `dead_ratio` of their reference) and the
       mirror's shift as the sensor sees it (least-squares fit of D by D_ref's columns
       interpolated to a moved mirror; never the injector's true shift). The
-      pipeline gets, in one reconfiguration, the new seed (the MVM of D, without the
-      stuck actuators' columns), and its mirror re-registered (moved by the identified
+      pipeline gets, in one reconfiguration, the new seed (the MVM of D with the stuck
+      actuators left out: their columns held at D_ref's, their commands 0,
+      :meth:`fwfs_rt.MVM.without`), and its mirror re-registered (moved by the identified
       shift when it exceeds `min_shift` pixels, the stuck actuators frozen: NOPE's seed
       phase and commands fit follow). The new calibration's level, measured over the
       `window` frames from `rebase` frames after the swap, is the reference from then
@@ -317,7 +318,7 @@ class Supervisor:
         frozen = np.union1d(dm.frozen, grid[stuck])
         mirror = dm.registered(shift=tuple(registration), frozen=frozen)
         if len(frozen):
-            seed = seed.without(np.flatnonzero(np.isin(grid, frozen)))
+            seed = seed.without(np.flatnonzero(np.isin(grid, frozen)), held=self._reference)
         if self.pipeline.reconfigure(seed=seed, mirror=mirror):
             what = [f"seed recalibrated on the instrument ({why})"]
             moved = bool(np.any(registration != np.asarray(dm.shift)))
