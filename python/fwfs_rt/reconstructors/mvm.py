@@ -138,30 +138,30 @@ class MVM(Reconstructor):
                       f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
         return D
 
+    @staticmethod
+    def _regularised(D, L, a) -> np.ndarray:
+        """(D^T D + a' L^T L)^-1 D^T with a' = a trace(D^T D) / trace(L^T L)."""
+        DtD, LtL = D.T @ D, L.T @ L
+        return np.linalg.solve(DtD + a * np.trace(DtD) / np.trace(LtL) * LtL, D.T)
+
     def _solve(self, D, a) -> np.ndarray:
         L = self.dm.laplacian()
         keep = ~getattr(self, "excluded", np.zeros(D.shape[1], bool))
         if keep.all():
-            DtD, LtL = D.T @ D, L.T @ L
-            scale = np.trace(DtD) / np.trace(LtL)
-            return np.linalg.solve(DtD + a * scale * LtL, D.T)
+            return self._regularised(D, L, a)
         held = getattr(self, "held_columns", None)
         if held is not None:
             # the excluded actuators are reconstructed with the response they had (their
             # part of the signal is not put on their neighbours) and their rows of R are 0
             D = D.copy()
             D[:, ~keep] = held
-            DtD, LtL = D.T @ D, L.T @ L
-            R = np.linalg.solve(DtD + a * np.trace(DtD) / np.trace(LtL) * LtL, D.T)
+            R = self._regularised(D, L, a)
             R[~keep] = 0.0
             return R
         # the excluded actuators' columns leave D, and the prior holds them at 0 (their
         # columns of L leave it: c_j = 0 there); their rows of R are 0
-        Dk, Lk = D[:, keep], L[:, keep]
-        DtD, LtL = Dk.T @ Dk, Lk.T @ Lk
-        scale = np.trace(DtD) / np.trace(LtL)
         R = np.zeros((D.shape[1], D.shape[0]))
-        R[keep] = np.linalg.solve(DtD + a * scale * LtL, Dk.T)
+        R[keep] = self._regularised(D[:, keep], L[:, keep], a)
         return R
 
     def without(self, actuators, held=None) -> "MVM":
