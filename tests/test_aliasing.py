@@ -20,9 +20,14 @@ def parts():
     return pupil, sensor, dm
 
 
-def refused(call, out_name, in_name):
+def refused(call, out_name, in_name, *watched):
+    """The call raises a ValueError naming both arguments and writes none of `watched`
+    (the shared buffers: the refusal comes before any work)."""
+    before = [np.array(w, copy=True) for w in watched]
     with pytest.raises(ValueError) as e:
         call()
+    for w, b in zip(watched, before):
+        np.testing.assert_array_equal(w, b)
     msg = str(e.value)
     assert msg.startswith(f"{out_name}: shares memory with {in_name}"), msg
     assert f"({out_name} aliases {in_name})" in msg, msg
@@ -63,14 +68,14 @@ def test_pipeline_process_refuses_an_aliased_output(parts):
     pipe = fwfs_rt.Pipeline(sensor, dm, iterations=0, dtype="float64")
     buf = np.zeros(N * N)
     buf[:] = sensor.intensity(np.zeros((N, N))).ravel()
-    refused(lambda: pipe.process(buf.reshape(N, N), out=buf[:pipe.actuators]), "out", "frame")
+    refused(lambda: pipe.process(buf.reshape(N, N), out=buf[:pipe.actuators]), "out", "frame", buf)
 
 
 def test_bindings_refuse_aliased_outputs(parts):
     pupil, sensor, dm = parts
     s = sensor._core
-    phi = np.zeros((N, N))
-    refused(lambda: s.intensity(phi, phi), "out", "phi")
+    phi = np.random.default_rng(0).normal(size=(N, N))
+    refused(lambda: s.intensity(phi, phi), "out", "phi", phi)
     refused(lambda: s.derivative(phi, np.zeros((N, N)), phi), "out", "phi")
     h = np.zeros((N, N))
     refused(lambda: s.derivative(phi, h, h), "out", "h")
@@ -78,14 +83,16 @@ def test_bindings_refuse_aliased_outputs(parts):
     refused(lambda: s.adjoint(phi, r, r), "out", "r")
     m = dm._core
     buf = np.zeros(N * N)
-    refused(lambda: m.phase(buf[:dm.actuators], buf.reshape(N, N)), "out", "commands")
-    refused(lambda: m.fit(buf.reshape(N, N), buf[:dm.actuators]), "out", "phase")
+    buf[:] = np.arange(N * N) * 1e-3
+    refused(lambda: m.phase(buf[:dm.actuators], buf.reshape(N, N)), "out", "commands", buf)
+    refused(lambda: m.fit(buf.reshape(N, N), buf[:dm.actuators]), "out", "phase", buf)
     mvm = _core.MVMF64(N, "full-frame", None)
     frame = np.ones((N, N))
     refused(lambda: mvm.signal(frame, frame.reshape(-1)), "out", "frame")
     # overlapping only partly (the last bytes of one, the first of the other) is an alias
     both = np.zeros(2 * N * N)
     a, b = both[:N * N].reshape(N, N), both[N * N - 1:2 * N * N - 1].reshape(N, N)
-    refused(lambda: s.intensity(a, b), "out", "phi")
+    both[:] = 1.0
+    refused(lambda: s.intensity(a, b), "out", "phi", both)
     # adjacent, not overlapping: accepted
     s.intensity(both[:N * N].reshape(N, N), both[N * N:].reshape(N, N))
