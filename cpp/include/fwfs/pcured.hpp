@@ -8,7 +8,10 @@
 //
 // 1. Preprocessing (row- and column-wise, along pupil chords): dx(i, j) = sum_k hx_k
 //    sx(i, j + k), dy(i, j) = sum_k hy_k sy(i + k, j), taps of odd length centred on
-//    k = 0, only valid subapertures counted. The taps turn pyramid slopes into
+//    k = 0, only valid subapertures counted, summed in T in tap order (float for a float
+//    pipeline: its slopes are float already, and the 9-tap sums' rounding, ~1e-6 of
+//    the slopes' scale, is far below the reconstruction's error; the cumulative sums,
+//    means and commands below are summed in double). The taps turn pyramid slopes into
 //    Shack-Hartmann-like Fried differences dx = ((c[i][j+1] - c[i][j]) + (c[i+1][j+1] -
 //    c[i+1][j])) / 2 (and dy likewise); fwfs_rt.PCuReD derives or calibrates them.
 // 2. CuReD on each of d x d sub-domains. In Fried geometry the two diagonal
@@ -36,14 +39,21 @@
 // in T (float: half the memory traffic of double; its rounding, ~1e-7 relative, is far
 // below the reconstruction's error).
 //
+// Every mean (a segment's mismatch over its links, a sub-lattice's mean, a domain's
+// shift, the piston) is a sum over independent partial sums in a fixed order
+// (detail::lane_sum, fwfs/reduce.hpp): a plain running sum is a chain of dependent adds,
+// and these chains were most of the time.
+//
 // Speed: which actuators a step, a link, an anchor or a mean touches depends only on the
 // geometry (valid subapertures, domains), never on the slopes. The constructor runs the
 // algorithm once (reconstruct_reference(), the readable definition) and records every
-// arithmetic step it takes, in order, as flat index lists; reconstruct() replays them:
-// straight loops over contiguous op arrays, the preprocessing as masked, zero-padded
-// rows filtered tap by tap (vectorisable), no branch on the geometry. The replay makes the
-// same floating-point operations in the same order, so its commands equal the
-// reference's (tests/cpp compares them).
+// arithmetic step it takes as flat index lists grouped by kind (links by sign, emits by
+// sub-lattice, merges by the passes that placed the actuator); reconstruct() replays
+// them: the preprocessing as masked, zero-padded rows filtered over contiguous lanes,
+// the walks along the lines row by row over the domain's box (the steps into one row are
+// independent), straight loops over the op lists, no branch on the geometry. The replay
+// makes the same floating-point operations on the same operands, so its commands equal
+// the reference's bit for bit (tests/cpp compares them).
 // reconstruct() never throws and returns a PCuReDStatus: slopes with NaN/inf on a valid
 // subaperture, or a non-finite result, leave the commands untouched (the replay writes
 // into an owned buffer, copied out only when every command is finite).
@@ -53,10 +63,14 @@
 #include <cstdint>
 #include <cmath>
 #include <cstddef>
+#include <cstring>
+#include <type_traits>
 #include <limits>
 #include <stdexcept>
 #include <string>
 #include <vector>
+
+#include "reduce.hpp"
 
 namespace fwfs {
 
@@ -92,7 +106,10 @@ class PCuReD {
       if (a < 0 || a >= k_ * k_) throw std::invalid_argument("active: index outside the actuator grid");
     for (int d = 0; d <= domains; ++d) cuts_.push_back(d * n / domains);
     const std::size_t nn = static_cast<std::size_t>(n) * n, kk = static_cast<std::size_t>(k_) * k_;
-    dx_.assign(nn, 0), dy_.assign(nn, 0);
+    dx_.assign(nn, T(0)), dy_.assign(nn, T(0));
+    for (double h : hx_) htx_.push_back(static_cast<T>(h));
+    for (double h : hy_) hty_.push_back(static_cast<T>(h));
+    ref_terms_.assign(kk, 0), ref_par_[0].assign(kk, 0), ref_par_[1].assign(kk, 0);
     seg_.assign(kk, 0), val_.assign(kk, 0), seg_off_.assign(kk, 0);
     seg_set_.assign(kk, 0), seg_first_.assign(kk, 0);
     part_.assign(kk, 0), part2_.assign(kk, 0), count_.assign(kk, 0), count2_.assign(kk, 0);
@@ -172,15 +189,15 @@ class PCuReD {
   /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference
   /// subtracted): the recorded schedule replayed (see the file's header).
   PCuReDStatus reconstruct(const T* sx, const T* sy, T* commands) noexcept {
-    for (std::size_t i = 0; i < valid_.size(); ++i)
-      if (valid_[i] && !(std::isfinite(sx[i]) && std::isfinite(sy[i]))) return PCuReDStatus::NonFiniteSlopes;
-    if (row_width_ >= 0)
+    if (row_width_ >= 0) {
+      for (std::size_t i = 0; i < valid_.size(); ++i)
+        if (valid_[i] && !(std::isfinite(sx[i]) && std::isfinite(sy[i]))) return PCuReDStatus::NonFiniteSlopes;
       replay_rows(sx, sy);
-    else
-      replay_preprocess(sx, sy);
+    } else if (!replay_preprocess(sx, sy)) {  // checks the slopes as it copies them
+      return PCuReDStatus::NonFiniteSlopes;
+    }
     replay(out_.data());
-    for (const T v : out_)
-      if (!std::isfinite(v)) return PCuReDStatus::NonFiniteResult;
+    if (!all_finite(out_.data(), out_.size())) return PCuReDStatus::NonFiniteResult;
     std::copy(out_.begin(), out_.end(), commands);
     return PCuReDStatus::Ok;
   }
@@ -198,13 +215,11 @@ class PCuReD {
     const int d = static_cast<int>(cuts_.size()) - 1;
     for (int bi = 0; bi < d; ++bi)
       for (int bj = 0; bj < d; ++bj) domain(cuts_[bi], cuts_[bi + 1], cuts_[bj], cuts_[bj + 1]);
-    double mean = 0;
     for (std::size_t a = 0; a < active_.size(); ++a) {
       const int g = active_[a];
       commands[a] = static_cast<T>(hits_[g] ? acc_[g] / hits_[g] : 0.0);
-      mean += commands[a];
     }
-    mean /= static_cast<double>(std::max<std::size_t>(1, active_.size()));
+    const double mean = piston(commands);
     for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
   }
 
@@ -215,12 +230,12 @@ class PCuReD {
     const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
     for (int i = 0; i < n_; ++i)
       for (int j = 0; j < n_; ++j) {
-        double vx = 0, vy = 0;
+        T vx = 0, vy = 0;
         if (ok(i, j)) {
           for (int t = -hx; t <= hx; ++t)
-            if (ok(i, j + t)) vx += hx_[t + hx] * sx[i * n_ + j + t];
+            if (ok(i, j + t)) vx += htx_[t + hx] * sx[i * n_ + j + t];
           for (int t = -hy; t <= hy; ++t)
-            if (ok(i + t, j)) vy += hy_[t + hy] * sy[(i + t) * n_ + j];
+            if (ok(i + t, j)) vy += hty_[t + hy] * sy[(i + t) * n_ + j];
         }
         dx_[i * n_ + j] = vx, dy_[i * n_ + j] = vy;
       }
@@ -230,8 +245,8 @@ class PCuReD {
   void preprocess_rows(const T* sx, const T* sy) noexcept {
     const int w = row_width_;
     const std::size_t band = static_cast<std::size_t>(2) * (2 * w + 1) * n_;
-    std::fill(dx_.begin(), dx_.end(), 0.0);
-    std::fill(dy_.begin(), dy_.end(), 0.0);
+    std::fill(dx_.begin(), dx_.end(), T(0));
+    std::fill(dy_.begin(), dy_.end(), T(0));
     for (int axis = 0; axis < 2; ++axis)
       for (int c = 0; c < n_; ++c)
         for (int t = 0; t < n_; ++t) {
@@ -246,7 +261,7 @@ class PCuReD {
                 const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
                 if (ok(i, j)) v += row[(m * (2 * w + 1) + k) * n_ + u] * (m ? sy : sx)[i * n_ + j];
               }
-          (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = double(v);
+          (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = v;
         }
   }
 
@@ -288,17 +303,30 @@ class PCuReD {
         const T* __restrict col = mat + p * q;
         for (std::size_t r = 0; r < q; ++r) acc[r] += col[r] * b;
       }
-      double* d = ch.axis == 0 ? dx_.data() : dy_.data();
+      T* d = ch.axis == 0 ? dx_.data() : dy_.data();
       const int* outs = row_outs_.data() + ch.out0;
-      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = double(acc[r]);
+      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
     }
+    make_steps();
+  }
+
+  // the steps' table: a = dx + dy and b = dx - dy in double (block kA, then kB)
+  void make_steps() noexcept {
+    const std::size_t nn = static_cast<std::size_t>(n_) * n_;
     double* __restrict st = steps_.data();
-    const double* ax_all = dx_.data();
-    const double* ay_all = dy_.data();
+    const T* __restrict ax_all = dx_.data();
+    const T* __restrict ay_all = dy_.data();
     for (std::size_t s = 0; s < nn; ++s) {
-      const double a = ax_all[s] + ay_all[s], b = ax_all[s] - ay_all[s];
-      st[s] = a, st[nn + s] = b, st[2 * nn + s] = -a, st[3 * nn + s] = -b;
+      const double x = ax_all[s], y = ay_all[s];
+      st[s] = x + y, st[nn + s] = x - y;
     }
+  }
+
+  // sum of double(c[a]) over the actuators (lane_sum's order) / their number
+  double piston(const T* c) const noexcept {
+    const std::size_t na = active_.size();
+    return detail::lane_sum(0, na, [&](std::size_t a) { return double(c[a]); }) /
+           static_cast<double>(na ? na : std::size_t{1});
   }
 
   // The rows i of line q (dir > 0: j = i + q; dir < 0: j = q - i) inside the corner box.
@@ -313,12 +341,12 @@ class PCuReD {
   // sub-lattice with zero mean.
   void pass(int dir, int r0, int r1, int c0, int c1, std::vector<double>& part, std::vector<int>& count) noexcept {
     auto sub = [&](int i, int j) { return i >= r0 && i < r1 && j >= c0 && j < c1 && ok(i, j); };
-    auto a = [&](int i, int j) { return dx_[i * n_ + j] + dy_[i * n_ + j]; };
-    auto b = [&](int i, int j) { return dx_[i * n_ + j] - dy_[i * n_ + j]; };
+    auto a = [&](int i, int j) { return double(dx_[i * n_ + j]) + double(dy_[i * n_ + j]); };
+    auto b = [&](int i, int j) { return double(dx_[i * n_ + j]) - double(dy_[i * n_ + j]); };
     const int lo = dir > 0 ? c0 - r1 : r0 + c0, hi = dir > 0 ? c1 - r0 : r1 + c1;
     int segments = 0;
     PassRec rec;
-    rec.walk0 = steps_rec_.size(), rec.eval0 = evals_rec_.size();
+    rec.r0 = r0, rec.r1 = r1, rec.c0 = c0, rec.c1 = c1, rec.dir = dir, rec.eval0 = evals_rec_.size();
     // walk every line: segments and their cumulative values
     for (int q = lo; q <= hi; ++q) {
       int ilo, ihi;
@@ -332,20 +360,20 @@ class PCuReD {
         if (linked) {
           const int pg = pi * k_ + pj;
           seg_[g] = seg_[pg];
+          // dir < 0 adds -b: x + (-b) is x - b exactly, as the replay computes it
           val_[g] = val_[pg] + (dir > 0 ? a(pi, pj) : -b(pi, j));
-          if (recording_) steps_rec_.push_back({g, pg, dir > 0 ? src(kA, pi, pj) : src(kNegB, pi, j)});
         } else {
           seg_[g] = segments;
           val_[g] = 0;
-          if (recording_) steps_rec_.push_back({g, zero_val(), zero_step()});
           seg_off_[segments] = 0;
           seg_set_[segments] = 0;
           ++segments;
         }
       }
     }
-    // link each point to the line two steps before (forward) or after (backward)
-    auto link = [&](int i, int j, bool forward, double& sum, int& m) {
+    // link each point to the line two steps before (forward) or after (backward): its
+    // term val[P] + off(P) + d - val[Q] goes into terms[m++]
+    auto link = [&](int i, int j, bool forward, double* terms, int& m) {
       // dir > 0: Q = (i, j) and P = (i+1, j-1) with c(Q) = c(P) + b(i, j-1);
       // dir < 0: Q = (i, j) and P = (i-1, j-1) with c(Q) = c(P) + a(i-1, j-1)
       int pi, pj, step;
@@ -355,18 +383,17 @@ class PCuReD {
         const int si = forward ? i : pi, sj = forward ? j - 1 : j;  // the subaperture
         if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
         d = forward ? b(si, sj) : -b(si, sj);
-        step = src(forward ? kB : kNegB, si, sj);
+        step = src(kB, si, sj);
       } else {
         if (forward) pi = i - 1, pj = j - 1; else pi = i + 1, pj = j + 1;
         const int si = forward ? pi : i, sj = forward ? pj : j;
         if (pi < r0 || pi > r1 || pj < c0 || pj > c1 || !sub(si, sj)) return;
         d = forward ? a(si, sj) : -a(si, sj);
-        step = src(forward ? kA : kNegA, si, sj);
+        step = src(kA, si, sj);
       }
       const int pg = pi * k_ + pj;
       if (!seg_set_[seg_[pg]]) return;
-      sum += val_[pg] + seg_off_[seg_[pg]] + d - val_[i * k_ + j];
-      ++m;
+      terms[m++] = val_[pg] + seg_off_[seg_[pg]] + d - val_[i * k_ + j];
       if (recording_) links_rec_.push_back({pg, seg_[pg], step, i * k_ + j});
     };
     for (int sweep = 0; sweep < 2; ++sweep) {
@@ -380,17 +407,17 @@ class PCuReD {
           const int j = dir > 0 ? i + q : q - i;
           const int sgm = seg_[i * k_ + j];
           if (seg_set_[sgm] || seg_first_[sgm]) continue;
-          double sum = 0;
+          double* terms = ref_terms_.data();
           int m = 0;
           const int first_link = static_cast<int>(links_rec_.size());
           for (int ii = i; ii <= ihi; ++ii) {  // the segment's points: a run from i on
             const int jj = dir > 0 ? ii + q : q - ii;
             if (seg_[ii * k_ + jj] != sgm) break;
-            link(ii, jj, forward, sum, m);
+            link(ii, jj, forward, terms, m);
           }
           seg_first_[sgm] = 1;  // visited in this sweep
-          if (m) seg_off_[sgm] = sum / m, seg_set_[sgm] = 1;
-          if (recording_ && m) evals_rec_.push_back({sgm, first_link, m});
+          if (m) seg_off_[sgm] = sum(terms, m) / m, seg_set_[sgm] = 1;
+          if (recording_ && m) evals_rec_.push_back({sgm, first_link, m, !forward});
         }
         // reset the visit marks of line q for the next sweep
         for (int i = ilo; i <= ihi; ++i) seg_first_[seg_[i * k_ + (dir > 0 ? i + q : q - i)]] = 0;
@@ -402,31 +429,45 @@ class PCuReD {
             const int parity = ((i + j) % 2 + 2) % 2;
             if (!seg_set_[sgm] && !anchored_[parity] && has_step(dir, i, j, r0, r1, c0, c1)) {
               seg_set_[sgm] = 1, anchored_[parity] = 1;
-              if (recording_) evals_rec_.push_back({sgm, 0, 0});  // anchored at offset 0
+              if (recording_) evals_rec_.push_back({sgm, 0, 0, false});  // anchored at offset 0
             }
           }
       }
     }
     anchored_[0] = anchored_[1] = 0;
-    rec.walk1 = steps_rec_.size(), rec.eval1 = evals_rec_.size(), rec.emit0 = emits_rec_.size();
+    rec.eval1 = evals_rec_.size();
     // values, zero mean per sub-lattice; points of unplaced segments stay out
-    double mean[2] = {0, 0};
     int m[2] = {0, 0};
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j) {
         const int g = i * k_ + j;
         if (!seg_set_[seg_[g]] || !touched(i, j, r0, r1, c0, c1)) continue;
+        const int p = (i + j) % 2;
         part[g] = val_[g] + seg_off_[seg_[g]];
         count[g] = 1;
-        mean[(i + j) % 2] += part[g], m[(i + j) % 2] += 1;
-        if (recording_) emits_rec_.push_back({g, seg_[g], (i + j) % 2});
+        ref_par_[p][static_cast<std::size_t>(m[p]++)] = part[g];
+        if (recording_) emit_par_[p].push_back({g, seg_[g]});
       }
-    rec.emit1 = emits_rec_.size(), rec.m[0] = m[0], rec.m[1] = m[1];
-    if (recording_) passes_rec_.push_back(rec);
-    for (int p = 0; p < 2; ++p) mean[p] = m[p] ? mean[p] / m[p] : 0.0;
+    if (recording_) {  // the sub-lattices' emits one after the other, each in this order
+      rec.emit0 = emits_rec_.size();
+      emits_rec_.insert(emits_rec_.end(), emit_par_[0].begin(), emit_par_[0].end());
+      rec.emit_mid = emits_rec_.size();
+      emits_rec_.insert(emits_rec_.end(), emit_par_[1].begin(), emit_par_[1].end());
+      rec.emit1 = emits_rec_.size();
+      emit_par_[0].clear(), emit_par_[1].clear();
+      passes_rec_.push_back(rec);
+    }
+    double mean[2];
+    for (int p = 0; p < 2; ++p) mean[p] = m[p] ? sum(ref_par_[p].data(), m[p]) / m[p] : 0.0;
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j)
         if (count[i * k_ + j]) part[i * k_ + j] -= mean[(i + j) % 2];
+  }
+
+  // the sums of the means and mismatches: lane_sum's fixed order (independent partial
+  // sums, fwfs/reduce.hpp), which the replay's sums over its records repeat
+  static double sum(const double* x, int m) noexcept {
+    return detail::lane_sum(0, static_cast<std::size_t>(m), [&](std::size_t k) { return x[k]; });
   }
 
   // is corner (i, j) a corner of a valid subaperture of the domain?
@@ -446,7 +487,7 @@ class PCuReD {
   }
 
   void domain(int r0, int r1, int c0, int c1) noexcept {
-    if (recording_) domains_rec_.push_back({merges_rec_.size(), 0});
+    if (recording_) domains_rec_.push_back(DomainRec{});
     // the domain's corners: rows r0..r1, columns c0..c1 of the actuator grid
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j) {
@@ -457,223 +498,330 @@ class PCuReD {
     pass(-1, r0, r1, c0, c1, part2_, count2_);  // down-left lines first
     // average the two, then shift each sub-lattice to match what earlier domains placed
     // on the shared actuators
-    double s[2] = {0, 0};
     int m[2] = {0, 0};
+    std::vector<Shared> shared[2];  // recording only
+    std::vector<int> groups[kMergeGroups];
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j) {
         const int g = i * k_ + j;
         const int c = (count_[g] ? 1 : 0) + (count2_[g] ? 1 : 0);
-        if (recording_ && c)
-          merges_rec_.push_back({g,
-                                 (count_[g] ? 1 : 0) | (count2_[g] ? 2 : 0) | (placed_[g] ? 4 : 0) |
-                                     (power_of_two(hits_[g]) ? 8 : 0),
-                                 (i + j) % 2, 1.0 / c, double(hits_[g]), hits_[g] ? 1.0 / hits_[g] : 0.0});
+        const int p = (i + j) % 2;
+        if (recording_ && c) {
+          groups[count_[g] && count2_[g] ? kBoth : count_[g] ? kFirst : kSecond].push_back(g);
+          groups[p ? kOdd : kEven].push_back(g);
+        }
         part_[g] = c ? ((count_[g] ? part_[g] : 0.0) + (count2_[g] ? part2_[g] : 0.0)) / c : 0.0;
         count_[g] = c;
-        if (c && placed_[g]) s[(i + j) % 2] += acc_[g] / hits_[g] - part_[g], ++m[(i + j) % 2];
+        if (c && placed_[g]) {
+          ref_par_[p][static_cast<std::size_t>(m[p]++)] = acc_[g] / hits_[g] - part_[g];
+          if (recording_)
+            shared[p].push_back({g, power_of_two(hits_[g]) ? 1 : 0, double(hits_[g]), 1.0 / hits_[g]});
+        }
       }
+    double shift[2];
+    for (int p = 0; p < 2; ++p) shift[p] = m[p] ? sum(ref_par_[p].data(), m[p]) / m[p] : 0.0;
     for (int i = r0; i <= r1; ++i)
       for (int j = c0; j <= c1; ++j) {
         const int g = i * k_ + j;
         if (!count_[g]) continue;
-        const int p = (i + j) % 2;
-        acc_[g] += part_[g] + (m[p] ? s[p] / m[p] : 0.0);
+        acc_[g] += part_[g] + shift[(i + j) % 2];
         hits_[g] += 1;
         placed_[g] = 1;
       }
-    if (recording_) domains_rec_.back().merge1 = merges_rec_.size();
+    if (recording_) {
+      DomainRec& dr = domains_rec_.back();
+      for (int k = 0; k < kMergeGroups; ++k) {
+        dr.group0[k] = merge_g_.size();
+        merge_g_.insert(merge_g_.end(), groups[k].begin(), groups[k].end());
+      }
+      dr.group0[kMergeGroups] = merge_g_.size();
+      for (int p = 0; p < 2; ++p) {
+        dr.shared0[p] = shared_rec_.size();
+        shared_rec_.insert(shared_rec_.end(), shared[p].begin(), shared[p].end());
+        dr.shared1[p] = shared_rec_.size();
+      }
+    }
   }
 
   // ---- the recorded schedule and its replay ----
-  enum StepBlock { kA = 0, kB = 1, kNegA = 2, kNegB = 3 };  // blocks of steps_: a, b, -a, -b
+  enum StepBlock { kA = 0, kB = 1 };  // blocks of steps_: a, b (a sign comes with the op's list)
   int src(StepBlock block, int i, int j) const noexcept { return static_cast<int>(block) * n_ * n_ + i * n_ + j; }
-  int zero_step() const noexcept { return 4 * n_ * n_; }  // steps_[zero_step()] = 0
-  int zero_val() const noexcept { return k_ * k_; }       // val_[zero_val()] = 0
-  struct Step { int g, pg, src; };           // val[g] = val[pg] + steps[src]
-  struct Link { int pg, spg, src, g; };      // sum += val[pg] + off[spg] + steps[src] - val[g]
-  struct Eval { int seg, first, count; };    // off[seg] = sum over count links / count; count 0: off[seg] = 0
-  struct Emit { int g, seg, parity; };       // part[g] = val[g] + off[seg], then minus its sub-lattice mean
+  struct Link { int pg, spg, src, g; };  // term val[pg] + off[spg] + steps[src] (- if negative) - val[g]
+  // off[seg] = lane sum of count link terms / count; count 0: off[seg] = 0 (an anchor)
+  struct Eval { int seg, first, count; bool negative; };
+  struct Emit { int g, seg; };  // part[g] = val[g] + off[seg], then minus its sub-lattice mean
   struct PassRec {
-    std::size_t walk0 = 0, walk1 = 0, eval0 = 0, eval1 = 0, emit0 = 0, emit1 = 0;
-    int m[2] = {0, 0};
+    // emits [emit0, emit_mid) on the even sub-lattice, [emit_mid, emit1) on the odd one
+    // the walk: the domain's corner box and the lines' direction (see replay_walk)
+    int r0 = 0, r1 = 0, c0 = 0, c1 = 0, dir = 1;
+    std::size_t eval0 = 0, eval1 = 0, emit0 = 0, emit_mid = 0, emit1 = 0;
   };
-  // flags: 1 pass 1 placed it, 2 pass 2 did, 4 placed by an earlier domain, 8 hits a power of two
-  struct Merge { int g, flags, parity; double inv_c, hits, inv_hits; };
-  struct DomainRec { std::size_t merge0, merge1; };
+  // a domain's merge as lists of actuators by kind: placed by both passes, by the first
+  // only, by the second only; then all of them by sub-lattice (even, odd)
+  enum MergeGroup { kBoth = 0, kFirst = 1, kSecond = 2, kEven = 3, kOdd = 4, kMergeGroups = 5 };
+  // an actuator an earlier domain placed: mismatch term acc[g] / hits - part[g]
+  // (pow2: hits a power of two, the division is the product with inv_hits)
+  struct Shared { int g, pow2; double hits, inv_hits; };
+  struct DomainRec { std::size_t group0[kMergeGroups + 1] = {}, shared0[2] = {}, shared1[2] = {}; };
 
   /// Runs the reference once on zero slopes, recording the schedule.
   void compile() {
-    const std::size_t nn = static_cast<std::size_t>(n_) * n_, kk = static_cast<std::size_t>(k_) * k_;
+    const std::size_t nn = static_cast<std::size_t>(n_) * n_;
     std::vector<T> zeros(nn, T(0));
     std::vector<T> out(active_.size());
     recording_ = true;
     reconstruct_reference(zeros.data(), zeros.data(), out.data());
     recording_ = false;
-    final_hits_.assign(hits_.begin(), hits_.end());
-    final_pow2_.assign(active_.size(), 0);
+    // commands = acc / hits: a product with the exact reciprocal where hits is a power of
+    // two (1, 2 or 4 with domains: every actuator), 0 x acc = 0 where hits = 0 (acc
+    // stays 0 there), divisions for the rest
     final_inv_.assign(active_.size(), 0.0);
+    final_div_.clear();
     for (std::size_t a = 0; a < active_.size(); ++a) {
       const int h = hits_[active_[a]];
-      final_pow2_[a] = power_of_two(h), final_inv_[a] = h ? 1.0 / h : 0.0;
+      if (power_of_two(h))
+        final_inv_[a] = 1.0 / h;
+      else if (h)
+        final_div_.push_back({static_cast<int>(a), double(h)});
     }
-    // A line's walk is a running sum, a chain of dependent adds; lines are independent,
-    // and every step reads the point one row up. Ordered by row (stable: each line
-    // keeps its order), the steps of a row are independent of one another: the same
-    // operations, now free to overlap.
-    for (const auto& p : passes_rec_)
-      std::stable_sort(steps_rec_.begin() + static_cast<std::ptrdiff_t>(p.walk0),
-                       steps_rec_.begin() + static_cast<std::ptrdiff_t>(p.walk1),
-                       [&](const Step& x, const Step& y) { return x.g / k_ < y.g / k_; });
-    steps_.assign(4 * nn + 1, 0.0);
-    val_.resize(kk + 1);
-    val_[kk] = 0.0;
+    steps_.assign(2 * nn, 0.0);
+    valid_bits64_.resize(nn);
+    for (std::size_t s = 0; s < nn; ++s) valid_bits64_[s] = valid_[s] ? ~std::uint64_t(0) : 0;
     const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
-    rows_pad_.assign(static_cast<std::size_t>(n_) * (n_ + 2 * hx), 0.0);
-    cols_pad_.assign(static_cast<std::size_t>(n_ + 2 * hy) * n_, 0.0);
-    row_acc_.assign(static_cast<std::size_t>(n_), 0.0);
+    valid_bits_.resize(nn);
+    for (std::size_t s = 0; s < nn; ++s) valid_bits_[s] = valid_[s] ? ~Bits(0) : Bits(0);
+    rows_pad_.assign(static_cast<std::size_t>(n_) * (n_ + 2 * hx), T(0));
+    cols_pad_.assign(static_cast<std::size_t>(n_ + 2 * hy) * n_, T(0));
   }
 
   /// preprocess() as contiguous passes: the slopes of valid subapertures copied into
-  /// zero-padded maps (so that every tap can be applied, invalid ones adding +-0), then
-  /// each tap added over a whole row, in the reference's tap order. The values at
-  /// invalid subapertures (0 in the reference) are left as computed: the schedule never
-  /// reads them (steps and links only cross valid subapertures).
-  void replay_preprocess(const T* sx, const T* sy) noexcept {
+  /// zero-padded maps (so that every tap can be applied, invalid ones adding +-0, which
+  /// leaves a sum as it was), then each tap added over a whole row, in the reference's
+  /// tap order, in T. The values at invalid subapertures (0 in the reference) are left
+  /// as computed: the schedule never reads them (steps and links only cross valid
+  /// subapertures). The copy also checks the slopes: false if one on a valid
+  /// subaperture is not finite. The copy is bitwise (the slope's bits AND the valid
+  /// subaperture's all-ones mask, so that NaN off the pupil is never read as a value)
+  /// and the check is on the exponent's bits (all ones: inf or NaN), integer operations
+  /// that vectorise where a branch per pixel would not.
+  bool replay_preprocess(const T* sx, const T* sy) noexcept {
     const int n = n_, hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
     const int wx = n + 2 * hx;
-    const int* valid = valid_.data();
-    double* __restrict rp = rows_pad_.data();
-    double* __restrict cp = cols_pad_.data();
-    for (int i = 0; i < n; ++i)
-      for (int j = 0; j < n; ++j) {
-        const std::size_t s = static_cast<std::size_t>(i) * n + j;
-        rp[static_cast<std::size_t>(i) * wx + hx + j] = valid[s] ? double(sx[s]) : 0.0;
-        cp[static_cast<std::size_t>(i + hy) * n + j] = valid[s] ? double(sy[s]) : 0.0;
-      }
-    const std::size_t nn = static_cast<std::size_t>(n) * n;
-    double* __restrict ax_all = dx_.data();
-    double* __restrict ay_all = dy_.data();
-    // blocks of kBlock outputs held in registers across the taps (one load, one
-    // multiply and one add per tap and output); a row's tail in a shorter block
-    constexpr int kBlock = 8;
-    const double* hxs = hx_.data();
-    const double* hys = hy_.data();
+    const Bits* __restrict mask = valid_bits_.data();
+    T* __restrict rp = rows_pad_.data();
+    T* __restrict cp = cols_pad_.data();
+    constexpr Bits kExponent = sizeof(T) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
+    Bits bad = 0;
     for (int i = 0; i < n; ++i) {
-      const double* __restrict r = rp + static_cast<std::size_t>(i) * wx;
-      const double* __restrict c = cp + static_cast<std::size_t>(i) * n;
-      double* __restrict ax = ax_all + static_cast<std::size_t>(i) * n;
-      double* __restrict ay = ay_all + static_cast<std::size_t>(i) * n;
-      int j = 0;
-      for (; j + kBlock <= n; j += kBlock) {
-        double vx[kBlock] = {}, vy[kBlock] = {};
-        for (int t = 0; t <= 2 * hx; ++t)
-          for (int q = 0; q < kBlock; ++q) vx[q] += hxs[t] * r[j + q + t];
-        for (int t = 0; t <= 2 * hy; ++t)
-          for (int q = 0; q < kBlock; ++q) vy[q] += hys[t] * c[static_cast<std::size_t>(t) * n + j + q];
-        for (int q = 0; q < kBlock; ++q) ax[j + q] = vx[q], ay[j + q] = vy[q];
-      }
-      for (; j < n; ++j) {
-        double vx = 0, vy = 0;
-        for (int t = 0; t <= 2 * hx; ++t) vx += hxs[t] * r[j + t];
-        for (int t = 0; t <= 2 * hy; ++t) vy += hys[t] * c[static_cast<std::size_t>(t) * n + j];
-        ax[j] = vx, ay[j] = vy;
+      const std::size_t s0 = static_cast<std::size_t>(i) * n;
+      T* __restrict rr = rp + static_cast<std::size_t>(i) * wx + hx;
+      T* __restrict cr = cp + static_cast<std::size_t>(i + hy) * n;
+      for (int j = 0; j < n; ++j) {
+        Bits x, y;
+        std::memcpy(&x, sx + s0 + j, sizeof(T));
+        std::memcpy(&y, sy + s0 + j, sizeof(T));
+        x &= mask[s0 + j], y &= mask[s0 + j];
+        bad |= Bits((x & kExponent) == kExponent) | Bits((y & kExponent) == kExponent);
+        std::memcpy(rr + j, &x, sizeof(T));
+        std::memcpy(cr + j, &y, sizeof(T));
       }
     }
-    double* __restrict st = steps_.data();
-    for (std::size_t s = 0; s < nn; ++s) {
-      const double a = ax_all[s] + ay_all[s], b = ax_all[s] - ay_all[s];
-      st[s] = a, st[nn + s] = b, st[2 * nn + s] = -a, st[3 * nn + s] = -b;
+    if (bad) return false;
+    // the taps added over a whole row (contiguous lanes), three per sweep, each output
+    // still summing its terms one by one in tap order from 0 as the reference does
+    const T* hxs = htx_.data();
+    const T* hys = hty_.data();
+    const int lx = 2 * hx + 1, ly = 2 * hy + 1;
+    for (int i = 0; i < n; ++i) {
+      const T* __restrict r = rp + static_cast<std::size_t>(i) * wx;
+      const T* __restrict c = cp + static_cast<std::size_t>(i) * n;
+      T* __restrict ax = dx_.data() + static_cast<std::size_t>(i) * n;
+      T* __restrict ay = dy_.data() + static_cast<std::size_t>(i) * n;
+      for (int j = 0; j < n; ++j) ax[j] = T(0), ay[j] = T(0);
+      int t = 0;
+      for (; t + 3 <= lx; t += 3) {
+        const T h0 = hxs[t], h1 = hxs[t + 1], h2 = hxs[t + 2];
+        const T* __restrict rt = r + t;
+        for (int j = 0; j < n; ++j) ax[j] = ((ax[j] + h0 * rt[j]) + h1 * rt[j + 1]) + h2 * rt[j + 2];
+      }
+      for (; t < lx; ++t) {
+        const T h = hxs[t];
+        for (int j = 0; j < n; ++j) ax[j] += h * r[j + t];
+      }
+      for (t = 0; t + 3 <= ly; t += 3) {
+        const T h0 = hys[t], h1 = hys[t + 1], h2 = hys[t + 2];
+        const T* __restrict c0 = c + static_cast<std::size_t>(t) * n;
+        const T* __restrict c1 = c0 + n;
+        const T* __restrict c2 = c1 + n;
+        for (int j = 0; j < n; ++j) ay[j] = ((ay[j] + h0 * c0[j]) + h1 * c1[j]) + h2 * c2[j];
+      }
+      for (; t < ly; ++t) {
+        const T h = hys[t];
+        const T* __restrict ct = c + static_cast<std::size_t>(t) * n;
+        for (int j = 0; j < n; ++j) ay[j] += h * ct[j];
+      }
+    }
+    make_steps();
+    return true;
+  }
+
+  /// The pass's walk, row by row over the domain's corner box. A line's walk is a running
+  /// sum along it, but every step reads the point one row up, so the steps into one row
+  /// are independent: each row is one vectorised sweep over contiguous lanes. The
+  /// reference's rule, corner by corner: dir > 0, (i, j) is linked to (i-1, j-1) when
+  /// subaperture (i-1, j-1) is valid and in the domain (i > r0, j > c0), val = val(i-1,
+  /// j-1) + a(i-1, j-1); dir < 0, linked to (i-1, j+1) through subaperture (i-1, j) (i >
+  /// r0, j < c1), val = val(i-1, j+1) - b(i-1, j) (the reference adds -b: the same
+  /// value); an unlinked corner starts a segment at +0. The same operation on the same
+  /// operands as the reference, so the same value: the mask is applied to the bits.
+  void replay_walk(const PassRec& p) noexcept {
+    const std::size_t nn = static_cast<std::size_t>(n_) * n_;
+    double* val = val_.data();
+    const std::uint64_t* mask = valid_bits64_.data();
+    for (int j = p.c0; j <= p.c1; ++j) val[static_cast<std::size_t>(p.r0) * k_ + j] = 0.0;
+    for (int i = p.r0 + 1; i <= p.r1; ++i) {
+      double* __restrict cur = val + static_cast<std::size_t>(i) * k_;
+      const double* __restrict prev = val + static_cast<std::size_t>(i - 1) * k_;
+      const std::size_t s = static_cast<std::size_t>(i - 1) * n_;  // subaperture row i - 1
+      const std::uint64_t* __restrict m = mask + s;
+      if (p.dir > 0) {
+        const double* __restrict a = steps_.data() + s;  // block kA
+        cur[p.c0] = 0.0;
+        for (int j = p.c0 + 1; j <= p.c1; ++j) {
+          const double v = prev[j - 1] + a[j - 1];
+          std::uint64_t bits;
+          std::memcpy(&bits, &v, sizeof v);
+          bits &= m[j - 1];
+          std::memcpy(cur + j, &bits, sizeof v);
+        }
+      } else {
+        const double* __restrict b = steps_.data() + nn + s;  // block kB
+        for (int j = p.c0; j < p.c1; ++j) {
+          const double v = prev[j + 1] - b[j];
+          std::uint64_t bits;
+          std::memcpy(&bits, &v, sizeof v);
+          bits &= m[j];
+          std::memcpy(cur + j, &bits, sizeof v);
+        }
+        cur[p.c1] = 0.0;
+      }
     }
   }
 
   void replay_pass(const PassRec& p, double* part) noexcept {
-    double* val = val_.data();
-    double* off = seg_off_.data();
-    const double* st = steps_.data();
-    for (std::size_t k = p.walk0; k < p.walk1; ++k) {
-      const Step& w = steps_rec_[k];
-      val[w.g] = val[w.pg] + st[w.src];
-    }
+    double* __restrict val = val_.data();
+    double* __restrict off = seg_off_.data();
+    const double* __restrict st = steps_.data();
+    replay_walk(p);
+    const Link* links = links_rec_.data();
     for (std::size_t k = p.eval0; k < p.eval1; ++k) {
       const Eval& e = evals_rec_[k];
       if (!e.count) {
         off[e.seg] = 0.0;
         continue;
       }
-      double sum = 0;
-      for (int l = e.first; l < e.first + e.count; ++l) {
-        const Link& x = links_rec_[static_cast<std::size_t>(l)];
-        sum += val[x.pg] + off[x.spg] + st[x.src] - val[x.g];
-      }
-      off[e.seg] = sum / e.count;
+      const std::size_t l0 = static_cast<std::size_t>(e.first), l1 = l0 + static_cast<std::size_t>(e.count);
+      const double s = e.negative ? detail::lane_sum(l0, l1, [&](std::size_t l) {
+        const Link& x = links[l];
+        return val[x.pg] + off[x.spg] - st[x.src] - val[x.g];
+      }) : detail::lane_sum(l0, l1, [&](std::size_t l) {
+        const Link& x = links[l];
+        return val[x.pg] + off[x.spg] + st[x.src] - val[x.g];
+      });
+      off[e.seg] = s / e.count;
     }
-    double mean[2] = {0, 0};
-    for (std::size_t k = p.emit0; k < p.emit1; ++k) {
-      const Emit& e = emits_rec_[k];
-      part[e.g] = val[e.g] + off[e.seg];
-      mean[e.parity] += part[e.g];
-    }
-    for (int q = 0; q < 2; ++q) mean[q] = p.m[q] ? mean[q] / p.m[q] : 0.0;
-    for (std::size_t k = p.emit0; k < p.emit1; ++k) part[emits_rec_[k].g] -= mean[emits_rec_[k].parity];
+    // part = (val + off) - the sub-lattice's mean of (val + off): the mean's terms read
+    // as they are summed, the parts written once
+    const Emit* emits = emits_rec_.data();
+    auto mean = [&](std::size_t k0, std::size_t k1) {
+      return k1 > k0 ? detail::lane_sum(k0, k1, [&](std::size_t k) { return val[emits[k].g] + off[emits[k].seg]; }) /
+                           static_cast<int>(k1 - k0)
+                     : 0.0;
+    };
+    const double m0 = mean(p.emit0, p.emit_mid), m1 = mean(p.emit_mid, p.emit1);
+    for (std::size_t k = p.emit0; k < p.emit_mid; ++k) part[emits[k].g] = (val[emits[k].g] + off[emits[k].seg]) - m0;
+    for (std::size_t k = p.emit_mid; k < p.emit1; ++k) part[emits[k].g] = (val[emits[k].g] + off[emits[k].seg]) - m1;
   }
 
   void replay(T* commands) noexcept {
     std::fill(acc_.begin(), acc_.end(), 0.0);
-    double* acc = acc_.data();
-    double* p1 = part_.data();
-    double* p2 = part2_.data();
+    double* __restrict acc = acc_.data();
+    double* __restrict p1 = part_.data();
+    double* __restrict p2 = part2_.data();
+    const int* mg = merge_g_.data();
+    const Shared* shared = shared_rec_.data();
     for (std::size_t d = 0; d < domains_rec_.size(); ++d) {
       replay_pass(passes_rec_[2 * d], p1);
       replay_pass(passes_rec_[2 * d + 1], p2);
       const DomainRec& dr = domains_rec_[d];
-      double s[2] = {0, 0};
-      int m[2] = {0, 0};
-      for (std::size_t k = dr.merge0; k < dr.merge1; ++k) {
-        const Merge& x = merges_rec_[k];
-        const double v = ((x.flags & 1) ? p1[x.g] : 0.0) + ((x.flags & 2) ? p2[x.g] : 0.0);
-        p1[x.g] = v * x.inv_c;  // c is 1 or 2: the reciprocal is exact, the product equals v / c
-        if (x.flags & 4) {
-          const double mean = (x.flags & 8) ? acc[x.g] * x.inv_hits : acc[x.g] / x.hits;
-          s[x.parity] += mean - p1[x.g], ++m[x.parity];
-        }
+      // the reference's (part1 or 0) + (part2 or 0), over c = 1 or 2 passes: the
+      // reciprocal of c is exact, so the product equals the quotient
+      const std::size_t* gr = dr.group0;
+      for (std::size_t k = gr[kBoth]; k < gr[kBoth + 1]; ++k) p1[mg[k]] = (p1[mg[k]] + p2[mg[k]]) * 0.5;
+      for (std::size_t k = gr[kFirst]; k < gr[kFirst + 1]; ++k) p1[mg[k]] = (p1[mg[k]] + 0.0) * 1.0;
+      for (std::size_t k = gr[kSecond]; k < gr[kSecond + 1]; ++k) p1[mg[k]] = (0.0 + p2[mg[k]]) * 1.0;
+      double shift[2];
+      for (int q = 0; q < 2; ++q) {
+        const std::size_t k0 = dr.shared0[q], k1 = dr.shared1[q];
+        // a division by a power of two is the product with its exact reciprocal
+        shift[q] = k1 > k0 ? detail::lane_sum(k0, k1, [&](std::size_t k) {
+          const Shared& x = shared[k];
+          return (x.pow2 ? acc[x.g] * x.inv_hits : acc[x.g] / x.hits) - p1[x.g];
+        }) / static_cast<int>(k1 - k0) : 0.0;
       }
-      for (std::size_t k = dr.merge0; k < dr.merge1; ++k) {
-        const Merge& x = merges_rec_[k];
-        acc[x.g] += p1[x.g] + (m[x.parity] ? s[x.parity] / m[x.parity] : 0.0);
-      }
+      for (int q = 0; q < 2; ++q)
+        for (std::size_t k = gr[kEven + q]; k < gr[kEven + q + 1]; ++k) acc[mg[k]] += p1[mg[k]] + shift[q];
     }
-    double mean = 0;
-    for (std::size_t a = 0; a < active_.size(); ++a) {
-      const int g = active_[a];
-      // a division by a power of two is the product with its exact reciprocal
-      const double h = final_hits_[g];
-      commands[a] = static_cast<T>(h == 0 ? 0.0 : final_pow2_[a] ? acc[g] * final_inv_[a] : acc[g] / h);
-      mean += commands[a];
-    }
-    mean /= static_cast<double>(active_.empty() ? std::size_t{1} : active_.size());  // the piston
+    const int* active = active_.data();
+    const double* inv = final_inv_.data();
+    for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(acc[active[a]] * inv[a]);
+    for (const Division& x : final_div_) commands[x.a] = static_cast<T>(acc[active[x.a]] / x.hits);
+    const double mean = piston(commands);
     for (std::size_t a = 0; a < active_.size(); ++a) commands[a] = static_cast<T>(commands[a] - mean);
+  }
+
+  // no inf or NaN in x[0, m) (the exponent's bits: integer operations that vectorise)
+  static bool all_finite(const T* x, std::size_t m) noexcept {
+    constexpr Bits kExponent = sizeof(T) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
+    Bits bad = 0;
+    for (std::size_t i = 0; i < m; ++i) {
+      Bits b;
+      std::memcpy(&b, x + i, sizeof(T));
+      bad |= Bits((b & kExponent) == kExponent);
+    }
+    return !bad;
   }
 
   static bool power_of_two(int h) noexcept { return h > 0 && (h & (h - 1)) == 0; }
 
   bool recording_ = false;
-  std::vector<int> final_pow2_;
+  struct Division { int a; double hits; };
   std::vector<double> final_inv_;
-  std::vector<Step> steps_rec_;
+  std::vector<Division> final_div_;
   std::vector<Link> links_rec_;
   std::vector<Eval> evals_rec_;
   std::vector<Emit> emits_rec_;
   std::vector<PassRec> passes_rec_;
-  std::vector<Merge> merges_rec_;
+  std::vector<int> merge_g_;  // the domains' merge groups (DomainRec::group0)
+  std::vector<Shared> shared_rec_;
   std::vector<DomainRec> domains_rec_;
-  std::vector<double> steps_, final_hits_, rows_pad_, cols_pad_, row_acc_;
+  std::vector<Emit> emit_par_[2];  // one pass's emits per sub-lattice, while recording
+  std::vector<double> steps_;
+  std::vector<T> rows_pad_, cols_pad_;  // the replay's zero-padded slope maps
+  using Bits = std::conditional_t<sizeof(T) == 4, std::uint32_t, std::uint64_t>;
+  static_assert(sizeof(Bits) == sizeof(T), "PCuReD: T must be float or double");
+  std::vector<Bits> valid_bits_;  // all ones on valid subapertures, else 0
+  std::vector<std::uint64_t> valid_bits64_;  // the same for the walk's doubles
 
   int n_, k_;
   std::vector<int> valid_, active_;
   std::vector<T> out_;  // the replay's commands, copied out when finite
   std::vector<double> hx_, hy_;
+  std::vector<T> htx_, hty_;  // the taps in T, the preprocessing's precision
   std::vector<int> cuts_;
-  std::vector<double> dx_, dy_, part_, part2_, acc_, val_, seg_off_;
+  std::vector<T> dx_, dy_;  // the preprocessing's differences, in T
+  std::vector<double> part_, part2_, acc_, val_, seg_off_;
+  std::vector<double> ref_terms_, ref_par_[2];  // the reference's terms of its sums
   std::vector<int> count_, count2_, hits_, placed_, seg_, seg_set_, seg_first_;
   int anchored_[2] = {0, 0};
   // row-global preprocessing (set_row_operators); row_width_ < 0: the taps
