@@ -1,7 +1,9 @@
 """Latency against FFTW's floor at ELT scale, every ratio measured in one run.
 
 The floor is FFTW's own best plan (``_core.FftwBestF32``: FFTW_MEASURE, no flag
-restriction; its solvers may allocate, which the core's plans may not). Every row is
+restriction; its solvers may allocate, which the core's plans may not), the fastest of
+``--plannings`` independent plannings (``fwfs_rt.latency.best_floor``: one planning's
+choice moves between runs, and with it every ratio). Every row is
 timed call by call in C++, interleaved with the floor of its ratio, in each of
 ``--rounds`` rounds; each ratio is reported as its
 median over the rounds with the spread (min - max) between rounds. Rows (float32, single
@@ -19,36 +21,47 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
   actuator at 16, 32 and 74 subapertures (target: flat, O(n_a));
 * the ELT pipeline frame (``fwfs_rt.Pipeline``, float32: PCuReD seed, 3 NOPE iterations,
   the commands fit and the integrator, N = 160, 74 x 74) against eighteen best-plan
-  transforms (target <= 1.25).
+  transforms (target <= 1.25), and its jitter: the frame's p99 / p50 over that of the
+  eighteen transforms' calls in the same run (``fwfs_rt.latency.jitter_ratio``; target
+  <= 1.05).
 
 Run::
 
-    .venv/bin/python bench/bench_latency.py [--calls 400] [--rounds 3] [--quick]
+    .venv/bin/python bench/bench_latency.py [--calls 400] [--rounds 3] [--quick] \
+        [--plannings 3] [--planner measure|patient] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import pathlib
 import sys
 
 import numpy as np
 
 import fwfs_rt
 from fwfs_rt import _core
+from fwfs_rt.latency import best_floor, jitter_ratio
 
 N, D = 160, 74
 
 
-def race(subjects, calls, block=10):
+def race_raw(subjects, calls, block=10):
     """Times every subject (name -> f(calls) returning per-call ns) in blocks of `block`
     calls, round-robin, until each has `calls` calls: the subjects see the same load
-    (the machine is shared). Returns name -> (median, 10th percentile) [us]."""
+    (the machine is shared). Returns name -> per-call times [ns]."""
     out = {k: [] for k in subjects}
     for _ in range(max(1, calls // block)):
         for k, f in subjects.items():
             out[k].append(np.asarray(f(block)))
-    return {k: (float(np.median(np.concatenate(v))) / 1e3, float(np.percentile(np.concatenate(v), 10)) / 1e3)
-            for k, v in out.items()}
+    return {k: np.concatenate(v).astype(float) for k, v in out.items()}
+
+
+def race(subjects, calls, block=10):
+    """race_raw's name -> (median, 10th percentile) [us]."""
+    return {k: (float(np.median(v)) / 1e3, float(np.percentile(v, 10)) / 1e3)
+            for k, v in race_raw(subjects, calls, block).items()}
 
 
 def pcured_setup(n, rng):
@@ -67,16 +80,21 @@ def main(argv=None) -> int:
     ap.add_argument("--calls", type=int, default=400, help="calls per timed row")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (the spread is between them)")
     ap.add_argument("--quick", action="store_true", help="40 calls, 2 rounds, PCuReD at 16 and 74 only")
+    ap.add_argument("--plannings", type=int, default=3, help="independent plannings of each floor (the fastest kept)")
+    ap.add_argument("--planner", choices=("measure", "patient"), default="measure", help="the floors' FFTW planner")
+    ap.add_argument("--json", type=pathlib.Path, help="also write the rows (every round's value) to this JSON file")
     args = ap.parse_args(argv)
+    if args.plannings < 1:
+        ap.error("--plannings: expected an integer >= 1")
     calls, rounds = (40, 2) if args.quick else (args.calls, args.rounds)
     rng = np.random.default_rng(0)
 
     print("planning and calibrating ...", file=sys.stderr, flush=True)
     ffts = {}
-    for dt, core_cls, best_cls in (("float32", _core.FftF32, _core.FftwBestF32),
-                                   ("float64", _core.FftF64, _core.FftwBestF64)):
+    for dt, core_cls in (("float32", _core.FftF32), ("float64", _core.FftF64)):
         for n in (128, 160):
-            ffts[(dt, n)] = (core_cls(n), best_cls(n))
+            core = core_cls(n)
+            ffts[(dt, n)] = (core, best_floor(n, dt, args.plannings, args.planner))
     best160 = ffts[("float32", 160)][1]
     pc_sizes = (16, 74) if args.quick else (16, 32, 74)
     pcs = {n: pcured_setup(n, rng) for n in pc_sizes}
@@ -117,14 +135,18 @@ def main(argv=None) -> int:
             add(f"PCuReD {n}x{n} per actuator [ns]", t[n][0] * 1e3 / pcs[n][1].actuators)
         add_ratio("PCuReD 74x74 / 1 best-plan 160^2 transform", t[74], t["one"])
         pipe.reset()
-        t = race({"pipe": lambda c: pipe.time_calls(frame, c),
-                  "eighteen": lambda c: best160.time_calls(c, 9, 9)}, calls)
+        raw = race_raw({"pipe": lambda c: pipe.time_calls(frame, c),
+                        "eighteen": lambda c: best160.time_calls(c, 9, 9)}, calls)
         pipe.reset()
+        t = {k: (float(np.median(v)) / 1e3, float(np.percentile(v, 10)) / 1e3) for k, v in raw.items()}
         add_ratio("ELT pipeline frame / 18 best-plan transforms", t["pipe"], t["eighteen"])
+        add("ELT pipeline frame jitter, (p99/p50) / that of 18 best-plan transforms",
+            jitter_ratio(raw["pipe"], raw["eighteen"]))
         add("ELT pipeline frame [us] (this machine)", t["pipe"][0])
         add("18 best-plan transforms [us] (this machine)", t["eighteen"][0])
 
-    targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25}
+    targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25,
+               "jitter": 1.05}
     print(f"## Latency against FFTW's best plan (float32 unless said; {rounds} interleaved rounds of "
           f"{calls} calls; median [min - max] over rounds)\n")
     print("| row | ratio or figure | target |")
@@ -135,7 +157,11 @@ def main(argv=None) -> int:
         if "per actuator" in key:
             target = "flat in n"
         print(f"| {key} | {np.median(v):.2f} [{v.min():.2f} - {v.max():.2f}] | {target} |")
-    print(f"\ncore plans may allocate: {pipe.fft_may_allocate}; best plan at 160 allocates: {best160.allocates}")
+    print(f"\ncore plans may allocate: {pipe.fft_may_allocate}; best plan at 160 allocates: {best160.allocates}; "
+          f"floors: the fastest of {args.plannings} {args.planner} planning(s)")
+    if args.json:
+        args.json.write_text(json.dumps({"calls": calls, "rounds": rounds, "plannings": args.plannings,
+                                         "planner": args.planner, "rows": rows}, indent=1))
     return 0
 
 

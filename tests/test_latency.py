@@ -97,3 +97,24 @@ def test_bad_baseline_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["bench", "latency", "--frames", "5", "--output", str(tmp_path), "--baseline", str(bad)])
     assert e.value.code == 2 and "--baseline" in capsys.readouterr().err
+
+
+def test_jitter_ratio_is_the_ratio_of_the_spreads():
+    # subject p99 / p50 = 3 (a 100-call ramp 1..100 scaled: p50 50.5, p99 99.01), floor 1.5
+    ramp = np.arange(1, 101, dtype=float)
+    subject, floor = ramp, 50 + ramp / 2
+    expect = (np.percentile(subject, 99) / np.percentile(subject, 50)) / (np.percentile(floor, 99) / np.percentile(floor, 50))
+    assert latency.jitter_ratio(subject, floor) == pytest.approx(expect, rel=1e-12)
+    assert latency.jitter_ratio(floor, floor) == 1.0
+    with pytest.raises(ValueError, match="non-empty"):
+        latency.jitter_ratio([], floor)
+
+
+def test_best_floor_plans_and_checks_its_arguments():
+    plan = latency.best_floor(16, "float32", plannings=2, calls=20)
+    assert plan.time_calls(3, 1, 1).shape == (3,)
+    assert latency.best_floor(16, "float64", plannings=1).description
+    for kwargs, name in (({"plannings": 0}, "plannings"), ({"dtype": "float16"}, "dtype"),
+                         ({"planner": "exhaustive"}, "planner")):
+        with pytest.raises(ValueError, match=name):
+            latency.best_floor(16, **kwargs)

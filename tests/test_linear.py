@@ -262,6 +262,29 @@ def test_row_global_pcured_unmodulated_within_twice_the_mvm(setup, pupil):
         fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=D)
 
 
+def test_float32_pcured_agrees_with_float64(pupil):
+    """PCuReD<float> preprocesses in float (the 9-tap sums of float slopes), then
+    integrates and averages in double; PCuReD<double> does all in double. On the same
+    float32 slopes the commands differ by the taps' rounding: each difference is a sum
+    of 9 products, rounded to ~9 x 2^-24 ~ 5e-7 of sum |h s| (the slopes' scale), and a
+    command sums at most ~2 D such differences whose roundings are independent
+    (~sqrt(2 D) x 5e-7 ~ 5e-6 of the slopes' scale, against commands ~D / 2 times that
+    scale), plus the final rounding to float (6e-8): 1e-5 of the largest command bounds
+    it with a margin (measured: 9e-8 at D = 16), and an error of the integration's own (a term lost, a sum in
+    float32 over a line) would exceed it."""
+    sensor = fwfs_rt.Sensor(pupil, CATALOGUE["pyramid"], dtype="float32")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    pc = fwfs_rt.PCuReD(sensor, dm, training=1, domains=2)
+    sx, sy = (np.ascontiguousarray(s, np.float32) for s in pc._slopes(sensor.intensity(truth(pupil, 3))))
+    args = (D, [int(v) for v in pc._valid.ravel()], [int(v) for v in pc._grid_index],
+            list(pc.taps_x), list(pc.taps_y), 2)
+    c32, c64 = np.empty(dm.actuators, np.float32), np.empty(dm.actuators)
+    assert fwfs_rt._core.PCuReDF32(*args).reconstruct(sx, sy, c32) == "ok"
+    assert fwfs_rt._core.PCuReDF64(*args).reconstruct(sx.astype(np.float64), sy.astype(np.float64), c64) == "ok"
+    scale = np.max(np.abs(c64))
+    assert scale > 0 and np.max(np.abs(c32 - c64)) < 1e-5 * scale
+
+
 def test_row_global_core_equals_the_numpy_reference(setup, pupil):
     """The core's packed per-chord products against PCuReD.row_differences (NumPy, the
     dense operators' definition) fed to CuReD through unit taps: the same linear map,

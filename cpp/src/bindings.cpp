@@ -624,13 +624,22 @@ template <class T>
 void bind_fftw_reference(py::module_& m, const char* name) {
   using F = fwfs::FftwReference<T>;
   py::class_<F>(m, name, "FFTW's unrestricted in-place N x N plan pair (the benchmarks' floor; may allocate).")
-      .def(py::init([](int n, const std::string& planner) {
+      .def(py::init([](int n, const std::string& planner, bool fresh) {
              if (n < 1 || n > 1 << 14) throw std::invalid_argument("n: must be in [1, 16384]");
              const auto plan = planner_from(planner);
              py::gil_scoped_release release;
+             if (fresh) {  // an independent planning: FFTW forgets what earlier plannings measured
+               std::lock_guard<std::mutex> lock(fwfs::detail::planner_mutex());
+               if constexpr (std::is_same_v<T, float>)
+                 fftwf_forget_wisdom();
+               else
+                 fftw_forget_wisdom();
+             }
              return new F(n, plan);
            }),
-           py::arg("n"), py::arg("planner") = "measure")
+           py::arg("n"), py::arg("planner") = "measure", py::arg("fresh") = false,
+           "fresh: forget FFTW's accumulated wisdom first, so that this planning measures anew "
+           "(independent of earlier plannings in the process; plans already made are unchanged)")
       .def_property_readonly("description", &F::description)
       .def_property_readonly("allocates", &F::allocates)
       .def("time_calls", [](F& f, int calls, int forward, int backward) {

@@ -10,6 +10,8 @@ The frames and the floor -- 6 k best-plan N x N transforms (``_core.FftwBestF32`
 own MEASURE plan, no flag restriction), the FFTs alone of k NOPE iterations -- are timed
 in alternating blocks, so that both see the same load of a shared machine.
 
+The floor is the fastest of ``PLANNINGS`` independent plannings (:func:`best_floor`).
+
 Per row (k, FFTW threads): the frame's p50 / p90 / p99 / p99.9 / max, per-stage medians
 (the pipeline's own records), the floor's percentiles, and the ratios that do not depend
 on the machine's speed: ``ratio_p50`` (frame p50 / floor p50) and ``jitter_ratio``
@@ -29,7 +31,7 @@ import numpy as np
 
 from ._checks import integer
 
-__all__ = ["CASES", "measure", "compare_to_baseline", "write_outputs"]
+__all__ = ["CASES", "best_floor", "jitter_ratio", "measure", "compare_to_baseline", "write_outputs"]
 
 #: (N, D) of the cases
 CASES = {"elt": (160, 74), "small": (64, 28)}
@@ -40,6 +42,52 @@ def _percentiles(us: np.ndarray) -> dict:
     out = {k: float(np.percentile(us, q)) for k, q in PERCENTILES.items()}
     out["max"] = float(us.max())
     return out
+
+
+#: independent plannings of the floor (best_floor): measured on this machine, the ratio
+#: core / floor of one N = 160 transform spread over 0.1 between runs with one planning
+#: (README, latency section, where the spread with several is given)
+PLANNINGS = 3
+
+
+def jitter_ratio(subject, floor) -> float:
+    """(p99 / p50 of `subject`) / (p99 / p50 of `floor`): what a subject's own timings add
+    to the spread of the machine's (the floor's), as a ratio independent of the speeds.
+    Both: per-call times (any unit), timed in the same run."""
+    s, f = np.asarray(subject, float), np.asarray(floor, float)
+    if s.size == 0 or f.size == 0:
+        raise ValueError("jitter_ratio: expected non-empty subject and floor timings")
+    return float((np.percentile(s, 99) / np.percentile(s, 50)) / (np.percentile(f, 99) / np.percentile(f, 50)))
+
+
+def best_floor(N: int, dtype: str = "float32", plannings: int = PLANNINGS, planner: str = "measure",
+               calls: int = 60, block: int = 10):
+    """FFTW's best N x N plan pair (``_core.FftwBestF32`` / ``F64``): the fastest of
+    `plannings` independent plannings. Each planning forgets FFTW's accumulated wisdom
+    first (``fresh=True``), so it times its candidates anew and may keep another plan
+    (FFTW_MEASURE's choice moves between runs on a loaded machine); the candidates are
+    then timed in alternating blocks of `block` calls of one forward and one backward
+    transform, `calls` each, and the one of least median is returned. planner:
+    "measure" or "patient"."""
+    from fwfs_rt import _core
+
+    plannings = integer("plannings", plannings, minimum=1)
+    calls = integer("calls", calls, minimum=1)
+    block = integer("block", block, minimum=1)
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
+    if planner not in ("measure", "patient"):
+        raise ValueError(f"planner: expected 'measure' or 'patient', got {planner!r}")
+    cls = _core.FftwBestF32 if dtype == "float32" else _core.FftwBestF64
+    plans = [cls(N, planner, fresh=True) for _ in range(plannings)]
+    if plannings == 1:
+        return plans[0]
+    times = [[] for _ in plans]
+    for _ in range(max(1, calls // block)):
+        for t, p in zip(times, plans):
+            t.append(p.time_calls(block, 1, 1))
+    medians = [float(np.median(np.concatenate(t))) for t in times]
+    return plans[int(np.argmin(medians))]
 
 
 def _frames(sensor, dm, pupil, D: int, count: int, seed: int) -> np.ndarray:
@@ -75,12 +123,12 @@ def pin_and_lock(pin=None, mlock: bool = False) -> dict:
 
 
 def measure(elt: bool = False, iterations=(1, 3, 5), frames: int = 2000, threads=(1,), block: int = 50,
-            distinct: int = 16, seed: int = 0, progress=None) -> dict:
+            distinct: int = 16, seed: int = 0, progress=None, plannings: int = PLANNINGS) -> dict:
     """Runs the harness; returns the result dict written to JSON (see the module doc).
     `frames` timed frames per row, in blocks of `block` alternating with as many floor
-    calls; `distinct` simulated frames cycled."""
+    calls; `distinct` simulated frames cycled; the floor's plan is the fastest of
+    `plannings` independent plannings (best_floor)."""
     import fwfs_rt
-    from fwfs_rt import _core
 
     frames = integer("--frames", frames, minimum=1)
     block = max(1, min(integer("block", block, minimum=1), frames))
@@ -95,7 +143,7 @@ def measure(elt: bool = False, iterations=(1, 3, 5), frames: int = 2000, threads
         progress(f"N = {N}, D = {D}: calibrating PCuReD and simulating {distinct} frames ...")
     pc = fwfs_rt.PCuReD(sensor0, dm, domains=2, training=10)
     sim = _frames(sensor0, dm, pupil, D, distinct, seed)
-    best = _core.FftwBestF32(N)
+    best = best_floor(N, "float32", plannings)
     rows = []
     for t in ths:
         sensor = sensor0 if t == 1 else fwfs_rt.Sensor(pupil, masks, dtype="float32", threads=t)
@@ -123,11 +171,11 @@ def measure(elt: bool = False, iterations=(1, 3, 5), frames: int = 2000, threads
                 "frame_us": frame, "stages_median_us": stages,
                 "floor": f"{6 * max(k, 1)} best-plan {N}x{N} transforms", "floor_us": fl,
                 "ratio_p50": frame["p50"] / fl["p50"],
-                "jitter_ratio": (frame["p99"] / frame["p50"]) / (fl["p99"] / fl["p50"]),
+                "jitter_ratio": jitter_ratio(rec[:, 0], floor_us),
                 "frame_us_all": rec[:, 0].tolist(), "floor_us_all": floor_us.tolist(),
             })
     return {"case": "elt" if elt else "small", "N": N, "D": D, "actuators": dm.actuators,
-            "seed": "pcured", "best_plan_allocates": best.allocates, "rows": rows}
+            "seed": "pcured", "best_plan_allocates": best.allocates, "floor_plannings": plannings, "rows": rows}
 
 
 def table(result: dict) -> str:
