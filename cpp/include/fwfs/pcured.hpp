@@ -307,16 +307,17 @@ class PCuReD {
       const int* outs = row_outs_.data() + ch.out0;
       for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
     }
-    make_steps();
+    make_steps(0, nn);
   }
 
-  // the steps' table: a = dx + dy and b = dx - dy in double (block kA, then kB)
-  void make_steps() noexcept {
+  // the steps' table: a = dx + dy and b = dx - dy in double (block kA, then kB), for
+  // the subapertures [s0, s1)
+  void make_steps(std::size_t s0, std::size_t s1) noexcept {
     const std::size_t nn = static_cast<std::size_t>(n_) * n_;
     double* __restrict st = steps_.data();
     const T* __restrict ax_all = dx_.data();
     const T* __restrict ay_all = dy_.data();
-    for (std::size_t s = 0; s < nn; ++s) {
+    for (std::size_t s = s0; s < s1; ++s) {
       const double x = ax_all[s], y = ay_all[s];
       st[s] = x + y, st[nn + s] = x - y;
     }
@@ -585,6 +586,9 @@ class PCuReD {
         final_div_.push_back({static_cast<int>(a), double(h)});
     }
     steps_.assign(2 * nn, 0.0);
+    std::size_t widest = 0;
+    for (const PassRec& p : passes_rec_) widest = std::max(widest, p.emit1 - p.emit0);
+    emit_buf_.assign(widest, 0.0);
     valid_bits64_.resize(nn);
     for (std::size_t s = 0; s < nn; ++s) valid_bits64_[s] = valid_[s] ? ~std::uint64_t(0) : 0;
     const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
@@ -660,8 +664,8 @@ class PCuReD {
         const T* __restrict ct = c + static_cast<std::size_t>(t) * n;
         for (int j = 0; j < n; ++j) ay[j] += h * ct[j];
       }
+      make_steps(static_cast<std::size_t>(i) * n, static_cast<std::size_t>(i + 1) * n);  // the row, still in L1
     }
-    make_steps();
     return true;
   }
 
@@ -730,17 +734,19 @@ class PCuReD {
       });
       off[e.seg] = s / e.count;
     }
-    // part = (val + off) - the sub-lattice's mean of (val + off): the mean's terms read
-    // as they are summed, the parts written once
+    // part = (val + off) - the sub-lattice's mean of (val + off): the values gathered
+    // once into a contiguous buffer, summed there, then scattered
     const Emit* emits = emits_rec_.data();
+    double* __restrict v = emit_buf_.data();  // v[k - emit0], k in [emit0, emit1)
+    const std::size_t e0 = p.emit0, mid = p.emit_mid - e0, e1 = p.emit1 - e0;
+    for (std::size_t k = 0; k < e1; ++k) v[k] = val[emits[e0 + k].g] + off[emits[e0 + k].seg];
     auto mean = [&](std::size_t k0, std::size_t k1) {
-      return k1 > k0 ? detail::lane_sum(k0, k1, [&](std::size_t k) { return val[emits[k].g] + off[emits[k].seg]; }) /
-                           static_cast<int>(k1 - k0)
+      return k1 > k0 ? detail::lane_sum(k0, k1, [&](std::size_t k) { return v[k]; }) / static_cast<int>(k1 - k0)
                      : 0.0;
     };
-    const double m0 = mean(p.emit0, p.emit_mid), m1 = mean(p.emit_mid, p.emit1);
-    for (std::size_t k = p.emit0; k < p.emit_mid; ++k) part[emits[k].g] = (val[emits[k].g] + off[emits[k].seg]) - m0;
-    for (std::size_t k = p.emit_mid; k < p.emit1; ++k) part[emits[k].g] = (val[emits[k].g] + off[emits[k].seg]) - m1;
+    const double m0 = mean(0, mid), m1 = mean(mid, e1);
+    for (std::size_t k = 0; k < mid; ++k) part[emits[e0 + k].g] = v[k] - m0;
+    for (std::size_t k = mid; k < e1; ++k) part[emits[e0 + k].g] = v[k] - m1;
   }
 
   void replay(T* commands) noexcept {
@@ -806,7 +812,7 @@ class PCuReD {
   std::vector<Shared> shared_rec_;
   std::vector<DomainRec> domains_rec_;
   std::vector<Emit> emit_par_[2];  // one pass's emits per sub-lattice, while recording
-  std::vector<double> steps_;
+  std::vector<double> steps_, emit_buf_;
   std::vector<T> rows_pad_, cols_pad_;  // the replay's zero-padded slope maps
   using Bits = std::conditional_t<sizeof(T) == 4, std::uint32_t, std::uint64_t>;
   static_assert(sizeof(Bits) == sizeof(T), "PCuReD: T must be float or double");
