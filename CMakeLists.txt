@@ -23,6 +23,8 @@ if(NOT Eigen3_FOUND)
                       "On Debian/Ubuntu: apt-get install libeigen3-dev")
 endif()
 find_package(FFTW3 REQUIRED)
+# std::thread (the worker pool, fwfs/pool.hpp)
+find_package(Threads REQUIRED)
 
 add_library(fwfs_rt_core INTERFACE)
 add_library(fwfs_rt::core ALIAS fwfs_rt_core)
@@ -31,7 +33,7 @@ target_compile_features(fwfs_rt_core INTERFACE cxx_std_17)
 target_include_directories(fwfs_rt_core INTERFACE
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
   $<INSTALL_INTERFACE:include>)
-target_link_libraries(fwfs_rt_core INTERFACE Eigen3::Eigen FFTW3::fftw3 FFTW3::fftw3f)
+target_link_libraries(fwfs_rt_core INTERFACE Eigen3::Eigen FFTW3::fftw3 FFTW3::fftw3f Threads::Threads)
 
 # fwfs_rt::fits = fwfs_rt::core + cfitsio. Required by the stand-alone C++ build unless
 # FWFS_RT_FITS=OFF; the Python extension does not use it, so its build only looks.

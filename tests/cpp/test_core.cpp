@@ -13,6 +13,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <functional>
 #include <limits>
 #include <memory>
@@ -753,6 +754,251 @@ void concurrent_planning() {
 
 // Which sanitizers the build has (the pytest drivers check that the run they ask for is
 // the one they get)
+
+// ---- the worker pool (fwfs/pool.hpp) ---------------------------------------------------
+
+// Every item of [0, n) is given once, to the share Pool::share_range names, whole blocks
+// of grain per share, over many dispatches (the workers' epoch hand-over), threaded and
+// serial; no allocation on dispatch.
+void pool_splits_and_dispatches() {
+  bool ok = true;
+  for (int threads : {1, 2, 3}) {
+    fwfs::Pool pool(threads);
+    std::atomic<bool> good{true};  // written by the workers too
+    for (bool serial : {false, true}) {
+      pool.set_serial(serial);
+      for (std::size_t n : {0u, 1u, 7u, 1000u, 25600u})
+        for (std::size_t grain : {1u, 8u, 1024u}) {
+          std::vector<int> owner(n, -1);
+          std::atomic<int> calls{0};
+          auto f = [&](std::size_t b, std::size_t e, int s) {
+            ++calls;
+            std::size_t rb, re;
+            fwfs::Pool::share_range(n, grain, threads, s, rb, re);
+            if (!(b == rb && e == re && b % grain == 0)) good = false;
+            for (std::size_t i = b; i < e; ++i) owner[i] = owner[i] == -1 ? s : -2;
+          };
+          pool.for_each(n, grain, f);
+          for (std::size_t i = 0; i < n; ++i) ok = ok && owner[i] >= 0;
+          ok = ok && calls.load() <= threads;
+        }
+    }
+    ok = ok && good.load();
+    pool.set_serial(false);
+    std::atomic<long> sum{0};
+    auto add = [&](std::size_t b, std::size_t e, int) {
+      long t = 0;
+      for (std::size_t i = b; i < e; ++i) t += static_cast<long>(i);
+      sum += t;
+    };
+    const long count = allocations_during([&] {
+      for (int k = 0; k < 2000; ++k) pool.for_each(100, 1, add);
+    });
+    ok = ok && sum.load() == 2000L * 4950L && count == 0;
+  }
+  bool refused = false;
+  try {
+    fwfs::Pool bad(2, {0, 1});
+  } catch (const std::invalid_argument& e) {
+    refused = std::string(e.what()).find("pin") == 0;
+  }
+  check(ok && refused, "pool: every item once to its share, 2000 dispatches without allocation, a bad pin refused");
+}
+
+// The transforms split over a pool of 2: the same bits threaded and serial (same plans,
+// same split), and equal to FFTW's estimated 2-D plan to rounding (the bound of
+// chosen_plans_agree: both are FFTs of the same data, 8 eps log2(N^2) max|X|).
+template <class T>
+void pool_transforms_agree() {
+  using C = std::complex<T>;
+  bool same = true, close = true;
+  fwfs::Pool pool(2);
+  for (int n : {74, 160}) {
+    for (fwfs::Planner planner : {fwfs::Planner::Estimate, fwfs::Planner::Measure}) {
+      fwfs::FftOptions opt, est;
+      opt.planner = planner;
+      est.planner = fwfs::Planner::Estimate;
+      fwfs::Fft2<T> fp(n, n, opt, &pool), fe(n, n, est);
+      const int r0 = n / 8, r1 = n - n / 8, c0 = n / 8 + 1, c1 = n - n / 8;
+      fwfs::PrunedFft2<T> pp(n, r0, r1, c0, c1, opt, &pool);
+      const std::size_t nn = static_cast<std::size_t>(n) * n;
+      fwfs::AlignedBuffer<C> x(nn), m(nn), ref(nn);
+      std::mt19937 rng(n);
+      std::normal_distribution<double> g;
+      for (int y = 0; y < n; ++y)
+        for (int xx = 0; xx < n; ++xx)
+          x[y * n + xx] = (y >= r0 && y < r1 && xx >= c0 && xx < c1) ? C(T(g(rng)), T(g(rng))) : C(0);
+      for (std::size_t i = 0; i < nn; ++i) m[i] = C(T(g(rng)), T(g(rng)));
+      // each operation's result, threaded then serial
+      auto run = [&](int op, fwfs::AlignedBuffer<C>& out) {
+        for (std::size_t i = 0; i < nn; ++i) out[i] = x[i];
+        switch (op) {
+          case 0: fp.forward(out.data()); break;
+          case 1: fp.backward(out.data()); break;
+          case 2: fp.forward_times(out.data(), m.data()); break;
+          case 3: fp.forward(x.data(), out.data()); break;
+          case 4: fp.forward_times(x.data(), out.data(), m.data()); break;
+          case 5: pp.forward(x.data(), out.data()); break;
+          case 6: pp.forward(x.data(), out.data(), m.data()); break;
+          default: pp.backward_rows(out.data()); break;
+        }
+      };
+      for (int op = 0; op < 8; ++op) {
+        fwfs::AlignedBuffer<C> a(nn), b(nn);
+        pool.set_serial(false);
+        run(op, a);
+        pool.set_serial(true);
+        run(op, b);
+        pool.set_serial(false);
+        same = same && std::memcmp(a.data(), b.data(), nn * sizeof(C)) == 0;
+        // the reference: FFTW's estimated 2-D plan, the product after it
+        for (std::size_t i = 0; i < nn; ++i) ref[i] = x[i];
+        if (op == 1 || op == 7)
+          fe.backward(ref.data());
+        else
+          fe.forward(ref.data());
+        if (op == 2 || op == 4 || op == 6)
+          for (std::size_t i = 0; i < nn; ++i) ref[i] *= m[i];
+        const int from = op == 7 ? r0 : 0, to = op == 7 ? r1 : n;
+        double err = 0, big = 0;
+        for (int y = from; y < to; ++y)
+          for (int xx = 0; xx < n; ++xx) {
+            err = std::max(err, static_cast<double>(std::abs(a[y * n + xx] - ref[y * n + xx])));
+            big = std::max(big, static_cast<double>(std::abs(ref[y * n + xx])));
+          }
+        close = close && err <= 8 * std::numeric_limits<T>::epsilon() * std::log2(double(nn)) * big;
+      }
+    }
+  }
+  check(same && close, sizeof(T) == 4 ? "transforms on a pool of 2: threaded == serial bitwise, == FFTW to rounding, float"
+                                      : "transforms on a pool of 2: threaded == serial bitwise, == FFTW to rounding, double");
+}
+
+// NOPE on a sensor whose work is split over a pool of 2: threaded and serial runs give
+// the same bits (same plans, same split, the norms' block sums added in block order),
+// and no allocation. Against the same sensor on one thread (other plans: the 2-D
+// transforms are FFTW's own there) the iterates differ by the plans' rounding, a few
+// eps per transform, carried through a contracting iteration: the bound 1e3 eps
+// (relative, max-norm over the pupil) is ~100x the differences seen and far below any
+// wrong split (a missed share leaves O(1) errors).
+template <class T>
+void pool_nope_agrees() {
+  const int n = 64;
+  const auto p64 = fwfs::disc_pupil(n, 16);
+  std::vector<T> pupil(p64.begin(), p64.end());
+  fwfs::FftOptions opt;
+  opt.planner = fwfs::Planner::Estimate;
+  const auto masks = fwfs::sample(fwfs::masks::pyramid(n, 16), n);
+  std::vector<T> w(n * n, T(1));
+  w[20 * n + 30] = T(0);
+  fwfs::Pool pool(2);
+  fwfs::Sensor<T> sp(n, pupil.data(), masks, w.data(), opt, &pool), s1(n, pupil.data(), masks, w.data(), opt);
+  fwfs::NopeOptions no;
+  no.iterations = 5;
+  fwfs::Nope<fwfs::Sensor<T>> np(sp, no), n1(s1, no);
+  std::vector<T> truth(n * n), frame(n * n), a(n * n), b(n * n), c(n * n);
+  for (int i = 0; i < n * n; ++i) truth[i] = T(0.2 * std::sin(0.05 * i) * pupil[i]);
+  s1.intensity(truth.data(), frame.data());
+  np.reconstruct(frame.data(), nullptr, a.data());
+  long count = 0;
+  fwfs::NopeReport ra;
+  count = allocations_during([&] { ra = np.reconstruct(frame.data(), nullptr, a.data()); });
+  pool.set_serial(true);
+  const auto rb = np.reconstruct(frame.data(), nullptr, b.data());
+  pool.set_serial(false);
+  const auto rc = n1.reconstruct(frame.data(), nullptr, c.data());
+  bool same = std::memcmp(a.data(), b.data(), a.size() * sizeof(T)) == 0 && ra.iterations == rb.iterations;
+  for (int k = 0; k < ra.residuals; ++k) same = same && ra.residual_norms[k] == rb.residual_norms[k];
+  double err = 0, big = 0;
+  for (auto i : s1.support()) {
+    err = std::max(err, std::abs(double(a[i]) - double(c[i])));
+    big = std::max(big, std::abs(double(c[i])));
+  }
+  const double rel = err / big;
+  std::printf("  NOPE %s on a pool of 2: %ld allocations; against one thread %.2g relative (bound %.2g)\n",
+              sizeof(T) == 4 ? "float" : "double", count, rel, 1e3 * std::numeric_limits<T>::epsilon());
+  check(same && count == 0 && rc.iterations == ra.iterations && rel <= 1e3 * std::numeric_limits<T>::epsilon(),
+        sizeof(T) == 4 ? "NOPE on a pool of 2: threaded == serial bitwise, no allocation, == one thread to rounding, float"
+                       : "NOPE on a pool of 2: threaded == serial bitwise, no allocation, == one thread to rounding, double");
+}
+
+// The pipeline with threads = 2: no allocation in process() (refused frames and a swap
+// included); the same commands bit for bit threaded and serial; a refused frame changes
+// no state (the commands after it are those of a pipeline that never saw it, bitwise:
+// the estimated plans are the same in both); the commands of threads = 1 to rounding
+// (other plans; the bound as in pool_nope_agrees, on the integrated commands).
+template <class T>
+void pipeline_threads() {
+  auto cal = small_calibration<T>(fwfs::SeedKind::MvmFullFrame, 1);
+  cal.options.threads = 2;
+  fwfs::Pipeline<T> p(cal), q(cal);
+  auto cal1 = cal;
+  cal1.options.threads = 1;
+  fwfs::Pipeline<T> p1(cal1);
+  const std::size_t nn = p.frame_size(), na = static_cast<std::size_t>(p.actuators());
+  std::vector<T> phi(nn), bad;
+  std::vector<std::vector<T>> frames(6, std::vector<T>(nn));
+  for (int f = 0; f < 6; ++f) {
+    for (std::size_t i = 0; i < nn; ++i) phi[i] = T(0.2 * std::sin(0.03 * double(i) + 0.4 * f));
+    const_cast<fwfs::Sensor<T>&>(p1.stages().sensor()).intensity(phi.data(), frames[f].data());
+  }
+  bad = frames[0];
+  bad[100] = std::numeric_limits<T>::quiet_NaN();
+  std::vector<T> zero(nn, T(0)), cp(na), cq(na), c1(na), before(na);
+  bool same = true, kept = true;
+  double err = 0, big = 0;
+  for (int f = 0; f < 6; ++f) {
+    // p sees a refused frame (NaN, then no flux) before each frame; q and p1 do not
+    std::copy(p.commands(), p.commands() + na, before.begin());
+    const auto sb = p.process(bad.data(), cp.data());
+    const auto sz = p.process(zero.data(), cp.data());
+    kept = kept && fwfs::refused(sb) && fwfs::refused(sz) && std::equal(before.begin(), before.end(), cp.begin()) &&
+           std::equal(before.begin(), before.end(), p.commands());
+    p.stages().pool()->set_serial(f % 2 == 1);  // every other frame of p serial
+    const auto s = p.process(frames[f].data(), cp.data());
+    q.process(frames[f].data(), cq.data());
+    p1.process(frames[f].data(), c1.data());
+    same = same && s == fwfs::PipelineStatus::Ok && std::memcmp(cp.data(), cq.data(), na * sizeof(T)) == 0;
+    for (std::size_t a = 0; a < na; ++a) {
+      err = std::max(err, std::abs(double(cp[a]) - double(c1[a])));
+      big = std::max(big, std::abs(double(c1[a])));
+    }
+  }
+  p.stages().pool()->set_serial(false);
+  auto next = std::make_unique<fwfs::PipelineStages<T>>(cal);
+  int refused = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 30; ++k) refused += fwfs::refused(p.process((k % 5 == 4 ? bad : frames[k % 6]).data(), cp.data()));
+  });
+  p.offer(std::move(next));
+  const long swap = allocations_during([&] { p.process(frames[0].data(), cp.data()); });
+  const double rel = err / big;
+  std::printf("  pipeline %s, 2 threads: %ld allocations in 30 frames (%d refused), %ld in the swap; against 1 thread "
+              "%.2g relative\n", sizeof(T) == 4 ? "float" : "double", count, refused, swap, rel);
+  check(same && kept && count == 0 && swap == 0 && refused == 6 && p.collect() == 1 &&
+            rel <= 1e3 * std::numeric_limits<T>::epsilon(),
+        sizeof(T) == 4 ? "pipeline threads = 2: no allocation, threaded == serial == a twin bitwise, refusals keep "
+                         "the state, == threads = 1 to rounding, float"
+                       : "pipeline threads = 2: no allocation, threaded == serial == a twin bitwise, refusals keep "
+                         "the state, == threads = 1 to rounding, double");
+}
+
+// Frames processed on a pool of 2 (the workers' hand-over of every pass) under TSan.
+void pipeline_threads_concurrent() {
+  auto cal = small_calibration<float>(fwfs::SeedKind::MvmSlopes, 7, 2);
+  cal.options.threads = 2;
+  fwfs::Pipeline<float> p(cal);
+  const std::size_t nn = p.frame_size();
+  std::vector<float> frame(nn), zero(nn, 0.f), cmd(static_cast<std::size_t>(p.actuators()));
+  const_cast<fwfs::Sensor<float>&>(p.stages().sensor()).intensity(zero.data(), frame.data());
+  int bad = 0;
+  for (int k = 0; k < 40; ++k) {
+    bad += fwfs::refused(p.process(frame.data(), cmd.data())) ? 1 : 0;
+    for (float v : cmd) bad += std::isfinite(v) ? 0 : 1;
+  }
+  check(bad == 0, "40 frames on a pool of 2 threads");
+}
+
 #if defined(__has_feature)
 #define FWFS_TEST_HAS(x) __has_feature(x)
 #else
@@ -773,6 +1019,8 @@ void concurrency_tests() {
   telemetry_drained_from_another_thread();
   shared_plan_from_threads();
   concurrent_planning();
+  pool_splits_and_dispatches();
+  pipeline_threads_concurrent();
 }
 
 int main(int argc, char** argv) {
@@ -802,6 +1050,12 @@ int main(int argc, char** argv) {
   pcured_replay_equals_reference();
   pipeline_no_allocation<float>();
   pipeline_no_allocation<double>();
+  pool_transforms_agree<float>();
+  pool_transforms_agree<double>();
+  pool_nope_agrees<float>();
+  pool_nope_agrees<double>();
+  pipeline_threads<float>();
+  pipeline_threads<double>();
   concurrency_tests();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);
   return g_failed == 0 ? 0 : 1;

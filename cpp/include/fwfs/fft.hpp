@@ -43,6 +43,8 @@
 #include <string>
 #include <utility>
 
+#include "pool.hpp"
+
 namespace fwfs {
 
 /// FFTW planning effort. Measure and Patient plans beat Estimate at run time.
@@ -279,8 +281,11 @@ class Pass {
     const bool in_place = in == out;
     const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
     const std::size_t in_extent = static_cast<std::size_t>(n - 1) * is + static_cast<std::size_t>(howmany - 1) * id + 1;
-    // candidate 0, the fallback: one batch plan without buffering
+    // candidate 0, the fallback: one batch plan without buffering (or, at sizes where
+    // FFTW has none, e.g. large prime factors, its plan with buffering: may_allocate()
+    // then says so)
     plan_ = many(n, howmany, in, is, id, out, os, od, sign, flags | FFTW_NO_BUFFERING | keep);
+    if (!plan_) plan_ = many(n, howmany, in, is, id, out, os, od, sign, flags | keep);
     if (!plan_) return false;
     if (choose) {
       std::vector<std::unique_ptr<Pass>> candidates;
@@ -481,8 +486,100 @@ class Pass {
   std::string description_;
 };
 
+/// Transforms per block of a pass's split over a pool's shares when the transforms
+/// are adjacent in memory (columns of a row-major array): a cache line of them, so that
+/// no two shares write the same line.
+template <class T>
+constexpr std::size_t column_grain() noexcept {
+  return 64 / sizeof(std::complex<T>) > 0 ? 64 / sizeof(std::complex<T>) : 1;
+}
+
+/// A Pass split over the shares of a pool: share s does the transforms
+/// [t_s, t_{s+1}) (Pool::share_range of howmany in blocks of grain), each range its own
+/// Pass, planned (and its candidates timed) at its own place in the array. One share: one
+/// Pass, the plain pass. The split is fixed at planning; executing it with no pool runs
+/// the shares in turn on the caller, with the same plans (the same bits).
+template <class T>
+class SplitPass {
+  using C = std::complex<T>;
+
+ public:
+  /// Caller holds planner_mutex(). See Pass::plan; shares >= 1.
+  bool plan(int shares, std::size_t grain, int n, int howmany, C* in, int is, int id, C* out, int os, int od,
+            int sign, unsigned flags, bool choose, bool preserve) {
+    destroy();
+    shares_ = shares;
+    parts_.resize(static_cast<std::size_t>(shares));
+    in_at_.assign(static_cast<std::size_t>(shares), 0);
+    out_at_.assign(static_cast<std::size_t>(shares), 0);
+    description_.clear();
+    for (int s = 0; s < shares; ++s) {
+      std::size_t b, e;
+      Pool::share_range(static_cast<std::size_t>(howmany), grain, shares, s, b, e);
+      if (b == e) continue;
+      const auto t = static_cast<std::ptrdiff_t>(b);
+      auto part = std::make_unique<Pass<T>>();
+      if (!part->plan(n, static_cast<int>(e - b), in + t * id, is, id, out + t * od, os, od, sign, flags, choose,
+                      preserve))
+        return false;
+      in_at_[static_cast<std::size_t>(s)] = t * id, out_at_[static_cast<std::size_t>(s)] = t * od;
+      description_ += part->description();
+      parts_[static_cast<std::size_t>(s)] = std::move(part);
+    }
+    if (shares > 1) description_ = "(fwfs-shares-" + std::to_string(shares) + "\n" + description_ + ")\n";
+    return true;
+  }
+
+  int shares() const noexcept { return shares_; }
+
+  /// Runs the pass from in to out (times mul, see Pass::execute) on the pool's shares
+  /// (pool->shares() must be shares(); null: every share here, in turn).
+  void execute(const Pool* pool, const C* in, C* out, const C* mul = nullptr) const noexcept {
+    if (shares_ == 1 || !pool) {
+      for (int s = 0; s < shares_; ++s) execute_share(s, in, out, mul);
+      return;
+    }
+    Job job{this, in, out, mul};
+    pool->run(static_cast<std::size_t>(shares_), &Job::run, &job, 1);
+  }
+
+  /// Share s of the pass alone.
+  void execute_share(int s, const C* in, C* out, const C* mul) const noexcept {
+    const auto k = static_cast<std::size_t>(s);
+    if (const Pass<T>* p = parts_[k].get()) p->execute(in + in_at_[k], out + out_at_[k], mul ? mul + out_at_[k] : nullptr);
+  }
+
+  const std::string& description() const noexcept { return description_; }
+
+  /// Caller holds planner_mutex().
+  void destroy() noexcept {
+    for (auto& p : parts_)
+      if (p) p->destroy();
+    parts_.clear();
+  }
+
+ private:
+  struct Job {
+    const SplitPass* self;
+    const C* in;
+    C* out;
+    const C* mul;
+    static void run(void* c, std::size_t b, std::size_t e, int) {
+      const Job& j = *static_cast<const Job*>(c);
+      for (std::size_t s = b; s < e; ++s) j.self->execute_share(static_cast<int>(s), j.in, j.out, j.mul);
+    }
+  };
+
+  int shares_ = 1;
+  std::vector<std::unique_ptr<Pass<T>>> parts_;  // null for a share with no transforms
+  std::vector<std::ptrdiff_t> in_at_, out_at_;
+  std::string description_;
+};
+
 /// One 2-D transform of n0 x n1 (rows x columns), in -> out (in == out: in place):
-/// FFTW's 2-D plan, or a row pass then a column pass in place on out (Pass).
+/// FFTW's 2-D plan, or a row pass then a column pass in place on out (SplitPass). Split
+/// over shares > 1 (a pool's threads), it is always the two passes, each split: the rows
+/// into bands of rows, the columns into bands of columns, the pool's barrier between.
 template <class T>
 class Plan2 {
   using W = fftw<T>;
@@ -496,16 +593,21 @@ class Plan2 {
   ~Plan2() { destroy(); }
 
   /// Caller holds planner_mutex(). See Pass::plan for `choose` and `preserve`.
-  bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve) {
+  bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve, int shares = 1) {
     destroy();
     nn_ = static_cast<std::size_t>(n0) * n1;
     const bool in_place = in == out;
     const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
     auto* i = reinterpret_cast<WC*>(in);
     auto* o = reinterpret_cast<WC*>(out);
-    p2_ = W::plan_2d(n0, n1, i, o, sign, flags | FFTW_NO_BUFFERING | keep);
-    if (!p2_) return false;
-    if (choose) {
+    if (shares > 1) {
+      if (!plan_passes(rows_, cols_, shares, n0, n1, in, out, sign, flags, choose, preserve)) return false;
+      passes_ = true;
+    } else {
+      p2_ = W::plan_2d(n0, n1, i, o, sign, flags | FFTW_NO_BUFFERING | keep);
+      if (!p2_) return false;
+    }
+    if (choose && shares == 1) {
       // FFTW's unrestricted 2-D plan, when no solver of it allocates
       typename W::plan best2 = W::plan_2d(n0, n1, i, o, sign, flags | keep);
       if (best2) {
@@ -514,32 +616,34 @@ class Plan2 {
         if (may_allocate(d, sizeof(T))) W::destroy(best2), best2 = nullptr;
       }
       // a row pass, then a column pass in place, each the fastest of its candidates
-      auto rows = std::make_unique<Pass<T>>(), cols = std::make_unique<Pass<T>>();
-      const bool passes = rows->plan(n1, n0, in, 1, n1, out, 1, n1, sign, flags, true, preserve) &&
-                          cols->plan(n0, n1, out, n1, 1, out, n1, 1, sign, flags, true, false);
+      SplitPass<T> rows, cols;
+      const bool passes = plan_passes(rows, cols, 1, n0, n1, in, out, sign, flags, true, preserve);
       std::vector<std::function<void()>> runs{[&] { W::execute(p2_, i, o); }};
       if (best2) runs.push_back([&] { W::execute(best2, i, o); });
-      if (passes) runs.push_back([&] { rows->execute(in, out), cols->execute(out, out); });
+      if (passes) runs.push_back([&] { rows.execute(nullptr, in, out), cols.execute(nullptr, out, out); });
       const std::size_t nn = static_cast<std::size_t>(n0) * n1;
       const std::size_t k = fastest_of(runs, [&] { fill_pattern(in, nn); });
       if (k > 0) W::destroy(p2_), p2_ = nullptr;
       if (k == 1 && best2) {
         p2_ = std::exchange(best2, nullptr);
       } else if (k > 0) {
-        rows_ = std::move(rows), cols_ = std::move(cols);
+        std::swap(rows_, rows), std::swap(cols_, cols);
+        passes_ = true;
       }
       if (best2) W::destroy(best2);
+      rows.destroy(), cols.destroy();
     }
     description_.clear();
     if (p2_)
       describe<T>(p2_, description_);
     else
-      description_ = "(fwfs-row-column-passes\n" + rows_->description() + cols_->description() + ")\n";
+      description_ = "(fwfs-row-column-passes\n" + rows_.description() + cols_.description() + ")\n";
     return true;
   }
 
-  /// out = transform(in), times mul elementwise when given (see Pass::execute).
-  void execute(const C* in, C* out, const C* mul = nullptr) const noexcept {
+  /// out = transform(in), times mul elementwise when given (see Pass::execute); the
+  /// passes on the pool's shares when the plan was split (pool null: in turn here).
+  void execute(const C* in, C* out, const C* mul = nullptr, const Pool* pool = nullptr) const noexcept {
     if (p2_) {
       W::execute(p2_, const_cast<WC*>(reinterpret_cast<const WC*>(in)), reinterpret_cast<WC*>(out));
       if (mul) {
@@ -552,8 +656,8 @@ class Plan2 {
         }
       }
     } else {
-      rows_->execute(in, out);
-      cols_->execute(out, out, mul);
+      rows_.execute(pool, in, out);
+      cols_.execute(pool, out, out, mul);
     }
   }
 
@@ -562,12 +666,20 @@ class Plan2 {
   void destroy() noexcept {
     if (p2_) W::destroy(p2_);
     p2_ = nullptr;
-    rows_.reset(), cols_.reset();
+    rows_.destroy(), cols_.destroy();
+    passes_ = false;
   }
 
  private:
+  static bool plan_passes(SplitPass<T>& rows, SplitPass<T>& cols, int shares, int n0, int n1, C* in, C* out,
+                          int sign, unsigned flags, bool choose, bool preserve) {
+    return rows.plan(shares, 1, n1, n0, in, 1, n1, out, 1, n1, sign, flags, choose, preserve) &&
+           cols.plan(shares, column_grain<T>(), n0, n1, out, n1, 1, out, n1, 1, sign, flags, choose, false);
+  }
+
   typename W::plan p2_ = nullptr;
-  std::unique_ptr<Pass<T>> rows_, cols_;
+  SplitPass<T> rows_, cols_;
+  bool passes_ = false;
   std::size_t nn_ = 0;
   std::string description_;
 };
@@ -582,7 +694,9 @@ class Fft2 {
  public:
   using complex = std::complex<T>;
 
-  Fft2(int n0, int n1, const FftOptions& opt = {}) : n0_(n0), n1_(n1) {
+  /// pool: the threads the transforms are split over (its shares fix the plans' split;
+  /// it must outlive the Fft2); null: one thread.
+  Fft2(int n0, int n1, const FftOptions& opt = {}, const Pool* pool = nullptr) : n0_(n0), n1_(n1), pool_(pool) {
     if (n0 < 1 || n1 < 1) throw std::invalid_argument("Fft2: sizes must be >= 1");
     AlignedBuffer<complex> scratch(static_cast<std::size_t>(n0) * n1), scratch2(static_cast<std::size_t>(n0) * n1);
     complex* s = scratch.data();
@@ -593,9 +707,10 @@ class Fft2 {
     const unsigned flags = detail::begin_planning_locked<T>(opt);
     const bool choose = opt.planner != Planner::Estimate;
     // out of place, input preserved (FFTW's default for complex transforms)
-    if (!fwd_.plan(n0, n1, s, s, FFTW_FORWARD, flags, choose, false) ||
-        !bwd_.plan(n0, n1, s, s, FFTW_BACKWARD, flags, choose, false) ||
-        !fwd_oop_.plan(n0, n1, s, s2, FFTW_FORWARD, flags, choose, true)) {
+    const int shares = pool ? pool->shares() : 1;
+    if (!fwd_.plan(n0, n1, s, s, FFTW_FORWARD, flags, choose, false, shares) ||
+        !bwd_.plan(n0, n1, s, s, FFTW_BACKWARD, flags, choose, false, shares) ||
+        !fwd_oop_.plan(n0, n1, s, s2, FFTW_FORWARD, flags, choose, true, shares)) {
       destroy_locked();
       throw std::runtime_error("Fft2: FFTW could not make a plan");
     }
@@ -630,16 +745,18 @@ class Fft2 {
   /// forward_times: data = mul . F(data), `mul` (rows() * cols(), an AlignedBuffer): the product is
   /// taken in the last pass's copy out of its stack buffer when the plan is made of
   /// stack-buffered passes, else in a pass after the transform.
-  void forward(complex* data) const noexcept { fwd_.execute(data, data); }
-  void forward_times(complex* data, const complex* mul) const noexcept { fwd_.execute(data, data, mul); }
+  void forward(complex* data) const noexcept { fwd_.execute(data, data, nullptr, pool_); }
+  void forward_times(complex* data, const complex* mul) const noexcept { fwd_.execute(data, data, mul, pool_); }
   /// Backward unnormalised DFT (no 1/N^2), in place.
-  void backward(complex* data) const noexcept { bwd_.execute(data, data); }
+  void backward(complex* data) const noexcept { bwd_.execute(data, data, nullptr, pool_); }
   /// Forward unnormalised DFT from `in` (left unchanged) to `out`, both AlignedBuffers.
-  void forward(const complex* in, complex* out) const noexcept { fwd_oop_.execute(in, out); }
+  void forward(const complex* in, complex* out) const noexcept { fwd_oop_.execute(in, out, nullptr, pool_); }
   /// out = mul . F(in), `in` left unchanged (see forward_times(data, mul)).
   void forward_times(const complex* in, complex* out, const complex* mul) const noexcept {
-    fwd_oop_.execute(in, out, mul);
+    fwd_oop_.execute(in, out, mul, pool_);
   }
+  /// The pool the transforms run on (null: the calling thread).
+  const Pool* pool() const noexcept { return pool_; }
 
  private:
   void destroy_locked() noexcept {
@@ -648,6 +765,7 @@ class Fft2 {
     fwd_oop_.destroy();
   }
   int n0_, n1_;
+  const Pool* pool_;
   std::string description_;
   detail::Plan2<T> fwd_, bwd_, fwd_oop_;
 };
@@ -663,8 +781,9 @@ class PrunedFft2 {
  public:
   using complex = std::complex<T>;
 
-  PrunedFft2(int n, int r0, int r1, int c0, int c1, const FftOptions& opt = {})
-      : n_(n), r0_(r0), r1_(r1), c0_(c0), c1_(c1) {
+  /// pool: as Fft2's (the passes split over its shares).
+  PrunedFft2(int n, int r0, int r1, int c0, int c1, const FftOptions& opt = {}, const Pool* pool = nullptr)
+      : n_(n), r0_(r0), r1_(r1), c0_(c0), c1_(c1), pool_(pool) {
     if (n < 1 || r0 < 0 || r1 > n || r0 >= r1 || c0 < 0 || c1 > n || c0 >= c1)
       throw std::invalid_argument("PrunedFft2: the box must lie inside the grid");
     const std::size_t nn = static_cast<std::size_t>(n) * n;
@@ -677,10 +796,12 @@ class PrunedFft2 {
     const std::size_t row0 = static_cast<std::size_t>(r0) * n;
     // forward: columns c0..c1 along y, out of place (input preserved), then all rows in place
     // backward: all columns in place, then rows r0..r1 in place
-    if (!cols_fwd_.plan(n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) ||
-        !rows_fwd_.plan(n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags, choose, false) ||
-        !cols_bwd_.plan(n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, false) ||
-        !rows_bwd_.plan(n, r1 - r0, y + row0, 1, n, y + row0, 1, n, FFTW_BACKWARD, flags, choose, false)) {
+    const int S = pool ? pool->shares() : 1;
+    const std::size_t cg = detail::column_grain<T>();
+    if (!cols_fwd_.plan(S, cg, n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) ||
+        !rows_fwd_.plan(S, 1, n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags, choose, false) ||
+        !cols_bwd_.plan(S, cg, n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, false) ||
+        !rows_bwd_.plan(S, 1, n, r1 - r0, y + row0, 1, n, y + row0, 1, n, FFTW_BACKWARD, flags, choose, false)) {
       destroy_locked();
       throw std::runtime_error("PrunedFft2: FFTW could not make a plan");
     }
@@ -701,29 +822,51 @@ class PrunedFft2 {
   /// an AlignedBuffer), out = mul . F(in), the product taken in the row pass's copy out
   /// of its stack buffer when the pass is stack-buffered (no pass of its own).
   void forward(const complex* in, complex* out, const complex* mul = nullptr) const noexcept {
-    cols_fwd_.execute(in + c0_, out + c0_);
-    for (int r = 0; r < n_; ++r) {  // the columns outside the box transform to zero
-      complex* row = out + static_cast<std::size_t>(r) * n_;
-      std::fill(row, row + c0_, complex(0));
-      std::fill(row + c1_, row + n_, complex(0));
-    }
-    rows_fwd_.execute(out, out, mul);
+    cols_fwd_.execute(pool_, in + c0_, out + c0_);
+    // each share zeroes its own rows outside the box's columns (they transform to zero),
+    // then transforms them
+    RowsJob job{this, out, mul};
+    if (rows_fwd_.shares() == 1 || !pool_)
+      for (int s = 0; s < rows_fwd_.shares(); ++s) RowsJob::run(&job, s, s + 1, 0);
+    else
+      pool_->run(static_cast<std::size_t>(rows_fwd_.shares()), &RowsJob::run, &job, 1);
   }
 
   /// data = F^-1(data) (unnormalised), in place, right on the box's rows only.
   void backward_rows(complex* data) const noexcept {
-    cols_bwd_.execute(data, data);
+    cols_bwd_.execute(pool_, data, data);
     complex* rows = data + static_cast<std::size_t>(r0_) * n_;
-    rows_bwd_.execute(rows, rows);
+    rows_bwd_.execute(pool_, rows, rows);
   }
 
  private:
   void destroy_locked() noexcept {
     for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) p->destroy();
   }
+  struct RowsJob {
+    const PrunedFft2* self;
+    complex* out;
+    const complex* mul;
+    static void run(void* c, std::size_t b, std::size_t e, int) {
+      const RowsJob& j = *static_cast<const RowsJob*>(c);
+      const PrunedFft2& f = *j.self;
+      for (std::size_t s = b; s < e; ++s) {
+        std::size_t r0, r1;  // the rows of share s: rows_fwd_'s split (n rows, grain 1)
+        Pool::share_range(static_cast<std::size_t>(f.n_), 1, f.rows_fwd_.shares(), static_cast<int>(s), r0, r1);
+        for (std::size_t r = r0; r < r1; ++r) {
+          complex* row = j.out + r * static_cast<std::size_t>(f.n_);
+          std::fill(row, row + f.c0_, complex(0));
+          std::fill(row + f.c1_, row + f.n_, complex(0));
+        }
+        f.rows_fwd_.execute_share(static_cast<int>(s), j.out, j.out, j.mul);
+      }
+    }
+  };
+
   int n_, r0_, r1_, c0_, c1_;
+  const Pool* pool_;
   std::string description_;
-  detail::Pass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
+  detail::SplitPass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
 };
 
 /// FFTW's own best in-place 2-D plan of n x n for the planning effort, with no flag

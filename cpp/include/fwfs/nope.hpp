@@ -118,6 +118,18 @@ template <class M, class = void>
 struct has_grid_fft : std::false_type {};
 template <class M>
 struct has_grid_fft<M, std::void_t<decltype(std::declval<const M&>().fft())>> : std::true_type {};
+/// Does the model carry a pool its work is split over (NOPE's own passes then use it)?
+template <class M, class = void>
+struct has_pool : std::false_type {};
+template <class M>
+struct has_pool<M, std::void_t<decltype(std::declval<const M&>().pool())>> : std::true_type {};
+template <class M>
+const Pool* pool_of(const M& m) noexcept {
+  if constexpr (has_pool<M>::value)
+    return m.pool();
+  else
+    return nullptr;
+}
 }  // namespace detail
 
 template <class Model>
@@ -139,7 +151,9 @@ class Nope {
         warm_(nx_),
         r_(nd_),
         dg_(nd_),
-        residuals_(static_cast<std::size_t>(std::clamp(opt_.iterations, 0, kMaxNopeIterations)), 0.0) {
+        residuals_(static_cast<std::size_t>(std::clamp(opt_.iterations, 0, kMaxNopeIterations)), 0.0),
+        pool_(detail::pool_of(model)),
+        partials_(detail::sum_blocks(model.support().size())) {
     if (opt_.iterations < 1 || opt_.iterations > kMaxNopeIterations)
       throw std::invalid_argument("iterations: must be in [1, " + std::to_string(kMaxNopeIterations) + "], got " +
                                   std::to_string(opt_.iterations));
@@ -213,10 +227,12 @@ class Nope {
     for (int k = 0; k < opt_.iterations; ++k) {
       const T beta = static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0));
       T *phi = phi_.data(), *prev = prev_.data(), *psi = psi_.data(), *g = g_.data();
-      for (std::size_t j = 0; j < ns; ++j) {
-        const auto i = sup[j];
-        psi[i] = phi[i] + beta * (phi[i] - prev[i]);
-      }
+      detail::parallel_for(pool_, ns, detail::kSumBlock, [&](std::size_t j0, std::size_t j1, int) {
+        for (std::size_t j = j0; j < j1; ++j) {
+          const auto i = sup[j];
+          psi[i] = phi[i] + beta * (phi[i] - prev[i]);
+        }
+      });
       model_.set_point(psi);
       residuals_[k] = std::sqrt(model_.residual(frame, r_.data()));  // r_ = W (s - F(psi))
       rep.residuals = k + 1;
@@ -230,7 +246,10 @@ class Nope {
         if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
       double omega = opt_.fixed_step;
       if (opt_.step == StepRule::SteepestDescent) {
-        const double num = detail::lane_sum(0, ns, [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
+        // ||g||^2 in blocks (reduce.hpp: the same bits with any pool)
+        const double num = detail::parallel_blocked_sum(
+            pool_, ns, partials_.data(), [](std::size_t, std::size_t) {},
+            [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
         const double den = model_.derivative(g, dg_.data());  // ||F'(psi) g||_W^2
         if (!std::isfinite(num) || !std::isfinite(den)) {
           rep.status = NopeStatus::NonFiniteStep;
@@ -245,12 +264,15 @@ class Nope {
       // x_{k+1} = psi + omega g, written over x_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
       // sum of (v - v): 0 while every v is finite, NaN otherwise
-      const double bad = detail::lane_sum(0, ns, [&](std::size_t j) {
-        const auto i = sup[j];
-        const T v = psi[i] + om * g[i];
-        prev[i] = v;
-        return v - v;
-      });
+      const double bad = detail::parallel_blocked_sum(
+          pool_, ns, partials_.data(),
+          [&](std::size_t j0, std::size_t j1) {
+            for (std::size_t j = j0; j < j1; ++j) prev[sup[j]] = psi[sup[j]] + om * g[sup[j]];
+          },
+          [&](std::size_t j) {
+            const T v = prev[sup[j]];
+            return v - v;
+          });
       if (!std::isfinite(om) || bad != 0.0) {
         // only x_{k-1} was overwritten: the call ends with x_k, intact
         rep.status = NopeStatus::NonFiniteStep;
@@ -296,6 +318,8 @@ class Nope {
   AlignedBuffer<T> phi_, prev_, psi_, g_, warm_, r_, dg_;
   std::vector<double> residuals_;
   bool has_warm_ = false;
+  const Pool* pool_;                 // the model's pool (null: none)
+  AlignedBuffer<double> partials_;   // block sums over the support (reduce.hpp)
   AlignedBuffer<Complex> band_work_;
   std::vector<AlignedBuffer<T>> band_filters_;
 };

@@ -53,6 +53,7 @@
 #include "mvm.hpp"
 #include "nope.hpp"
 #include "pcured.hpp"
+#include "pool.hpp"
 #include "sensor.hpp"
 #include "telemetry.hpp"
 
@@ -115,6 +116,8 @@ struct PipelineOptions {
   double lock_factor = 0.0;      ///< loss of lock: the reconstruction's rms above lock_factor x its running level; 0 = off
   int lock_frames = 5;           ///< ... for this many accepted frames in a row [frames]
   int lock_memory = 100;         ///< the running level's averaging length, and the frames before detection starts [frames]
+  int threads = 1;               ///< threads one frame is split over (fwfs/pool.hpp): the loop's and threads - 1 spinning workers
+  std::vector<int> pin;          ///< the workers' CPUs (threads - 1 values), or empty: not pinned
 };
 
 /// Everything a pipeline is built from: what a calibration file holds.
@@ -150,7 +153,8 @@ class PipelineStages {
         nn_(static_cast<std::size_t>(cal.n) * cal.n),
         pupil_(cal.pupil.begin(), cal.pupil.end()),
         weights_(pixel_weights(cal)),
-        sensor_(cal.n, pupil_.data(), cal.masks, weights_.empty() ? nullptr : weights_.data(), cal.fft),
+        pool_(opt_.threads > 1 ? std::make_unique<Pool>(opt_.threads, opt_.pin) : nullptr),
+        sensor_(cal.n, pupil_.data(), cal.masks, weights_.empty() ? nullptr : weights_.data(), cal.fft, pool_.get()),
         dm_(cal.subapertures, cal.n, pupil_.data(), cal.mirror),
         pre_(nn_),
         scaled_(nn_),
@@ -225,6 +229,9 @@ class PipelineStages {
   const PipelineOptions& options() const noexcept { return opt_; }
   const Sensor<T>& sensor() const noexcept { return sensor_; }
   const FriedDM<T>& mirror() const noexcept { return dm_; }
+  /// The pool a frame's transforms and pointwise passes are split over (null with
+  /// threads = 1).
+  Pool* pool() const noexcept { return pool_.get(); }
   /// True when an FFT plan of the model may allocate at execution (pick another N).
   bool fft_may_allocate() const { return sensor_.fft_may_allocate(); }
 
@@ -272,7 +279,9 @@ class PipelineStages {
     // NOPE from the seed's mirror phase, on the frame scaled to the model's flux
     dm_.phase(c0_.data(), phi0_.data());
     const T scale = static_cast<T>(model_flux_ / good_flux_);
-    for (std::size_t i = 0; i < nn_; ++i) scaled_[i] = pre_[i] * scale;
+    detail::parallel_for(pool_.get(), nn_, detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
+      for (std::size_t i = b; i < e; ++i) scaled_[i] = pre_[i] * scale;
+    });
     const NopeReport r = nope_->reconstruct(scaled_.data(), phi0_.data(), phi_.data());
     rec.nope_iterations = r.iterations;
     rec.residual_first = r.residuals > 0 ? r.residual_norms[0] : 0.0;
@@ -325,6 +334,12 @@ class PipelineStages {
       throw std::invalid_argument("lock_factor: must be 0 (off) or a finite factor > 1");
     if (o.lock_frames < 1) throw std::invalid_argument("lock_frames: must be >= 1");
     if (o.lock_memory < 1) throw std::invalid_argument("lock_memory: must be >= 1");
+    if (o.threads < 1 || o.threads > kMaxPoolThreads)
+      throw std::invalid_argument("threads: must be in [1, " + std::to_string(kMaxPoolThreads) + "], got " +
+                                  std::to_string(o.threads));
+    if (!o.pin.empty() && o.pin.size() != static_cast<std::size_t>(o.threads - 1))
+      throw std::invalid_argument("pin: expected threads - 1 = " + std::to_string(o.threads - 1) +
+                                  " CPU numbers (one per worker) or none, got " + std::to_string(o.pin.size()));
     return o;
   }
 
@@ -363,6 +378,7 @@ class PipelineStages {
   int n_;
   std::size_t nn_;
   std::vector<T> pupil_, weights_;
+  std::unique_ptr<Pool> pool_;  // before the sensor: it outlives the plans that use it
   Sensor<T> sensor_;
   FriedDM<T> dm_;
   std::unique_ptr<ImageGeometry<T>> geometry_;

@@ -15,6 +15,8 @@
 
 #include <cstddef>
 
+#include "pool.hpp"
+
 namespace fwfs::detail {
 
 /// Independent partial sums of lane_sum.
@@ -55,6 +57,28 @@ inline double blocked_sum(std::size_t n, Write&& write, Term&& term) noexcept {
     write(b0, b1);
     total += double(lane_sum<Acc>(b0, b1, term));
   }
+  return total;
+}
+
+/// Block partial sums a parallel_blocked_sum over n elements needs.
+constexpr std::size_t sum_blocks(std::size_t n) noexcept { return (n + kSumBlock - 1) / kSumBlock; }
+
+/// blocked_sum over the pool's shares: each share does whole blocks of kSumBlock (the
+/// split's grain), writing block k's sum into partials[k] (sum_blocks(n) doubles); the
+/// caller adds them in block order. The same blocks, summed in the same order, as
+/// blocked_sum: the result is bitwise that of blocked_sum, with any pool or none.
+template <class Acc = double, class Write, class Term>
+inline double parallel_blocked_sum(const Pool* pool, std::size_t n, double* partials, Write&& write,
+                                   Term&& term) noexcept {
+  parallel_for(pool, n, kSumBlock, [&](std::size_t begin, std::size_t end, int) {
+    for (std::size_t b0 = begin; b0 < end; b0 += kSumBlock) {
+      const std::size_t b1 = b0 + kSumBlock < end ? b0 + kSumBlock : end;
+      write(b0, b1);
+      partials[b0 / kSumBlock] = double(lane_sum<Acc>(b0, b1, term));
+    }
+  });
+  double total = 0;
+  for (std::size_t k = 0, blocks = sum_blocks(n); k < blocks; ++k) total += partials[k];
   return total;
 }
 

@@ -63,16 +63,20 @@ inline void conj_product(std::complex<T>* acc, const std::complex<T>* m, const s
 
 /// out (+)= w Re(conj(a) b); with `norm`, returns sum W out^2 (W = pw, 1 when null).
 /// out is only read when accumulating (it may hold anything, NaN included, otherwise).
+/// Split over the pool's shares (null: here); `partials`: sum_blocks(n) doubles, the
+/// norm's block sums (reduce.hpp: the same bits with any pool).
 template <class T>
 inline double real_conj_product(T* out, const std::complex<T>* a, const std::complex<T>* b, T w, bool accumulate,
-                                bool norm, const T* pw, std::size_t n) noexcept {
+                                bool norm, const T* pw, std::size_t n, const Pool* pool, double* partials) noexcept {
   const T* x = reinterpret_cast<const T*>(a);
   const T* y = reinterpret_cast<const T*>(b);
   if (!norm) {
-    if (accumulate)
-      for (std::size_t i = 0; i < n; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
-    else
-      for (std::size_t i = 0; i < n; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    parallel_for(pool, n, kSumBlock, [&](std::size_t i0, std::size_t i1, int) {
+      if (accumulate)
+        for (std::size_t i = i0; i < i1; ++i) out[i] += w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+      else
+        for (std::size_t i = i0; i < i1; ++i) out[i] = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    });
     return 0.0;
   }
   // the product and the weighted square sum, block by block (reduce.hpp)
@@ -84,8 +88,8 @@ inline double real_conj_product(T* out, const std::complex<T>* a, const std::com
   };
   // the squares and the block sums in T, as before the partial sums: in float32 a
   // derivative too large for the precision overflows to inf, and NOPE's step guard stops
-  if (pw) return blocked_sum<T>(n, write, [&](std::size_t i) { return pw[i] * out[i] * out[i]; });
-  return blocked_sum<T>(n, write, [&](std::size_t i) { return out[i] * out[i]; });
+  if (pw) return parallel_blocked_sum<T>(pool, n, partials, write, [&](std::size_t i) { return pw[i] * out[i] * out[i]; });
+  return parallel_blocked_sum<T>(pool, n, partials, write, [&](std::size_t i) { return out[i] * out[i]; });
 }
 
 }  // namespace detail
@@ -97,12 +101,16 @@ class Sensor {
   using Complex = std::complex<T>;
 
   /// n: grid size; pupil: n*n real amplitude chi (row-major); masks: sampled channels in
-  /// FFT order (fwfs::sample); pixel_weights: n*n weights W >= 0 or nullptr.
+  /// FFT order (fwfs::sample); pixel_weights: n*n weights W >= 0 or nullptr; pool: the
+  /// threads every transform and pointwise pass is split over (it must outlive the
+  /// sensor; null: the calling thread alone).
   Sensor(int n, const T* pupil, const MaskSet& masks, const T* pixel_weights = nullptr,
-         const FftOptions& fft = {})
+         const FftOptions& fft = {}, const Pool* pool = nullptr)
       : n_(check_n(n)),
         nn_(static_cast<std::size_t>(n) * n),
-        fft_(n, n, fft),
+        pool_(pool),
+        partials_(detail::sum_blocks(nn_)),
+        fft_(n, n, fft, pool),
         pupil_(nn_),
         spectrum_(nn_),
         work_(nn_),
@@ -134,7 +142,7 @@ class Sensor {
         const int y = static_cast<int>(i / n), x = static_cast<int>(i % n);
         r0 = std::min(r0, y), r1 = std::max(r1, y + 1), c0 = std::min(c0, x), c1 = std::max(c1, x + 1);
       }
-      pruned_ = std::make_unique<PrunedFft2<T>>(n, r0, r1, c0, c1, fft);
+      pruned_ = std::make_unique<PrunedFft2<T>>(n, r0, r1, c0, c1, fft, pool);
     }
     if (pixel_weights) {
       weights_px_ = AlignedBuffer<T>(nn_);
@@ -170,6 +178,8 @@ class Sensor {
   const T* pixel_weights() const noexcept { return weights_px_.data(); }
   /// The full-grid FFT plans (also usable by a solver on this sensor's grid).
   const Fft2<T>& fft() const noexcept { return fft_; }
+  /// The pool the sensor's work is split over (null: none).
+  const Pool* pool() const noexcept { return pool_; }
   /// FFTW's description of every plan of the sensor.
   std::string fft_description() const { return fft_.description() + (pruned_ ? pruned_->description() : ""); }
   /// True when one of the sensor's plans may allocate at execution (Fft2::may_allocate).
@@ -180,16 +190,18 @@ class Sensor {
   void set_phase(const T* phi) noexcept {
     // gather the pupil's phases, take cos and sin with Eigen's vectorised kernels; u is
     // kept on the support only, and scattered into the zeroed spectrum buffer
-    const auto ns = static_cast<Eigen::Index>(support_.size());
-    for (Eigen::Index j = 0; j < ns; ++j) support_phase_[j] = phi[support_[j]];
-    support_cos_ = support_phase_.cos();
-    support_sin_ = support_phase_.sin();
-    for (Eigen::Index j = 0; j < ns; ++j) {
-      const auto i = support_[j];
-      const T a = pupil_[i];
-      u_[j] = Complex(a * support_cos_[j], -a * support_sin_[j]);
-      on_pupil_[i] = u_[j];
-    }
+    detail::parallel_for(pool_, support_.size(), kGrain, [&](std::size_t j0, std::size_t j1, int) {
+      const auto b = static_cast<Eigen::Index>(j0), len = static_cast<Eigen::Index>(j1 - j0);
+      for (Eigen::Index j = b; j < b + len; ++j) support_phase_[j] = phi[support_[j]];
+      support_cos_.segment(b, len) = support_phase_.segment(b, len).cos();
+      support_sin_.segment(b, len) = support_phase_.segment(b, len).sin();
+      for (Eigen::Index j = b; j < b + len; ++j) {
+        const auto i = support_[j];
+        const T a = pupil_[i];
+        u_[j] = Complex(a * support_cos_[j], -a * support_sin_[j]);
+        on_pupil_[i] = u_[j];
+      }
+    });
     if (masks_.size() == 1) {  // A = F^-1(M . F(u)): the product fused into the forward transform
       forward_on_pupil(fields_[0].data(), masks_[0].data());
       fft_.backward(fields_[0].data());
@@ -197,7 +209,9 @@ class Sensor {
     }
     forward_on_pupil(spectrum_.data());
     for (std::size_t c = 0; c < masks_.size(); ++c) {
-      cmap(fields_[c]) = cmap(masks_[c]) * cmap(spectrum_);
+      detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+        segment(fields_[c], b, e) = segment(masks_[c], b, e) * segment(spectrum_, b, e);
+      });
       fft_.backward(fields_[c].data());
     }
   }
@@ -220,20 +234,23 @@ class Sensor {
       const T wc = channel_weights_[c];
       const T* base = c == 0 ? frame : rw;
       if (c + 1 < nc) {
-        for (std::size_t i = 0; i < nn_; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+        detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+          for (std::size_t i = b; i < e; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+        });
       } else {  // the last channel's pass, with the norm, block by block (reduce.hpp)
         auto write = [&](std::size_t b0, std::size_t b1) {
           for (std::size_t i = b0; i < b1; ++i) rw[i] = base[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
         };
         if (w)  // r into rw, the block's sum of (W r) r, then rw = W r
-          rr = detail::blocked_sum(nn_, write, [&](std::size_t i) {
+          rr = detail::parallel_blocked_sum(pool_, nn_, partials_.data(), write, [&](std::size_t i) {
             const T wr = w[i] * rw[i];
             const double term = double(wr) * rw[i];
             rw[i] = wr;  // rw[i] is read by this term alone: weighting it here is safe
             return term;
           });
         else
-          rr = detail::blocked_sum(nn_, write, [&](std::size_t i) { return double(rw[i]) * rw[i]; });
+          rr = detail::parallel_blocked_sum(pool_, nn_, partials_.data(), write,
+                                            [&](std::size_t i) { return double(rw[i]) * rw[i]; });
       }
     }
     return rr;
@@ -243,10 +260,12 @@ class Sensor {
   /// pixels of h are read. Returns ||I'(phi) h||_W^2.
   double derivative(const T* h, T* out) noexcept {
     // acc = F(-i h u); -i (a + i b) = b - i a; off the pupil on_pupil_ is always 0
-    for (std::size_t j = 0; j < support_.size(); ++j) {
-      const auto i = support_[j];
-      on_pupil_[i] = Complex(h[i] * u_[j].imag(), -h[i] * u_[j].real());
-    }
+    detail::parallel_for(pool_, support_.size(), kGrain, [&](std::size_t j0, std::size_t j1, int) {
+      for (std::size_t j = j0; j < j1; ++j) {
+        const auto i = support_[j];
+        on_pupil_[i] = Complex(h[i] * u_[j].imag(), -h[i] * u_[j].real());
+      }
+    });
     const std::size_t nc = masks_.size();
     if (nc == 1)  // the mask product fused into the forward transform
       forward_on_pupil(work_.data(), masks_[0].data());
@@ -254,11 +273,14 @@ class Sensor {
       forward_on_pupil(acc_.data());
     double norm2 = 0;
     for (std::size_t c = 0; c < nc; ++c) {
-      if (nc > 1) cmap(work_) = cmap(masks_[c]) * cmap(acc_);
+      if (nc > 1)
+        detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+          segment(work_, b, e) = segment(masks_[c], b, e) * segment(acc_, b, e);
+        });
       fft_.backward(work_.data());
       // the last channel's pass also accumulates ||I'h||_W^2
       norm2 = detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0,
-                                        c + 1 == nc, weights_px_.data(), nn_);
+                                        c + 1 == nc, weights_px_.data(), nn_, pool_, partials_.data());
     }
     return norm2;
   }
@@ -266,7 +288,9 @@ class Sensor {
   /// I'(phi)^* r at the current phase into out (n*n, zero off the pupil); out may alias r.
   void adjoint(const T* r, T* out) noexcept {
     adjoint_impl(r, has_pixel_weights());
-    for (std::size_t i = 0; i < nn_; ++i) out[i] = T(0);  // off the pupil
+    detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+      std::fill(out + b, out + e, T(0));  // off the pupil
+    });
     scatter_adjoint(out);
   }
 
@@ -310,28 +334,46 @@ class Sensor {
   }
   Eigen::Map<RArr> rmap(T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
   Eigen::Map<const RArr> rmap(const T* p) const noexcept { return {p, static_cast<Eigen::Index>(nn_)}; }
+  // elements [b, e) of a buffer, for a share's part of a pointwise pass
+  static Eigen::Map<CArr> segment(AlignedBuffer<Complex>& x, std::size_t b, std::size_t e) noexcept {
+    return {x.data() + b, static_cast<Eigen::Index>(e - b)};
+  }
+  static Eigen::Map<const CArr> segment(const AlignedBuffer<Complex>& x, std::size_t b, std::size_t e) noexcept {
+    return {x.data() + b, static_cast<Eigen::Index>(e - b)};
+  }
+  static Eigen::Map<const RArr> segment(const T* x, std::size_t b, std::size_t e) noexcept {
+    return {x + b, static_cast<Eigen::Index>(e - b)};
+  }
+  // elements per block of the split pointwise passes (shares take whole blocks: the
+  // norms' block sums of reduce.hpp, and no cache line written by two shares)
+  static constexpr std::size_t kGrain = detail::kSumBlock;
 
   // acc = sum_c w_c conj(M_c) F(A_c . (W) r), then acc = F^-1(acc)
   // (the result is left in adjoint_out_: acc_, or work_ with one channel)
   void adjoint_impl(const T* r, bool apply_weights) noexcept {
-    auto rv = rmap(r);
+    // work = A_c . (W) r, split over the pool
+    auto weighted = [&](std::size_t c) {
+      detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+        if (apply_weights)
+          segment(work_, b, e) = segment(fields_[c], b, e) * (segment(r, b, e) * segment(weights_px_.data(), b, e));
+        else
+          segment(work_, b, e) = segment(fields_[c], b, e) * segment(r, b, e);
+      });
+    };
     if (masks_.size() == 1) {  // the product with w conj(M) fused into the forward transform
-      if (apply_weights)
-        cmap(work_) = cmap(fields_[0]) * (rv * rmap(weights_px_.data()));
-      else
-        cmap(work_) = cmap(fields_[0]) * rv;
+      weighted(0);
       fft_.forward_times(work_.data(), adjoint_mask_.data());
       adjoint_out_ = work_.data();
     } else {
       adjoint_out_ = acc_.data();
     }
     for (std::size_t c = 0; masks_.size() > 1 && c < masks_.size(); ++c) {
-      if (apply_weights)
-        cmap(work_) = cmap(fields_[c]) * (rv * rmap(weights_px_.data()));
-      else
-        cmap(work_) = cmap(fields_[c]) * rv;
+      weighted(c);
       fft_.forward(work_.data());
-      detail::conj_product(acc_.data(), masks_[c].data(), work_.data(), channel_weights_[c], c > 0, nn_);
+      detail::parallel_for(pool_, nn_, kGrain, [&](std::size_t b, std::size_t e, int) {
+        detail::conj_product(acc_.data() + b, masks_[c].data() + b, work_.data() + b, channel_weights_[c], c > 0,
+                             e - b);
+      });
     }
     if (pruned_)
       pruned_->backward_rows(adjoint_out_);  // only the pupil's rows are read afterwards
@@ -352,11 +394,13 @@ class Sensor {
   // out = 2 Re(i conj(u) z) = -2 Im(conj(u) z) on the pupil, z = adjoint_impl's result
   void scatter_adjoint(T* out) const noexcept {
     const Complex* acc = adjoint_out_;
-    for (std::size_t j = 0; j < support_.size(); ++j) {
-      const auto i = support_[j];
-      const Complex z = acc[i], u = u_[j];
-      out[i] = T(-2) * (u.real() * z.imag() - u.imag() * z.real());
-    }
+    detail::parallel_for(pool_, support_.size(), kGrain, [&](std::size_t j0, std::size_t j1, int) {
+      for (std::size_t j = j0; j < j1; ++j) {
+        const auto i = support_[j];
+        const Complex z = acc[i], u = u_[j];
+        out[i] = T(-2) * (u.real() * z.imag() - u.imag() * z.real());
+      }
+    });
   }
 
   static int check_n(int n) {
@@ -366,6 +410,8 @@ class Sensor {
 
   int n_;
   std::size_t nn_;
+  const Pool* pool_;
+  mutable AlignedBuffer<double> partials_;  // the norms' block sums (reduce.hpp)
   Fft2<T> fft_;
   AlignedBuffer<T> pupil_;
   AlignedBuffer<T> weights_px_;
