@@ -19,16 +19,23 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
   actuator at 16, 32 and 74 subapertures (target: flat, O(n_a));
 * the ELT pipeline frame (``fwfs_rt.Pipeline``, float32: PCuReD seed, 3 NOPE iterations,
   the commands fit and the integrator, N = 160, 74 x 74) against eighteen best-plan
-  transforms (target <= 1.25).
+  transforms (target <= 1.25);
+* the same frame split over 2 threads (``Pipeline(threads=2)``: fwfs/pool.hpp, a worker
+  spinning between frames) against the 1-thread frame, timed interleaved with it
+  (target: 1 thread / 2 threads >= 1.6), and the per-stage medians of both (the
+  pipeline's records: NOPE is split over the threads, the seed and the fit are not).
+  ``--pin A B`` pins the loop thread to CPU A and the worker to CPU B. The speedup needs
+  two idle cores: on a loaded machine the worker's share waits for a core.
 
 Run::
 
-    .venv/bin/python bench/bench_latency.py [--calls 400] [--rounds 3] [--quick]
+    .venv/bin/python bench/bench_latency.py [--calls 400] [--rounds 3] [--quick] [--pin A B]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
@@ -67,7 +74,11 @@ def main(argv=None) -> int:
     ap.add_argument("--calls", type=int, default=400, help="calls per timed row")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (the spread is between them)")
     ap.add_argument("--quick", action="store_true", help="40 calls, 2 rounds, PCuReD at 16 and 74 only")
+    ap.add_argument("--pin", type=int, nargs=2, metavar=("LOOP", "WORKER"),
+                    help="pin this (the loop) thread to CPU LOOP and the 2-thread pipeline's worker to WORKER")
     args = ap.parse_args(argv)
+    if args.pin:
+        os.sched_setaffinity(0, {args.pin[0]})
     calls, rounds = (40, 2) if args.quick else (args.calls, args.rounds)
     rng = np.random.default_rng(0)
 
@@ -85,6 +96,9 @@ def main(argv=None) -> int:
     frame = np.ascontiguousarray(sensor.intensity(0.1 * rng.normal(size=(N, N)) * pupil), np.float32)
     nope1, nope3 = fwfs_rt.Nope(sensor, iterations=1), fwfs_rt.Nope(sensor, iterations=3)
     pipe = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=3, dtype="float32")
+    pipe2 = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=3, dtype="float32", threads=2,
+                             pin=args.pin[1:] if args.pin else None)
+    stage_names = fwfs_rt.pipeline.STAGES
 
     rows: dict[str, list[float]] = {}
 
@@ -116,26 +130,43 @@ def main(argv=None) -> int:
         for n in pc_sizes:
             add(f"PCuReD {n}x{n} per actuator [ns]", t[n][0] * 1e3 / pcs[n][1].actuators)
         add_ratio("PCuReD 74x74 / 1 best-plan 160^2 transform", t[74], t["one"])
-        pipe.reset()
-        t = race({"pipe": lambda c: pipe.time_calls(frame, c),
+        pipe.reset(), pipe2.reset()
+        stages = {1: [], 2: []}
+
+        def frames(p, c, key):
+            rec = p._core.time_frames(np.repeat(frame[None], c, axis=0))   # wall, then the record's stages
+            stages[key].append(rec[:, 1:])
+            return rec[:, 0]
+
+        t = race({"pipe": lambda c: frames(pipe, c, 1),
+                  "pipe2": lambda c: frames(pipe2, c, 2),
                   "eighteen": lambda c: best160.time_calls(c, 9, 9)}, calls)
-        pipe.reset()
+        pipe.reset(), pipe2.reset()
         add_ratio("ELT pipeline frame / 18 best-plan transforms", t["pipe"], t["eighteen"])
         add("ELT pipeline frame [us] (this machine)", t["pipe"][0])
         add("18 best-plan transforms [us] (this machine)", t["eighteen"][0])
+        add_ratio("ELT pipeline frame, 1 thread / 2 threads (speedup)", t["pipe"], t["pipe2"])
+        add_ratio("ELT pipeline frame, 2 threads / 18 best-plan transforms", t["pipe2"], t["eighteen"])
+        med = {k: np.median(np.concatenate(v), axis=0) / 1e3 for k, v in stages.items()}
+        for s, name in enumerate(stage_names):
+            if name in ("seed", "nope", "fit"):
+                add(f"ELT {name} stage [us], 1 thread", med[1][s])
+                add(f"ELT {name} stage [us], 2 threads", med[2][s])
 
-    targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25}
+    targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25,
+               "(speedup)": -1.6}
     print(f"## Latency against FFTW's best plan (float32 unless said; {rounds} interleaved rounds of "
           f"{calls} calls; median [min - max] over rounds)\n")
     print("| row | ratio or figure | target |")
     print("|---|---:|---|")
     for key, values in rows.items():
         v = np.asarray(values)
-        target = next((f"<= {t}" for k, t in targets.items() if k in key), "")
+        target = next((f"<= {t}" if t > 0 else f">= {-t}" for k, t in targets.items() if k in key), "")
         if "per actuator" in key:
             target = "flat in n"
         print(f"| {key} | {np.median(v):.2f} [{v.min():.2f} - {v.max():.2f}] | {target} |")
-    print(f"\ncore plans may allocate: {pipe.fft_may_allocate}; best plan at 160 allocates: {best160.allocates}")
+    print(f"\ncore plans may allocate: {pipe.fft_may_allocate} (2 threads: {pipe2.fft_may_allocate}); "
+          f"best plan at 160 allocates: {best160.allocates}; load average {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -737,6 +737,13 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   c.options.lock_factor = o["lock_factor"].cast<double>();
   c.options.lock_frames = o["lock_frames"].cast<int>();
   c.options.lock_memory = o["lock_memory"].cast<int>();
+  // the threads a frame is split over: the machine's, not the calibration's (absent:
+  // one thread)
+  if (d.contains("pool") && !d["pool"].is_none()) {
+    const py::dict pool = d["pool"].cast<py::dict>();
+    c.options.threads = pool["threads"].cast<int>();
+    c.options.pin = pool["pin"].cast<std::vector<int>>();
+  }
   return c;
 }
 
@@ -767,6 +774,7 @@ void bind_pipeline(py::module_& m, const char* name) {
       .def_property_readonly("actuators", &P::actuators)
       .def_property_readonly("frames", &P::frames)
       .def_property_readonly("fft_may_allocate", [](const P& p) { return p.stages().fft_may_allocate(); })
+      .def_property_readonly("threads", [](const P& p) { return p.stages().options().threads; })
       .def_property_readonly("gain", &P::gain)
       .def_property_readonly("leak", &P::leak)
       .def_property_readonly("clip", &P::clip)
@@ -995,6 +1003,7 @@ PYBIND11_MODULE(_core, m) {
       v.emplace_back(fwfs::to_string(static_cast<fwfs::PipelineStatus>(k)));
     return v;
   }();
+  m.attr("MAX_POOL_THREADS") = fwfs::kMaxPoolThreads;
   m.attr("PIPELINE_DEFAULTS") = [] {
     const fwfs::PipelineOptions o;
     py::dict d;
@@ -1011,6 +1020,7 @@ PYBIND11_MODULE(_core, m) {
     d["lock_factor"] = o.lock_factor;
     d["lock_frames"] = o.lock_frames;
     d["lock_memory"] = o.lock_memory;
+    d["threads"] = o.threads;
     return d;
   }();
   bind_fft<float>(m, "FftF32");

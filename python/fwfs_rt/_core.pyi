@@ -19,6 +19,7 @@ MAX_MIRROR_SHIFT: float   # FriedDM: the largest registration shift [grid pixels
 PIPELINE_STAGES: list[str]    # the stages of a pipeline frame, in the order of its times
 PIPELINE_STATUSES: list[str]  # PipelineStatus names by code
 PIPELINE_DEFAULTS: dict       # PipelineOptions' defaults
+MAX_POOL_THREADS: int         # the most threads a frame may be split over (fwfs::kMaxPoolThreads)
 
 def disc_pupil(n: int, d: float, obstruction: float = 0.0) -> F64: ...
 
@@ -154,6 +155,8 @@ class _Pipeline:
     def frames(self) -> int: ...
     @property
     def fft_may_allocate(self) -> bool: ...
+    @property
+    def threads(self) -> int: ...
     @property
     def gain(self) -> float: ...
     @property

@@ -753,8 +753,11 @@ def _add_bench(subparsers) -> None:
     q.add_argument("--elt", action="store_true", help="the ELT case (N = 160, 74 x 74); default N = 64, 28 x 28")
     q.add_argument("--iterations", type=int, nargs="+", default=[1, 3, 5], help="NOPE iterations per frame")
     q.add_argument("--frames", type=int, default=2000, help="timed frames per row")
-    q.add_argument("--threads", type=int, nargs="+", default=[1], help="FFTW threads per transform")
-    q.add_argument("--pin", type=int, nargs="+", metavar="CPU", help="pin the process to these CPUs")
+    q.add_argument("--threads", type=int, nargs="+", default=[1],
+                   help="threads one frame is split over (the pipeline's pool; 1: one thread)")
+    q.add_argument("--pin", type=int, nargs="+", metavar="CPU",
+                   help="pin the loop thread to the first CPU and the pool's workers to the next ones "
+                        "(as many CPUs as the most --threads); fewer CPUs: the process is pinned to them")
     q.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
     q.add_argument("--baseline", type=pathlib.Path, help="a latency.json to compare the ratios with")
     _add_output(q)
@@ -773,9 +776,10 @@ def _cmd_bench_latency(args, parser) -> int:
         except (OSError, ValueError) as e:
             parser.error(f"--baseline: {e}")
     try:
-        env = latency.pin_and_lock(args.pin, args.mlock)
+        env = latency.pin_and_lock(args.pin, args.mlock, threads=max(args.threads))
         result = latency.measure(elt=args.elt, iterations=args.iterations, frames=args.frames,
-                                 threads=args.threads, progress=lambda m: print(m, file=sys.stderr, flush=True))
+                                 threads=args.threads, pin=args.pin,
+                                 progress=lambda m: print(m, file=sys.stderr, flush=True))
     except ValueError as e:
         parser.error(str(e))
     result["environment"] = env

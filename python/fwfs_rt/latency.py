@@ -10,7 +10,12 @@ The frames and the floor -- 6 k best-plan N x N transforms (``_core.FftwBestF32`
 own MEASURE plan, no flag restriction), the FFTs alone of k NOPE iterations -- are timed
 in alternating blocks, so that both see the same load of a shared machine.
 
-Per row (k, FFTW threads): the frame's p50 / p90 / p99 / p99.9 / max, per-stage medians
+Threads: a row's ``threads`` is the pipeline's (``Pipeline(threads=t)``: one frame
+split over t threads, fwfs/pool.hpp), FFTW's own threads stay 1. With ``--pin`` and at
+least as many CPUs as the most threads, the loop thread is pinned to the first CPU and a
+row's workers to the next ones; with fewer, the process is pinned to the CPUs given.
+
+Per row (k, threads): the frame's p50 / p90 / p99 / p99.9 / max, per-stage medians
 (the pipeline's own records), the floor's percentiles, and the ratios that do not depend
 on the machine's speed: ``ratio_p50`` (frame p50 / floor p50) and ``jitter_ratio``
 ((frame p99 / p50) / (floor p99 / p50)). A baseline comparison reads a previous JSON and
@@ -53,13 +58,18 @@ def _frames(sensor, dm, pupil, D: int, count: int, seed: int) -> np.ndarray:
     return out
 
 
-def pin_and_lock(pin=None, mlock: bool = False) -> dict:
+def pin_and_lock(pin=None, mlock: bool = False, threads: int = 1) -> dict:
     """Pins this process to the CPUs `pin` (sched_setaffinity) and locks its memory
     (mlockall, current and future pages) when asked; returns what was done (a lock the
-    system refuses is reported, not raised)."""
+    system refuses is reported, not raised). With `threads` > 1 and at least `threads`
+    CPUs, only this (the loop) thread is pinned, to pin[0]: the pool's workers get the
+    next ones (:func:`worker_pins`)."""
     done = {"pinned": None, "mlocked": False}
     if pin:
-        cpus = {integer("--pin", c, minimum=0) for c in pin}
+        cpus = [integer("--pin", c, minimum=0) for c in pin]
+        if threads > 1 and len(cpus) >= threads:
+            cpus = cpus[:1]
+        cpus = set(cpus)
         try:
             os.sched_setaffinity(0, cpus)
         except (OSError, AttributeError) as e:
@@ -74,8 +84,16 @@ def pin_and_lock(pin=None, mlock: bool = False) -> dict:
     return done
 
 
+def worker_pins(pin, threads: int):
+    """The CPUs of a pipeline's `threads - 1` workers: pin[1:threads] when `pin` names at
+    least `threads` CPUs, else None (not pinned; the process is, see pin_and_lock)."""
+    if not pin or threads < 2 or len(pin) < threads:
+        return None
+    return [int(c) for c in pin[1:threads]]
+
+
 def measure(elt: bool = False, iterations=(1, 3, 5), frames: int = 2000, threads=(1,), block: int = 50,
-            distinct: int = 16, seed: int = 0, progress=None) -> dict:
+            distinct: int = 16, seed: int = 0, progress=None, pin=None) -> dict:
     """Runs the harness; returns the result dict written to JSON (see the module doc).
     `frames` timed frames per row, in blocks of `block` alternating with as many floor
     calls; `distinct` simulated frames cycled."""
@@ -98,11 +116,11 @@ def measure(elt: bool = False, iterations=(1, 3, 5), frames: int = 2000, threads
     best = _core.FftwBestF32(N)
     rows = []
     for t in ths:
-        sensor = sensor0 if t == 1 else fwfs_rt.Sensor(pupil, masks, dtype="float32", threads=t)
         for k in its:
             if progress:
-                progress(f"k = {k} NOPE iterations, {t} FFTW thread(s): {frames} frames ...")
-            pipe = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=k, dtype="float32")
+                progress(f"k = {k} NOPE iterations, {t} thread(s): {frames} frames ...")
+            pipe = fwfs_rt.Pipeline(sensor0, dm, seed=pc, iterations=k, dtype="float32", threads=t,
+                                    pin=worker_pins(pin, t))
             pipe._core.time_frames(sim[:2])          # warm-up
             rec, floor = [], []
             done = 0

@@ -85,6 +85,15 @@ class Pipeline:
     frames, after as many) for `lock_frames` frames in a row, the integrator is reset to 0
     (status ``"lock_reset"``) and the loop closes again.
 
+    threads: the threads one frame is split over (fwfs/pool.hpp; README "Latency"): the
+    calling thread and ``threads - 1`` workers made here that spin between frames (a
+    core each); the transforms' row and column passes and the pointwise passes are
+    split, the seed, the fit and the controller are not. pin: the workers' CPUs
+    (``threads - 1`` CPU numbers; None: not pinned; the calling thread is the caller's
+    to pin). The commands equal those of one thread to rounding (other FFT plans). Both
+    are the machine's settings, not the calibration's: :attr:`calibration` and its file
+    do not hold them.
+
     ``iterations="auto"`` (docs/spec.md section 4.9): the count and the prior come from a
     stopping-index table and the seeing estimated from the pipeline's own data. `auto`:
     a :class:`fwfs_rt.stopping.AutoIterations` on this `dm`, or the dict of its other
@@ -107,7 +116,8 @@ class Pipeline:
                  saturation: float | None = None, max_saturated: float = _DEFAULTS["max_saturated"],
                  dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False,
                  lock_factor: float | None = None, lock_frames: int = _DEFAULTS["lock_frames"],
-                 lock_memory: int = _DEFAULTS["lock_memory"], auto=None, delay: int = 2):
+                 lock_memory: int = _DEFAULTS["lock_memory"], auto=None, delay: int = 2,
+                 threads: int = _DEFAULTS["threads"], pin=None):
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         if not isinstance(dm, FriedDM) or dm.pupil.shape != (sensor.N, sensor.N):
@@ -115,6 +125,7 @@ class Pipeline:
         if dtype not in ("float32", "float64"):
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         N = sensor.N
+        self._pool = self._pool_form(threads, pin)
         self.auto, self._delay = None, integer("delay", delay, minimum=1)
         if isinstance(iterations, str) and iterations == "auto":
             self.auto = self._make_auto(auto, dm)
@@ -203,12 +214,26 @@ class Pipeline:
         return dict(seed="mvm-slopes" if seed.signal_kind == "slopes" else "mvm",
                     R=np.ascontiguousarray(seed.R, dtype), reference=np.ascontiguousarray(seed.reference, dtype))
 
+    @staticmethod
+    def _pool_form(threads, pin) -> dict:
+        t = integer("threads", threads, minimum=1, maximum=_core.MAX_POOL_THREADS)
+        if pin is None:
+            return dict(threads=t, pin=[])
+        if isinstance(pin, (str, bytes)) or not hasattr(pin, "__len__"):
+            raise ValueError(f"pin: expected threads - 1 = {t - 1} CPU numbers or None, got {pin!r}")
+        cpus = [integer("pin", c, minimum=0) for c in pin]
+        if len(cpus) != t - 1:
+            raise ValueError(f"pin: expected threads - 1 = {t - 1} CPU numbers (one per worker) or None, "
+                             f"got {len(cpus)}")
+        return dict(threads=t, pin=cpus)
+
     def _build(self, cal: dict, sensor, dm, seed) -> None:
         self._cal = cal
         self.sensor, self.dm, self.seed = sensor, dm, seed
         self._dtype = np.dtype(cal["dtype"])
         cls = _core.PipelineF32 if self._dtype == np.float32 else _core.PipelineF64
-        self._core = cls(self._core_form(cal))
+        self._pool = getattr(self, "_pool", None) or self._pool_form(1, None)
+        self._core = cls(dict(self._core_form(cal), pool=self._pool))
         self.auto = getattr(self, "auto", None)
         self._delay = getattr(self, "_delay", 2)
         self._history = [np.zeros(self._core.actuators) for _ in range(self._delay)]
@@ -235,9 +260,10 @@ class Pipeline:
         return core
 
     @classmethod
-    def from_calibration(cls, cal: dict) -> "Pipeline":
+    def from_calibration(cls, cal: dict, threads: int = 1, pin=None) -> "Pipeline":
         """A pipeline from a calibration dict (as :attr:`calibration` or
-        :func:`fwfs_rt.calibration_file.read_calibration` return)."""
+        :func:`fwfs_rt.calibration_file.read_calibration` return); `threads`, `pin` as
+        the constructor's."""
         cal = dict(cal)
         N = integer("n", cal["n"], minimum=2)
         sensor = Sensor(cal["pupil"], cal["masks"], dtype=cal["dtype"], threads=cal["fft"]["threads"],
@@ -252,6 +278,7 @@ class Pipeline:
         if sensor.N != N:
             raise ValueError(f"pupil: expected ({N}, {N}), got {sensor.pupil.shape}")
         self = cls.__new__(cls)
+        self._pool = cls._pool_form(threads, pin)
         self._build(cal, sensor, dm, None)
         return self
 
@@ -264,6 +291,16 @@ class Pipeline:
     @property
     def N(self) -> int:
         return self._cal["n"]
+
+    @property
+    def threads(self) -> int:
+        """The threads a frame is split over (the constructor's `threads`)."""
+        return self._core.threads
+
+    @property
+    def pin(self) -> list:
+        """The workers' CPUs (empty: not pinned)."""
+        return list(self._pool["pin"])
 
     @property
     def actuators(self) -> int:
@@ -439,7 +476,7 @@ class Pipeline:
             cal = {k: v for k, v in cal.items() if k not in ("R", "reference", "taps_x", "taps_y",
                                                               "reference_x", "reference_y", "domains")}
             cal.update(self._seed_arrays(seed, cal["dtype"]))
-        if not self._core.offer(self._core_form(cal)):
+        if not self._core.offer(dict(self._core_form(cal), pool=self._pool)):
             raise ValueError("seed: the new calibration's frame size or actuator count differs")
         self._cal, self.seed = cal, seed if seed is not None else self.seed
         if mirror is not None:

@@ -19,6 +19,7 @@
 #include "nope.hpp"
 #include "pcured.hpp"
 #include "pipeline.hpp"
+#include "pool.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"
 #include "telemetry.hpp"
