@@ -31,6 +31,7 @@
 #include <vector>
 
 #include "ldlt.hpp"
+#include "pool.hpp"
 
 namespace fwfs {
 
@@ -174,6 +175,16 @@ class FriedDM {
   void phase(const T* commands, T* out) const noexcept {
     Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out, H_.rows());
     o.noalias() = H_ * Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(commands, H_.cols());
+  }
+  /// The same, the grid's rows of H split over the pool's shares (each output pixel is
+  /// the same dot product whatever the split: the same bits as phase(commands, out)).
+  void phase(const T* commands, T* out, const Pool* pool) const noexcept {
+    const Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>> c(commands, H_.cols());
+    detail::parallel_for(pool, static_cast<std::size_t>(H_.rows()), 1024, [&](std::size_t b, std::size_t e, int) {
+      const auto r0 = static_cast<Eigen::Index>(b), len = static_cast<Eigen::Index>(e - b);
+      Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out + b, len);
+      o.noalias() = H_.middleRows(r0, len) * c;
+    });
   }
 
   /// commands = H^T phase over the whole grid (M*M values in, actuators() out).

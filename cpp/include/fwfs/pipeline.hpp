@@ -277,7 +277,7 @@ class PipelineStages {
       return status;
     }
     // NOPE from the seed's mirror phase, on the frame scaled to the model's flux
-    dm_.phase(c0_.data(), phi0_.data());
+    dm_.phase(c0_.data(), phi0_.data(), pool_.get());
     const T scale = static_cast<T>(model_flux_ / good_flux_);
     detail::parallel_for(pool_.get(), nn_, detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
       for (std::size_t i = b; i < e; ++i) scaled_[i] = pre_[i] * scale;
