@@ -94,6 +94,16 @@ FWFS_RT_API const char* fwfs_status_name(int status);
  * is missing, damaged or refused (the message names the file and what is wrong). */
 FWFS_RT_API fwfs_pipeline* fwfs_pipeline_load(const char* path);
 
+/* The same, one frame split over `threads` threads (>= 1; fwfs/pool.hpp): the calling
+ * thread of fwfs_pipeline_process() and threads - 1 workers started here, which spin
+ * between frames (a core each while frames come every 2 ms or faster, then yield, then
+ * sleep after 50 ms idle). pin: NULL (npin = 0), or threads - 1 CPU numbers, worker k
+ * pinned to pin[k] (Linux); the calling thread is the caller's to pin. Reloaded
+ * calibrations keep these settings. NULL on failure, as fwfs_pipeline_load(); out-of-range
+ * threads or pins are named in fwfs_last_error(). fwfs_pipeline_load(path) is
+ * fwfs_pipeline_load_threads(path, 1, NULL, 0). */
+FWFS_RT_API fwfs_pipeline* fwfs_pipeline_load_threads(const char* path, int threads, const int* pin, int npin);
+
 /* Frees a pipeline and any calibration offered to it; NULL is allowed. */
 FWFS_RT_API void fwfs_pipeline_free(fwfs_pipeline* p);
 

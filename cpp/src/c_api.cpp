@@ -47,6 +47,10 @@ static_assert(FWFS_STAGES == fwfs::kStages && FWFS_STAGE_PREPROCESS == static_ca
 
 struct fwfs_pipeline {
   std::unique_ptr<fwfs::Pipeline<float>> pipeline;
+  // the threads a frame is split over and the workers' CPUs (fwfs_pipeline_load_threads),
+  // applied to every calibration loaded: the machine's settings, not the file's
+  int threads = 1;
+  std::vector<int> pin;
   // where fwfs_pipeline_telemetry_pop() puts a record's commands when the caller passes
   // NULL (the ring always copies them out); used by the one reader thread only
   std::vector<float> scratch_commands;
@@ -128,12 +132,27 @@ const char* fwfs_status_name(int status) {
   return fwfs::to_string(static_cast<fwfs::PipelineStatus>(status));
 }
 
-fwfs_pipeline* fwfs_pipeline_load(const char* path) {
+fwfs_pipeline* fwfs_pipeline_load(const char* path) { return fwfs_pipeline_load_threads(path, 1, nullptr, 0); }
+
+fwfs_pipeline* fwfs_pipeline_load_threads(const char* path, int threads, const int* pin, int npin) {
   static const char where[] = "fwfs_pipeline_load";
   if (null_argument(where, path, "path")) return nullptr;
+  if (threads < 1 || threads > fwfs::kMaxPoolThreads) {
+    set_error({where, ": threads must be in [1, ", std::to_string(fwfs::kMaxPoolThreads).c_str(), "], got ",
+               std::to_string(threads).c_str()});
+    return nullptr;
+  }
+  if (npin != 0 && (npin != threads - 1 || !pin)) {
+    set_error({where, ": pin must be NULL with npin = 0, or threads - 1 = ", std::to_string(threads - 1).c_str(),
+               " CPU numbers (npin = ", std::to_string(npin).c_str(), ")"});
+    return nullptr;
+  }
   return guarded(where, static_cast<fwfs_pipeline*>(nullptr), [&]() -> fwfs_pipeline* {
-    const auto cal = fwfs::load_calibration<float>(path);
+    auto cal = fwfs::load_calibration<float>(path);
     auto p = std::make_unique<fwfs_pipeline>();
+    p->threads = threads;
+    if (npin > 0) p->pin.assign(pin, pin + npin);
+    cal.options.threads = p->threads, cal.options.pin = p->pin;
     p->pipeline = build<fwfs::Pipeline<float>>(path, cal);
     if (p->pipeline->frame_size() > static_cast<std::size_t>(INT_MAX)) {
       set_error({where, ": ", path, ": the frame (N*N values) is too large for the C API's int sizes"});
@@ -215,7 +234,9 @@ int fwfs_pipeline_reload(fwfs_pipeline* p, const char* path) {
   static const char where[] = "fwfs_pipeline_reload";
   if (null_argument(where, p, "pipeline") || null_argument(where, path, "path")) return FWFS_ERROR_ARGUMENT;
   return guarded(where, -1, [&] {
-    auto stages = build<fwfs::PipelineStages<float>>(path, fwfs::load_calibration<float>(path));
+    auto cal = fwfs::load_calibration<float>(path);
+    cal.options.threads = p->threads, cal.options.pin = p->pin;  // the loaded pipeline's
+    auto stages = build<fwfs::PipelineStages<float>>(path, cal);
     const auto& run = *p->pipeline;
     if (stages->frame_size() != run.frame_size() || stages->actuators() != run.actuators()) {
       const std::string got = std::to_string(stages->frame_size()) + " pixels and " +

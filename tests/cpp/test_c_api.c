@@ -426,6 +426,32 @@ int main(int argc, char** argv) {
   check(fwfs_pipeline_reload(p, cal_b) == 0 && fwfs_pipeline_pending(p) == 1, "reload left pending at free", NULL);
   fwfs_pipeline_free(p);
 
+  /* ---- one frame split over 2 threads: cal_a's first frames, the same commands (other
+   * FFT plans: within the same rounding tolerance as the 1-thread pipeline's) ---- */
+  check(fwfs_pipeline_load_threads(cal_a, 0, NULL, 0) == NULL, "load_threads(threads = 0) returns NULL", NULL);
+  check_message("load_threads(threads = 0)", "fwfs_pipeline_load", "threads");
+  {
+    const int cpu = 0;
+    check(fwfs_pipeline_load_threads(cal_a, 3, &cpu, 1) == NULL, "load_threads(3 threads, 1 pin) returns NULL", NULL);
+    check_message("load_threads(3 threads, 1 pin)", "fwfs_pipeline_load", "pin");
+  }
+  fwfs_pipeline* p2 = fwfs_pipeline_load_threads(cal_a, 2, NULL, 0);
+  if (check(p2 != NULL, "load_threads(cal_a.fits, 2 threads)", fwfs_last_error())) {
+    for (int t = 0; t < KA; ++t) {
+      float* out = returned + (size_t)t * NA;
+      const int s = fwfs_pipeline_process(p2, frames + (size_t)t * nn, out);
+      check(s == statuses[t], "status, 2 threads", fwfs_status_name(s));
+      compare_commands("cal_a, 2 threads", t, out, expected + (size_t)t * NA, t > 0 ? out - NA : NULL, NA, s);
+    }
+    check(fwfs_pipeline_reload(p2, cal_b) == 0, "reload(cal_b.fits), 2 threads", fwfs_last_error());
+    {
+      const int s = fwfs_pipeline_process(p2, frames + (size_t)KA * nn, returned);
+      check(s >= FWFS_OK && fwfs_pipeline_pending(p2) == 0 && fwfs_pipeline_collect(p2) == 1,
+            "the 2-thread loop took cal_b", fwfs_status_name(s));
+    }
+    fwfs_pipeline_free(p2);
+  }
+
   printf("frames %d statuses", F);
   for (int t = 0; t < F; ++t) printf(" %d", got_status[t]);
   printf("\nworst relative error %.3e (tolerance %.0e)\n", worst_relative, REL_TOLERANCE);
