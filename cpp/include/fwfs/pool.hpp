@@ -22,7 +22,11 @@
 // checks. The first frame after a pause of more than 50 ms may therefore start up to
 // ~0.3 ms late on the workers' shares; no condition variable or futex is used (the
 // caller never makes a system call to dispatch). The calling thread, after its own
-// share, waits for the workers by spinning with pause.
+// share, waits for the workers by spinning with pause; after kLateSpins pauses (~0.1 ms:
+// a worker that late has lost its core to another process) it yields between looks.
+// On an oversubscribed machine (more runnable threads than cores) a split frame is
+// therefore slower than one thread: every pass ends on a barrier that waits for a
+// descheduled thread. The pool is for cores the loop owns (pinned, otherwise idle).
 //
 // Threads: run() belongs to one thread at a time (the loop's). set_serial() may be called
 // from any thread; it takes effect at the next run(). A Pool is not copyable or movable.
@@ -78,6 +82,7 @@ class Pool {
   static constexpr std::int64_t kSpinNs = 2'000'000;   ///< spin with pause this long after a job [ns]
   static constexpr std::int64_t kYieldNs = 50'000'000; ///< then yield between spins up to this [ns]
   static constexpr std::int64_t kSleepNs = 200'000;    ///< then sleep this long between checks [ns]
+  static constexpr int kLateSpins = 4096;             ///< the caller's pauses waiting for the workers before it yields
 
   /// threads: shares of a job (>= 1; threads - 1 workers are started). pin: empty, or
   /// threads - 1 CPU numbers, worker k (share k + 1) pinned to pin[k] (Linux; the
@@ -139,7 +144,15 @@ class Pool {
     epoch_.fetch_add(1, std::memory_order_release);  // publishes the job's fields
     call(n, grain, 0, job, context);
     const int workers = shares_ - 1;
-    while (done_.load(std::memory_order_acquire) < workers) detail::cpu_relax();
+    // the workers' shares end about when the caller's does; a worker still busy after
+    // kLateSpins pauses has lost its core (an oversubscribed machine): the caller then
+    // yields between looks, so that the worker can be scheduled on this core
+    for (int i = 0; done_.load(std::memory_order_acquire) < workers; ++i) {
+      if (i < kLateSpins)
+        detail::cpu_relax();
+      else
+        std::this_thread::yield();
+    }
   }
 
   /// run() with a callable f(begin, end, share) (taken by reference: no copy, no allocation).
