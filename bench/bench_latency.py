@@ -23,18 +23,25 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
   the commands fit and the integrator, N = 160, 74 x 74) against eighteen best-plan
   transforms (target <= 1.25), and its jitter: the frame's p99 / p50 over that of the
   eighteen transforms' calls in the same run (``fwfs_rt.latency.jitter_ratio``; target
-  <= 1.05).
+  <= 1.05);
+* the same frame split over 2 threads (``Pipeline(threads=2)``: fwfs/pool.hpp, a worker
+  spinning between frames) against the 1-thread frame, timed interleaved with it
+  (target: 1 thread / 2 threads >= 1.6), and the per-stage medians of both (the
+  pipeline's records: NOPE is split over the threads, the seed and the fit are not).
+  ``--pin A B`` pins the loop thread to CPU A and the worker to CPU B. The speedup needs
+  two idle cores: on a loaded machine the worker's share waits for a core.
 
 Run::
 
     .venv/bin/python bench/bench_latency.py [--calls 400] [--rounds 3] [--quick] \
-        [--plannings 3] [--planner measure|patient] [--json FILE]
+        [--plannings 3] [--planner measure|patient] [--json FILE] [--pin A B]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 
@@ -83,9 +90,13 @@ def main(argv=None) -> int:
     ap.add_argument("--plannings", type=int, default=3, help="independent plannings of each floor (the fastest kept)")
     ap.add_argument("--planner", choices=("measure", "patient"), default="measure", help="the floors' FFTW planner")
     ap.add_argument("--json", type=pathlib.Path, help="also write the rows (every round's value) to this JSON file")
+    ap.add_argument("--pin", type=int, nargs=2, metavar=("LOOP", "WORKER"),
+                    help="pin this (the loop) thread to CPU LOOP and the 2-thread pipeline's worker to WORKER")
     args = ap.parse_args(argv)
     if args.plannings < 1:
         ap.error("--plannings: expected an integer >= 1")
+    if args.pin:
+        os.sched_setaffinity(0, {args.pin[0]})
     calls, rounds = (40, 2) if args.quick else (args.calls, args.rounds)
     rng = np.random.default_rng(0)
 
@@ -103,6 +114,9 @@ def main(argv=None) -> int:
     frame = np.ascontiguousarray(sensor.intensity(0.1 * rng.normal(size=(N, N)) * pupil), np.float32)
     nope1, nope3 = fwfs_rt.Nope(sensor, iterations=1), fwfs_rt.Nope(sensor, iterations=3)
     pipe = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=3, dtype="float32")
+    pipe2 = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=3, dtype="float32", threads=2,
+                             pin=args.pin[1:] if args.pin else None)
+    stage_names = fwfs_rt.pipeline.STAGES
 
     rows: dict[str, list[float]] = {}
 
@@ -134,31 +148,47 @@ def main(argv=None) -> int:
         for n in pc_sizes:
             add(f"PCuReD {n}x{n} per actuator [ns]", t[n][0] * 1e3 / pcs[n][1].actuators)
         add_ratio("PCuReD 74x74 / 1 best-plan 160^2 transform", t[74], t["one"])
-        pipe.reset()
-        raw = race_raw({"pipe": lambda c: pipe.time_calls(frame, c),
+        pipe.reset(), pipe2.reset()
+        stages = {1: [], 2: []}
+
+        def frames(p, c, key):
+            rec = p._core.time_frames(np.repeat(frame[None], c, axis=0))   # wall, then the record's stages
+            stages[key].append(rec[:, 1:])
+            return rec[:, 0]
+
+        raw = race_raw({"pipe": lambda c: frames(pipe, c, 1),
+                        "pipe2": lambda c: frames(pipe2, c, 2),
                         "eighteen": lambda c: best160.time_calls(c, 9, 9)}, calls)
-        pipe.reset()
+        pipe.reset(), pipe2.reset()
         t = {k: (float(np.median(v)) / 1e3, float(np.percentile(v, 10)) / 1e3) for k, v in raw.items()}
         add_ratio("ELT pipeline frame / 18 best-plan transforms", t["pipe"], t["eighteen"])
         add("ELT pipeline frame jitter, (p99/p50) / that of 18 best-plan transforms",
             jitter_ratio(raw["pipe"], raw["eighteen"]))
         add("ELT pipeline frame [us] (this machine)", t["pipe"][0])
         add("18 best-plan transforms [us] (this machine)", t["eighteen"][0])
+        add_ratio("ELT pipeline frame, 1 thread / 2 threads (speedup)", t["pipe"], t["pipe2"])
+        add_ratio("ELT pipeline frame, 2 threads / 18 best-plan transforms", t["pipe2"], t["eighteen"])
+        med = {k: np.median(np.concatenate(v), axis=0) / 1e3 for k, v in stages.items()}
+        for s, name in enumerate(stage_names):
+            if name in ("seed", "nope", "fit"):
+                add(f"ELT {name} stage [us], 1 thread", med[1][s])
+                add(f"ELT {name} stage [us], 2 threads", med[2][s])
 
     targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25,
-               "jitter": 1.05}
+               "jitter": 1.05, "(speedup)": -1.6}
     print(f"## Latency against FFTW's best plan (float32 unless said; {rounds} interleaved rounds of "
           f"{calls} calls; median [min - max] over rounds)\n")
     print("| row | ratio or figure | target |")
     print("|---|---:|---|")
     for key, values in rows.items():
         v = np.asarray(values)
-        target = next((f"<= {t}" for k, t in targets.items() if k in key), "")
+        target = next((f"<= {t}" if t > 0 else f">= {-t}" for k, t in targets.items() if k in key), "")
         if "per actuator" in key:
             target = "flat in n"
         print(f"| {key} | {np.median(v):.2f} [{v.min():.2f} - {v.max():.2f}] | {target} |")
-    print(f"\ncore plans may allocate: {pipe.fft_may_allocate}; best plan at 160 allocates: {best160.allocates}; "
-          f"floors: the fastest of {args.plannings} {args.planner} planning(s)")
+    print(f"\ncore plans may allocate: {pipe.fft_may_allocate} (2 threads: {pipe2.fft_may_allocate}); "
+          f"best plan at 160 allocates: {best160.allocates}; floors: the fastest of {args.plannings} "
+          f"{args.planner} planning(s); load average {os.getloadavg()[0]:.2f}")
     if args.json:
         args.json.write_text(json.dumps({"calls": calls, "rounds": rounds, "plannings": args.plannings,
                                          "planner": args.planner, "rows": rows}, indent=1))
