@@ -104,6 +104,63 @@ class MVM(Reconstructor):
         self._install()
         return self
 
+    @classmethod
+    def from_interaction(cls, sensor: Sensor, dm: FriedDM, interaction, reference, amplitude: float,
+                         regularisation: float = 1e-2, signal: str = "full-frame",
+                         calibrated_on: str = "measured", R=None) -> "MVM":
+        """An MVM from an interaction matrix (signal length, actuators) and a reference
+        signal computed beforehand (e.g. by :meth:`push_pull_columns` in chunks on a
+        cluster, or loaded from a calibration cache): the same MVM, bit for bit, as the
+        one calibrated here from the same frames. R: its regularised reconstructor
+        (actuators, signal length) if already solved for `regularisation` (else solved
+        here)."""
+        self = cls.__new__(cls)
+        self._set_up(sensor, dm, regularisation, signal, amplitude)
+        shape = (self._calib.signal_length, dm.actuators)
+        D = np.asarray(interaction)
+        if D.shape != shape or D.dtype != np.float64 or not np.isfinite(D).all():
+            raise ValueError(f"interaction: expected a finite float64 array of shape {shape}, "
+                             f"got {D.dtype} {D.shape}")
+        ref = np.asarray(reference)
+        if ref.shape != (shape[0],) or ref.dtype != np.float64:
+            raise ValueError(f"reference: expected a float64 signal of shape ({shape[0]},), got {ref.dtype} {ref.shape}")
+        self.calibrated_on = str(calibrated_on)
+        self.interaction, self.reference = D, ref
+        if R is None:
+            self.R = self._solve(D, self.regularisation)
+        else:
+            R = np.asarray(R)
+            if R.shape != shape[::-1] or R.dtype != np.float64:
+                raise ValueError(f"R: expected a float64 array of shape {shape[::-1]}, got {R.dtype} {R.shape}")
+            self.R = R
+        self._install()
+        return self
+
+    @staticmethod
+    def push_pull_columns(sensor: Sensor, dm: FriedDM, measure, actuators, amplitude: float = 0.01,
+                          signal: str = "full-frame") -> np.ndarray:
+        """Columns `actuators` of the interaction matrix that ``MVM(sensor, dm,
+        measure=measure, amplitude=amplitude, signal=signal)`` calibrates (the same
+        arithmetic, so the same bits): (signal length, len(actuators)). A calibration
+        split into chunks of actuators (work units of a sweep) and assembled in order is
+        the in-process one."""
+        probe = MVM.__new__(MVM)
+        probe._set_up(sensor, dm, 0.0, signal, amplitude)
+        a = probe.amplitude
+        idx = np.asarray(actuators, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= dm.actuators):
+            raise ValueError(f"actuators: expected indices in [0, {dm.actuators}), got {idx.min()}..{idx.max()}")
+        D = np.empty((probe._calib.signal_length, idx.size))
+        c = np.zeros(dm.actuators)
+        for k, j in enumerate(idx):
+            c[j] = a
+            plus = measure(c.copy())
+            c[j] = -a
+            minus = measure(c.copy())
+            c[j] = 0.0
+            D[:, k] = (probe.signal(plus) - probe.signal(minus)) / (2 * a)
+        return D
+
     def _set_up(self, sensor, dm, regularisation, signal, amplitude) -> None:
         check_sensor_and_mirror(sensor, dm)
         if signal not in SIGNALS:

@@ -27,7 +27,25 @@ from .._checks import integer, real_number
 from .._extras import require
 from ..pupil import disc_pupil
 
-__all__ = ["Layer", "FrozenFlowAtmosphere", "von_karman_structure_function", "von_karman_phase"]
+__all__ = ["Layer", "FrozenFlowAtmosphere", "SCREENS", "von_karman_structure_function", "von_karman_phase"]
+
+#: The frozen-flow layers' screens: aotools' infinite screens (new rows drawn as the
+#: layer moves; the default) or one FFT screen with subharmonics per layer, made once
+#: long enough for the atmosphere's `duration` and translated (fast at 800^2-1200^2).
+SCREENS = ("infinite", "fft")
+
+
+def _fft_screen(size: int, pixel_scale: float, r0: float, L0: float, seed: int) -> np.ndarray:
+    """One square FFT phase screen with subharmonics (aotools' ``ft_sh_phase_screen``,
+    Schmidt 2010: the FFT screen of `size` pixels plus three levels of 3 x 3 subharmonics
+    for the scales beyond it), [rad at the wavelength of r0]; no inner scale."""
+    require("aotools", "sim", "the atmosphere (fwfs_rt.sim.atmosphere)")
+    from aotools.turbulence.phasescreen import ft_sh_phase_screen
+
+    # l0 -> 0: the inner-scale factor exp(-(f/fm)^2), fm = 5.92 / (2 pi l0), is 1 to
+    # rounding at every sampled frequency (f <= 1 / (2 pixel_scale))
+    scr = ft_sh_phase_screen(r0, size, pixel_scale, L0, 1e-9, seed=seed)
+    return np.ascontiguousarray(scr, dtype=np.float64)
 
 
 def _phase_screen_class():
@@ -75,8 +93,18 @@ class FrozenFlowAtmosphere:
     """
 
     def __init__(self, M: int, pixel_scale: float, r0: float, L0: float = 25.0, layers=None,
-                 dt: float = 1e-3, seed: int = 0):
-        PhaseScreenKolmogorov = _phase_screen_class()
+                 dt: float = 1e-3, seed: int = 0, screens: str = "infinite", duration: float | None = None):
+        if screens not in SCREENS:
+            raise ValueError(f"screens: expected one of {SCREENS}, got {screens!r}")
+        self.screens = screens
+        if screens == "fft":
+            self.duration = real_number("duration", 1.0 if duration is None else duration, minimum=0.0,
+                                        strict_minimum=True)
+        elif duration is not None:
+            raise ValueError("duration: only the 'fft' screens have a length; expected None")
+        else:
+            self.duration = None
+        PhaseScreenKolmogorov = _phase_screen_class() if screens == "infinite" else None
         self.M = integer("M", M, minimum=2)
         self.pixel_scale = real_number("pixel_scale", pixel_scale, minimum=0.0, strict_minimum=True)
         self.r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
@@ -94,12 +122,27 @@ class FrozenFlowAtmosphere:
         self.size = int(math.ceil(self.M * math.sqrt(2))) + 6   # covers the rotated grid
         rng = np.random.default_rng(integer("seed", seed, minimum=0))
         self._screens, self._shift, self._coords = [], [], []
+        self._offset, self._travel, self._stride = [], [], []
         c = (self.M - 1) / 2
         yy, xx = np.mgrid[:self.M, :self.M] - c
         for la in self.layers:
             r0_i = self.r0 * la.fraction ** (-3 / 5)
-            self._screens.append(PhaseScreenKolmogorov(self.size, self.pixel_scale, r0_i, self.L0,
-                                                       random_seed=int(rng.integers(2 ** 31))))
+            layer_seed = int(rng.integers(2 ** 31))
+            if screens == "infinite":
+                self._screens.append(PhaseScreenKolmogorov(self.size, self.pixel_scale, r0_i, self.L0,
+                                                           random_seed=layer_seed))
+                travel, stride = 0, self.size
+            else:
+                # whole pixels the layer moves in `duration` (and one for the sub-pixel
+                # read): the grid starts `travel` rows into the screen and moves to row 0
+                travel = int(math.ceil(la.speed * self.duration / self.pixel_scale)) + 1
+                from .loop import fft_size
+
+                stride = fft_size(self.size + travel)
+                self._screens.append(_fft_screen(stride, self.pixel_scale, r0_i, self.L0, layer_seed))
+            self._offset.append(0)
+            self._travel.append(travel)
+            self._stride.append(stride)
             t = math.radians(la.direction)
             d, e = (math.cos(t), math.sin(t)), (-math.sin(t), math.cos(t))
             # screen centre with the grid centre's fraction: an unrotated layer then reads
@@ -112,7 +155,7 @@ class FrozenFlowAtmosphere:
             iu, iv = np.floor(u).astype(np.intp), np.floor(v).astype(np.intp)
             if iu.min() < 1 or iv.min() < 0 or iu.max() + 1 >= self.size or iv.max() + 1 >= self.size:
                 raise AssertionError("rotated grid outside the screen")   # size covers it
-            self._coords.append((iu * self.size + iv, u - iu, v - iv))
+            self._coords.append(((iu + travel) * stride + iv, u - iu, v - iv))
             self._shift.append(0.0)
         self.time = 0.0
         self._strength = 1.0
@@ -124,7 +167,11 @@ class FrozenFlowAtmosphere:
         (Paired runs at several r0 then share one set of screens, made once.)"""
         import copy
 
-        new = copy.deepcopy(self)
+        if self.screens == "fft":       # the screens are read only: shared
+            new = copy.copy(self)
+            new._shift, new._offset = list(self._shift), list(self._offset)
+        else:
+            new = copy.deepcopy(self)
         if r0 is not None:
             r0 = real_number("r0", r0, minimum=0.0, strict_minimum=True)
             new._strength = self._strength * (self.r0 / r0) ** (5 / 6)
@@ -136,7 +183,14 @@ class FrozenFlowAtmosphere:
         for i, la in enumerate(self.layers):
             s = self._shift[i] + la.speed * self.dt / self.pixel_scale
             while s >= 1.0:
-                self._screens[i].add_row()
+                if self.screens == "infinite":
+                    self._screens[i].add_row()
+                else:
+                    if self._offset[i] + 1 >= self._travel[i]:
+                        raise ValueError(f"duration: the layers have moved past their screens, made for "
+                                         f"{self.duration:g} s (now {self.time + self.dt:g} s); expected an "
+                                         f"atmosphere made with a longer duration")
+                    self._offset[i] += 1
                 s -= 1.0
             self._shift[i] = s
         self.time += self.dt
@@ -145,15 +199,16 @@ class FrozenFlowAtmosphere:
         """The phase [rad] at `wavelength` [m] on the M x M grid, all layers summed."""
         lam = real_number("wavelength", wavelength, minimum=0.0, strict_minimum=True)
         out = np.zeros((self.M, self.M))
-        n = self.size
-        for screen, (flat, fu, fv), s in zip(self._screens, self._coords, self._shift):
-            # content moves +u by one row per add_row: the sub-pixel part reads at u - s,
-            # i.e. row iu - 1 + (fu - s + 1) where fu < s, else row iu + (fu - s)
+        for screen, (flat, fu, fv), s, o, n in zip(self._screens, self._coords, self._shift, self._offset,
+                                                   self._stride):
+            # content moves +u by one row per add_row (or per row of offset o): the
+            # sub-pixel part reads at u - s, i.e. row iu - 1 + (fu - s + 1) where fu < s,
+            # else row iu + (fu - s)
             x = fu - s
             back = x < 0
             x = x + back
-            base = flat - back * n
-            scr = np.ascontiguousarray(screen.scrn).ravel()
+            base = flat - (back + o) * n
+            scr = (np.ascontiguousarray(screen.scrn) if self.screens == "infinite" else screen).ravel()
             top = (1 - fv) * scr.take(base) + fv * scr.take(base + 1)
             bottom = (1 - fv) * scr.take(base + n) + fv * scr.take(base + n + 1)
             out += (1 - x) * top + x * bottom

@@ -119,6 +119,7 @@ class E2EConfig:
     tuning_settle: int = 80
     gains: tuple = (0.15, 0.2, 0.3, 0.45, 0.6)
     r0_gains: tuple = (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2)   # the per-r0 retunes: wider
+    nope_gains: tuple | None = None   # the NOPE reconstructors' gain grid (None: `gains`)
     retune_per_r0: tuple = ("mvm", "mvm-og")   # reconstructors that also get a row with a per-r0 gain
     regularisations: tuple = (3e-3, 1e-2, 3e-2)
     priors: tuple = (0.1, 0.3, 1.0)
@@ -131,6 +132,8 @@ class E2EConfig:
     read_noise: float = 1.0
     background: float = 0.000321
     workers: int = 2
+    calibration_cache: str | None = None   # a folder: the MVMs' calibration, made once and shared (see run_e2e)
+    screens: str = "infinite"       # the atmosphere's screens (fwfs_rt.sim.atmosphere.SCREENS)
 
     def __post_init__(self):
         for b in self.bands:
@@ -160,6 +163,8 @@ class E2EConfig:
                              f"a seed outside {self.seeds}")
         if not self.seeds or not self.r0s or not self.gains or not self.r0_gains:
             raise ValueError("seeds, r0s, gains, r0_gains: expected at least one value each")
+        if self.nope_gains is not None and not self.nope_gains:
+            raise ValueError("nope_gains: expected at least one value, or None (the gains)")
         if not 0 <= self.settle < self.steps or not 0 <= self.tuning_settle < self.tuning_steps:
             raise ValueError("settle: expected 0 <= settle < steps (and the same for tuning)")
         rows = [model_row(k, m) if k.endswith("+nope") else k for k in self.reconstructors for m in self.models]
@@ -168,6 +173,12 @@ class E2EConfig:
                 raise ValueError(f"retune_per_r0: {k!r} is not among the reconstructors (or their model rows)")
         if self.workers < 1:
             raise ValueError(f"workers: expected at least 1, got {self.workers}")
+        from .atmosphere import SCREENS
+
+        if self.screens not in SCREENS:
+            raise ValueError(f"screens: expected one of {SCREENS}, got {self.screens!r}")
+        if self.calibration_cache is not None and not str(self.calibration_cache).strip():
+            raise ValueError("calibration_cache: expected a folder path or None")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -283,32 +294,47 @@ class E2EResult:
 
 # ---- worker side -----------------------------------------------------------------------
 _SYSTEM: LoopSystem | None = None     # this process's calibration (of one telescope)
-_ATMOSPHERES: dict = {}               # seed -> its atmosphere at R0S[0], for that system
+_ATMOSPHERES: dict = {}               # (seed, screens, duration) -> its atmosphere at R0S[0], for that system
 
 
-def _system(telescope: Telescope) -> LoopSystem:
+def _system(telescope: Telescope, cache=None) -> LoopSystem:
     """This process's LoopSystem for `telescope` (built on first use, kept for the next
-    tasks; a new telescope replaces it)."""
+    tasks; a new telescope or calibration cache replaces it)."""
     global _SYSTEM
-    if _SYSTEM is None or _SYSTEM.telescope != telescope:
+    cache = None if cache is None else str(cache)
+    if _SYSTEM is None or _SYSTEM.telescope != telescope or \
+            (None if _SYSTEM.cache is None else str(_SYSTEM.cache)) != cache:
         _SYSTEM = None
         _ATMOSPHERES.clear()
-        _SYSTEM = LoopSystem(telescope)
+        _SYSTEM = LoopSystem(telescope, cache=cache)
     return _SYSTEM
 
 
-def _run(telescope: Telescope, task: dict) -> dict:
+def _push_pull(telescope: Telescope, cache, task: dict) -> np.ndarray:
+    """A calibration work unit: the interaction matrix's columns of `task["actuators"]`."""
+    return _system(telescope, cache).push_pull(task["actuators"], task["calibration"])
+
+
+def _solve(telescope: Telescope, cache, task: dict) -> str:
+    """A calibration work unit: R for one regularisation from the cached D, stored."""
+    return str(_system(telescope, cache).solve_cached(task["calibration"], task["regularisation"]))
+
+
+def _run(telescope: Telescope, task: dict, cache=None) -> dict:
     """One loop (a work unit): the seed's atmosphere (made once per process) at the
     task's r0, on this process's system for `telescope`."""
-    system = _system(telescope)
+    system = _system(telescope, cache)
     seed, r0 = task["seed"], task["r0"]
-    if seed not in _ATMOSPHERES:
-        _ATMOSPHERES[seed] = system.atmosphere(R0S[0], seed=seed)
+    screens = task.get("screens", "infinite")
+    duration = task.get("duration")
+    akey = (seed, screens, duration)
+    if akey not in _ATMOSPHERES:
+        _ATMOSPHERES[akey] = system.atmosphere(R0S[0], seed=seed, screens=screens, duration=duration)
     kw = {k: task[k] for k in ("gain", "steps", "settle", "photons", "read_noise", "background",
                                "regularisation", "iterations", "prior", "calibration", "og_amplitude",
                                "og_window")}
     kw["model"] = task.get("model", "detector")
-    res = closed_loop(system, task["reconstructor"], atmosphere=_ATMOSPHERES[seed].copy(r0),
+    res = closed_loop(system, task["reconstructor"], atmosphere=_ATMOSPHERES[akey].copy(r0),
                       sensing=BANDS[task["band"]], seed=seed, **kw)
     tail = res.residual_rms[task["settle"]:]
     return dict(task, strehl=res.strehl, marechal=res.marechal,
@@ -320,12 +346,43 @@ def _run(telescope: Telescope, task: dict) -> dict:
 class _Loops:
     """The experiment's executor: the sweep that runs its loops, on one telescope."""
 
-    def __init__(self, sweep: Sweep, telescope: Telescope):
-        self.sweep, self.telescope = sweep, telescope
+    def __init__(self, sweep: Sweep, telescope: Telescope, cache=None):
+        self.sweep, self.telescope, self.cache = sweep, telescope, cache
 
     def map(self, tasks, progress, label) -> list:
-        return self.sweep.map(functools.partial(_run, self.telescope), tasks, progress=progress,
-                              label=label, unit="loop")
+        return self.sweep.map(functools.partial(_run, self.telescope, cache=self.cache), tasks,
+                              progress=progress, label=label, unit="loop")
+
+    def calibrate(self, calibrations, regularisations, progress, chunk: int | None = None) -> dict:
+        """The MVMs' calibration, once for the whole sweep: the push-pull frames of every
+        calibration in `calibrations` whose interaction matrix is not in the cache yet,
+        split into chunks of actuators (work units), assembled in actuator order and
+        stored; then R for every regularisation (a work unit each), stored. The workers'
+        loops then load them (:meth:`LoopSystem.linear`). Returns the seconds taken."""
+        system = LoopSystem(self.telescope, cache=self.cache)
+        n_act = system.dm.actuators
+        seconds = {}
+        if chunk is None:
+            chunk = max(1, -(-n_act // (4 * max(1, self.sweep.workers))))
+        for cal in calibrations:
+            files = system.calibration_files(cal)
+            if files["interaction"].exists() and files["reference"].exists():
+                continue
+            t0 = time.perf_counter()
+            tasks = [dict(calibration=cal, actuators=np.arange(a, min(a + chunk, n_act)))
+                     for a in range(0, n_act, chunk)]
+            cols = self.sweep.map(functools.partial(_push_pull, self.telescope, self.cache), tasks,
+                                  progress=progress, label=f"calibration ({cal}): push-pull", unit="chunk")
+            system.store_calibration(cal, np.concatenate(cols, axis=1), system.reference_signal(cal))
+            seconds[f"push-pull {cal}"] = time.perf_counter() - t0
+        tasks = [dict(calibration=cal, regularisation=float(a)) for cal in calibrations for a in regularisations
+                 if not system.calibration_files(cal, a)["R"].exists()]
+        if tasks:
+            t0 = time.perf_counter()
+            self.sweep.map(functools.partial(_solve, self.telescope, self.cache), tasks, progress=progress,
+                           label="calibration: regularised inverses", unit="inverse")
+            seconds["inverses"] = time.perf_counter() - t0
+        return seconds
 
     def close(self) -> None:
         self.sweep.close()
@@ -403,11 +460,23 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=N
     base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background,
                 regularisation=1e-2, iterations=5, prior=0.1, calibration=cfg.calibration,
                 og_amplitude=cfg.og_amplitude, og_window=cfg.og_window)
+    if cfg.screens != "infinite":
+        # the fast screens are finite: long enough for the longest loop's travel
+        base.update(screens=cfg.screens, duration=max(cfg.steps, cfg.tuning_steps) * 1e-3)
     tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
     seconds, tuning_runs = {}, []
     # single-threaded worker processes (fwfs_rt.cluster): one loop per core
-    executor = _Loops(Sweep(cfg.workers, scheduler), cfg.telescope)
+    executor = _Loops(Sweep(cfg.workers, scheduler), cfg.telescope, cfg.calibration_cache)
     try:
+        # 0. the MVMs' calibration once, shared through the cache (split over the cluster)
+        if cfg.calibration_cache is not None:
+            cals = []
+            if any(k.startswith("mvm") for k in cfg.reconstructors):
+                cals.append(cfg.calibration)
+            if "mvm" in cfg.model_calibrated and "model" not in cals:
+                cals.append("model")
+            seconds.update(executor.calibrate(cals, cfg.regularisations, progress))
+
         # 1. linear reconstructors at the tuning r0 (both calibrations where asked)
         t0 = time.perf_counter()
         specs = []
@@ -446,7 +515,7 @@ def run_e2e(config: E2EConfig | None = None, progress: bool = False, scheduler=N
                     name = model_row(kind, model)
                     fine = kind.endswith("-fine") or model == "fine"
                     priors = cfg.fine_priors if fine else cfg.priors
-                    specs.append(dict(band=band, name=name, grid={"gain": cfg.gains, "prior": priors},
+                    specs.append(dict(band=band, name=name, grid={"gain": cfg.nope_gains or cfg.gains, "prior": priors},
                                       base=dict(tune, band=band, r0=cfg.tuning_r0, reconstructor=kind, name=name,
                                                 model=model, regularisation=seed_reg, iterations=it)))
             for kind in LINEAR_KINDS:

@@ -26,6 +26,11 @@ loop's bookkeeping of the paper's warm restart.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import pathlib
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 
@@ -231,9 +236,11 @@ class LoopSystem:
     timing, and two plans may round differently)."""
 
     def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid",
-                 mvm_signal: str = "full-frame", threads: int = 1, planner: str = "estimate"):
+                 mvm_signal: str = "full-frame", threads: int = 1, planner: str = "estimate",
+                 cache=None):
         self.telescope = tel = telescope or Telescope()
         self.planner = planner
+        self.cache = None if cache is None else pathlib.Path(cache)
         n, N, os = tel.subapertures, tel.N, tel.os
         names = sorted(masks_mod.catalogue(N, n))
         if sensor not in names:
@@ -275,10 +282,13 @@ class LoopSystem:
         return self._psf(np.asarray(phase)[self._box, self._box]) / self.peak0
 
     # ---- the atmosphere -----------------------------------------------------------------
-    def atmosphere(self, r0: float, L0: float = 25.0, layers=None, seed: int = 0) -> FrozenFlowAtmosphere:
-        """Frozen-flow layers over the fine grid (default :data:`DEFAULT_LAYERS`)."""
+    def atmosphere(self, r0: float, L0: float = 25.0, layers=None, seed: int = 0, screens: str = "infinite",
+                   duration: float | None = None) -> FrozenFlowAtmosphere:
+        """Frozen-flow layers over the fine grid (default :data:`DEFAULT_LAYERS`); screens,
+        duration: :class:`FrozenFlowAtmosphere` (``"fft"``: fast screens for `duration` s)."""
         return FrozenFlowAtmosphere(self.fine_pupil.shape[0], self.pixel_scale, r0, L0,
-                                    layers=list(layers or DEFAULT_LAYERS), seed=seed)
+                                    layers=list(layers or DEFAULT_LAYERS), seed=seed, screens=screens,
+                                    duration=duration)
 
     # ---- reconstructors -----------------------------------------------------------------
     def instrument_frame(self, commands) -> np.ndarray:
@@ -322,6 +332,10 @@ class LoopSystem:
             raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {calibration!r}")
         if kind == "mvm":
             base = self._linear.get(("mvm", calibration))
+            if base is None and self.cache is not None:
+                key = ("mvm", calibration, float(regularisation))
+                base = self._linear[("mvm", calibration)] = self._linear[key] = \
+                    self._cached_mvm(calibration, regularisation)
             if base is None:
                 measure = self.instrument_frame if calibration == "instrument" else None
                 base = self._linear[("mvm", calibration)] = MVM(
@@ -329,8 +343,11 @@ class LoopSystem:
                     measure=measure)
             key = ("mvm", calibration, float(regularisation))
             if key not in self._linear:
-                self._linear[key] = base if base.regularisation == regularisation else \
-                    base.retuned(regularisation)
+                if self.cache is not None:
+                    self._linear[key] = self._cached_mvm(calibration, regularisation)
+                else:
+                    self._linear[key] = base if base.regularisation == regularisation else \
+                        base.retuned(regularisation)
             return self._linear[key]
         if kind == "pcured":
             key = ("pcured", calibration, photons)
@@ -339,6 +356,88 @@ class LoopSystem:
                 self._linear[key] = PCuReD(self.model, self.dm, photons=photons, reference_frame=ref)
             return self._linear[key]
         raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
+
+    # ---- the calibration, once per configuration (a cache shared by processes) --------
+    #: The push-pull amplitude of the MVMs' calibration [rad] (MVM's default).
+    PUSH_PULL = 0.01
+
+    def calibration_key(self, calibration: str) -> str:
+        """A hash of everything the MVM's interaction matrix depends on: the telescope,
+        the sensor, the signal, the FFTW planning, the calibration kind, the push-pull
+        amplitude and the versions of the package and numpy (a cache made by other code
+        is not reused)."""
+        import fwfs_rt
+
+        conf = dict(telescope=asdict(self.telescope), sensor=self.sensor_name, signal=self.mvm_signal,
+                    planner=self.planner, calibration=calibration, amplitude=self.PUSH_PULL,
+                    version=getattr(fwfs_rt, "__version__", ""), numpy=np.__version__)
+        return hashlib.sha256(json.dumps(conf, sort_keys=True).encode()).hexdigest()[:16]
+
+    def calibration_files(self, calibration: str, regularisation: float | None = None) -> dict:
+        """The cache's files for `calibration`: ``interaction`` (D), ``reference`` and,
+        with a `regularisation`, ``R`` (its regularised reconstructor)."""
+        if self.cache is None:
+            raise ValueError("cache: this system has no calibration cache (LoopSystem(cache=DIR))")
+        stem = f"mvm-{calibration}-{self.calibration_key(calibration)}"
+        files = {"interaction": self.cache / f"{stem}-D.npy", "reference": self.cache / f"{stem}-reference.npy"}
+        if regularisation is not None:
+            files["R"] = self.cache / f"{stem}-R-{float(regularisation)!r}.npy"
+        return files
+
+    def _measure(self, calibration: str):
+        if calibration == "instrument":
+            return self.instrument_frame
+        return lambda c: self.model.intensity(self.dm.phase(c))
+
+    def push_pull(self, actuators, calibration: str = "instrument") -> np.ndarray:
+        """Columns `actuators` of the MVM's interaction matrix (a work unit of a
+        calibration split over a sweep: :func:`fwfs_rt.sim.e2e.run_e2e`)."""
+        if calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {calibration!r}")
+        return MVM.push_pull_columns(self.model, self.dm, self._measure(calibration), actuators,
+                                     amplitude=self.PUSH_PULL, signal=self.mvm_signal)
+
+    def reference_signal(self, calibration: str = "instrument") -> np.ndarray:
+        """The MVM's reference: the signal of the flat frame (instrument or model)."""
+        probe = MVM.__new__(MVM)
+        probe._set_up(self.model, self.dm, 0.0, self.mvm_signal, self.PUSH_PULL)
+        return probe.signal(self._measure(calibration)(np.zeros(self.dm.actuators)))
+
+    def store_calibration(self, calibration: str, interaction, reference) -> None:
+        """Write D and the reference into the cache (atomically: a reader sees the whole
+        file or none)."""
+        files = self.calibration_files(calibration)
+        _save_atomic(files["interaction"], np.asarray(interaction, dtype=np.float64))
+        _save_atomic(files["reference"], np.asarray(reference, dtype=np.float64))
+
+    def solve_cached(self, calibration: str, regularisation: float) -> pathlib.Path:
+        """R for `regularisation` from the cached D, written to the cache (if not there
+        already); its path."""
+        files = self.calibration_files(calibration, regularisation)
+        if not files["R"].exists():
+            mvm = self._cached_mvm(calibration, regularisation)
+            _save_atomic(files["R"], mvm.R)
+        return files["R"]
+
+    def _cached_mvm(self, calibration: str, regularisation: float) -> MVM:
+        """The MVM from the cache: D and the reference (calibrated here and stored when
+        missing), R for `regularisation` (solved and stored when missing). The same bits
+        as ``MVM(model, dm, measure=...)`` in this process (tests/test_sim_loop.py)."""
+        files = self.calibration_files(calibration, regularisation)
+        if files["interaction"].exists() and files["reference"].exists():
+            D = np.load(files["interaction"], mmap_mode="r")
+            ref = np.load(files["reference"])
+        else:
+            D = self.push_pull(np.arange(self.dm.actuators), calibration)
+            ref = self.reference_signal(calibration)
+            self.store_calibration(calibration, D, ref)
+        R = np.load(files["R"], mmap_mode="r") if files["R"].exists() else None
+        mvm = MVM.from_interaction(self.model, self.dm, D, ref, self.PUSH_PULL, regularisation=regularisation,
+                                   signal=self.mvm_signal,
+                                   calibrated_on="measured" if calibration == "instrument" else "model", R=R)
+        if R is None:
+            _save_atomic(files["R"], mvm.R)
+        return mvm
 
     def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
                       iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
@@ -391,6 +490,20 @@ class LoopSystem:
             return OversampledNope(linear, self.masks, m=self.telescope.os, iterations=iterations,
                                    prior=prior, warm_after=warm_after)
         return linear
+
+
+def _save_atomic(path: pathlib.Path, array: np.ndarray) -> None:
+    """np.save to a temporary file beside `path`, then renamed onto it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.save(fh, array)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 @dataclass
