@@ -111,6 +111,103 @@ def test_bad_input():
         FrozenFlowAtmosphere(M, SCALE, R0).phase(0.0)
 
 
+# ---- the FFT screens (screens="fft": the ELT runs' fast atmosphere) ----------------------
+
+def test_fft_screens_structure_function_matches_von_karman():
+    # 24 independent single-layer atmospheres (FFT screens of 100 x 100 pixels, 12.5 m,
+    # half the outer scale: the subharmonics carry the large scales). The tolerance is
+    # the sampling error of the mean over the screens, measured from their spread (4
+    # standard errors: a false failure at ~6e-5 per separation), plus the method's own
+    # deficit: measured on 60 screens of 128 (docs/spec.md section 6) -2..-6 % from 2 to
+    # 32 pixels (the subharmonics' three levels leave a little of the largest scales
+    # out), so 7 % of bias is allowed. At one pixel the FFT screen lacks the power beyond
+    # the grid's Nyquist frequency: measured -10 %, allowed -5..-16 % (that deficit is a
+    # property of the sampling, so a screen that matched theory there would be wrong).
+    ratios = []
+    for s in range(24):
+        p = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer()], seed=s, screens="fft", duration=0.01).phase()
+        ratios.append([structure([p], r) / von_karman_structure_function(r * SCALE, R0, L0) for r in (1, 2, 4, 8, 16)])
+    ratios = np.array(ratios)
+    mean, se = ratios.mean(axis=0), ratios.std(axis=0, ddof=1) / np.sqrt(len(ratios))
+    assert 0.84 - 4 * se[0] < mean[0] < 0.95 + 4 * se[0], (mean[0], se[0])
+    for r, m, e in zip((2, 4, 8, 16), mean[1:], se[1:]):
+        assert abs(m - 1) < 0.07 + 4 * e, (r, m, e)
+
+
+@pytest.mark.parametrize("direction, axis", [(0.0, 1), (90.0, 0)])
+def test_fft_screens_translate_like_the_infinite_ones(direction, axis):
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, SCALE / 1e-3, direction)], seed=3,
+                               screens="fft", duration=0.02)
+    before = atm.phase()
+    for _ in range(3):
+        atm.step()
+    after = atm.phase()
+    # (at 90 degrees cos and sin round: the gathers' fractions are 1e-16 off whole pixels)
+    if axis == 1:
+        np.testing.assert_allclose(after[:, 3:], before[:, :-3], atol=1e-12)
+    else:
+        np.testing.assert_allclose(after[3:, :], before[:-3, :], atol=1e-12)
+    # half a pixel more: the mean of the two neighbours
+    half = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, 0.5 * SCALE / 1e-3, direction)], seed=3,
+                                screens="fft", duration=0.02)
+    a = half.phase()
+    half.step()
+    b = half.phase()
+    if axis == 1:
+        np.testing.assert_allclose(b[:, 1:], 0.5 * (a[:, 1:] + a[:, :-1]), atol=1e-12)
+    else:
+        np.testing.assert_allclose(b[1:, :], 0.5 * (a[1:, :] + a[:-1, :]), atol=1e-12)
+
+
+def test_fft_screens_rotated_layers_interpolate_bilinearly():
+    # the gathers equal scipy's order-1 map_coordinates on the static screen, read at the
+    # rows the layer has moved to
+    from scipy.ndimage import map_coordinates
+
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(0.7, 3.3, 27.0), Layer(0.3, 7.1, 200.0)],
+                               seed=6, screens="fft", duration=0.05)
+    c = (M - 1) / 2
+    yy, xx = np.mgrid[:M, :M] - c
+    for _ in range(30):
+        atm.step()
+    ref = np.zeros((M, M))
+    for la, screen, s, o, travel in zip(atm.layers, atm._screens, atm._shift, atm._offset, atm._travel):
+        t = np.radians(la.direction)
+        cs = (atm.size - 1) // 2 + (c - np.floor(c))
+        u = cs + xx * np.cos(t) + yy * np.sin(t) + travel - o
+        v = cs - xx * np.sin(t) + yy * np.cos(t)
+        ref += map_coordinates(screen, [u - s, v], order=1)
+    np.testing.assert_allclose(atm.phase(), ref, atol=1e-12)
+
+
+def test_fft_screens_copy_scale_and_duration():
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, 2 * SCALE / 1e-3, 30.0)], seed=8,
+                               screens="fft", duration=0.005)
+    atm.step()
+    weak = atm.copy(2 * R0)
+    np.testing.assert_allclose(weak.phase(), atm.phase() * 2 ** (-5 / 6), rtol=1e-12)
+    weak.step()                     # independent: stepping the copy leaves the original alone
+    twin = atm.copy()
+    twin.step()
+    atm.step()
+    np.testing.assert_array_equal(twin.phase(), atm.phase())
+    np.testing.assert_allclose(weak.phase(), atm.phase() * 2 ** (-5 / 6), rtol=1e-12)
+    # the same seed: the same screens
+    np.testing.assert_array_equal(FrozenFlowAtmosphere(M, SCALE, R0, L0, seed=2, screens="fft").phase(),
+                                  FrozenFlowAtmosphere(M, SCALE, R0, L0, seed=2, screens="fft").phase())
+    # 2 pixels per step for 5 steps fit the screens made for 5 ms; a 6th step does not
+    for _ in range(3):
+        atm.step()
+    with pytest.raises(ValueError, match="duration"):
+        atm.step()
+    with pytest.raises(ValueError, match="screens"):
+        FrozenFlowAtmosphere(M, SCALE, R0, screens="periodic")
+    with pytest.raises(ValueError, match="duration"):
+        FrozenFlowAtmosphere(M, SCALE, R0, screens="fft", duration=0.0)
+    with pytest.raises(ValueError, match="duration"):
+        FrozenFlowAtmosphere(M, SCALE, R0, duration=1.0)
+
+
 # ---- von_karman_phase -------------------------------------------------------------------
 
 N_VK, D_VK = 64, 16

@@ -180,18 +180,24 @@ class FrozenFlowAtmosphere:
 
     def step(self) -> None:
         """Advance the layers by dt (whole pixels as new screen rows, the rest sub-pixel)."""
+        moves = []
         for i, la in enumerate(self.layers):
-            s = self._shift[i] + la.speed * self.dt / self.pixel_scale
+            s, whole = self._shift[i] + la.speed * self.dt / self.pixel_scale, 0
             while s >= 1.0:
-                if self.screens == "infinite":
-                    self._screens[i].add_row()
-                else:
-                    if self._offset[i] + 1 >= self._travel[i]:
-                        raise ValueError(f"duration: the layers have moved past their screens, made for "
-                                         f"{self.duration:g} s (now {self.time + self.dt:g} s); expected an "
-                                         f"atmosphere made with a longer duration")
-                    self._offset[i] += 1
+                whole += 1
                 s -= 1.0
+            moves.append((whole, s))
+            if self.screens == "fft" and self._offset[i] + whole >= self._travel[i]:
+                # checked for every layer before any moves: a refused step changes nothing
+                raise ValueError(f"duration: the layers would move past their screens, made for "
+                                 f"{self.duration:g} s (at {self.time + self.dt:g} s); expected an "
+                                 f"atmosphere made with a longer duration")
+        for i, (whole, s) in enumerate(moves):
+            if self.screens == "infinite":
+                for _ in range(whole):
+                    self._screens[i].add_row()
+            else:
+                self._offset[i] += whole
             self._shift[i] = s
         self.time += self.dt
 
