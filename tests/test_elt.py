@@ -28,6 +28,11 @@ def test_e2e_elt_runs_the_paper_scale(monkeypatch):
     assert (cfg.telescope.diameter, cfg.telescope.subapertures, cfg.telescope.N, cfg.telescope.os) == (37.0, 74, 160, 5)
     assert cfg.bands == ("R",) and cfg.r0s == (0.139, 0.097) and cfg.steps == 100 and cfg.seeds == (1,)
     assert seen["scheduler"] == "tcp://127.0.0.1:8786"
+    # the ELT runs' affordable parts: one shared calibration, the fast screens
+    assert cfg.screens == "fft" and cfg.calibration_cache.endswith("calibration")
+    with pytest.raises(_Stop):
+        fwfs_rt.cli.main(["e2e", "--quick", "--calibration-cache", "/tmp/somewhere"])
+    assert seen["config"].screens == "infinite" and seen["config"].calibration_cache == "/tmp/somewhere"
 
 
 def test_e2e_elt_refuses_quick(capsys):

@@ -263,7 +263,17 @@ def _add_e2e(subparsers) -> None:
     p.add_argument("--elt", action="store_true",
                    help="the paper's scale: 37 m, 74 x 74, 75 x 75 mirror, 160^2 detector, truth "
                         "oversampled 5 times (hours of CPU per band: see bench/elt_cost.py; "
-                        "meant for a cluster, --scheduler)")
+                        "meant for a cluster, --scheduler); with --elt the calibration is cached "
+                        "(--calibration-cache) and the screens are FFT screens")
+    p.add_argument("--calibration-cache", type=pathlib.Path, default=None, metavar="DIR",
+                   help="make the MVMs' calibration once (push-pull split over the workers, and "
+                        "the regularised inverses) and share it through this folder, keyed by a "
+                        "hash of the configuration (default with --elt: "
+                        "~/.cache/fwfs_rt/calibration; otherwise each worker calibrates itself)")
+    p.add_argument("--screens", choices=("infinite", "fft"), default=None,
+                   help="the atmosphere's screens: aotools' infinite screens, or FFT screens with "
+                        "subharmonics made once for the loops' length (seconds at 800^2; "
+                        "docs/spec.md section 6) (default: fft with --elt, else infinite)")
     _add_output(p)
     p.set_defaults(func=_cmd_e2e, parser=p)
 
@@ -626,6 +636,14 @@ def _cmd_e2e(args, parser) -> int:
             extra["retune_per_r0"] = ("mvm", "mvm-og", "mvm+nope", "pcured+nope")
         if args.quick and args.elt:
             raise ValueError("--elt: not with --quick (one telescope per run)")
+        extra["screens"] = args.screens or ("fft" if args.elt else "infinite")
+        cache = args.calibration_cache
+        if cache is None and args.elt:
+            cache = pathlib.Path.home() / ".cache" / "fwfs_rt" / "calibration"
+        if cache is not None:
+            if cache.exists() and not cache.is_dir():
+                raise ValueError(f"--calibration-cache: {str(cache)!r} exists and is not a folder")
+            extra["calibration_cache"] = str(cache)
         if args.quick:
             config = quick_config(**extra)
         elif args.elt:
