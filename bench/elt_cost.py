@@ -2,7 +2,7 @@
 a 75 x 75 mirror, 160^2 detector, truth oversampled 5 times on an 800^2 grid), measured
 piece by piece on this machine and extrapolated to the full table.
 
-    python bench/elt_cost.py [--repeats 3] [--json OUT.json] [--no-atmosphere]
+    python bench/elt_cost.py [--repeats 3] [--json OUT.json] [--no-atmosphere] [--screens fft|infinite]
 
 Measured (medians of `repeats`, one thread, as a sweep's work unit runs):
 
@@ -15,7 +15,12 @@ Measured (medians of `repeats`, one thread, as a sweep's work unit runs):
   iteration), and the commands fit's sparse solve;
 - the calibration: one truth frame of a push-pull (the instrument calibration takes two
   per actuator) and the MVM's regularised inverse, extrapolated from a timed
-  ``(n x n) @ (n x N^2)`` product at n = 1000 by its n^2 N^2 flops.
+  ``(n x n) @ (n x N^2)`` product at n = 1000 by its n^2 N^2 flops. It is made once per
+  configuration (``run_e2e`` with a calibration cache: the push-pull split over the
+  workers, an inverse per regularisation), not once per worker process.
+- the atmosphere: by default the FFT screens with subharmonics (``screens="fft"``, what
+  ``--elt`` uses), built for the longest loop; ``--screens infinite`` measures aotools'
+  infinite screens instead (which did not finish building in 15 minutes here).
 
 The table's cost then follows from the counts of the default experiment (its tuning
 grids without expansions, the table's loops) with `steps` per loop; printed and written
@@ -54,6 +59,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-atmosphere", dest="atmosphere", action="store_false",
                     help="skip the frozen-flow atmosphere (its 3 aotools screens of 1138^2 take many "
                          "minutes to build on a loaded machine); the step's total then lacks it")
+    ap.add_argument("--screens", choices=("fft", "infinite"), default="fft",
+                    help="the atmosphere's screens (default: %(default)s, as --elt runs)")
     args = ap.parse_args(argv)
     from fwfs_rt.nope import Nope
     from fwfs_rt.reconstructors.nope import laplacian_prior
@@ -105,7 +112,9 @@ def main(argv=None) -> dict:
     note("calibration [s]", cal)
     if args.atmosphere:
         t0 = time.perf_counter()
-        atm = system.atmosphere(0.139, seed=1)
+        duration = max(E2EConfig().steps, E2EConfig().tuning_steps) * 1e-3
+        atm = system.atmosphere(0.139, seed=1, screens=args.screens,
+                                duration=duration if args.screens == "fft" else None)
         out["atmosphere_build_s"] = time.perf_counter() - t0
         note("atmosphere build [s]", out["atmosphere_build_s"])
         step["atmosphere"] = median_time(lambda: (atm.step(), atm.phase(500e-9)), args.repeats)
@@ -128,10 +137,11 @@ def main(argv=None) -> dict:
     loops = {"tuning": linear_tuning + nope_tuning + per_r0, "table": table}
     cpu_s = {"tuning": loops["tuning"] * cfg.tuning_steps * mean_step,
              "table": loops["table"] * cfg.steps * mean_step,
-             # once per worker process: the instrument's push-pull, an inverse per (calibration,
-             # regularisation) of the MVMs
-             "calibration per worker process": cal["instrument push-pull (2 frames per actuator)"]
+             # once per configuration (the cache), split over the workers: the instrument's
+             # push-pull, an inverse per (calibration, regularisation) of the MVMs
+             "calibration (once)": cal["instrument push-pull (2 frames per actuator)"]
              + cal["mvm inverse (n^2 N^2 flops)"] * 2 * len(cfg.regularisations)}
+    out["screens"] = args.screens if args.atmosphere else None
     out.update(simulator_step_s=step, reconstruction_s=rec, calibration_s=cal, step_s=step_s,
                loops=loops, cpu_s=cpu_s, cpu_hours=sum(cpu_s.values()) / 3600,
                steps=dict(table=cfg.steps, tuning=cfg.tuning_steps))
