@@ -3,8 +3,9 @@
     python docs/results/e2e_elt.py R|K OUTPUT_DIR [--r0s 0.097 0.139] [--steps 200]
         [--tuning-steps 150] [--seeds 1 2] [--workers 2] [--cache DIR]
 
-writes e2e_elt_<band>.{csv,md,json,png} into OUTPUT_DIR (after every r0, so a run cut
-short keeps the rows it finished) for ``Telescope.elt()`` (37 m, 74 x 74, 4,453
+writes e2e_elt_<band>_r0_<cm>.json after every r0 and e2e_elt_<band>.{csv,md,png} from
+all the r0s' JSON in OUTPUT_DIR (so runs of single r0s add up, and a run cut short keeps
+the rows it finished; ``--combine`` only rebuilds them) for ``Telescope.elt()`` (37 m, 74 x 74, 4,453
 actuators, 800^2 truth grid) against the fair baselines: the instrument-calibrated
 full-frame MVM and MVM+NOPE on the detector model. Each r0 is its own experiment
 (:func:`fwfs_rt.sim.e2e.run_e2e`) tuned at that r0 on seed 0 (apart from the table's
@@ -64,8 +65,23 @@ def figure(results, path) -> None:
     plt.close(fig)
 
 
-def write(results, out: pathlib.Path, band: str, wall: float) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+def load(path) -> "E2EResult":
+    """An E2EResult from the JSON of one r0's run (``E2EResult.to_json``)."""
+    from fwfs_rt.sim.e2e import E2EResult
+
+    j = json.loads(pathlib.Path(path).read_text())
+    c = dict(j["config"])
+    c["telescope"] = Telescope(**c["telescope"])
+    cfg = E2EConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
+    return E2EResult(config=cfg, tuned=j["tuned"], gain_per_r0={}, runs=j["runs"], seconds=j["seconds"],
+                     tuning_runs=j["tuning_runs"], edges_per_r0={})
+
+
+def combine(out: pathlib.Path, band: str) -> list:
+    """e2e_elt_<band>.{csv,md,png} from every r0's JSON in `out` (e2e_elt_<band>_r0_*.json)."""
+    parts = sorted(out.glob(f"e2e_elt_{band}_r0_*.json"))
+    results = [load(p) for p in parts]
+    results.sort(key=lambda r: r.config.r0s[0])
     keys = ["band", "r0", "reconstructor", "seed", "calibration", "model", "gain", "regularisation", "prior",
             "iterations", "steps", "settle", "strehl", "marechal", "residual_rms", "open_loop_rms"]
     with open(out / f"e2e_elt_{band}.csv", "w", newline="") as fh:
@@ -74,26 +90,44 @@ def write(results, out: pathlib.Path, band: str, wall: float) -> None:
         for res in results:
             w.writerows(res.runs)
             w.writerows(dict(r, reconstructor=f"tuning: {r['reconstructor']}") for r in res.tuning_runs)
-    c = results[0].config
     lines = [f"# e2e at the paper's scale, {band}-band sensing", "",
-             f"`python docs/results/e2e_elt.py {' '.join(sys.argv[1:])}` ({wall / 60:.0f} min wall on this "
-             f"machine, {c.workers} workers). Telescope.elt(): 37 m, 74 x 74, 4,453 actuators, 160^2 "
-             f"detector, truth oversampled 5x (800^2), FFT screens. Table: seeds {list(c.seeds)}, {c.steps} "
-             f"steps ({c.settle} settling); tuning at each r0 on seed {c.tuning_seed}, {c.tuning_steps} steps "
-             f"({c.tuning_settle} settling), grids not grown (`*`: optimum on its grid's edge).", ""]
-    for res in results:
-        lines += [f"## r0 = {res.config.r0s[0] * 100:.1f} cm", "", res.table(), "",
-                  "Tuning runs (Strehl on the tuning seed):", "",
-                  "| reconstructor | gain | Strehl |", "|---|---|---|"]
-        lines += [f"| {r['reconstructor']} | {r['gain']:g} | {r['strehl']:.3f} |" for r in res.tuning_runs]
+             "Telescope.elt(): 37 m, 74 x 74, 4,453 actuators, 160^2 detector, truth oversampled 5x "
+             "(800^2), FFT screens; the instrument-calibrated full-frame MVM and MVM+NOPE on the "
+             "detector model. Each r0 is its own run, tuned at that r0 on seed 0 (grids not grown: "
+             "`*` marks an optimum on its grid's edge), then the table's seeds, paired.", ""]
+    for res, p in zip(results, sorted(parts, key=lambda q: load(q).config.r0s[0])):
+        meta = json.loads(p.read_text()).get("run", {})
+        c = res.config
+        lines += [f"## r0 = {c.r0s[0] * 100:.1f} cm", "",
+                  f"`{meta.get('command', '')}` ({meta.get('wall_s', 0) / 60:.0f} min wall, {c.workers} workers, "
+                  f"a loaded 2-core machine). Table: seeds {list(c.seeds)}, {c.steps} steps ({c.settle} "
+                  f"settling); tuning on seed {c.tuning_seed}, {c.tuning_steps} steps ({c.tuning_settle} "
+                  "settling).", "", res.table(), "",
+                  "Every loop (the residual and the open loop: rms over the pupil at 2.2 um [rad], "
+                  "after the settling steps):", "",
+                  "| loop | seed | reconstructor | gain | Strehl | Marechal | residual rms | open-loop rms |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {what} | {r['seed']} | {r['reconstructor']} | {r['gain']:g} | {r['strehl']:.3f} | "
+                  f"{r['marechal']:.3f} | {r['residual_rms']:.2f} | {r['open_loop_rms']:.2f} |"
+                  for what, rs in (("tuning", res.tuning_runs), ("table", res.runs)) for r in rs]
         per = res.seconds.get("per step", {})
-        lines += ["", "Time per step [ms] (mean over the table's loops): " + "; ".join(
-            f"{name}: " + ", ".join(f"{k} {v * 1e3:.0f}" for k, v in parts.items()) for name, parts in per.items()),
+        lines += ["", "Time per step [ms] (mean over the table's loops, loaded machine): " + "; ".join(
+            f"{name}: " + ", ".join(f"{k} {v * 1e3:.0f}" for k, v in parts_.items()) for name, parts_ in per.items()),
                   "", "Stages [s]: " + ", ".join(f"{k} {v:.0f}" for k, v in res.seconds.items() if k != "per step"),
                   ""]
     (out / f"e2e_elt_{band}.md").write_text("\n".join(lines) + "\n")
-    (out / f"e2e_elt_{band}.json").write_text(json.dumps([r.to_json() for r in results], indent=1, default=float))
     figure(results, out / f"e2e_elt_{band}.png")
+    return results
+
+
+def write(res, out: pathlib.Path, band: str, wall: float) -> None:
+    """One r0's JSON (with the command and wall time), then the combined files."""
+    out.mkdir(parents=True, exist_ok=True)
+    r0 = res.config.r0s[0]
+    j = res.to_json()
+    j["run"] = {"command": "python docs/results/e2e_elt.py " + " ".join(sys.argv[1:]), "wall_s": wall}
+    (out / f"e2e_elt_{band}_r0_{r0 * 100:.1f}.json").write_text(json.dumps(j, indent=1, default=float))
+    combine(out, band)
 
 
 def main() -> None:
@@ -106,15 +140,25 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default=str(pathlib.Path.home() / ".cache" / "fwfs_rt" / "calibration"))
+    ap.add_argument("--gains", type=float, nargs="+", default=None, help="the MVM's gain grid (default: the band's)")
+    ap.add_argument("--nope-gains", type=float, nargs="+", default=None,
+                    help="MVM+NOPE's gain grid (default: the band's)")
+    ap.add_argument("--combine", action="store_true", help="only rebuild the combined files from the r0s' JSON")
     ap.add_argument("--smoke", action="store_true", help="a 4 m, 8 x 8 telescope instead (a smoke test of the script)")
     args = ap.parse_args()
     telescope = Telescope(diameter=4.0, subapertures=8, os=4) if args.smoke else Telescope.elt()
+    if args.combine:
+        combine(args.output, args.band)
+        return
     spec = dict(BANDS[args.band])
+    if args.gains:
+        spec["gains"] = tuple(args.gains)
+    if args.nope_gains:
+        spec["nope_gains"] = tuple(args.nope_gains)
     r0s = tuple(args.r0s) if args.r0s else spec.pop("r0s")
     spec.pop("r0s", None)
-    t0 = time.time()
-    results = []
     for r0 in r0s:
+        t0 = time.time()
         cfg = E2EConfig(telescope=telescope, bands=(args.band,), r0s=(r0,), tuning_r0=r0,
                         reconstructors=("mvm", "mvm+nope"), model_calibrated=(), retune_per_r0=(),
                         seeds=tuple(args.seeds), tuning_seed=0, steps=args.steps, settle=min(60, args.steps // 3),
@@ -122,12 +166,11 @@ def main() -> None:
                         expansions=0, workers=args.workers, calibration_cache=args.cache, screens="fft", **spec)
         print(f"[{time.strftime('%H:%M:%S')}] {args.band} r0 = {r0 * 100:.1f} cm: start", flush=True)
         res = run_e2e(cfg, progress=True)
-        results.append(res)
         print(res.table(), flush=True)
         print(f"[{time.strftime('%H:%M:%S')}] stages [s]: "
               + json.dumps({k: v for k, v in res.seconds.items() if k != "per step"}), flush=True)
-        write(results, args.output, args.band, time.time() - t0)
-    print(f"wall {time.time() - t0:.0f} s", flush=True)
+        write(res, args.output, args.band, time.time() - t0)
+        print(f"[{time.strftime('%H:%M:%S')}] wall {time.time() - t0:.0f} s", flush=True)
 
 
 if __name__ == "__main__":
