@@ -89,6 +89,9 @@ class FrozenFlowAtmosphere:
 
     r0: Fried parameter at 500 nm [m]; L0: outer scale [m]; layers: :class:`Layer` list
     (fractions normalised to 1); dt: time step [s]; seed: the layers' seeds derive from it.
+    screens: ``"infinite"`` (aotools' infinite screens, the default) or ``"fft"`` (one
+    static FFT screen with subharmonics per layer, long enough for the layers to move
+    for `duration` seconds, default 1 s; a step beyond is refused; docs/spec.md 6.2).
     ``phase(wavelength)`` the current phase [rad]; ``step()`` advances dt.
     """
 

@@ -35,6 +35,13 @@ parameters. Paired differences: the same seed's Strehl minus a reference's (the 
 the MVM with its per-r0 gain, the OG-compensated MVM), seed by seed (same turbulence,
 same noise draws), summarised by mean and range.
 
+Calibration once (``calibration_cache``, a folder): before the loops, the MVMs' push-pull
+is split into chunks of actuators (work units), assembled in actuator order and stored,
+then each regularisation's inverse is solved (a work unit each) and stored; the loops
+load them. Without a cache each worker process calibrates itself; the table is the same
+bit for bit (tested). ``screens="fft"``: the atmosphere's FFT screens
+(:class:`fwfs_rt.sim.atmosphere.FrozenFlowAtmosphere`), made for the longest loop.
+
 Execution: the loops are the work units of a :class:`fwfs_rt.cluster.Sweep`: in this
 process (``workers=1``), on a local Dask cluster of `workers` processes, or on an
 existing Dask cluster (``run_e2e(..., scheduler=ADDRESS)``). Each process builds one

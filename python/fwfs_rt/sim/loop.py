@@ -233,7 +233,11 @@ class LoopSystem:
     and the fine model built from them); the default ``"estimate"`` fixes the plans by the
     sizes alone, so that a loop is the same bit for bit in every process and a sweep's
     results do not depend on where its loops ran (``"measure"`` plans are chosen by
-    timing, and two plans may round differently)."""
+    timing, and two plans may round differently). cache: a folder where the MVMs'
+    calibration (interaction matrix, reference, each regularisation's inverse) is stored
+    on first use and loaded by every system of the same configuration
+    (:meth:`calibration_key`), e.g. the worker processes of a sweep; None: calibrated
+    in this process (the same bits either way)."""
 
     def __init__(self, telescope: Telescope | None = None, sensor: str = "pyramid",
                  mvm_signal: str = "full-frame", threads: int = 1, planner: str = "estimate",
