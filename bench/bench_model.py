@@ -5,10 +5,17 @@ The real-time path is the pipeline (float32): ``Pipeline.process(frame)`` with K
 iterations per frame, on the detector-sampled model and on a calibrated model
 (:mod:`fwfs_rt.calibrated`) of 1, 2 and 4 channels (the cost depends on the channel
 count, not on the fitted values: the 2- and 4-channel models here are the fit's
-sub-pixel start). Per-iteration time = (median time at K - median time at 0) / K, so the
-seed, the preprocessing and Python's call overhead cancel. Rounds interleave the models
+sub-pixel start). Per-iteration time = (median time at K - median time at 2) / (K - 2), so
+the seed, the preprocessing and Python's call overhead cancel. Rounds interleave the models
 (the machine is shared: timings are noisy); medians over rounds, and the spread.
 Printed: microseconds per iteration and the ratio to the detector model (target <= 2.5).
+
+The same table measures the 2x phase-grid model (docs/spec.md 4.11, ``--model fine2``):
+NOPE in command space on the optics at twice the detector sampling, float32, in its
+real-time form (``FineModel``, fine_model.hpp) and, for reference, the same operator as
+``CommandModel`` (command_model.hpp), both through the core's NOPE call on a frame
+already scaled (per-iteration = (t(K) - t(2)) / (K - 2), and the same for the
+detector pipeline's rows, so every row's fixed costs cancel alike).
 
 A second table puts the design that the measured mismatch points to (docs/spec.md 4.10:
 the mirror's phase on a finer grid) beside it: NOPE in command space on the optics at
@@ -28,9 +35,13 @@ import time
 
 import numpy as np
 
+from fwfs_rt import _core
 from fwfs_rt.calibrated import CalibratedModel, subpixel_start
+from fwfs_rt.mirror import FriedDM
 from fwfs_rt.pipeline import Pipeline
-from fwfs_rt.sim.loop import LoopSystem, Telescope
+from fwfs_rt.pupil import disc_pupil
+from fwfs_rt.sensor import Sensor
+from fwfs_rt.sim.loop import FINE2_M, LoopSystem, Telescope
 
 
 def main() -> None:
@@ -49,21 +60,40 @@ def main() -> None:
         sensors[f"calibrated, {nc} channel{'s' if nc > 1 else ''}"] = CalibratedModel(T, system.model.pupil).sensor()
     rng = np.random.default_rng(0)
     frames = [system.instrument_frame(rng.normal(size=system.dm.actuators) * 0.5) for _ in range(8)]
-    pipes = {(name, k): Pipeline(s, system.dm, seed=mvm, iterations=k, dtype="float32")
-             for name, s in sensors.items() for k in (0, a.iterations)}
-    times = {key: [] for key in pipes}
+    lo = 2
+    calls = {(name, k): (lambda p: lambda i: p.process(frames[i % len(frames)]))(
+                 Pipeline(s, system.dm, seed=mvm, iterations=k, dtype="float32"))
+             for name, s in sensors.items() for k in (lo, a.iterations)}
+    # the 2x phase-grid model: the core's call on flux-scaled float32 frames
+    m, N, D = FINE2_M, system.telescope.N, a.subapertures
+    fine = disc_pupil(m * N, m * D)
+    fine_sensor = Sensor(fine, system.masks(m * N, m * D), dtype="float32")
+    fine_dm = FriedDM(D, fine, active=system.dm.active, dtype="float32")
+    c0 = np.zeros(system.dm.actuators, np.float32)
+    out = np.empty_like(c0)
+    for label, core in (("2x phase grid (fine2), FineModel", _core.FineNopeF32),
+                        ("2x phase grid, CommandModel", _core.CommandNopeF32)):
+        sensors[label] = None
+        for k in (lo, a.iterations):
+            c = core(fine_dm._core, fine_sensor._core, m, 0.01, k)
+            flux = np.empty((N, N), np.float32)
+            c.frame(c0, flux)
+            scaled = [np.ascontiguousarray(f * (flux.sum() / f.sum()), dtype=np.float32) for f in frames]
+            c.set_prior_centre(c0)
+            calls[(label, k)] = (lambda c, sc: lambda i: c.reconstruct(sc[i % len(sc)], c0, out, None))(c, scaled)
+    times = {key: [] for key in calls}
     for _ in range(a.rounds):
-        for key, p in pipes.items():
+        for key, f in calls.items():
             t0 = time.perf_counter()
             for i in range(a.calls):
-                p.process(frames[i % len(frames)])
+                f(i)
             times[key].append((time.perf_counter() - t0) / a.calls)
-    per_it = {name: (np.median(times[(name, a.iterations)]) - np.median(times[(name, 0)])) / a.iterations
+    per_it = {name: (np.median(times[(name, a.iterations)]) - np.median(times[(name, lo)])) / (a.iterations - lo)
               for name in sensors}
     spread = {name: (np.percentile(times[(name, a.iterations)], 90) - np.percentile(times[(name, a.iterations)], 10))
-              / a.iterations for name in sensors}
-    print(f"N = {system.telescope.N}, D = {a.subapertures}, float32 pipeline, {a.iterations} iterations, "
-          f"{a.rounds} rounds x {a.calls} calls")
+              / (a.iterations - lo) for name in sensors}
+    print(f"N = {system.telescope.N}, D = {a.subapertures}, float32, per iteration = (t({a.iterations}) - t({lo})) / "
+          f"{a.iterations - lo}, {a.rounds} rounds x {a.calls} calls, interleaved")
     print("| model | us per NOPE iteration (median) | 10-90 % spread [us] | ratio to detector |")
     print("|---|---|---|---|")
     for name in sensors:

@@ -348,20 +348,19 @@ void bind_nope(py::module_& m, const char* name) {
 }
 
 /// NOPE on the command-space oversampled model: the model and its solver in one object.
-template <class T>
+/// Model: fwfs::CommandModel<T> or its real-time form fwfs::FineModel<T> (fine_model.hpp).
+template <class T, template <class> class Model = fwfs::CommandModel>
 struct CommandNope {
-  fwfs::CommandModel<T> model;
-  fwfs::Nope<fwfs::CommandModel<T>> nope;
+  Model<T> model;
+  fwfs::Nope<Model<T>> nope;
   CommandNope(const fwfs::FriedDM<T>& dm, fwfs::Sensor<T>& sensor, int bin, double prior, fwfs::NopeOptions o)
       : model(dm, sensor, bin, prior), nope(model, std::move(o)) {}
 };
 
-template <class T>
-void bind_command_nope(py::module_& m, const char* name) {
-  using C = CommandNope<T>;
-  py::class_<C> cls(m, name,
-                    "NOPE on the command-space oversampled model (see fwfs/command_model.hpp); use "
-                    "fwfs_rt.reconstructors.OversampledNope.");
+template <class T, template <class> class Model = fwfs::CommandModel>
+void bind_command_nope(py::module_& m, const char* name, const char* doc) {
+  using C = CommandNope<T, Model>;
+  py::class_<C> cls(m, name, doc);
   cls.def(py::init([](const fwfs::FriedDM<T>& dm, fwfs::Sensor<T>& sensor, int bin, double prior, int iterations,
                       double alpha, const std::string& step, double fixed_step, bool warm_start) {
             auto o = nope_options(iterations, alpha, step, fixed_step, 0.0, 0.0, warm_start);
@@ -388,7 +387,7 @@ void bind_command_nope(py::module_& m, const char* name) {
            },
            py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).");
   def_nope_calls(
-      cls, [](C& c) -> fwfs::Nope<fwfs::CommandModel<T>>& { return c.nope; },
+      cls, [](C& c) -> fwfs::Nope<Model<T>>& { return c.nope; },
       [](C& c) {
         const auto n = static_cast<py::ssize_t>(c.model.n());
         return std::vector<py::ssize_t>{n, n};
@@ -972,8 +971,16 @@ PYBIND11_MODULE(_core, m) {
   bind_geometry<double>(m, "GeometryF64");
   bind_nope<float>(m, "NopeF32");
   bind_nope<double>(m, "NopeF64");
-  bind_command_nope<float>(m, "CommandNopeF32");
-  bind_command_nope<double>(m, "CommandNopeF64");
+  const char* command_doc =
+      "NOPE on the command-space oversampled model (see fwfs/command_model.hpp); use "
+      "fwfs_rt.reconstructors.OversampledNope.";
+  const char* fine_doc =
+      "NOPE on the command-space oversampled model in its real-time form (see fwfs/fine_model.hpp); use "
+      "fwfs_rt.reconstructors.OversampledNope.";
+  bind_command_nope<float>(m, "CommandNopeF32", command_doc);
+  bind_command_nope<double>(m, "CommandNopeF64", command_doc);
+  bind_command_nope<float, fwfs::FineModel>(m, "FineNopeF32", fine_doc);
+  bind_command_nope<double, fwfs::FineModel>(m, "FineNopeF64", fine_doc);
   bind_mirror<float>(m, "FriedDMF32");
   bind_mirror<double>(m, "FriedDMF64");
   bind_mvm<float>(m, "MVMF32");

@@ -11,6 +11,7 @@
 
 #include "command_model.hpp"
 #include "commands_fit.hpp"
+#include "fine_model.hpp"
 #include "fft.hpp"
 #include "geometry.hpp"
 #include "masks.hpp"

@@ -57,7 +57,7 @@ class OversampledNope(Reconstructor):
     PARTS = ("seed", "nope")
 
     def __init__(self, seed, masks, m: int = 4, iterations: int = 10, prior: float = 0.0,
-                 alpha: float = 3.0, warm_after: int | None = None):
+                 alpha: float = 3.0, warm_after: int | None = None, dtype="float64"):
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
@@ -66,15 +66,20 @@ class OversampledNope(Reconstructor):
         self.prior = real_number("prior", prior, minimum=0.0)
         self.alpha = real_number("alpha", alpha, minimum=3.0)
         self.warm_after = deprecated_warm_after(warm_after, "OversampledNope")
+        if dtype not in ("float32", "float64", np.float32, np.float64):
+            raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
+        self.dtype = np.dtype(dtype)
         N, D = self.sensor.N, self.dm.n
         fine = disc_pupil(self.m * N, self.m * D)
         ms = masks if isinstance(masks, MaskSet) else masks(self.m * N, self.m * D)
         if not isinstance(ms, MaskSet) or ms.N != self.m * N:
             raise ValueError(f"masks: expected a factory masks(N, D) -> MaskSet or a MaskSet on the "
                              f"{self.m * N} x {self.m * N} fine grid")
-        self.fine_sensor = Sensor(fine, ms, dtype="float64", planner=self.sensor.planner)
-        self.fine_dm = FriedDM(D, fine, active=self.dm.active)
-        self._core = _core.CommandNopeF64(self.fine_dm._core, self.fine_sensor._core, self.m, self.prior,
+        self.fine_sensor = Sensor(fine, ms, dtype=self.dtype.name, planner=self.sensor.planner)
+        self.fine_dm = FriedDM(D, fine, active=self.dm.active, dtype=self.dtype.name)
+        # the real-time form of the model (fwfs/fine_model.hpp; equal to CommandModel to rounding)
+        core = _core.FineNopeF32 if self.dtype == np.float32 else _core.FineNopeF64
+        self._core = core(self.fine_dm._core, self.fine_sensor._core, self.m, self.prior,
                                           self.iterations, self.alpha)
         self._flux = float(self.model_frame(np.zeros(self.dm.actuators)).sum())
         self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
@@ -82,10 +87,10 @@ class OversampledNope(Reconstructor):
 
     def model_frame(self, commands) -> np.ndarray:
         """The model's noise-free detector frame ``F(c)`` (N, N) for `commands`."""
-        c = real_array("commands", commands, (self.dm.actuators,), np.float64)
-        out = np.empty((self.sensor.N, self.sensor.N))
+        c = real_array("commands", commands, (self.dm.actuators,), self.dtype)
+        out = np.empty((self.sensor.N, self.sensor.N), dtype=self.dtype)
         self._core.frame(c, out)
-        return out
+        return out.astype(np.float64)
 
     def estimate_shift(self, delta_commands) -> np.ndarray:
         """How :attr:`last_estimate` (commands) moves when the applied commands change by
@@ -106,11 +111,12 @@ class OversampledNope(Reconstructor):
             self.last_status, self.last_iterations = "non_finite_frame", 0
             self.last_timings = dict(zip(self.PARTS, (t1 - t0, 0.0)))
             return c0
-        s = np.ascontiguousarray(s * (self._flux / total))
-        self._core.set_prior_centre(c0)
+        s = np.ascontiguousarray(s * (self._flux / total), dtype=self.dtype)
+        self._core.set_prior_centre(c0.astype(self.dtype))
         x0 = c0 if start is None else real_array("start", start, (self.dm.actuators,), np.float64)
-        out = np.empty(self.dm.actuators)
-        iters, status, _ = self._core.reconstruct(s, x0, out, None)
+        out = np.empty(self.dm.actuators, dtype=self.dtype)
+        iters, status, _ = self._core.reconstruct(s, np.ascontiguousarray(x0, dtype=self.dtype), out, None)
+        out = out.astype(np.float64)
         self.last_status, self.last_iterations = status, iters
         if status == "completed":
             self.last_estimate = out.copy()
@@ -121,7 +127,7 @@ class OversampledNope(Reconstructor):
     def _arrays(self) -> dict:
         ms = self.fine_sensor.mask_set
         return dict(seed_arrays(self.seed), m=self.m, iterations=self.iterations,
-                    prior=self.prior, alpha=self.alpha, fine_masks=np.stack(ms.masks),
+                    prior=self.prior, alpha=self.alpha, dtype=self.dtype.name, fine_masks=np.stack(ms.masks),
                     fine_weights=ms.weights, fine_name=ms.name)
 
     @classmethod
@@ -129,8 +135,8 @@ class OversampledNope(Reconstructor):
         seed = seed_from_arrays(z, sensor, dm)
         ms = MaskSet(tuple(z["fine_masks"]), z["fine_weights"], name=str(z["fine_name"]))
         return cls(seed, ms, m=int(z["m"]), iterations=int(z["iterations"]), prior=float(z["prior"]),
-                   alpha=float(z["alpha"]))
+                   alpha=float(z["alpha"]), dtype=str(z["dtype"]) if "dtype" in z else "float64")
 
     def __repr__(self) -> str:
         return (f"OversampledNope(seed={type(self.seed).__name__}, m={self.m}, "
-                f"iterations={self.iterations}, prior={self.prior:g})")
+                f"iterations={self.iterations}, prior={self.prior:g}, dtype={self.dtype.name!r})")

@@ -60,8 +60,11 @@ CALIBRATIONS = ("instrument", "model")
 #: NOPE's forward model: the detector-sampled model ("detector"), the real-time model
 #: fitted to instrument frames (:mod:`fwfs_rt.calibrated`, "calibrated"), or the
 #: truth's own oversampled optics in command space ("fine": OversampledNope, a study
-#: tool at ~300x the cost).
-MODELS = ("detector", "calibrated", "fine")
+#: tool at ~300x the cost), or the optics in command space on a grid only FINE2_M = 2
+#: times the detector's ("fine2": the mirror's phase on a 2x grid, float32; docs/spec.md
+#: section 4.11).
+MODELS = ("detector", "calibrated", "fine", "fine2")
+FINE2_M = 2
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -87,7 +90,7 @@ class LoopConfig:
     background: float = 0.000321      # [photons per pixel and frame]
     regularisation: float = 1e-2      # the MVM's relative Laplacian regularisation
     calibration: str = "instrument"   # the MVM's and PCuReD's calibration: "instrument" or "model"
-    model: str = "detector"           # NOPE's forward model: "detector", "calibrated" or "fine"
+    model: str = "detector"           # NOPE's forward model: "detector", "calibrated", "fine" or "fine2"
     og_amplitude: float = 0.05        # mvm-og: each probe's peak, pupil rms [rad at the sensing wavelength]
     og_window: int = 100              # mvm-og: frames per optical-gain estimate (the update period)
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
@@ -369,6 +372,12 @@ class LoopSystem:
             raise ValueError(f"model: expected one of {MODELS}, got {model!r}")
         if kind.endswith("+nope") and model == "fine":
             kind = kind + "-fine"
+        if kind.endswith("+nope") and model == "fine2":
+            from ..reconstructors import OversampledNope
+
+            seed = self.linear(kind.split("+")[0], regularisation, photons, calibration)
+            return OversampledNope(seed, self.masks, m=FINE2_M, iterations=iterations, prior=prior,
+                                   warm_after=warm_after, dtype="float32")
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
         linear = self.linear(kind.split("+")[0].split("-")[0], regularisation, photons, calibration)
