@@ -116,6 +116,26 @@ def main() -> None:
                 r.reconstruct(frames[i % len(frames)])
             times[key].append((time.perf_counter() - t0) / max(1, a.calls // 10))
     per_it = {name: (np.median(times[(name, hi)]) - np.median(times[(name, lo)])) / (hi - lo) for name in recs}
+    # the floor of any exact 2x model: the optics' own transforms on the 2x grid against the
+    # detector grid (Sensor.derivative: set_phase and the derivative, 4 of the 6 transforms
+    # of an iteration; Python's call overhead included on both sides, which only pulls the
+    # ratio towards 1)
+    det32 = Sensor(system.model.pupil, system.model.mask_set, dtype="float32")
+    rng = np.random.default_rng(1)
+    pairs = {"detector grid": (det32, rng.normal(size=(N, N)).astype(np.float32)),
+             "2x grid": (fine_sensor, rng.normal(size=(m * N, m * N)).astype(np.float32))}
+    t = {k: [] for k in pairs}
+    for _ in range(a.rounds):
+        for k, (sen, phi) in pairs.items():
+            t0 = time.perf_counter()
+            for _ in range(a.calls):
+                sen.derivative(phi, phi)
+            t[k].append((time.perf_counter() - t0) / a.calls)
+    floor = np.median(t["2x grid"]) / np.median(t["detector grid"])
+    print(f"\nfloor: the optics' transforms (Sensor.derivative, float32) on the 2x grid cost {floor:.2f}x "
+          f"those on the detector grid ({np.median(t['2x grid']) * 1e6:.1f} against "
+          f"{np.median(t['detector grid']) * 1e6:.1f} us)")
+
     print()
     print("| model (Python API, float64) | us per NOPE iteration (median) | ratio to detector |")
     print("|---|---|---|")
