@@ -16,6 +16,7 @@
 #include <functional>
 #include <limits>
 #include <memory>
+#include <type_traits>
 #include <random>
 #include <string>
 #include <thread>
@@ -167,8 +168,9 @@ void nope_no_allocation() {
 }
 
 // NOPE on the command-space oversampled model (mirror commands as the unknowns, the
-// optics on a 2x finer grid binned to the detector, with the Laplacian prior)
-template <class T>
+// optics on a 2x finer grid binned to the detector, with the Laplacian prior), as
+// CommandModel and in its real-time form FineModel (fine_model.hpp)
+template <class T, template <class> class Model = fwfs::CommandModel>
 void command_nope_no_allocation() {
   const int n = 24, m = 2, d = 8;
   const auto fine64 = fwfs::disc_pupil(m * n, m * d);
@@ -177,10 +179,10 @@ void command_nope_no_allocation() {
   opt.planner = fwfs::Planner::Estimate;
   fwfs::Sensor<T> s(m * n, fine.data(), fwfs::sample(fwfs::masks::pyramid(m * n, m * 6), m * n), nullptr, opt);
   fwfs::FriedDM<T> dm(d, m * n, fine.data());
-  fwfs::CommandModel<T> model(dm, s, m, 0.3);
+  Model<T> model(dm, s, m, 0.3);
   fwfs::NopeOptions no;
   no.iterations = 5;
-  fwfs::Nope<fwfs::CommandModel<T>> solver(model, no);
+  fwfs::Nope<Model<T>> solver(model, no);
   const int na = dm.actuators();
   std::vector<T> c0(na), truth(na), frame(n * n), out(na);
   for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
@@ -195,7 +197,8 @@ void command_nope_no_allocation() {
       iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
     }
   });
-  std::printf("  command-space NOPE %s: %ld allocations in 20 calls (%d iterations)\n",
+  std::printf("  command-space NOPE (%s) %s: %ld allocations in 20 calls (%d iterations)\n",
+              std::is_same<Model<T>, fwfs::FineModel<T>>::value ? "FineModel" : "CommandModel",
               sizeof(T) == 4 ? "float" : "double", count, iterations);
   check((count == 0 || s.fft_may_allocate()) && iterations == 100, "no allocation in Nope<CommandModel>::reconstruct");
 }
@@ -797,6 +800,8 @@ int main(int argc, char** argv) {
   nope_no_allocation<double>();
   command_nope_no_allocation<float>();
   command_nope_no_allocation<double>();
+  command_nope_no_allocation<float, fwfs::FineModel>();
+  command_nope_no_allocation<double, fwfs::FineModel>();
   mirror_and_mvm_no_allocation();
   mvm_and_pcured_statuses();
   pcured_replay_equals_reference();

@@ -21,11 +21,14 @@
 #include <Eigen/Core>
 #include <Eigen/Sparse>
 
+#include <algorithm>
 #include <cmath>
 #include <cstddef>
 #include <numeric>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
+#include <utility>
 #include <vector>
 
 #include "fft.hpp"

@@ -15,10 +15,12 @@ with H_m the mirror's influence on the fine pupil, started from the linear seed'
 commands c0, and an optional Laplacian prior ``mu ||L (c - c0)||^2`` (weight `prior`
 relative to trace(H^T H)/trace(L^T L); 0 by default since no model error is left to
 keep in check). The iteration is the core's one NOPE iteration (``fwfs/nope.hpp``) on
-the command-space model (``fwfs/command_model.hpp``), in double precision; no fit: the
-iterate is the command vector. Each iteration costs one intensity, one adjoint and one
-derivative on the fine grid (about 6 + 3 n_c FFTs of (m N)^2): a study tool rather than
-the real-time path.
+the command-space model in its real-time form (``fwfs/fine_model.hpp``, equal to
+``fwfs/command_model.hpp`` to rounding), in double precision or float32 (`dtype`); no
+fit: the iterate is the command vector. Each iteration costs one intensity, one adjoint
+and one derivative on the fine grid (about 6 + 3 n_c FFTs of (m N)^2): at the truth's
+oversampling a study tool; at m = 2 (``--model fine2``, docs/spec.md section 4.11) about
+4-6x the detector model per iteration.
 """
 
 from __future__ import annotations
