@@ -87,6 +87,7 @@ def _objects():
         mvm.set_reconstructor(np.zeros((na, N * N), t), np.zeros(N * N, t))
         o["MVM" + suf] = mvm
         o["CommandNope" + suf] = getattr(_core, "CommandNope" + suf)(dm_core, sensor._core, 1, 0.1, ITER)
+        o["FineNope" + suf] = getattr(_core, "FineNope" + suf)(dm_core, sensor._core, 1, 0.1, ITER)
         o["Pipeline" + suf] = fwfs_rt.Pipeline(sensor, fwfs_rt.FriedDM(D, pupil), iterations=ITER,
                                                dtype=np.dtype(t).name)._core
         o["Fft" + suf] = getattr(_core, "Fft" + suf)(N)
@@ -141,6 +142,14 @@ def _specs(o):
         cn = [A("frame", sq, t), A("phi0", (na,), t, optional=True), A("out", (na,), t, out=True),
               A("history", (ITER, na), t, out=True, optional=True)]
         specs["CommandNope" + suf] = {
+            "__init__": Spec([o["FriedDM" + suf], o["Sensor" + suf], 1, 0.1, ITER], kind="init"),
+            "reconstruct": Spec(cn),
+            "time_calls": Spec([A("frame", sq, t), Count("calls")]),
+            "reset": Spec([]),
+            "set_prior_centre": Spec([A("c0", (na,), t)]),
+            "frame": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),
+        }
+        specs["FineNope" + suf] = {
             "__init__": Spec([o["FriedDM" + suf], o["Sensor" + suf], 1, 0.1, ITER], kind="init"),
             "reconstruct": Spec(cn),
             "time_calls": Spec([A("frame", sq, t), Count("calls")]),
