@@ -117,24 +117,28 @@ def main() -> None:
             times[key].append((time.perf_counter() - t0) / max(1, a.calls // 10))
     per_it = {name: (np.median(times[(name, hi)]) - np.median(times[(name, lo)])) / (hi - lo) for name in recs}
     # the floor of any exact 2x model: the optics' own transforms on the 2x grid against the
-    # detector grid (Sensor.derivative: set_phase and the derivative, 4 of the 6 transforms
-    # of an iteration; Python's call overhead included on both sides, which only pulls the
-    # ratio towards 1)
+    # detector grid, the core's calls on preallocated float32 arrays: t(derivative) -
+    # t(intensity) is one application of I'(phi) (an FFT pair and the pointwise products;
+    # the phase set-up and the call overhead cancel)
     det32 = Sensor(system.model.pupil, system.model.mask_set, dtype="float32")
     rng = np.random.default_rng(1)
-    pairs = {"detector grid": (det32, rng.normal(size=(N, N)).astype(np.float32)),
-             "2x grid": (fine_sensor, rng.normal(size=(m * N, m * N)).astype(np.float32))}
+    pairs = {}
+    for k, (sen, n) in {"detector grid": (det32, N), "2x grid": (fine_sensor, m * N)}.items():
+        phi = np.ascontiguousarray(rng.normal(size=(n, n)), dtype=np.float32)
+        o = np.empty((n, n), np.float32)
+        pairs[(k, "derivative")] = (lambda sen, phi, o: lambda: sen._core.derivative(phi, phi, o))(sen, phi, o)
+        pairs[(k, "intensity")] = (lambda sen, phi, o: lambda: sen._core.intensity(phi, o))(sen, phi, o)
     t = {k: [] for k in pairs}
     for _ in range(a.rounds):
-        for k, (sen, phi) in pairs.items():
+        for k, f in pairs.items():
             t0 = time.perf_counter()
             for _ in range(a.calls):
-                sen.derivative(phi, phi)
+                f()
             t[k].append((time.perf_counter() - t0) / a.calls)
-    floor = np.median(t["2x grid"]) / np.median(t["detector grid"])
-    print(f"\nfloor: the optics' transforms (Sensor.derivative, float32) on the 2x grid cost {floor:.2f}x "
-          f"those on the detector grid ({np.median(t['2x grid']) * 1e6:.1f} against "
-          f"{np.median(t['detector grid']) * 1e6:.1f} us)")
+    one = {g: np.median(t[(g, "derivative")]) - np.median(t[(g, "intensity")]) for g in ("detector grid", "2x grid")}
+    print(f"\nfloor: one derivative I'(phi) h of the optics (float32) on the 2x grid costs "
+          f"{one['2x grid'] / one['detector grid']:.2f}x that on the detector grid "
+          f"({one['2x grid'] * 1e6:.1f} against {one['detector grid'] * 1e6:.1f} us)")
 
     print()
     print("| model (Python API, float64) | us per NOPE iteration (median) | ratio to detector |")
