@@ -34,8 +34,10 @@ OPTIONS = dict(iterations=2, alpha=3.0, prior=0.3, gain=0.1 + 0.2, leak=1e-3,
                telemetry=16, telemetry_frames=True, lock_factor=3.5, lock_frames=4, lock_memory=60)
 
 
-def make_cal(seed, dtype, n=N, full=True, rng_seed=0):
-    """A calibration dict a pipeline can be built from (random R, taps and references)."""
+def make_cal(seed, dtype, n=N, full=True, rng_seed=0, row_width=-1):
+    """A calibration dict (random R, taps, references and, with row_width >= 0, packed
+    row-global operators of arbitrary lengths: the file checks lengths against its own
+    header, the pipeline against its geometry)."""
     rng = np.random.default_rng(rng_seed)
     t = np.dtype(dtype)
     pupil = fwfs_rt.disc_pupil(n, D)
@@ -70,6 +72,11 @@ def make_cal(seed, dtype, n=N, full=True, rng_seed=0):
         cal["reference_x"] = rng.normal(size=(D, D)).astype(t)
         cal["reference_y"] = rng.normal(size=(D, D)).astype(t)
         cal["domains"] = 2
+        cal["row_width"] = row_width
+        cal["row_x"] = rng.normal(size=37) if row_width >= 0 else None
+        cal["row_y"] = rng.normal(size=41) if row_width >= 0 else None
+        if row_width >= 0:
+            cal["row_x"][:2] = -0.0, 5e-324                   # signed zero, subnormal
     else:
         length = n * n if seed == "mvm" else 2 * int((pupil > 0).sum())
         R = (1e-3 * rng.normal(size=(na, length))).astype(t)
@@ -85,13 +92,15 @@ CASES = {
     "mvm-slopes-float32": ("mvm-slopes", "float32", N, True),
     "pcured-float32": ("pcured", "float32", N, True),
     "pcured-float64": ("pcured", "float64", N, True),
+    "pcured-rows-float32": ("pcured", "float32", N, True, 1),
+    "pcured-rows-float64": ("pcured", "float64", N, False, 0),
     "odd-grid-float64": ("mvm", "float64", 31, False),   # no optional HDU, custom masks
 }
 
 
 def case(name):
-    seed, dtype, n, full = CASES[name]
-    return make_cal(seed, dtype, n=n, full=full)
+    seed, dtype, n, full, *width = CASES[name]
+    return make_cal(seed, dtype, n=n, full=full, row_width=width[0] if width else -1)
 
 
 def same_bits(a, b):
@@ -281,8 +290,10 @@ DAMAGE = {
     "no-checksums": (_no_checksums, ["(PRIMARY)", "DATASUM", "missing"]),
     "wrong-format": (lambda s, d: _rewrite(s, d, _set_primary("FWFSFMT", "something else")),
                      ["FWFSFMT", "fwfs_rt calibration", "something else"]),
-    "wrong-version": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", 1)),
-                      ["FWFSVER", "version 2", "version 1"]),
+    "wrong-version": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", 4)),
+                      ["FWFSVER", "versions 1 to 3", "version 4"]),
+    "version-zero": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", 0)),
+                     ["FWFSVER", "versions 1 to 3", "version 0"]),
     "version-as-text": (lambda s, d: _rewrite(s, d, _set_primary("FWFSVER", "2")),
                         ["FWFSVER", "expected an integer"]),
     "required-hdu-dropped": (lambda s, d: _rewrite(s, d, _drop("R")), ["missing HDU R"]),
@@ -385,13 +396,14 @@ def expected_summary(cal, T) -> dict:
     }
     for k in ("R", "reference", "reference_x", "reference_y"):
         arrays[k] = np.asarray(cal[k]).astype(t) if k in cal else none
-    for k in ("taps_x", "taps_y"):
-        arrays[k] = cal.get(k, none)
+    for k in ("taps_x", "taps_y", "row_x", "row_y"):
+        arrays[k] = none if cal.get(k) is None else cal[k]
     out = {k: f"{np.asarray(a).size} {_wsum(a)}" for k, a in arrays.items()}
     o = cal["options"]
     out.update(n=str(cal["n"]), seed=cal["seed"], mask_name=ms.name, channels=str(ms.channels),
                subapertures=str(cal["subapertures"]), influence=cal["influence"],
-               domains=str(cal.get("domains", 1)), iterations=str(o["iterations"]),
+               domains=str(cal.get("domains", 1)), row_width=str(cal.get("row_width", -1)),
+               iterations=str(o["iterations"]),
                telemetry=str(o["telemetry"]), telemetry_frames=str(int(o["telemetry_frames"])),
                lock_frames=str(o["lock_frames"]), lock_memory=str(o["lock_memory"]),
                fft_threads=str(cal["fft"]["threads"]), fft_planner=cal["fft"]["planner"])
@@ -592,3 +604,152 @@ def test_installed_package_exports_fits(installed, tmp_path):
                          capture_output=True, text=True, timeout=60)
     want = ["n", str(N), "actuators", str(len(cal["active"])), "seed", "pcured"]
     assert res.returncode == 0 and res.stdout.split() == want, res.stdout + res.stderr
+
+
+# ---- the row-global PCuReD operators (format version 3) and the older versions ----------
+
+@pytest.fixture(scope="module")
+def rows_file(tmp_path_factory):
+    """A real row-global PCuReD pipeline's calibration (N = 32, D = 8, w = 1): its packed
+    operators sized by the pipeline's geometry."""
+    pupil = fwfs_rt.disc_pupil(N, D)
+    sensor = fwfs_rt.Sensor(pupil, fwfs_rt.masks.pyramid(N, N // 4), dtype="float64", planner="estimate")
+    dm = fwfs_rt.FriedDM(D, pupil)
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=1, training=100, photons=None)
+    pipe = fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0, dtype="float32")
+    path = tmp_path_factory.mktemp("rows") / "rows.fits"
+    pipe.save(path)
+    return path, pipe
+
+
+def test_row_global_file_runs_in_cpp_and_python(cpp, rows_file, tmp_path):
+    """Python wrote it; C++ reads the same operators (checksums), builds a pipeline on
+    them and writes the file back card for card; Python's pipeline from the file gives
+    the same commands bit for bit."""
+    path, pipe = rows_file
+    cal = read_calibration(path)
+    assert cal["row_width"] == 1 and cal["row_x"].size == pipe.calibration["row_x"].size
+    res = cpp("dump", path, "float")
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = parse_summary(res.stdout)
+    want, _ = expected_summary(cal, "float")
+    for k in ("row_width", "row_x", "row_y", "taps_x", "reference_x"):
+        assert got[k] == want[k], (k, got[k], want[k])
+    res = cpp("run", path, "float")
+    assert res.returncode == 0 and res.stdout.split()[5] == "1", res.stdout + res.stderr
+    back = tmp_path / "cpp.fits"
+    assert cpp("copy", path, back, "float").returncode == 0
+    assert _cards(path) == _cards(back)
+    assert_same(cal, read_calibration(back))
+    frame = pipe.sensor.intensity(0.2 * pipe.dm.phase(np.ones(pipe.actuators)))
+    again = fwfs_rt.Pipeline.load(back)
+    assert np.array_equal(again.process(frame).commands, pipe.process(frame).commands)
+
+
+def _resize(hdu, size):
+    def edit(hdul):
+        hdul[hdu].data = hdul[hdu].data[:size].copy()
+    return edit
+
+
+def _taps_file_with_rows(hdul):
+    """A taps file (ROWWIDTH = -1) carrying row operators nobody asked for."""
+    hdul[0].header["ROWWIDTH"] = -1
+    del hdul[0].header["NROWX"]
+    del hdul[0].header["NROWY"]
+
+
+def _as_version_2(hdul):
+    hdul[0].header["FWFSVER"] = 2
+    del hdul[0].header["ROWWIDTH"]
+    del hdul[0].header["NROWX"]
+    del hdul[0].header["NROWY"]
+
+
+# malformed operator blocks (valid checksums): name -> (edit, words in both messages)
+ROW_DAMAGE = {
+    "rows-resized": (_resize("ROW_X", 10), ["HDU ROW_X", "(NROWX,)", "got (10,)"]),
+    "rows-count-changed": (lambda h: h[0].header.__setitem__("NROWY", 7), ["HDU ROW_Y", "expected shape (7,)"]),
+    "rows-dropped": (_drop("ROW_Y"), ["missing HDU ROW_Y", "ROWWIDTH = 1"]),
+    "rows-nan": (_set_array("ROW_X", 2, np.nan), ["HDU ROW_X", "value 2", "not finite"]),
+    "rows-inf": (_set_array("ROW_Y", 5, np.inf), ["HDU ROW_Y", "value 5", "not finite"]),
+    "rows-width-too-large": (_set_primary("ROWWIDTH", D), ["ROWWIDTH", f"[-1, {D - 1}]", str(D)]),
+    "rows-width-below-taps": (_set_primary("ROWWIDTH", -2), ["ROWWIDTH", f"[-1, {D - 1}]"]),
+    "rows-count-huge": (_set_primary("NROWX", 10 ** 12), ["NROWX", f"[1, {D ** 3 * 2 * 3}]"]),
+    "rows-count-missing": (lambda h: h[0].header.remove("NROWX"), ["NROWX", "is missing"]),
+    "rows-in-a-taps-file": (_taps_file_with_rows, ["HDU ROW_X, ROW_Y", "not part of a 'pcured'"]),
+    "rows-in-a-version-2-file": (_as_version_2, ["HDU ROW_X, ROW_Y", "not part of a 'pcured'"]),
+    "rows-as-float32": (lambda h: h["ROW_X"].__setattr__("data", h["ROW_X"].data.astype(np.float32)),
+                        ["HDU ROW_X", "expected BITPIX = -64, got -32"]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ROW_DAMAGE))
+def test_both_readers_refuse_malformed_row_operators(cpp, rows_file, tmp_path, name):
+    edit, words = ROW_DAMAGE[name]
+    path = tmp_path / f"{name}.fits"
+    _rewrite(rows_file[0], path, edit)
+    with pytest.raises(ValueError) as e:
+        read_calibration(path)
+    res = cpp("dump", path, "float")
+    assert res.returncode == 3 and res.stdout.startswith("refused: load_calibration"), res.stdout + res.stderr
+    for msg in (str(e.value), res.stdout):
+        assert str(path) in msg
+        for w in words:
+            assert w in msg, (w, msg)
+
+
+def test_operators_of_the_wrong_length_for_the_pupil_are_refused(cpp, rows_file, tmp_path):
+    """A file whose packed operators are self-consistent (NROWX matches ROW_X) but not the
+    length its pupil's chords need: both readers read it, both pipelines refuse it by name."""
+    path = tmp_path / "short.fits"
+
+    def edit(hdul):
+        hdul["ROW_X"].data = hdul["ROW_X"].data[:-1].copy()
+        hdul[0].header["NROWX"] = hdul["ROW_X"].data.size
+    _rewrite(rows_file[0], path, edit)
+    cal = read_calibration(path)
+    with pytest.raises(ValueError, match="row_x, row_y: expected .* packed coefficients"):
+        fwfs_rt.Pipeline.from_calibration(cal)
+    res = cpp("run", path, "float")
+    assert res.returncode != 0 and "row_x, row_y" in res.stdout + res.stderr, res.stdout + res.stderr
+
+
+def _as_version(version):
+    """Edits a version-3 file into the layout of `version` (1 or 2)."""
+    def edit(hdul):
+        h = hdul[0].header
+        h["FWFSVER"] = version
+        h.remove("ROWWIDTH", ignore_missing=True)
+        if version < 2:
+            for k in ("MIRSHFTY", "MIRSHFTX", "NFROZEN"):
+                h.remove(k)
+            if "FROZEN" in hdul:
+                hdul.pop(hdul.index_of("FROZEN"))
+    return edit
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("seed", ["pcured", "mvm"])
+def test_older_versions_are_still_read(cpp, tmp_path, version, seed):
+    """A file of version 2 (no ROWWIDTH: a taps PCuReD) or 1 (also no mirror shift and no
+    frozen actuators) reads, in both readers, as the same calibration with those
+    defaults; a pipeline is built from it."""
+    cal = make_cal(seed, "float32", full=version >= 2)
+    src, old = tmp_path / "new.fits", tmp_path / f"v{version}.fits"
+    write_calibration(src, cal)
+    _rewrite(src, old, _as_version(version))
+    with fits.open(old) as hdul:
+        assert hdul[0].header["FWFSVER"] == version and "ROWWIDTH" not in hdul[0].header
+    back = read_calibration(old)
+    assert_same(cal, back)
+    res = cpp("dump", old, "float")
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = parse_summary(res.stdout)
+    want, reals = expected_summary(cal, "float")
+    for k, v in want.items():
+        assert got.get(k) == v, (k, got.get(k), v)
+    for k, v in reals.items():
+        assert float(got[k]) == v, (k, got[k], v)
+    if seed == "pcured":
+        assert back["row_width"] == -1 and got["row_width"] == "-1"

@@ -107,11 +107,47 @@ def test_pcured_seed_equals_the_core_pcured(parts):
         got = pipe.process(frame).commands
         pipe.reset()
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
-    # a row-global PCuReD is refused (the calibration carries taps only), not run with
-    # its placeholder unit taps
-    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=0, training=50, photons=None)
-    with pytest.raises(ValueError, match="seed: a row-global PCuReD"):
-        fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0)
+
+
+@pytest.mark.parametrize("width", [0, 1])
+def test_row_global_pcured_seed_equals_the_reconstructor(parts, width, tmp_path):
+    """A row-global PCuReD seeds the pipeline with its operators packed (the calibration's
+    form). float64: the pipeline's packed operators are the dense ones the core is given,
+    applied in the same order to slopes computed from the same frame, so the commands
+    agree to the slopes' rounding (~1e-16 relative through a linear map of a few hundred
+    terms: asserted 1e-12, as the taps seed above). float32: the Python reconstructor
+    (its float32 core) against the float32 pipeline, both rounding the slopes and ~2 (2w +
+    1) n = 72 products per difference to float (~1e-7 each): asserted 1e-5 of the largest
+    command. Through the calibration file (version 3) the pipeline is rebuilt bit for bit."""
+    sensor, dm, _, frames = parts
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", row_width=width, training=150, photons=None)
+    p64 = fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0, gain=1.0, dtype="float64")
+    p32 = fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0, gain=1.0, dtype="float32")
+    core = fwfs_rt._core.PCuReDF64(rows.n, [int(v) for v in rows._valid.ravel()],
+                                   [int(v) for v in rows._grid_index], [1.0], [1.0], rows.domains)
+    core.set_row_operators(rows.wx, rows.wy)
+    cal = p32.calibration
+    assert cal["row_width"] == width and cal["row_x"].size == cal["row_y"].size > 0
+    path = tmp_path / "rows.fits"
+    p32.save(path)
+    back = fwfs_rt.Pipeline.load(path)
+    for frame in frames:
+        sx, sy = sensor.slopes(frame)
+        want = np.empty(dm.actuators)
+        assert core.reconstruct(sx - rows.reference[0], sy - rows.reference[1], want) == "ok"
+        scale = np.max(np.abs(want))
+        np.testing.assert_allclose(p64.process(frame).commands, want, rtol=0, atol=1e-12 * scale)
+        got32 = p32.process(frame).commands
+        np.testing.assert_allclose(got32, rows.reconstruct(frame), rtol=0, atol=1e-5 * scale)
+        assert np.array_equal(back.process(frame).commands, got32)
+        for p in (p64, p32, back):
+            p.reset()
+    # the same statuses: a non-finite frame is refused and changes nothing
+    bad = frames[0].copy()
+    bad[N // 2, N // 2 + 3] = np.nan
+    before = p32.process(frames[1]).commands.copy()
+    assert p32.process(bad).status == "non_finite_frame"
+    assert np.array_equal(p32.commands, before)
 
 
 def test_preprocessing(parts):

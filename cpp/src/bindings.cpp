@@ -719,6 +719,12 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
     c.reference_x = values<T>(d, "reference_x", 2);
     c.reference_y = values<T>(d, "reference_y", 2);
     c.domains = d["domains"].cast<int>();
+    // the row-global operators (absent or row_width -1: the taps); packed, float64
+    if (d.contains("row_width") && !d["row_width"].is_none()) c.row_width = d["row_width"].cast<int>();
+    if (c.row_width >= 0) {
+      c.row_x = values<double>(d, "row_x", 1);
+      c.row_y = values<double>(d, "row_y", 1);
+    }
   } else {
     c.R = values<T>(d, "R", 2);
     c.reference = values<T>(d, "reference", 1);

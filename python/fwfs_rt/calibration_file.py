@@ -32,6 +32,11 @@ The dict has exactly these keys:
     taps_x, taps_y, reference_x, reference_y, domains
                  PCuReD only: odd-length float64 kernels, (rows, cols) reference slope
                  maps of the pupil box in dtype, domains per axis
+    row_width, row_x, row_y
+                 PCuReD only: -1 (the taps preprocess; row_x, row_y None) or the
+                 row-global preprocessing's width w >= 0 with its operators packed
+                 (1-D float64, :meth:`fwfs_rt.PCuReD.packed_rows`). Optional when
+                 writing (absent: -1); always returned by the reader
     options      iterations, alpha, prior, gain, leak, clip [rad], saturation
                  [frame units], max_saturated, telemetry [frames], telemetry_frames,
                  lock_factor, lock_frames [frames], lock_memory [frames]
@@ -59,13 +64,18 @@ from ._checks import real_array
 from ._extras import require
 from .masks import MaskSet
 
-__all__ = ["FORMAT", "VERSION", "write_calibration", "read_calibration"]
+__all__ = ["FORMAT", "VERSION", "OLDEST_VERSION", "write_calibration", "read_calibration"]
 
 #: Value of the primary header's FWFSFMT keyword.
 FORMAT = "fwfs_rt calibration"
 #: Value of the primary header's FWFSVER keyword: the layout version this module
-#: writes and the only one it reads.
-VERSION = 2
+#: writes. It reads this one and every older one (docs/calibration_file.md,
+#: "Versioning"): version 2 had no ROWWIDTH, NROWX, NROWY, ROW_X or ROW_Y (a PCuReD
+#: seed preprocessed by its taps), version 1 also no MIRSHFTY, MIRSHFTX, NFROZEN or
+#: FROZEN (an unshifted mirror, no frozen actuator).
+VERSION = 3
+#: The oldest FWFSVER the reader reads.
+OLDEST_VERSION = 1
 
 # bounds shared with the C++ loader (fwfs/calibration_file.hpp), so that both refuse the
 # same damaged counts: NOPE iterations, FFTW threads, the telemetry ring's memory, the
@@ -85,6 +95,8 @@ _COMMON_KEYS = ("dtype", "n", "pupil", "masks", "subapertures", "active", "influ
                 "seed", "options", "fft")
 _SEED_KEYS = {"mvm": ("R", "reference"), "mvm-slopes": ("R", "reference"),
               "pcured": ("taps_x", "taps_y", "reference_x", "reference_y", "domains")}
+# keys a dict may leave out (their defaults: the taps)
+_OPTIONAL_KEYS = {"mvm": (), "mvm-slopes": (), "pcured": ("row_width", "row_x", "row_y")}
 
 # (dict key, keyword, kind, comment): the pipeline options, in header order
 _OPTIONS = (
@@ -120,6 +132,9 @@ _COMMENTS = {
     "NTAPSX": "PCuReD row kernel length (odd)",
     "NTAPSY": "PCuReD column kernel length (odd)",
     "DOMAINS": "PCuReD domains per axis",
+    "ROWWIDTH": "PCuReD row-global width; -1 = taps",
+    "NROWX": "PCuReD row-global x operator [coefficients]",
+    "NROWY": "PCuReD row-global y operator [coefficients]",
     "MASKNAME": "mask set name",
     "HASSLX": "HDU SLOPE_X present",
     "HASSLY": "HDU SLOPE_Y present",
@@ -156,6 +171,8 @@ _HDUS = {
     "TAPS_Y": ("PCuReD column kernel (NTAPSY)", None, "f8"),
     "REF_X": ("PCuReD reference x slopes (BOXROWS, BOXCOLS)", None, "dtype"),
     "REF_Y": ("PCuReD reference y slopes (BOXROWS, BOXCOLS)", None, "dtype"),
+    "ROW_X": ("PCuReD row-global x-chord operators, packed", None, "f8"),
+    "ROW_Y": ("PCuReD row-global y-chord operators, packed", None, "f8"),
 }
 _BITPIX = {"f8": -64, "i4": 32, "u1": 8, "float32": -32, "float64": -64}
 # optional HDUs and the primary keyword that says they are present
@@ -255,14 +272,16 @@ def _validated(cal) -> dict:
         raise ValueError(f"cal: expected a dict, got {type(cal).__name__}")
     seed = _choice("seed", cal.get("seed"), _SEEDS)
     expected = set(_COMMON_KEYS) | set(_SEED_KEYS[seed])
-    missing, unknown = expected - set(cal), set(cal) - expected
+    optional = set(_OPTIONAL_KEYS[seed])
+    missing, unknown = expected - set(cal), set(cal) - expected - optional
     if missing or unknown:
         parts = []
         if missing:
             parts.append(f"missing {sorted(missing)}")
         if unknown:
             parts.append(f"unexpected {sorted(unknown)}")
-        raise ValueError(f"cal: for seed {seed!r} expected exactly the keys {sorted(expected)}; "
+        raise ValueError(f"cal: for seed {seed!r} expected exactly the keys {sorted(expected)}"
+                         + (f" (and optionally {sorted(optional)})" if optional else "") + "; "
                          + " and ".join(parts))
     c = {"seed": seed}
     dt = cal["dtype"]
@@ -329,6 +348,15 @@ def _validated(cal) -> dict:
         c["reference_x"] = _array("reference_x", rx, rx.shape, c["dtype"])
         c["reference_y"] = _array("reference_y", cal["reference_y"], rx.shape, c["dtype"])
         c["domains"] = _int("domains", cal["domains"], 1)
+        w = c["row_width"] = _int("row_width", cal.get("row_width", -1), -1, nsub - 1)
+        for ax in ("x", "y"):
+            v = cal.get(f"row_{ax}")
+            if w < 0:
+                if v is not None:
+                    raise ValueError(f"row_{ax}: expected None with the taps (row_width = -1)")
+                c[f"row_{ax}"] = None
+            else:
+                c[f"row_{ax}"] = _vector(f"row_{ax}", v, np.float64)
     else:
         ref = _vector("reference", cal["reference"], c["dtype"])
         if seed == "mvm" and len(ref) != n * n:
@@ -379,6 +407,10 @@ def _primary(fits, c) -> "fits.PrimaryHDU":
         put("NTAPSX", len(c["taps_x"]))
         put("NTAPSY", len(c["taps_y"]))
         put("DOMAINS", c["domains"])
+        put("ROWWIDTH", c["row_width"])
+        if c["row_width"] >= 0:
+            put("NROWX", len(c["row_x"]))
+            put("NROWY", len(c["row_y"]))
     else:
         put("SIGLEN", len(c["reference"]))
     put("MASKNAME", ms.name)
@@ -459,6 +491,9 @@ def write_calibration(path, cal: dict, overwrite: bool = False) -> None:
         for name, key in (("TAPS_X", "taps_x"), ("TAPS_Y", "taps_y"), ("REF_X", "reference_x"),
                           ("REF_Y", "reference_y")):
             hdus.append(_image(fits, name, c[key]))
+        if c["row_width"] >= 0:
+            hdus.append(_image(fits, "ROW_X", c["row_x"]))
+            hdus.append(_image(fits, "ROW_Y", c["row_y"]))
     else:
         hdus.append(_image(fits, "R", c["R"]))
         hdus.append(_image(fits, "REF", c["reference"]))
@@ -604,9 +639,9 @@ def _decode(fits, hdul) -> dict:
             raise _Refused(f"{label}: HDU {name} appears twice")
         names[name] = hdu
     ver = _keyword(h, P, "FWFSVER", int)
-    if ver != VERSION:
-        raise _Refused(f"{P}: keyword FWFSVER: this reader knows version {VERSION}, the file has "
-                       f"version {ver}")
+    if not OLDEST_VERSION <= ver <= VERSION:
+        raise _Refused(f"{P}: keyword FWFSVER: this reader knows versions {OLDEST_VERSION} to "
+                       f"{VERSION}, the file has version {ver}")
     dtype = _keyword(h, P, "DTYPE", _DTYPES)
     seed = _keyword(h, P, "SEED", _SEEDS)
     n = _keyword(h, P, "N", int, 2, 65536)
@@ -614,7 +649,15 @@ def _decode(fits, hdul) -> dict:
     nimg = _keyword(h, P, "NIMAGES", int, 0)
     nsub = _keyword(h, P, "NSUB", int, 1, 46339)
     nact = _keyword(h, P, "NACT", int, 1, (nsub + 1) ** 2)
-    nfrozen = _keyword(h, P, "NFROZEN", int, 0, nact)
+    nfrozen = _keyword(h, P, "NFROZEN", int, 0, nact) if ver >= 2 else 0     # version 1: none
+    # the row-global operators (version 3; older files: the taps). A packed operator holds
+    # at most each chord's n outputs times its 2 (2w + 1) n inputs
+    row_width, nrow = -1, (0, 0)
+    if seed == "pcured" and ver >= 3:
+        row_width = _keyword(h, P, "ROWWIDTH", int, -1, nsub - 1)
+        if row_width >= 0:
+            dense = nsub ** 3 * 2 * (2 * row_width + 1)
+            nrow = tuple(_keyword(h, P, k, int, 1, min(dense, 2 ** 63 - 1)) for k in ("NROWX", "NROWY"))
     # the HDUs this header calls for
     flags = {hdu: _keyword(h, P, kw, bool) for hdu, kw in _OPTIONAL.items()}
     if nimg == 0 and (flags["SLOPE_X"] or flags["SLOPE_Y"]):
@@ -623,10 +666,12 @@ def _decode(fits, hdul) -> dict:
     want += ["FROZEN"] if nfrozen else []
     want += [hdu for hdu, on in flags.items() if on]
     want += ["TAPS_X", "TAPS_Y", "REF_X", "REF_Y"] if seed == "pcured" else ["R", "REF"]
+    want += ["ROW_X", "ROW_Y"] if row_width >= 0 else []
     for name in want:
         if name not in names:
             why = f" ({_OPTIONAL[name]} = T)" if name in _OPTIONAL else \
-                f" (NFROZEN = {nfrozen})" if name == "FROZEN" else ""
+                f" (NFROZEN = {nfrozen})" if name == "FROZEN" else \
+                f" (ROWWIDTH = {row_width})" if name in ("ROW_X", "ROW_Y") else ""
             raise _Refused(f"missing HDU {name}{why}")
     extra = sorted(set(names) - set(want))
     if extra:
@@ -679,7 +724,7 @@ def _decode(fits, hdul) -> dict:
     cal["mirror_regularisation"] = _ranged(h, P, "MIRREG", lambda x: x >= 0, "a value >= 0")
     cal["mirror_shift"] = tuple(_ranged(h, P, k, lambda x: abs(x) <= _MAX_MIRROR_SHIFT,
                                         f"a shift of at most {_MAX_MIRROR_SHIFT:g} pixels")
-                                for k in ("MIRSHFTY", "MIRSHFTX"))
+                                for k in ("MIRSHFTY", "MIRSHFTX")) if ver >= 2 else (0.0, 0.0)
     for hdu, key in (("BACKGRND", "background"), ("FLAT", "flat")):
         cal[key] = _data(names[hdu], hdu, (n, n), "f8", "(N, N)") if flags[hdu] else None
     bp = None
@@ -702,6 +747,10 @@ def _decode(fits, hdul) -> dict:
             cal[f"reference_{ax.lower()}"] = _data(names[f"REF_{ax}"], f"REF_{ax}", (rows, cols),
                                                    dtype, "(BOXROWS, BOXCOLS)")
         cal["domains"] = _keyword(h, P, "DOMAINS", int, 1)
+        cal["row_width"] = row_width
+        for ax, count in zip("XY", nrow):
+            cal[f"row_{ax.lower()}"] = _data(names[f"ROW_{ax}"], f"ROW_{ax}", (count,), "f8", f"(NROW{ax},)") \
+                if row_width >= 0 else None
     else:
         siglen = _keyword(h, P, "SIGLEN", int, 1)
         if seed == "mvm" and siglen != n * n:

@@ -134,11 +134,6 @@ class Pipeline:
                              f"{type(seed).__name__}")
         if seed.sensor.N != N or seed.dm.actuators != dm.actuators:
             raise ValueError("seed: calibrated for another grid or mirror than this sensor and dm")
-        if isinstance(seed, PCuReD) and getattr(seed, "preprocessing", "taps") != "taps":
-            # the calibration (and its file format) carries taps only: a row-global seed
-            # would run with its unit placeholder taps
-            raise ValueError("seed: a row-global PCuReD cannot seed the pipeline yet (its calibration "
-                             "carries the taps only); use preprocessing='taps' or an MVM")
         bad = None
         if bad_pixels is not None:
             b = np.asarray(bad_pixels)
@@ -196,10 +191,14 @@ class Pipeline:
     @staticmethod
     def _seed_arrays(seed, dtype) -> dict:
         if isinstance(seed, PCuReD):
+            # a row-global seed carries its operators packed (the calibration file's form)
+            rows = seed.packed_rows() if seed.preprocessing == "row-global" else (None, None)
             return dict(seed="pcured", taps_x=np.asarray(seed.taps_x, np.float64),
                         taps_y=np.asarray(seed.taps_y, np.float64),
                         reference_x=np.asarray(seed.reference[0], dtype),
-                        reference_y=np.asarray(seed.reference[1], dtype), domains=int(seed.domains))
+                        reference_y=np.asarray(seed.reference[1], dtype), domains=int(seed.domains),
+                        row_width=int(seed.row_width) if rows[0] is not None else -1,
+                        row_x=rows[0], row_y=rows[1])
         return dict(seed="mvm-slopes" if seed.signal_kind == "slopes" else "mvm",
                     R=np.ascontiguousarray(seed.R, dtype), reference=np.ascontiguousarray(seed.reference, dtype))
 

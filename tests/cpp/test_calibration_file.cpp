@@ -91,6 +91,9 @@ void summary(const fwfs::Calibration<T>& c) {
   line("reference_x", c.reference_x);
   line("reference_y", c.reference_y);
   std::printf("domains %d\n", c.domains);
+  std::printf("row_width %d\n", c.row_width);
+  line("row_x", c.row_x);
+  line("row_y", c.row_y);
   const auto& o = c.options;
   std::printf("iterations %d\n", o.iterations);
   real("alpha", o.alpha);
@@ -176,7 +179,8 @@ bool equal(const fwfs::Calibration<T>& a, const fwfs::Calibration<U>& b) {
             same(a.background, b.background) && same(a.flat, b.flat) && same(a.bad_pixels, b.bad_pixels) &&
             a.seed == b.seed && same(conv(a.R), b.R) && same(conv(a.reference), b.reference) &&
             same(a.taps_x, b.taps_x) && same(a.taps_y, b.taps_y) && same(conv(a.reference_x), b.reference_x) &&
-            same(conv(a.reference_y), b.reference_y) && a.domains == b.domains && a.fft.threads == b.fft.threads &&
+            same(conv(a.reference_y), b.reference_y) && a.domains == b.domains && a.row_width == b.row_width &&
+            same(a.row_x, b.row_x) && same(a.row_y, b.row_y) && a.fft.threads == b.fft.threads &&
             a.fft.planner == b.fft.planner;
   for (std::size_t c = 0; ok && c < a.masks.masks.size(); ++c) ok = same(a.masks.masks[c], b.masks.masks[c]);
   for (std::size_t i = 0; ok && i < a.masks.images.size(); ++i)
@@ -260,6 +264,55 @@ int selftest(const std::string& dir) {
     auto d = fwfs::load_calibration<double>(path);
     c.mirror.active = d.mirror.active;
     check(equal(c, d), "odd grid (n = 31) round trip");
+  }
+  {
+    // a row-global PCuReD seed (format version 3): its packed operators, sized by the
+    // pipeline's own geometry, round trip bit for bit and seed a pipeline
+    auto c = made(fwfs::SeedKind::PCuReD);
+    const std::string path = base + "_rows.fits";
+    const auto na = fwfs::FriedDM<double>(c.subapertures, c.n, c.pupil.data(), c.mirror).active();
+    std::vector<int> valid(64, 0);
+    {
+      std::vector<double> pupil = c.pupil;
+      fwfs::ImageGeometry<double> geo(c.n, pupil.data(), c.masks.images, c.masks.slope_x, c.masks.slope_y);
+      for (int q : geo.box_pupil_pixels()) valid[static_cast<std::size_t>(q)] = 1;
+    }
+    fwfs::PCuReD<double> probe(8, valid, na, {1.0}, {1.0}, 1);  // the pipeline's own sizes
+    c.row_width = 1;
+    std::mt19937_64 gen(11);
+    std::normal_distribution<double> g;
+    for (std::size_t i = 0; i < probe.row_packed_size(1, 0); ++i) c.row_x.push_back(1e-2 * g(gen));
+    for (std::size_t i = 0; i < probe.row_packed_size(1, 1); ++i) c.row_y.push_back(1e-2 * g(gen));
+    fwfs::save_calibration(path, c);
+    auto d = fwfs::load_calibration<double>(path);
+    c.mirror.active = d.mirror.active;
+    check(equal(c, d) && d.row_width == 1, "row-global PCuReD round trip (ROWWIDTH, ROW_X, ROW_Y)");
+    check(equal(c, fwfs::load_calibration<float>(path)), "row-global PCuReD loaded as float");
+    bool built = true;
+    try {
+      fwfs::Pipeline<float> run(fwfs::load_calibration<float>(path));
+    } catch (const std::exception&) {
+      built = false;
+    }
+    check(built, "a pipeline is built from a row-global calibration");
+    auto wrong = d;
+    wrong.row_x.pop_back();
+    check(throws<std::invalid_argument>([&] { fwfs::Pipeline<double> p(wrong); },
+                                        {"row_x, row_y", "packed coefficients", "width 1"}),
+          "the pipeline refuses a packed operator of the wrong length, naming it");
+    wrong = d;
+    wrong.row_width = 8;
+    check(throws<std::invalid_argument>([&] { fwfs::Pipeline<double> p(wrong); }, {"row_width", "[0, 7]"}),
+          "the pipeline refuses a width >= the subapertures");
+    wrong = d;
+    wrong.row_y[3] = std::nan("");
+    check(throws<std::invalid_argument>([&] { fwfs::Pipeline<double> p(wrong); }, {"py", "coefficient 3"}),
+          "the pipeline refuses a non-finite coefficient");
+    wrong = d;
+    wrong.row_width = -1;
+    check(throws<std::invalid_argument>([&] { fwfs::save_calibration(base + "_rows_bad.fits", wrong); },
+                                        {"row_x, row_y", "none with the taps"}),
+          "save refuses operators with the taps");
   }
   // refusals of save: nothing is written
   const std::string bad = base + "_bad.fits";

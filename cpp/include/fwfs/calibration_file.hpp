@@ -53,8 +53,13 @@ namespace fwfs {
 
 /// Value of the primary header's FWFSFMT keyword.
 inline constexpr const char* calibration_format = "fwfs_rt calibration";
-/// Value of FWFSVER: the layout version written, and the only one read.
-inline constexpr int calibration_version = 2;
+/// Value of FWFSVER: the layout version written. The loader reads it and every older one
+/// (docs/calibration_file.md, "Versioning"): version 2 had no ROWWIDTH, NROWX, NROWY,
+/// ROW_X or ROW_Y (a PCuReD seed preprocessed by its taps), version 1 also no MIRSHFTY,
+/// MIRSHFTX, NFROZEN or FROZEN (an unshifted mirror, no frozen actuator).
+inline constexpr int calibration_version = 3;
+/// The oldest FWFSVER the loader reads.
+inline constexpr int calibration_oldest_version = 1;
 
 namespace calibration_detail {
 
@@ -89,6 +94,9 @@ inline constexpr KeyDoc primary_keys[] = {
     {"NTAPSX", "PCuReD row kernel length (odd)"},
     {"NTAPSY", "PCuReD column kernel length (odd)"},
     {"DOMAINS", "PCuReD domains per axis"},
+    {"ROWWIDTH", "PCuReD row-global width; -1 = taps"},
+    {"NROWX", "PCuReD row-global x operator [coefficients]"},
+    {"NROWY", "PCuReD row-global y operator [coefficients]"},
     {"MASKNAME", "mask set name"},
     {"HASSLX", "HDU SLOPE_X present"},
     {"HASSLY", "HDU SLOPE_Y present"},
@@ -149,6 +157,8 @@ inline constexpr HduDoc hdus[] = {
     {"TAPS_Y", "PCuReD column kernel (NTAPSY)", ""},
     {"REF_X", "PCuReD reference x slopes (BOXROWS, BOXCOLS)", ""},
     {"REF_Y", "PCuReD reference y slopes (BOXROWS, BOXCOLS)", ""},
+    {"ROW_X", "PCuReD row-global x-chord operators, packed", ""},
+    {"ROW_Y", "PCuReD row-global y-chord operators, packed", ""},
 };
 
 inline const HduDoc* hdu_doc(const std::string& name) {
@@ -699,7 +709,7 @@ inline std::string temporary_name(const std::string& path) {
 /// The calibration in the FITS file `path` (docs/calibration_file.md), R and the
 /// references converted to T. Throws std::runtime_error naming the file and the HDU or
 /// keyword when the file is missing, not FITS, truncated, fails a checksum, has another
-/// FWFSFMT or FWFSVER, lacks a required HDU, has an unknown or repeated one, or holds an
+/// FWFSFMT or an FWFSVER it does not know, lacks a required HDU, has an unknown or repeated one, or holds an
 /// array whose type or shape disagrees with the primary header's sizes.
 template <class T>
 Calibration<T> load_calibration(const std::string& path) {
@@ -708,9 +718,9 @@ Calibration<T> load_calibration(const std::string& path) {
   Reader r(path);
   r.select("");
   const long long ver = r.integer("FWFSVER", std::numeric_limits<long long>::min());
-  if (ver != calibration_version)
-    r.fail("primary header: keyword FWFSVER: this reader knows version " + std::to_string(calibration_version) +
-           ", the file has version " + std::to_string(ver));
+  if (ver < calibration_oldest_version || ver > calibration_version)
+    r.fail("primary header: keyword FWFSVER: this reader knows versions " + std::to_string(calibration_oldest_version) +
+           " to " + std::to_string(calibration_version) + ", the file has version " + std::to_string(ver));
   const std::string dtype = r.choice("DTYPE", {"float32", "float64"});
   const std::string seed = r.choice("SEED", {"mvm", "mvm-slopes", "pcured"});
   const long long n = r.integer("N", 2, max_grid);
@@ -719,12 +729,21 @@ Calibration<T> load_calibration(const std::string& path) {
   const long long nsub = r.integer("NSUB", 1, max_subapertures);
   const long long grid = (nsub + 1) * (nsub + 1);
   const long long nact = r.integer("NACT", 1, grid);
-  const long long nfrozen = r.integer("NFROZEN", 0, nact);
+  const long long nfrozen = ver >= 2 ? r.integer("NFROZEN", 0, nact) : 0;  // version 1: none
   std::map<std::string, bool> flags;
   for (const auto& o : optional_hdus) flags[o.hdu] = r.logical(o.key);
   if (nimg == 0 && (flags["SLOPE_X"] || flags["SLOPE_Y"]))
     r.fail("primary header: HASSLX/HASSLY = T need NIMAGES >= 1");
   const bool pcured = seed == "pcured";
+  // the row-global operators (version 3; older files: the taps). A packed operator holds
+  // at most each chord's n outputs times its 2 (2w + 1) n inputs
+  long long row_width = -1, nrow[2] = {0, 0};
+  if (pcured && ver >= 3) {
+    row_width = r.integer("ROWWIDTH", -1, nsub - 1);
+    const double dense_d = static_cast<double>(nsub) * nsub * nsub * 2.0 * (2.0 * row_width + 1.0);
+    const long long dense = dense_d < 9e18 ? static_cast<long long>(dense_d) : std::numeric_limits<long long>::max();
+    if (row_width >= 0) nrow[0] = r.integer("NROWX", 1, dense), nrow[1] = r.integer("NROWY", 1, dense);
+  }
   std::vector<std::string> want = {"PUPIL", "MASK_RE", "MASK_IM", "WEIGHTS", "ACTIVE"};
   if (nimg) want.push_back("IMAGES");
   if (nfrozen) want.push_back("FROZEN");
@@ -733,12 +752,14 @@ Calibration<T> load_calibration(const std::string& path) {
   for (const char* h : pcured ? std::vector<const char*>{"TAPS_X", "TAPS_Y", "REF_X", "REF_Y"}
                               : std::vector<const char*>{"R", "REF"})
     want.push_back(h);
+  if (row_width >= 0) want.push_back("ROW_X"), want.push_back("ROW_Y");
   for (const auto& h : want)
     if (!r.has(h)) {
       std::string why;
       for (const auto& o : optional_hdus)
         if (h == o.hdu) why = std::string(" (") + o.key + " = T)";
       if (h == "FROZEN") why = " (NFROZEN = " + std::to_string(nfrozen) + ")";
+      if (h == "ROW_X" || h == "ROW_Y") why = " (ROWWIDTH = " + std::to_string(row_width) + ")";
       r.fail("missing HDU " + h + why);
     }
   {
@@ -770,8 +791,10 @@ Calibration<T> load_calibration(const std::string& path) {
     const auto shift_ok = [](double x) { return std::abs(x) <= max_mirror_shift; };
     const std::string what =
         "a shift of at most " + std::to_string(static_cast<long long>(max_mirror_shift)) + " pixels";
-    cal.mirror.shift_y = r.real("MIRSHFTY", shift_ok, what.c_str());
-    cal.mirror.shift_x = r.real("MIRSHFTX", shift_ok, what.c_str());
+    if (ver >= 2) {  // version 1: the unshifted mirror
+      cal.mirror.shift_y = r.real("MIRSHFTY", shift_ok, what.c_str());
+      cal.mirror.shift_x = r.real("MIRSHFTX", shift_ok, what.c_str());
+    }
   }
   long long rows = 0, cols = 0, ntx = 0, nty = 0, siglen = 0;
   if (pcured) {
@@ -881,6 +904,11 @@ Calibration<T> load_calibration(const std::string& path) {
     cal.taps_y = r.image<double>("TAPS_Y", {nty}, f8, "(NTAPSY,)");
     cal.reference_x = r.image<T>("REF_X", {rows, cols}, ft, "(BOXROWS, BOXCOLS)");
     cal.reference_y = r.image<T>("REF_Y", {rows, cols}, ft, "(BOXROWS, BOXCOLS)");
+    cal.row_width = static_cast<int>(row_width);
+    if (row_width >= 0) {
+      cal.row_x = r.image<double>("ROW_X", {nrow[0]}, f8, "(NROWX,)");
+      cal.row_y = r.image<double>("ROW_Y", {nrow[1]}, f8, "(NROWY,)");
+    }
   } else {
     cal.R = r.image<T>("R", {nact, siglen}, ft, "(NACT, SIGLEN)");
     cal.reference = r.image<T>("REF", {siglen}, ft, "(SIGLEN,)");
@@ -982,6 +1010,15 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
     finite_t(cal.reference_x, "reference_x");
     finite_t(cal.reference_y, "reference_y");
     if (cal.domains < 1) invalid("domains: expected >= 1, got " + std::to_string(cal.domains));
+    if (cal.row_width < -1 || cal.row_width >= nsub)
+      invalid("row_width: expected -1 (the taps) or a width in [0, subapertures - 1], got " +
+              std::to_string(cal.row_width));
+    if (cal.row_width >= 0 && (cal.row_x.empty() || cal.row_y.empty()))
+      invalid("row_x, row_y: expected the packed row-global operators (row_width >= 0)");
+    if (cal.row_width < 0 && (!cal.row_x.empty() || !cal.row_y.empty()))
+      invalid("row_x, row_y: expected none with the taps (row_width = -1)");
+    finite(cal.row_x, "row_x");
+    finite(cal.row_y, "row_y");
   } else {
     siglen = static_cast<long long>(cal.reference.size());
     if (siglen < 1) invalid("reference: expected the reference signal (at least one value)");
@@ -1022,6 +1059,11 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
     w.key("NTAPSX", static_cast<long long>(cal.taps_x.size()));
     w.key("NTAPSY", static_cast<long long>(cal.taps_y.size()));
     w.key("DOMAINS", cal.domains);
+    w.key("ROWWIDTH", cal.row_width);
+    if (cal.row_width >= 0) {
+      w.key("NROWX", static_cast<long long>(cal.row_x.size()));
+      w.key("NROWY", static_cast<long long>(cal.row_y.size()));
+    }
   } else {
     w.key("SIGLEN", siglen);
   }
@@ -1086,6 +1128,10 @@ void save_calibration(const std::string& path, const Calibration<T>& cal, bool o
     w.array("TAPS_Y", {static_cast<long long>(cal.taps_y.size())}, cal.taps_y);
     w.array("REF_X", {nsub, nsub}, cal.reference_x);
     w.array("REF_Y", {nsub, nsub}, cal.reference_y);
+    if (cal.row_width >= 0) {
+      w.array("ROW_X", {static_cast<long long>(cal.row_x.size())}, cal.row_x);
+      w.array("ROW_Y", {static_cast<long long>(cal.row_y.size())}, cal.row_y);
+    }
   } else {
     w.array("R", {nact, siglen}, cal.R);
     w.array("REF", {siglen}, cal.reference);

@@ -26,8 +26,8 @@
 //    shared actuators take the mean. Piston is removed at the end.
 // Everything is O(n_a) and runs in buffers made at construction.
 //
-// Row-global preprocessing (docs/spec.md section 9.2), set by set_row_operators() in
-// place of the taps: each x-chord (subaperture row i) gets its differences dx(i, :) as a
+// Row-global preprocessing (docs/spec.md section 9.2), set by set_row_operators() (dense)
+// or set_row_operators_packed() (the calibration file's form) in place of the taps: each x-chord (subaperture row i) gets its differences dx(i, :) as a
 // dense linear function of the rows i - w .. i + w of sx and sy, each y-chord (column j)
 // its dy(:, j) from the columns j - w .. j + w of sx and sy; only valid subapertures are
 // read and written. The operators are fitted elsewhere (fwfs_rt.PCuReD, least squares
@@ -109,57 +109,85 @@ class PCuReD {
   /// row-major (chord c, position t along it, map m (0 sx, 1 sy), chord offset k - w, pixel
   /// u along the neighbour chord): dx(c, t) = sum wx[c][t][m][k][u] s_m(c + k - w, u) and
   /// dy(t, c) = sum wy[c][t][m][k][u] s_m(u, c + k - w), over valid in-range inputs.
-  /// Coefficients on invalid or out-of-range inputs and outputs are never read. Not real
+  /// Coefficients on invalid or out-of-range inputs and outputs are never read: the
+  /// others are packed (row_packed_size()) and set by set_row_operators_packed(). Not real
   /// time (allocates); throws std::invalid_argument on a negative or too large width or a
   /// non-finite coefficient that would be read, leaving the preprocessing unchanged.
   void set_row_operators(int width, const double* wx, const double* wy) {
-    if (width < 0 || width >= n_) throw std::invalid_argument("width: must be in [0, n - 1]");
+    check_width(width);
     const std::size_t band = static_cast<std::size_t>(2) * (2 * width + 1) * n_;
-    const std::size_t total = static_cast<std::size_t>(n_) * n_ * band;
-    std::vector<RowChord> chords;
-    std::vector<int> outs, ins;
-    std::vector<T> mats;
-    std::size_t widest_in = 0, widest_out = 0;
+    std::vector<double> packed[2];
     for (int axis = 0; axis < 2; ++axis) {
       const double* w = axis == 0 ? wx : wy;
       for (int c = 0; c < n_; ++c) {
-        RowChord ch;
-        ch.out0 = outs.size(), ch.in0 = ins.size(), ch.mat0 = mats.size(), ch.axis = axis;
-        std::vector<int> in_pos;  // offsets within the band, in (m, k, u) order
-        for (int m = 0; m < 2; ++m)
-          for (int k = 0; k <= 2 * width; ++k)
-            for (int u = 0; u < n_; ++u) {
-              const int cc = c + k - width;
-              const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
-              if (!ok(i, j)) continue;
-              ins.push_back(m * n_ * n_ + i * n_ + j);
-              in_pos.push_back((m * (2 * width + 1) + k) * n_ + u);
-            }
-        std::vector<int> out_pos;
-        for (int t = 0; t < n_; ++t) {
-          const int i = axis == 0 ? c : t, j = axis == 0 ? t : c;
-          if (!ok(i, j)) continue;
-          outs.push_back(i * n_ + j);
-          out_pos.push_back(t);
-        }
-        ch.outs = out_pos.size(), ch.ins = in_pos.size();
-        // stored input-major (ins x outs): the product runs as axpys over the outputs
-        for (std::size_t p = 0; p < in_pos.size(); ++p)
-          for (std::size_t r = 0; r < out_pos.size(); ++r) {
-            const double v = w[(static_cast<std::size_t>(c) * n_ + out_pos[r]) * band + in_pos[p]];
+        const auto in_pos = chord_inputs(width, axis, c, true);
+        for (int t : chord_outputs(axis, c))
+          for (int p : in_pos) {
+            const double v = w[(static_cast<std::size_t>(c) * n_ + t) * band + p];
             if (!std::isfinite(v)) throw std::invalid_argument(axis == 0 ? "wx: has a non-finite coefficient"
                                                                          : "wy: has a non-finite coefficient");
-            mats.push_back(static_cast<T>(v));
+            packed[axis].push_back(v);
           }
+      }
+    }
+    set_row_operators_packed(width, packed[0].data(), packed[0].size(), packed[1].data(), packed[1].size());
+  }
+
+  /// Length of the packed row-global operator of `axis` (0: wx, 1: wy) at `width`: per
+  /// chord c = 0 .. n-1, its valid outputs t in increasing order, each with its valid
+  /// in-range inputs in (map m, chord offset k, pixel u) order (the dense layout of
+  /// set_row_operators() with the coefficients that are never read left out). The layout
+  /// of the calibration file's ROW_X and ROW_Y. Throws on a bad width.
+  std::size_t row_packed_size(int width, int axis) const {
+    check_width(width);
+    std::size_t total = 0;
+    for (int c = 0; c < n_; ++c) total += chord_outputs(axis, c).size() * chord_inputs(width, axis, c, false).size();
+    return total;
+  }
+
+  /// The row-global operators from their packed form (row_packed_size()): px has nx, py
+  /// ny doubles. Not real time (allocates); throws std::invalid_argument naming px or py
+  /// on a wrong length or a non-finite coefficient, and on a bad width, leaving the
+  /// preprocessing unchanged.
+  void set_row_operators_packed(int width, const double* px, std::size_t nx, const double* py, std::size_t ny) {
+    check_width(width);
+    for (int axis = 0; axis < 2; ++axis) {
+      const std::size_t want = row_packed_size(width, axis), got = axis == 0 ? nx : ny;
+      if (got != want)
+        throw std::invalid_argument(std::string(axis == 0 ? "px" : "py") + ": expected " + std::to_string(want) +
+                                    " packed coefficients (the row-global operator of this pupil at width " +
+                                    std::to_string(width) + "), got " + std::to_string(got));
+      const double* v = axis == 0 ? px : py;
+      for (std::size_t i = 0; i < got; ++i)
+        if (!std::isfinite(v[i]))
+          throw std::invalid_argument(std::string(axis == 0 ? "px" : "py") + ": coefficient " + std::to_string(i) +
+                                      " is not finite");
+    }
+    std::vector<RowChord> chords;
+    std::vector<int> outs, ins;
+    std::vector<T> mats, def;
+    std::size_t widest_in = 0, widest_out = 0;
+    for (int axis = 0; axis < 2; ++axis) {
+      const double* v = axis == 0 ? px : py;
+      std::size_t at = 0;
+      for (int c = 0; c < n_; ++c) {
+        RowChord ch;
+        ch.out0 = outs.size(), ch.in0 = ins.size(), ch.mat0 = mats.size(), ch.axis = axis;
+        for (int g : chord_inputs(width, axis, c, false)) ins.push_back(g);
+        for (int t : chord_outputs(axis, c)) outs.push_back(axis == 0 ? c * n_ + t : t * n_ + c);
+        ch.outs = outs.size() - ch.out0, ch.ins = ins.size() - ch.in0;
+        // the definition's copy, output-major as packed; the replay's, input-major (ins x
+        // outs): its product runs as axpys over the outputs
+        for (std::size_t r = 0; r < ch.outs * ch.ins; ++r) def.push_back(static_cast<T>(v[at + r]));
+        for (std::size_t p = 0; p < ch.ins; ++p)
+          for (std::size_t r = 0; r < ch.outs; ++r) mats.push_back(static_cast<T>(v[at + r * ch.ins + p]));
+        at += ch.outs * ch.ins;
         widest_in = std::max(widest_in, ch.ins), widest_out = std::max(widest_out, ch.outs);
         chords.push_back(ch);
       }
     }
-    rows_dense_x_.resize(total), rows_dense_y_.resize(total);
-    for (std::size_t i = 0; i < total; ++i)
-      rows_dense_x_[i] = static_cast<T>(wx[i]), rows_dense_y_[i] = static_cast<T>(wy[i]);
     row_chords_ = std::move(chords), row_outs_ = std::move(outs), row_ins_ = std::move(ins);
-    row_mats_ = std::move(mats);
+    row_mats_ = std::move(mats), row_def_ = std::move(def);
     row_in_buf_.assign(widest_in, T(0)), row_out_buf_.assign(widest_out, T(0));
     row_width_ = width;
   }
@@ -226,28 +254,55 @@ class PCuReD {
       }
   }
 
-  // The row-global preprocessing, read off the dense operators (the definition).
+  // The row-global preprocessing, read off the packed operators output by output,
+  // walking the geometry for each chord's inputs (the definition).
   void preprocess_rows(const T* sx, const T* sy) noexcept {
     const int w = row_width_;
-    const std::size_t band = static_cast<std::size_t>(2) * (2 * w + 1) * n_;
     std::fill(dx_.begin(), dx_.end(), 0.0);
     std::fill(dy_.begin(), dy_.end(), 0.0);
+    const T* coef = row_def_.data();
     for (int axis = 0; axis < 2; ++axis)
       for (int c = 0; c < n_; ++c)
         for (int t = 0; t < n_; ++t) {
           const int oi = axis == 0 ? c : t, oj = axis == 0 ? t : c;
           if (!ok(oi, oj)) continue;
-          const T* row = (axis == 0 ? rows_dense_x_ : rows_dense_y_).data() + (static_cast<std::size_t>(c) * n_ + t) * band;
           T v = 0;
           for (int m = 0; m < 2; ++m)
             for (int k = 0; k <= 2 * w; ++k)
               for (int u = 0; u < n_; ++u) {
                 const int cc = c + k - w;
                 const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
-                if (ok(i, j)) v += row[(m * (2 * w + 1) + k) * n_ + u] * (m ? sy : sx)[i * n_ + j];
+                if (ok(i, j)) v += *coef++ * (m ? sy : sx)[i * n_ + j];
               }
           (axis == 0 ? dx_ : dy_)[oi * n_ + oj] = double(v);
         }
+  }
+
+  void check_width(int width) const {
+    if (width < 0 || width >= n_) throw std::invalid_argument("width: must be in [0, n - 1]");
+  }
+
+  // chord c's valid outputs (positions t along it, increasing)
+  std::vector<int> chord_outputs(int axis, int c) const {
+    std::vector<int> out;
+    for (int t = 0; t < n_; ++t)
+      if (ok(axis == 0 ? c : t, axis == 0 ? t : c)) out.push_back(t);
+    return out;
+  }
+
+  // chord c's valid in-range inputs in (m, k, u) order: offsets in the dense band
+  // (band_offsets) or flat indices into [sx; sy] (2 n^2)
+  std::vector<int> chord_inputs(int width, int axis, int c, bool band_offsets) const {
+    std::vector<int> in;
+    for (int m = 0; m < 2; ++m)
+      for (int k = 0; k <= 2 * width; ++k)
+        for (int u = 0; u < n_; ++u) {
+          const int cc = c + k - width;
+          const int i = axis == 0 ? cc : u, j = axis == 0 ? u : cc;
+          if (!ok(i, j)) continue;
+          in.push_back(band_offsets ? (m * (2 * width + 1) + k) * n_ + u : m * n_ * n_ + i * n_ + j);
+        }
+    return in;
   }
 
   // The same from the packed chords: gather each chord's valid inputs, then axpys over
@@ -681,7 +736,7 @@ class PCuReD {
   int row_width_ = -1;
   std::vector<RowChord> row_chords_;
   std::vector<int> row_outs_, row_ins_;
-  std::vector<T> row_mats_, row_in_buf_, row_out_buf_, rows_dense_x_, rows_dense_y_;  // in T: half the memory traffic in float
+  std::vector<T> row_mats_, row_def_, row_in_buf_, row_out_buf_;  // in T: half the memory traffic in float
 };
 
 /// Former name, kept for source compatibility.

@@ -5,7 +5,7 @@
 //      takes the flat model frame's value scaled to the frame's flux (so that every
 //      signal sees a neutral value there) and has weight 0 in NOPE's norms;
 //   2. the seed: MVM (full frame or slopes, reference subtracted) or PCuReD (slopes,
-//      reference subtracted): commands c0;
+//      reference subtracted; its taps or its row-global operators): commands c0;
 //   3. k NOPE iterations on the sensor model from the seed's mirror phase phi0 = H c0,
 //      on the frame scaled to the model's flux (0 iterations: the seed alone);
 //   4. the regularised commands fit of NOPE's phase (commands_fit.hpp): c; the mirror's
@@ -135,6 +135,10 @@ struct Calibration {
   std::vector<double> taps_x, taps_y;    ///< PCuReD: row and column kernels (odd lengths)
   std::vector<T> reference_x, reference_y;  ///< PCuReD: reference slope maps (pupil box)
   int domains = 1;                   ///< PCuReD: domains per axis
+  /// PCuReD: -1 for the taps, else the row-global preprocessing's width w in [0, subapertures - 1],
+  /// its operators row_x, row_y packed (PCuReD::row_packed_size(), set_row_operators_packed())
+  int row_width = -1;
+  std::vector<double> row_x, row_y;  ///< PCuReD row-global: packed operators (x- and y-chords)
   PipelineOptions options;
 };
 
@@ -192,6 +196,22 @@ class PipelineStages {
       std::vector<int> valid(box, 0);
       for (int p : geometry_->box_pupil_pixels()) valid[static_cast<std::size_t>(p)] = 1;
       pcured_ = std::make_unique<PCuReD<T>>(rows, valid, dm_.active(), cal.taps_x, cal.taps_y, cal.domains);
+      if (cal.row_width < -1 || cal.row_width >= rows)
+        throw std::invalid_argument("row_width: expected -1 (the taps) or a width in [0, " + std::to_string(rows - 1) +
+                                    "], got " + std::to_string(cal.row_width));
+      if (cal.row_width >= 0) {
+        const std::size_t want_x = pcured_->row_packed_size(cal.row_width, 0);
+        const std::size_t want_y = pcured_->row_packed_size(cal.row_width, 1);
+        if (cal.row_x.size() != want_x || cal.row_y.size() != want_y)
+          throw std::invalid_argument("row_x, row_y: expected " + std::to_string(want_x) + " and " +
+                                      std::to_string(want_y) + " packed coefficients (the row-global operators of " +
+                                      "this pupil at width " + std::to_string(cal.row_width) + "), got " +
+                                      std::to_string(cal.row_x.size()) + " and " + std::to_string(cal.row_y.size()));
+        pcured_->set_row_operators_packed(cal.row_width, cal.row_x.data(), cal.row_x.size(), cal.row_y.data(),
+                                          cal.row_y.size());
+      } else if (!cal.row_x.empty() || !cal.row_y.empty()) {
+        throw std::invalid_argument("row_x, row_y: expected none with the taps (row_width = -1)");
+      }
       ref_x_.assign(cal.reference_x.begin(), cal.reference_x.end());
       ref_y_.assign(cal.reference_y.begin(), cal.reference_y.end());
       sx_ = AlignedBuffer<T>(box);

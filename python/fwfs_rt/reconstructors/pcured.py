@@ -122,7 +122,8 @@ class PCuReD(Reconstructor):
     iterations of the ELT frame's budget), it needs thousands of training phases and a
     linearised sensor model where the taps need 20 frames, and with modulation the
     taps' roof model already holds (1.3-1.5x the MVM). `taps` and `half_length` are
-    unused with row-global; the pipeline does not take a row-global seed yet.
+    unused with row-global. A row-global PCuReD seeds :class:`fwfs_rt.Pipeline` and its
+    calibration file (format version 3) carries the operators packed (:meth:`packed_rows`).
     """
 
     FILE_KIND = "pcured"
@@ -133,10 +134,19 @@ class PCuReD(Reconstructor):
                  half_length: int = 4, domains: int = 1, training=None,
                  training_rms: float = 0.1, photons: float | None = 1e4, seed: int = 12345,
                  reference_frame=None, preprocessing: str = "taps", row_width: int = 1,
-                 row_regularisation: float = 1e-6):
+                 row_regularisation: float = 1e-6, measure=None, amplitude: float = 0.01):
         if preprocessing not in self.PREPROCESSING:
             raise ValueError(f"preprocessing: expected one of {self.PREPROCESSING}, got {preprocessing!r}")
         self.preprocessing = preprocessing
+        if measure is not None:
+            if not callable(measure):
+                raise ValueError("measure: expected a function commands -> (N, N) frame (the instrument)")
+            if preprocessing != "row-global":
+                raise ValueError("measure: only with preprocessing='row-global' (the taps are fitted on the "
+                                 "model; pass the instrument's flat frame as reference_frame)")
+            amplitude = real_number("amplitude", amplitude, minimum=0.0, strict_minimum=True)
+            if reference_frame is None:
+                reference_frame = np.asarray(measure(np.zeros(dm.actuators)), np.float64)
         if training is None:
             training = 2000 if preprocessing == "row-global" else 20
         self._set_up(sensor, dm, taps, half_length, domains, reference_frame)
@@ -162,7 +172,10 @@ class PCuReD(Reconstructor):
             else:
                 pix = np.asarray([p[self.sensor.pupil > 0] for p in phases])
             self.taps_x = self.taps_y = np.ones(1)
-            self.wx, self.wy = self._fit_rows(self._linear_training(pix, photons, rng))
+            train = self._linear_training(pix, photons, rng) if measure is None else \
+                self._measured_training(pix, photons, rng, measure, amplitude, reference_frame)
+            self.rows_calibrated_on = "model" if measure is None else "measured"
+            self.wx, self.wy = self._fit_rows(train)
             self._install()
             return
         self.wx = self.wy = None
@@ -311,6 +324,64 @@ class PCuReD(Reconstructor):
                 S[k] += (slopes(add_photon_noise(flat, photons, rng)) - s0) * valid
         return S, T
 
+    def _measured_training(self, phases, photons, rng, measure, amplitude, flat):
+        """(slopes, targets) as :meth:`_linear_training`, from what a real-time computer
+        has instead of the model's linearisation: the instrument's push-pull interaction
+        frames through the mirror (``measure(+-amplitude e_a)`` for every active actuator
+        a, the slopes' central difference: the measured slope response ``D`` of each
+        actuator) and its flat frame `flat` (the reference, and the frame the photon-noise
+        samples are drawn around). A training phase enters through the mirror's fit of it,
+        ``c = fit(phi)``: slopes ``c D``, targets the Fried differences of ``c``. What the
+        mirror cannot fit is not in the training (the instrument shows the sensor only
+        what the mirror makes), as with an MVM calibrated on the instrument."""
+        from ..metrics import add_photon_noise
+
+        N, n, na = self.sensor.N, self.n, self.dm.actuators
+        on = self.sensor.pupil > 0
+        index = np.flatnonzero(on.ravel())
+        geo = self.sensor.geometry_core(np.float64)
+        sx, sy = np.empty((n, n)), np.empty((n, n))
+        valid = np.concatenate([self._valid.ravel()] * 2)
+
+        def slopes(frame):
+            if not geo.slopes(np.ascontiguousarray(frame, np.float64), sx, sy):
+                raise ValueError("measure: gave a frame without positive flux in the pupil images")
+            return np.concatenate([sx.ravel(), sy.ravel()])
+
+        flat = np.asarray(flat, np.float64)
+        s0 = slopes(flat)
+        Ds = np.empty((na, 2 * n * n))
+        Fc = np.empty((na, 2 * n * n))
+        c = np.zeros(na)
+        grid = np.zeros((n + 1) ** 2)
+        for a in range(na):
+            c[a] = amplitude
+            plus = slopes(np.asarray(measure(c.copy()), np.float64))
+            c[a] = -amplitude
+            minus = slopes(np.asarray(measure(c.copy()), np.float64))
+            c[a] = 0.0
+            Ds[a] = (plus - minus) / (2 * amplitude) * valid
+            grid[:] = 0.0
+            grid[self._grid_index[a]] = 1.0
+            g = grid.reshape(n + 1, n + 1)
+            dx = 0.5 * ((g[:-1, 1:] - g[:-1, :-1]) + (g[1:, 1:] - g[1:, :-1]))
+            dy = 0.5 * ((g[1:, :-1] - g[:-1, :-1]) + (g[1:, 1:] - g[:-1, 1:]))
+            Fc[a] = np.concatenate([dx.ravel(), dy.ravel()]) * valid
+        # the mirror's fit of each pupil pixel (the fit is linear): (n_p, na)
+        fit = np.empty((index.size, na))
+        h = np.zeros((N, N))
+        for j, p in enumerate(index):
+            h.flat[p] = 1.0
+            fit[j] = self.dm.fit(h)
+            h.flat[p] = 0.0
+        C = phases @ fit
+        S, T = C @ Ds, C @ Fc
+        if photons is not None:
+            for k in range(S.shape[0]):
+                S[k] += (slopes(add_photon_noise(flat, photons, rng)) - s0) * valid
+        self.interaction = Ds
+        return S, T
+
     def _chord_inputs(self, c, axis):
         """Flat indices into (2, n, n) [sx; sy] of chord c's inputs, in the core's (map,
         chord offset, pixel) order, valid pixels only; and their offsets in the band."""
@@ -354,6 +425,26 @@ class PCuReD(Reconstructor):
                 W[c][np.ix_(t, band)] = np.linalg.solve(G, X.T @ Y).T
             ops.append(np.ascontiguousarray(W.reshape(n, n, 2, 2 * w + 1, n)))
         return ops[0], ops[1]
+
+    def packed_rows(self):
+        """(px, py): the row-global operators packed as the core, the pipeline and the
+        calibration file take them (``PCuReD::set_row_operators_packed`` in
+        ``pcured.hpp``, ROW_X and ROW_Y in docs/calibration_file.md): per chord c = 0 ..
+        n-1, its valid outputs in increasing order, each with its valid in-range inputs in
+        (map, chord offset, pixel) order; the dense operators' never-read coefficients
+        left out. 1-D float64 each."""
+        if self.preprocessing != "row-global":
+            raise ValueError("packed_rows: needs preprocessing='row-global'")
+        out = []
+        for axis, W in ((0, self.wx), (1, self.wy)):
+            Wf = W.reshape(self.n, self.n, -1)
+            parts = []
+            for c in range(self.n):
+                t, _ = self._chord_outputs(c, axis)
+                _, band = self._chord_inputs(c, axis)
+                parts.append(Wf[c][np.ix_(t, band)].ravel())
+            out.append(np.ascontiguousarray(np.concatenate(parts), np.float64))
+        return out[0], out[1]
 
     def row_differences(self, sx, sy):
         """(dx, dy) of the row-global preprocessing of slope maps (n, n), in NumPy: the
