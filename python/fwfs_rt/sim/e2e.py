@@ -91,7 +91,7 @@ def model_calibrated(kind: str) -> str:
 #: The table's name of the MVM retuned at each r0.
 MVM_PER_R0 = per_r0("mvm")
 NOPE_KINDS = tuple(k for k in RECONSTRUCTORS if "+nope" in k)
-LINEAR_KINDS = ("mvm", "pcured", "mvm-og")
+LINEAR_KINDS = ("mvm", "pcured", "mvm-og", "pcured-rg")
 #: The experiment's reconstructors by default: the paper's four and the OG-compensated MVM.
 DEFAULT_RECONSTRUCTORS = PAPER_RECONSTRUCTORS + ("mvm-og",)
 #: How a tuning grid grows past an edge: (factor, lowest value, highest value).

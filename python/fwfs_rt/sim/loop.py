@@ -50,8 +50,10 @@ BANDS = {"K": 2.2e-6, "R": 0.7e-6}
 #: The reconstructors a loop can run: the paper's four (sec. 4.2), and NOPE in command
 #: space on the oversampled model (:class:`fwfs_rt.reconstructors.OversampledNope`,
 #: seeded by the MVM; beyond the paper), and the MVM with modal optical-gain
-#: compensation by probes (:class:`fwfs_rt.reconstructors.OGMVM`).
-RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine", "mvm-og")
+#: compensation by probes (:class:`fwfs_rt.reconstructors.OGMVM`), and PCuReD with the
+#: row-global preprocessing for the unmodulated pyramid (``"pcured-rg"``, docs/spec.md
+#: 9.2: its operators fitted on the instrument's push-pull frames, or the model's).
+RECONSTRUCTORS = ("mvm", "pcured", "pcured+nope", "mvm+nope", "mvm+nope-fine", "mvm-og", "pcured-rg")
 PAPER_RECONSTRUCTORS = RECONSTRUCTORS[:4]
 #: Where the linear reconstructors' interaction matrices and references come from:
 #: push-pull frames of the truth sensor through the loop's mirror, as real systems
@@ -312,12 +314,17 @@ class LoopSystem:
 
     def linear(self, kind: str, regularisation: float = 1e-2, photons: float | None = 1e4,
                calibration: str = "instrument"):
-        """The calibrated MVM (one interaction matrix, retuned per regularisation) or
-        PCuReD (taps calibrated at `photons`), cached. calibration: ``"instrument"``
-        (default: the MVM's interaction matrix and reference from push-pull frames of the
-        truth sensor through the loop's mirror, :meth:`instrument_frame`; PCuReD's
-        reference slopes from the truth's flat frame, its taps fitted on the model) or
-        ``"model"`` (both on the detector-sampled model)."""
+        """The calibrated MVM (one interaction matrix, retuned per regularisation),
+        PCuReD (taps calibrated at `photons`) or row-global PCuReD (``"pcured-rg"``,
+        operators fitted with photon-noise samples at `photons`), cached. calibration:
+        ``"instrument"`` (default: the MVM's interaction matrix and reference from
+        push-pull frames of the truth sensor through the loop's mirror,
+        :meth:`instrument_frame`; PCuReD's reference slopes from the truth's flat frame,
+        its taps fitted on the model; row-global PCuReD's operators fitted on the truth's
+        push-pull slope response through the loop's mirror and its reference from the
+        truth's flat frame, :class:`fwfs_rt.PCuReD` ``measure=``) or ``"model"``
+        (everything on the detector-sampled model: for row-global PCuReD its
+        linearisation)."""
         if calibration not in CALIBRATIONS:
             raise ValueError(f"calibration: expected one of {CALIBRATIONS}, got {calibration!r}")
         if kind == "mvm":
@@ -338,7 +345,14 @@ class LoopSystem:
                 ref = self.instrument_frame(np.zeros(self.dm.actuators)) if calibration == "instrument" else None
                 self._linear[key] = PCuReD(self.model, self.dm, photons=photons, reference_frame=ref)
             return self._linear[key]
-        raise ValueError(f"reconstructor: expected 'mvm' or 'pcured', got {kind!r}")
+        if kind == "pcured-rg":
+            key = ("pcured-rg", calibration, photons)
+            if key not in self._linear:
+                measure = self.instrument_frame if calibration == "instrument" else None
+                self._linear[key] = PCuReD(self.model, self.dm, preprocessing="row-global", photons=photons,
+                                           measure=measure)
+            return self._linear[key]
+        raise ValueError(f"reconstructor: expected 'mvm', 'pcured' or 'pcured-rg', got {kind!r}")
 
     def reconstructor(self, kind: str, regularisation: float = LoopConfig.regularisation,
                       iterations: int = LoopConfig.iterations, prior: float = LoopConfig.prior,
@@ -371,12 +385,14 @@ class LoopSystem:
             kind = kind + "-fine"
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
-        linear = self.linear(kind.split("+")[0].split("-")[0], regularisation, photons, calibration)
+        base = kind.split("+")[0]
+        linear = self.linear(base if base == "pcured-rg" else base.split("-")[0], regularisation, photons,
+                             calibration)
         if kind == "mvm-og":
             from ..reconstructors import OGMVM
 
             return OGMVM(linear, amplitude=og_amplitude, window=og_window)
-        if engine == "pipeline" and warm_after is None and kind in PAPER_RECONSTRUCTORS:
+        if engine == "pipeline" and warm_after is None and kind in PAPER_RECONSTRUCTORS + ("pcured-rg",):
             from ..pipeline import Pipeline
 
             sensor = self.nope_sensor(model) if kind.endswith("+nope") else self.model
