@@ -10,7 +10,11 @@ detector pixels, N = 48, 80, 112, 160), float32, single thread, each call timed 
 * the MVM on the slopes signal (actuators x 2 n_pupil) and on the full frame
   (actuators x N^2): one float gemv each,
 * FFTW's own best plan of one N x N forward transform (``_core.FftwBestF32``,
-  FFTW_MEASURE): the machine's floor, so that the ratios carry across machines.
+  FFTW_MEASURE): the machine's floor, so that the ratios carry across machines,
+* the real-time pipeline (``fwfs_rt.Pipeline``, no NOPE iteration) seeded by the
+  row-global PCuReD of width 1, from its calibration (the packed operators of the
+  calibration file, docs/calibration_file.md): a whole frame, preprocessing, slopes,
+  reference, PCuReD and the integrator.
 
 The times do not depend on the operators' values (dense products and the recorded
 CuReD schedule: no branch on the data), so the row operators and the MVM matrices are
@@ -36,7 +40,7 @@ import fwfs_rt
 from fwfs_rt import _core
 
 CASES = [(16, 48), (32, 80), (48, 112), (74, 160)]
-SUBJECTS = ("taps", "rows w=0", "rows w=1", "mvm slopes", "mvm full", "fft")
+SUBJECTS = ("taps", "rows w=0", "rows w=1", "mvm slopes", "mvm full", "fft", "pipeline rows w=1")
 
 
 def race(subjects, calls, block=10):
@@ -71,6 +75,16 @@ def setup(n, N, rng):
     slopes.set_reconstructor(rng.normal(size=(na, slopes.signal_length)).astype(np.float32),
                              np.zeros(slopes.signal_length, np.float32))
     best = _core.FftwBestF32(N, "measure")
+    # the pipeline from a row-global calibration: random packed operators of this pupil's
+    # chord sizes (a fitted 74 x 74 operator would need ~10^4 training phases)
+    taps = fwfs_rt.Pipeline(sensor, dm, seed=pc, iterations=0, dtype="float32")
+    cal = dict(taps.calibration)
+    pc.row_width = 1
+    sizes = [sum(pc._chord_outputs(c, axis)[0].size * pc._chord_inputs(c, axis)[0].size for c in range(n))
+             for axis in (0, 1)]
+    cal.update(row_width=1, row_x=rng.normal(size=sizes[0]), row_y=rng.normal(size=sizes[1]))
+    pipe = fwfs_rt.Pipeline.from_calibration(cal)
+    assert pipe.process(f32).status == "ok"
     subjects = {
         "taps": lambda c: pc._core.time_calls(sx, sy, c),
         "rows w=0": lambda c: rows[0].time_calls(sx, sy, c),
@@ -78,6 +92,7 @@ def setup(n, N, rng):
         "mvm slopes": lambda c: slopes.time_calls(f32, c),
         "mvm full": lambda c: full.time_calls(f32, c),
         "fft": lambda c: best.time_calls(c, 1, 0),
+        "pipeline rows w=1": lambda c: pipe.time_calls(f32, c),
     }
     macs = {w: rows[w].row_operator_size for w in rows}
     return na, subjects, macs, slopes.signal_length
@@ -112,11 +127,13 @@ def main(argv=None) -> int:
     print("## PCuReD's preprocessings, the MVM and FFTW's floor, float32, one thread, "
           "times per call [us] (medians, timed in C++)\n")
     print("| n | N | actuators | taps | rows w=0 | rows w=1 | MVM slopes | MVM full-frame | best FFT N^2 "
-          "| row MACs w=0 / w=1 | rows w=1 per actuator [ns] |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| pipeline, rows w=1 | row MACs w=0 / w=1 | rows w=1 per actuator [ns] "
+          "| pipeline, rows w=1, per actuator [ns] |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n, N, na, subjects, macs, L in cases:
         cells = " | ".join(f"{med(n, k):.1f}" for k in SUBJECTS)
-        print(f"| {n} | {N} | {na} | {cells} | {macs[0]} / {macs[1]} | {med(n, 'rows w=1') * 1e3 / na:.0f} |")
+        print(f"| {n} | {N} | {na} | {cells} | {macs[0]} / {macs[1]} | {med(n, 'rows w=1') * 1e3 / na:.0f} "
+              f"| {med(n, 'pipeline rows w=1') * 1e3 / na:.0f} |")
     print("\n### Ratios (median over rounds, min - max)\n")
     print("| n | taps / MVM slopes | rows w=0 / MVM slopes | rows w=1 / MVM slopes | rows w=1 / MVM full-frame "
           "| rows w=1 / taps | taps / FFT | rows w=0 / FFT | rows w=1 / FFT | MVM slopes / FFT |")
@@ -130,7 +147,7 @@ def main(argv=None) -> int:
     n0, n1 = cases[0][0], cases[-1][0]
     na0, na1 = cases[0][2], cases[-1][2]
     print(f"\n### Growth of the time per actuator, {n0} -> {n1} subapertures ({na1 / na0:.1f}x the actuators)\n")
-    for k in ("taps", "rows w=0", "rows w=1", "mvm slopes"):
+    for k in ("taps", "rows w=0", "rows w=1", "mvm slopes", "pipeline rows w=1"):
         g = (med(n1, k) / na1) / (med(n0, k) / na0)
         print(f"- {k}: {med(n0, k) * 1e3 / na0:.0f} -> {med(n1, k) * 1e3 / na1:.0f} ns per actuator ({g:.1f}x)")
     return 0

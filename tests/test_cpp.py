@@ -178,6 +178,11 @@ def c_api_inputs(workdir):
     active[tuple(np.argwhere(active)[0])] = False                 # one actuator fewer
     fwfs_rt.Pipeline(sensor, fwfs_rt.FriedDM(D, pupil, active=active), seed="mvm",
                      iterations=0).save(d / "cal_other.fits")
+    # a row-global PCuReD seed (format version 3), no NOPE: its first 3 frames' commands
+    rows = fwfs_rt.PCuReD(sensor, dm, preprocessing="row-global", training=100, photons=None)
+    rows_pipe = fwfs_rt.Pipeline(sensor, dm, seed=rows, iterations=0, gain=GAIN_A, background=background,
+                                 flat=flat, bad_pixels=bad)
+    rows_pipe.save(d / "cal_rows.fits")
     F = KA + KB + 1
     frames = []
     for _ in range(F):
@@ -187,6 +192,8 @@ def c_api_inputs(workdir):
     frames[2][N // 2, N // 4] = np.nan          # a good pixel in a pupil image: refused
     frames[4][0, 1] = np.nan                    # a bad pixel: weight 0, ignored
     frames[KA + 3][:] = background              # nothing above the background: no flux
+    rows_pipe = fwfs_rt.Pipeline.load(d / "cal_rows.fits")
+    np.asarray([rows_pipe.process(f).commands.copy() for f in frames[:3]], np.float32).tofile(d / "rows.f32")
     ref = fwfs_rt.Pipeline.load(d / "cal_a.fits")
     expected, statuses = [], []
     for t in range(F):

@@ -4,6 +4,9 @@
  *   cal_a.fits      the calibration loaded first (telemetry of CAP records with frames)
  *   cal_b.fits      the same sizes, another calibration (reloaded after KA frames)
  *   cal_other.fits  one actuator fewer (a reload the pipeline must refuse)
+ *   cal_rows.fits   a row-global PCuReD seed (format version 3), no NOPE iteration
+ *   rows.f32        the commands Python's pipeline on cal_rows computed for the first
+ *                   3 frames (float32)
  *   frames.f32      KA + KB + 1 raw frames, N*N float32 each, native byte order
  *   expected.f32    the commands Python's fwfs_rt.Pipeline computed for them (float32)
  *   meta.txt        "N NA KA KB CAP GAIN_A GAIN_B ITER_A ITER_B" (ITER: NOPE iterations
@@ -425,6 +428,27 @@ int main(int argc, char** argv) {
    * that nothing leaks) */
   check(fwfs_pipeline_reload(p, cal_b) == 0 && fwfs_pipeline_pending(p) == 1, "reload left pending at free", NULL);
   fwfs_pipeline_free(p);
+
+  /* ---- a row-global PCuReD seed: its packed operators from the file ---- */
+  {
+    char* cal_rows = path_in(dir, "cal_rows.fits");
+    char* rows_path = path_in(dir, "rows.f32");
+    size_t rows_bytes;
+    float* rows_expected = (float*)read_file(rows_path, &rows_bytes);
+    fwfs_pipeline* q = fwfs_pipeline_load(cal_rows);
+    check(q != NULL, "load of a row-global calibration", fwfs_last_error());
+    check(rows_bytes == sizeof(float) * 3 * (size_t)NA, "rows.f32 holds 3 frames of commands", rows_path);
+    if (q && rows_bytes == sizeof(float) * 3 * (size_t)NA)
+      for (int t = 0; t < 3; ++t) {
+        const int st = fwfs_pipeline_process(q, frames + (size_t)t * nn, commands);
+        check(st == statuses[t], "row-global seed: status", fwfs_status_name(st));
+        compare_commands("row-global seed", t, commands, rows_expected + (size_t)t * NA, NULL, NA, st);
+      }
+    fwfs_pipeline_free(q);
+    free(rows_expected);
+    free(rows_path);
+    free(cal_rows);
+  }
 
   printf("frames %d statuses", F);
   for (int t = 0; t < F; ++t) printf(" %d", got_status[t]);

@@ -122,7 +122,14 @@ class PCuReD(Reconstructor):
     iterations of the ELT frame's budget), it needs thousands of training phases and a
     linearised sensor model where the taps need 20 frames, and with modulation the
     taps' roof model already holds (1.3-1.5x the MVM). `taps` and `half_length` are
-    unused with row-global. A row-global PCuReD seeds :class:`fwfs_rt.Pipeline` and its
+    unused with row-global. ``measure`` (a function commands -> (N, N) frame: the
+    instrument, as :class:`fwfs_rt.MVM`'s) fits the row-global operators on what a
+    real-time computer measures instead of the model's linearisation: push-pull frames of
+    `amplitude` [rad] for every active actuator through the mirror (the slope response)
+    and the flat frame ``measure(0)`` (the reference, unless `reference_frame` is given,
+    and the frame of the noise samples); each training phase enters through the mirror's
+    fit of it (docs/spec.md 9.2, "Fit on the instrument"); ``rows_calibrated_on`` says
+    which ("measured" or "model"). A row-global PCuReD seeds :class:`fwfs_rt.Pipeline` and its
     calibration file (format version 3) carries the operators packed (:meth:`packed_rows`).
     """
 
@@ -179,6 +186,7 @@ class PCuReD(Reconstructor):
             self._install()
             return
         self.wx = self.wy = None
+        self.rows_calibrated_on = None
         train = self._training(phases, photons, rng)
         if taps == "calibrated":
             self.taps_x = self._fit_taps(train, axis=1)
@@ -513,7 +521,7 @@ class PCuReD(Reconstructor):
                    half_length=self.half_length, domains=self.domains,
                    preprocessing=self.preprocessing)
         if self.preprocessing == "row-global":
-            out.update(row_x=self.wx, row_y=self.wy)
+            out.update(row_x=self.wx, row_y=self.wy, rows_calibrated_on=self.rows_calibrated_on)
         return out
 
     @classmethod
@@ -526,8 +534,9 @@ class PCuReD(Reconstructor):
             raise ValueError(f"preprocessing: expected one of {cls.PREPROCESSING}, got {self.preprocessing!r}")
         self.reference = [np.asarray(z["reference_x"]), np.asarray(z["reference_y"])]
         self.taps_x, self.taps_y = np.asarray(z["taps_x"]), np.asarray(z["taps_y"])
-        self.wx = self.wy = None
+        self.wx = self.wy = self.rows_calibrated_on = None
         if self.preprocessing == "row-global":
+            self.rows_calibrated_on = str(z["rows_calibrated_on"]) if "rows_calibrated_on" in z else "model"
             self.wx = np.ascontiguousarray(z["row_x"], np.float64)
             self.wy = np.ascontiguousarray(z["row_y"], np.float64)
             self.row_width = (self.wx.shape[3] - 1) // 2 if self.wx.ndim == 5 else -1
