@@ -145,6 +145,12 @@ class CommandNopeF64(_CommandNope):
                     history: F64 | None = None) -> tuple[int, str, list[float]]: ...
     def time_calls(self, frame: F64, calls: int) -> npt.NDArray[np.int64]: ...
 
+class FineNopeF32(CommandNopeF32):
+    """CommandNopeF32's interface on the fine operator (fwfs/fine_model.hpp)."""
+
+class FineNopeF64(CommandNopeF64):
+    """CommandNopeF64's interface on the fine operator (fwfs/fine_model.hpp)."""
+
 class _Pipeline:
     def __init__(self, calibration: dict) -> None: ...
     @property
