@@ -7,14 +7,9 @@
 //     F(c)       = B I_m(H_m c) / m^2                 B: sum over m x m blocks
 //     F'(c) h    = B I_m'(H_m c) H_m h / m^2
 //     F'(c)^* r  = H_m^T I_m'(H_m c)^* B^T r / m^2    B^T: copy each pixel to its block
-// H_m the mirror's influence on the fine grid (a FriedDM<T> on that grid). An optional
-// Laplacian prior mu ||L (c - c0)||^2 centred on c0 (set_prior_centre) is folded into the
-// model's three terms, so that Nope<CommandModel<T>> runs the regularised iteration:
-//     residual:   ||s - F(c)||^2 + mu ||L (c - c0)||^2
-//     adjoint:    F'(c)^* r - mu L^T L (c - c0)
-//     derivative: ||F'(c) h||^2 + mu ||L h||^2   (the step's denominator)
-// with mu = prior trace(H_P^T H_P) / trace(L^T L) (H_P: the influence on the fine
-// pupil's pixels), L the mirror's actuator Laplacian. Data are unweighted (W = 1).
+// H_m the mirror's influence on the fine grid (a FriedDM<T> on that grid), with the
+// optional Laplacian prior of command_prior.hpp (set_prior_centre) folded into the three
+// terms. Data are unweighted (W = 1).
 // Every buffer is made at construction; no call below allocates.
 #pragma once
 
@@ -28,6 +23,7 @@
 #include <string>
 #include <vector>
 
+#include "command_prior.hpp"
 #include "fft.hpp"
 #include "mirror.hpp"
 #include "sensor.hpp"
@@ -45,14 +41,8 @@ class CommandModel {
   /// Laplacian prior (0: none). Both objects are used, not copied, and must outlive
   /// the model (whose set_point changes the sensor's phase).
   CommandModel(const FriedDM<T>& mirror, Sensor<T>& sensor, int bin, double prior = 0.0)
-      : dm_(mirror), sensor_(sensor), m_(bin), na_(static_cast<std::size_t>(mirror.actuators())) {
-    if (bin < 1) throw std::invalid_argument("bin: the oversampling must be >= 1, got " + std::to_string(bin));
-    if (mirror.grid() != sensor.n())
-      throw std::invalid_argument("mirror: its grid (" + std::to_string(mirror.grid()) + ") must be the sensor's (" +
-                                  std::to_string(sensor.n()) + ")");
-    if (sensor.n() % bin != 0)
-      throw std::invalid_argument("bin: must divide the sensor's grid " + std::to_string(sensor.n()));
-    if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
+      : dm_(mirror), sensor_(sensor), m_(bin), na_(static_cast<std::size_t>(mirror.actuators())), prior_(mirror, prior) {
+    detail::check_command_model(mirror, sensor, bin, prior);
     n_ = sensor.n() / bin;
     const std::size_t fine = static_cast<std::size_t>(sensor.n()) * sensor.n();
     fine_phase_ = AlignedBuffer<T>(fine);
@@ -60,28 +50,16 @@ class CommandModel {
     fine_grad_ = AlignedBuffer<T>(fine);
     support_.resize(na_);
     std::iota(support_.begin(), support_.end(), Eigen::Index(0));
-    if (prior > 0) {
-      L_ = mirror.laplacian().template cast<T>();
-      const Eigen::SparseMatrix<double> LtL = mirror.laplacian().transpose() * mirror.laplacian();
-      double tr = 0;
-      for (Eigen::Index i = 0; i < LtL.rows(); ++i) tr += LtL.coeff(i, i);
-      mu_ = prior * mirror.pupil_influence_norm2() / tr;
-      centre_ = Vector::Zero(static_cast<Eigen::Index>(na_));
-      point_ = Vector::Zero(static_cast<Eigen::Index>(na_));
-      prior_res_ = Vector::Zero(L_.rows());
-      prior_dir_ = Vector::Zero(L_.rows());
-      work_ = Vector::Zero(static_cast<Eigen::Index>(na_));
-    }
   }
 
   int n() const noexcept { return n_; }
   int bin() const noexcept { return m_; }
   /// The prior's absolute weight mu (0 without a prior).
-  double prior_weight() const noexcept { return mu_; }
+  double prior_weight() const noexcept { return prior_.weight(); }
 
   /// Centres the prior on commands c0 (actuators()); without a prior this does nothing.
   void set_prior_centre(const T* c0) noexcept {
-    if (mu_ > 0) centre_ = Eigen::Map<const Vector>(c0, static_cast<Eigen::Index>(na_));
+    prior_.set_centre(c0);
   }
 
   /// The noise-free detector frame F(c) (N*N) at the current point.
@@ -98,7 +76,7 @@ class CommandModel {
   void set_point(const T* c) noexcept {
     dm_.phase(c, fine_phase_.data());
     sensor_.set_phase(fine_phase_.data());
-    if (mu_ > 0) point_ = Eigen::Map<const Vector>(c, static_cast<Eigen::Index>(na_));
+    prior_.set_point(c);
   }
 
   double residual(const T* s, T* r) noexcept {
@@ -109,12 +87,7 @@ class CommandModel {
       r[i] = s[i] - r[i];
       rr += double(r[i]) * r[i];
     }
-    if (mu_ > 0) {
-      work_ = point_ - centre_;
-      prior_res_.noalias() = L_ * work_;  // kept for adjoint_on_support
-      rr += mu_ * double(prior_res_.squaredNorm());
-    }
-    return rr;
+    return rr + prior_.residual();
   }
 
   void adjoint_on_support(const T* r, T* g) noexcept {
@@ -128,10 +101,7 @@ class CommandModel {
             r[static_cast<std::size_t>(y / m_) * n_ + x / m_] * inv;
     sensor_.adjoint_on_support(fine_frame_.data(), fine_grad_.data());
     dm_.phase_adjoint(fine_grad_.data(), g);
-    if (mu_ > 0) {
-      work_.noalias() = L_.transpose() * prior_res_;
-      Eigen::Map<Vector>(g, static_cast<Eigen::Index>(na_)) -= static_cast<T>(mu_) * work_;
-    }
+    prior_.subtract_gradient(g);
   }
 
   double derivative(const T* h, T* out) noexcept {
@@ -141,11 +111,7 @@ class CommandModel {
     const std::size_t nd = data_size();
     double norm2 = 0;
     for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
-    if (mu_ > 0) {
-      prior_dir_.noalias() = L_ * Eigen::Map<const Vector>(h, static_cast<Eigen::Index>(na_));
-      norm2 += mu_ * double(prior_dir_.squaredNorm());
-    }
-    return norm2;
+    return norm2 + prior_.direction_norm2(h);
   }
 
  private:
@@ -170,9 +136,7 @@ class CommandModel {
   std::size_t na_;
   std::vector<Eigen::Index> support_;
   AlignedBuffer<T> fine_phase_, fine_frame_, fine_grad_;
-  double mu_ = 0;
-  Eigen::SparseMatrix<T, Eigen::RowMajor> L_;
-  Vector centre_, point_, prior_res_, prior_dir_, work_;  // prior_res_ = L (c - c0) at the point
+  CommandPrior<T> prior_;
 };
 
 }  // namespace fwfs

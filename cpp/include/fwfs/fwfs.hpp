@@ -10,6 +10,7 @@
 #pragma once
 
 #include "command_model.hpp"
+#include "command_prior.hpp"
 #include "commands_fit.hpp"
 #include "fine_model.hpp"
 #include "fft.hpp"

@@ -1,0 +1,105 @@
+// fwfs/command_prior.hpp -- what the two command-space models (command_model.hpp, the
+// definition; fine_model.hpp, its real-time form) share: their argument checks and the
+// optional Laplacian prior mu ||L (c - c0)||^2 centred on c0, folded into the models' three
+// terms so that Nope<Model> runs the regularised iteration:
+//     residual:   ||s - F(c)||^2 + mu ||L (c - c0)||^2
+//     adjoint:    F'(c)^* r - mu L^T L (c - c0)
+//     derivative: ||F'(c) h||^2 + mu ||L h||^2   (the step's denominator)
+// with mu = prior trace(H_P^T H_P) / trace(L^T L) (H_P: the mirror's influence on the fine
+// pupil's pixels), L the mirror's actuator Laplacian. Buffers are made at construction;
+// no call but the constructor allocates.
+#pragma once
+
+#include <Eigen/Core>
+#include <Eigen/Sparse>
+
+#include <cmath>
+#include <cstddef>
+#include <stdexcept>
+#include <string>
+
+#include "mirror.hpp"
+#include "sensor.hpp"
+
+namespace fwfs {
+
+namespace detail {
+
+/// Throws std::invalid_argument naming the argument unless the mirror is on the sensor's
+/// grid, the oversampling `bin` >= 1 divides it, and `prior` is finite and >= 0.
+template <class T>
+void check_command_model(const FriedDM<T>& mirror, const Sensor<T>& sensor, int bin, double prior) {
+  if (bin < 1) throw std::invalid_argument("bin: the oversampling must be >= 1, got " + std::to_string(bin));
+  if (mirror.grid() != sensor.n())
+    throw std::invalid_argument("mirror: its grid (" + std::to_string(mirror.grid()) + ") must be the sensor's (" +
+                                std::to_string(sensor.n()) + ")");
+  if (sensor.n() % bin != 0)
+    throw std::invalid_argument("bin: must divide the sensor's grid " + std::to_string(sensor.n()));
+  if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
+}
+
+}  // namespace detail
+
+template <class T>
+class CommandPrior {
+ public:
+  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+
+  /// prior: relative weight (0: none, and every term below is 0 or leaves its input).
+  CommandPrior(const FriedDM<T>& mirror, double prior) {
+    if (!(prior > 0)) return;
+    const auto na = static_cast<Eigen::Index>(mirror.actuators());
+    L_ = mirror.laplacian().template cast<T>();
+    const Eigen::SparseMatrix<double> LtL = mirror.laplacian().transpose() * mirror.laplacian();
+    double tr = 0;
+    for (Eigen::Index i = 0; i < LtL.rows(); ++i) tr += LtL.coeff(i, i);
+    mu_ = prior * mirror.pupil_influence_norm2() / tr;
+    centre_ = Vector::Zero(na);
+    point_ = Vector::Zero(na);
+    res_ = Vector::Zero(L_.rows());
+    dir_ = Vector::Zero(L_.rows());
+    work_ = Vector::Zero(na);
+  }
+
+  /// The prior's absolute weight mu (0 without a prior).
+  double weight() const noexcept { return mu_; }
+
+  /// Centres the prior on commands c0 (actuators()).
+  void set_centre(const T* c0) noexcept {
+    if (mu_ > 0) centre_ = Eigen::Map<const Vector>(c0, centre_.size());
+  }
+
+  /// The point c at which residual() is taken.
+  void set_point(const T* c) noexcept {
+    if (mu_ > 0) point_ = Eigen::Map<const Vector>(c, point_.size());
+  }
+
+  /// mu ||L (c - c0)||^2 at the point; keeps L (c - c0) for subtract_gradient.
+  double residual() noexcept {
+    if (!(mu_ > 0)) return 0.0;
+    work_ = point_ - centre_;
+    res_.noalias() = L_ * work_;
+    return mu_ * double(res_.squaredNorm());
+  }
+
+  /// g -= mu L^T L (c - c0), with L (c - c0) from the last residual().
+  void subtract_gradient(T* g) noexcept {
+    if (!(mu_ > 0)) return;
+    work_.noalias() = L_.transpose() * res_;
+    Eigen::Map<Vector>(g, work_.size()) -= static_cast<T>(mu_) * work_;
+  }
+
+  /// mu ||L h||^2.
+  double direction_norm2(const T* h) noexcept {
+    if (!(mu_ > 0)) return 0.0;
+    dir_.noalias() = L_ * Eigen::Map<const Vector>(h, work_.size());
+    return mu_ * double(dir_.squaredNorm());
+  }
+
+ private:
+  double mu_ = 0;
+  Eigen::SparseMatrix<T, Eigen::RowMajor> L_;
+  Vector centre_, point_, res_, dir_, work_;  // res_ = L (c - c0) at the point
+};
+
+}  // namespace fwfs
