@@ -38,10 +38,13 @@ def test_structure_function_matches_von_karman(layers):
         assert 0.8 < ratio < 1.2, (r, ratio)
 
 
+@pytest.mark.parametrize("screens", ["infinite", "fft"])
 @pytest.mark.parametrize("direction, axis", [(0.0, 1), (90.0, 0)])
-def test_frozen_flow_translates_the_phase(direction, axis):
-    # one pixel per step: whole-pixel motion, read without interpolation
-    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, SCALE / 1e-3, direction)], seed=3)
+def test_frozen_flow_translates_the_phase(direction, axis, screens):
+    # one pixel per step: whole-pixel motion, read without interpolation (fft screens at
+    # 90 degrees: cos and sin round, the gathers' fractions are 1e-16 off whole pixels)
+    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, SCALE / 1e-3, direction)], seed=3,
+                               screens=screens, duration=0.02 if screens == "fft" else None)
     before = atm.phase()
     for _ in range(3):
         atm.step()
@@ -135,18 +138,7 @@ def test_fft_screens_structure_function_matches_von_karman():
 
 
 @pytest.mark.parametrize("direction, axis", [(0.0, 1), (90.0, 0)])
-def test_fft_screens_translate_like_the_infinite_ones(direction, axis):
-    atm = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, SCALE / 1e-3, direction)], seed=3,
-                               screens="fft", duration=0.02)
-    before = atm.phase()
-    for _ in range(3):
-        atm.step()
-    after = atm.phase()
-    # (at 90 degrees cos and sin round: the gathers' fractions are 1e-16 off whole pixels)
-    if axis == 1:
-        np.testing.assert_allclose(after[:, 3:], before[:, :-3], atol=1e-12)
-    else:
-        np.testing.assert_allclose(after[3:, :], before[:-3, :], atol=1e-12)
+def test_fft_screens_interpolate_half_a_pixel(direction, axis):
     # half a pixel more: the mean of the two neighbours
     half = FrozenFlowAtmosphere(M, SCALE, R0, L0, layers=[Layer(1.0, 0.5 * SCALE / 1e-3, direction)], seed=3,
                                 screens="fft", duration=0.02)

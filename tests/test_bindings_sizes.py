@@ -149,14 +149,7 @@ def _specs(o):
             "set_prior_centre": Spec([A("c0", (na,), t)]),
             "frame": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),
         }
-        specs["FineNope" + suf] = {
-            "__init__": Spec([o["FriedDM" + suf], o["Sensor" + suf], 1, 0.1, ITER], kind="init"),
-            "reconstruct": Spec(cn),
-            "time_calls": Spec([A("frame", sq, t), Count("calls")]),
-            "reset": Spec([]),
-            "set_prior_centre": Spec([A("c0", (na,), t)]),
-            "frame": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),
-        }
+        specs["FineNope" + suf] = specs["CommandNope" + suf]   # the same interface (fine_model.hpp)
         specs["FriedDM" + suf] = {
             "__init__": Spec([D, A("pupil", sq, t, sets_size=True, valid=o["_pupil"]), "bilinear", None, 1e-6, []], kind="init"),
             "phase": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),

@@ -95,9 +95,11 @@ def test_model_frame_and_float32(optics):
     assert norms[-1] < 0.1 * norms[0]      # 20 iterations from flat fit the frame
 
 
-def test_guards_and_sizes(optics):
+@pytest.mark.parametrize("name", ["CommandNopeF64", "FineNopeF64"])   # the definition, its real-time form
+def test_guards_and_sizes(optics, name):
     sensor, dm = optics
-    core = _core.CommandNopeF64(dm._core, sensor._core, M, 0.3, 5)
+    cls = getattr(_core, name)
+    core = cls(dm._core, sensor._core, M, 0.3, 5)
     c0 = np.full(dm.actuators, 0.1)
     bad = np.ones((N, N))
     bad[3, 4] = np.nan
@@ -112,7 +114,9 @@ def test_guards_and_sizes(optics):
     with pytest.raises(ValueError, match="c0"):
         core.set_prior_centre(np.zeros(dm.actuators + 1))
     with pytest.raises(ValueError, match="bin"):
-        _core.CommandNopeF64(dm._core, sensor._core, 3, 0.0, 5)       # 3 does not divide 32
+        cls(dm._core, sensor._core, 3, 0.0, 5)       # 3 does not divide 32
+    with pytest.raises(ValueError, match="prior"):
+        cls(dm._core, sensor._core, M, -1.0, 5)
     other = fwfs_rt.FriedDM(D, fwfs_rt.disc_pupil(N, D))
     with pytest.raises(ValueError, match="mirror"):
-        _core.CommandNopeF64(other._core, sensor._core, M, 0.0, 5)
+        cls(other._core, sensor._core, M, 0.0, 5)

@@ -67,29 +67,6 @@ def test_float32(optics):
     assert norms[-1] < 0.1 * norms[0]
 
 
-def test_guards_and_sizes(optics):
-    sensor, dm = optics["float64"]
-    core = _core.FineNopeF64(dm._core, sensor._core, M, 0.3, 5)
-    c0 = np.full(dm.actuators, 0.1)
-    bad = np.ones((N, N))
-    bad[3, 4] = np.nan
-    out = np.empty(dm.actuators)
-    iters, status, _ = core.reconstruct(bad, c0, out, None)
-    assert (iters, status) == (0, "non_finite_frame")
-    np.testing.assert_array_equal(out, c0)            # the start, untouched
-    with pytest.raises(ValueError, match="frame"):
-        core.reconstruct(np.ones((N + 1, N)), c0, out, None)
-    with pytest.raises(ValueError, match="c0"):
-        core.set_prior_centre(np.zeros(dm.actuators + 1))
-    with pytest.raises(ValueError, match="bin"):
-        _core.FineNopeF64(dm._core, sensor._core, 3, 0.0, 5)       # 3 does not divide 32
-    with pytest.raises(ValueError, match="prior"):
-        _core.FineNopeF64(dm._core, sensor._core, M, -1.0, 5)
-    other = fwfs_rt.FriedDM(D, fwfs_rt.disc_pupil(N, D))
-    with pytest.raises(ValueError, match="mirror"):
-        _core.FineNopeF64(other._core, sensor._core, M, 0.0, 5)
-
-
 def test_fine2_model_in_the_loop():
     from fwfs_rt.reconstructors import OversampledNope
     from fwfs_rt.sim.loop import FINE2_M, LoopConfig, LoopSystem, Telescope
