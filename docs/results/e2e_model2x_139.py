@@ -1,0 +1,252 @@
+"""The R-band rows of the 2x phase-grid model (``--model fine2``) at 13.9 cm, so that they
+cover every r0 <= 15.7 cm of the table: ``python docs/results/e2e_model2x_139.py OUTPUT_DIR``
+writes e2e.* there (committed as docs/results/e2e_model2x_R139.*).
+
+The procedure of docs/results/e2e_model2x.py (instrument calibration, tuning on seed 0 at
+15.7 cm, every reconstructor also retuned in gain at each r0 on the tuning seed over the
+grid of ``r0_gains`` grown past an edge, table seeds 1 and 2 paired, 300-step loops), run
+only where that run has no result:
+
+- the tuned values at 15.7 cm (stages 1 and 2 of :func:`fwfs_rt.sim.e2e.run_e2e`) are read
+  from docs/results/e2e_model2x_R.json (MVM, mvm-og, fine2 NOPE) and
+  docs/results/pcured_rg_loop.md (row-global PCuReD); a loop depends on its task alone, so
+  those stages would give the same runs again. Checked here: two of their tuning loops are
+  rerun; the MVM's must give the stored Strehl to 1e-12 (bit for bit; the table's MVM runs
+  of the two earlier files are also bit-identical to each other), fine2's to 1e-3 (its C++
+  model had rounding-level changes since: 0.89265 against the stored 0.89244);
+- per-r0 gains at 13.9 cm for all four, and the fine2 per-r0 grid at 15.7 cm grown one
+  step past its lower edge (it stopped at 0.25 after one expansion);
+- the table at 13.9 cm (a per-r0 row equal to its tuned row in every parameter is the same
+  loop: copied, not rerun), merged with the 15.7 and 9.7 cm rows of the two files;
+- then ``--grow OUTPUT_DIR``: a per-r0 optimum still on its grid's lower edge (fine2 at
+  13.9 cm: 0.25 after the one expansion) grows one step at a time until interior, and its
+  table row is rerun if it moved (:func:`grow`).
+"""
+
+import json
+import pathlib
+import re
+import sys
+import time
+
+from fwfs_rt.cluster import Sweep
+from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _grown, _Loops, _tune, per_r0, write_outputs
+
+from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
+
+HERE = pathlib.Path(__file__).resolve().parent
+R0_NEW = 0.139
+RG = "pcured-rg"
+
+
+def _load():
+    prev = json.loads((HERE / "e2e_model2x_R.json").read_text())
+    md = (HERE / "pcured_rg_loop.md").read_text()
+    rg_tuned = json.loads(re.search(r"tuned: `(.*)`", md).group(1))["R"][RG]
+    import csv
+
+    rg_runs = []
+    for r in csv.DictReader(open(HERE / "pcured_rg_loop.csv")):
+        if r["reconstructor"].startswith(RG):
+            rg_runs.append(dict(band=r["band"], r0=float(r["r0"]), reconstructor=r["reconstructor"],
+                                seed=int(r["seed"]), calibration=r["calibration"], model=r["model"],
+                                gain=float(r["gain"]), regularisation=float(r["regularisation"]),
+                                prior=float(r["prior"]), iterations=int(r["iterations"]),
+                                strehl=float(r["strehl"]), marechal=float(r["marechal"]),
+                                residual_rms=float(r["residual_rms"]), open_loop_rms=float(r["open_loop_rms"])))
+    return prev, rg_tuned, rg_runs
+
+
+def _key(task):
+    return json.dumps({k: v for k, v in task.items() if k not in ("name", "per_r0")}, sort_keys=True, default=float)
+
+
+def main(out: str) -> None:
+    prev, rg_tuned, rg_runs = _load()
+    pc = prev["config"]
+    cfg = E2EConfig(bands=("R",), r0s=(0.157, R0_NEW, 0.097), reconstructors=("mvm", "mvm+nope", "mvm-og", RG),
+                    models=("fine2",), model_calibrated=(), seeds=tuple(pc["seeds"]), tuning_seed=pc["tuning_seed"],
+                    tuning_r0=pc["tuning_r0"], steps=pc["steps"], settle=pc["settle"],
+                    tuning_steps=pc["tuning_steps"], tuning_settle=pc["tuning_settle"],
+                    gains=tuple(pc["gains"]), r0_gains=tuple(pc["r0_gains"]),
+                    retune_per_r0=tuple(pc["retune_per_r0"]) + (RG,), regularisations=tuple(pc["regularisations"]),
+                    priors=tuple(pc["priors"]), expansions=pc["expansions"], workers=2)
+    assert tuple(BANDS["R"]["r0_gains"]) == cfg.r0_gains, "e2e_model2x.py changed since e2e_model2x_R.json"
+    tuned = {"R": dict(prev["tuned"]["R"], **{RG: rg_tuned})}
+    gain_per_r0 = {k: {"R": {float(r0): g for r0, g in v["R"].items()}} for k, v in prev["gain_per_r0"].items()}
+    edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in prev["edges_per_r0"].items()}
+    gain_per_r0[RG] = {"R": {0.157: rg_tuned["gain"], 0.097: rg_tuned["gain"]}}   # pcured_rg_loop.md: 1 and 1
+    edges_per_r0[RG] = {"R": {0.157: False, 0.097: False}}
+    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
+                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
+                og_window=cfg.og_window)
+    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
+    it = cfg.iterations["R"]
+
+    def spec_base(name, r0):
+        p = {k: v for k, v in tuned["R"][name].items() if k not in ("gain", "edge")}
+        if name == ROW:
+            return dict(tune, band="R", r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
+        return dict(tune, band="R", r0=r0, reconstructor=name, name=name, iterations=it, per_r0=True, **p)
+
+    seconds, new_tuning = {}, []
+    executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
+    try:
+        # 0. reproducibility of the stored tuning (two of its loops, bit for bit)
+        t0 = time.perf_counter()
+        stored = {(r["reconstructor"], r["r0"], r["gain"], r.get("prior"), bool(r.get("per_r0"))): r["strehl"]
+                  for r in prev["tuning_runs"]}
+        checks = [dict(spec_base(ROW, 0.157), gain=0.25), dict(spec_base("mvm", 0.157), gain=0.7)]
+        for c, r in zip(checks, executor.map(checks, True, "check: stored tuning loops")):
+            want = stored[(c["name"], 0.157, c["gain"], r["prior"], True)]
+            print(f"check {c['name']} gain {c['gain']}: {r['strehl']!r} stored {want!r}")
+            # the MVM's loop is the same bits; fine2's C++ model has had rounding-level changes
+            # since (command_prior.hpp, the FineNope guards), which a 220-step closed loop
+            # amplifies to a few 1e-4 of Strehl: accepted below 1e-3, under the 1.1e-3 between
+            # the stored optimum (0.25) and its neighbour (0.2), and reported
+            tol = 1e-12 if c["name"] == "mvm" else 1e-3
+            if abs(r["strehl"] - want) > tol:
+                raise SystemExit("the stored tuning does not reproduce with this code: rerun e2e_model2x.py instead")
+            new_tuning.append(r)
+        seconds["check"] = time.perf_counter() - t0
+
+        # 1. per-r0 gains at 13.9 cm (all four), grown past an edge as run_e2e does
+        t0 = time.perf_counter()
+        specs = [dict(band="R", name=name, r0=R0_NEW, grid={"gain": cfg.r0_gains}, base=spec_base(name, R0_NEW))
+                 for name in ("mvm", "mvm-og", RG, ROW)]
+        new_tuning += _tune(specs, cfg.expansions, True, "tuning per r0 at 13.9 cm", executor)
+        for s in specs:
+            gain_per_r0[s["name"]]["R"][R0_NEW] = s["best"]["gain"]
+            edges_per_r0[s["name"]]["R"][R0_NEW] = bool(s["edge"])
+        seconds["tuning per r0 at 13.9 cm"] = time.perf_counter() - t0
+
+        # 2. the fine2 per-r0 grid at 15.7 cm: its lower edge grown (one step, more while still best)
+        t0 = time.perf_counter()
+        old = [r for r in prev["tuning_runs"] if r["reconstructor"] == ROW and r.get("per_r0") and r["r0"] == 0.157]
+        gains = sorted(r["gain"] for r in old)
+        runs15 = list(old)
+        for _ in range(3):
+            best = max(runs15, key=lambda r: r["strehl"])
+            if best["gain"] != gains[0]:
+                break
+            g = _grown("gain", gains, -1)
+            r = executor.map([dict(spec_base(ROW, 0.157), gain=g)], True, f"fine2 per-r0 gain at 15.7 cm: {g}")[0]
+            new_tuning.append(r)
+            runs15.append(r)
+            gains.insert(0, g)
+        best = max(runs15, key=lambda r: r["strehl"])
+        gain_per_r0[ROW]["R"][0.157] = best["gain"]
+        edges_per_r0[ROW]["R"][0.157] = best["gain"] in (gains[0], gains[-1])
+        seconds["fine2 per-r0 gain at 15.7 cm"] = time.perf_counter() - t0
+
+        # 3. the table at 13.9 cm (and the fine2 per-r0 row at 15.7 cm if its gain moved)
+        t0 = time.perf_counter()
+        table = dict(base, steps=cfg.steps, settle=cfg.settle)
+        tasks = []
+        for seed in cfg.seeds:
+            for name in ("mvm", ROW, "mvm-og", RG):
+                kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
+                p = {k: v for k, v in tuned["R"][name].items() if k != "edge"}
+                t = dict(table, band="R", r0=R0_NEW, seed=seed, reconstructor=kind, model=model, **p)
+                tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name]["R"][R0_NEW])]
+                if name == ROW and gain_per_r0[ROW]["R"][0.157] != prev["gain_per_r0"][ROW]["R"]["0.157"]:
+                    tasks.append(dict(t, r0=0.157, name=per_r0(name), gain=gain_per_r0[ROW]["R"][0.157]))
+        unique = {}
+        for t in tasks:
+            unique.setdefault(_key(t), t)
+        done = dict(zip(unique, executor.map(list(unique.values()), True, "table")))
+        runs = [dict(done[_key(t)], name=t["name"]) for t in tasks]
+        seconds["table"] = time.perf_counter() - t0
+    finally:
+        executor.close()
+    for r in runs:
+        r["reconstructor"] = r.pop("name")
+        r.pop("per_r0", None)
+    for r in new_tuning:
+        r["reconstructor"] = r.pop("name", r["reconstructor"])
+    moved = {(r["r0"], r["reconstructor"]) for r in runs}
+    merged = [r for r in prev["runs"] + rg_runs if (r["r0"], r["reconstructor"]) not in moved] + runs
+    seconds["loops run"] = len(new_tuning) + len(unique)
+    res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=merged, seconds=seconds,
+                    tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
+    write_outputs(res, out)
+    print(res.table())
+    print("seconds:", json.dumps(seconds))
+
+
+def grow(out: str, rounds: int = 3) -> None:
+    """``--grow OUTPUT_DIR``: a per-r0 gain still on its grid's lower edge in OUTPUT_DIR's
+    e2e.json (the 13.9 cm grids grow once, as e2e_model2x.py's) grows further, one step
+    at a time on the tuning seed while the edge is still best (up to `rounds` steps); if
+    the chosen gain moves, that row's table loops are rerun; the outputs are rewritten."""
+    d = pathlib.Path(out)
+    res = json.loads((d / "e2e.json").read_text())
+    c = dict(res["config"])
+    from fwfs_rt.sim.loop import Telescope
+
+    c["telescope"] = Telescope(**c["telescope"])
+    cfg = E2EConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
+    tuned = res["tuned"]
+    gain_per_r0 = {k: {"R": {float(r0): g for r0, g in v["R"].items()}} for k, v in res["gain_per_r0"].items()}
+    edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in res["edges_per_r0"].items()}
+    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
+                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
+                og_window=cfg.og_window)
+    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
+    tuning_runs, runs = list(res["tuning_runs"]), list(res["runs"])
+    executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
+    t0 = time.perf_counter()
+    grown = 0
+    try:
+        for name, bands in edges_per_r0.items():
+            for r0, edge in bands["R"].items():
+                if not edge:
+                    continue
+                kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
+                p = {k: v for k, v in tuned["R"][name].items() if k not in ("gain", "edge")}
+                b = dict(tune, band="R", r0=r0, reconstructor=kind, name=name, per_r0=True,
+                         **({"model": model} if name == ROW else {"iterations": cfg.iterations["R"]}), **p)
+                mine = [r for r in tuning_runs if r["reconstructor"] == name and r.get("per_r0") and r["r0"] == r0]
+                gains = sorted(r["gain"] for r in mine)
+                best = max(mine, key=lambda r: r["strehl"])
+                if best["gain"] == gains[-1]:
+                    raise SystemExit(f"{name} at {r0}: on the upper edge; this step grows lower edges only")
+                for _ in range(rounds):
+                    if best["gain"] != gains[0]:
+                        break
+                    g = _grown("gain", gains, -1)
+                    r = executor.map([dict(b, gain=g)], True, f"{name} per-r0 gain at {r0 * 100:.1f} cm: {g}")[0]
+                    r["reconstructor"] = r.pop("name")
+                    tuning_runs.append(r)
+                    mine.append(r)
+                    gains.insert(0, g)
+                    grown += 1
+                    best = max(mine, key=lambda r: r["strehl"])
+                edges_per_r0[name]["R"][r0] = best["gain"] in (gains[0], gains[-1])
+                if best["gain"] != gain_per_r0[name]["R"][r0]:
+                    gain_per_r0[name]["R"][r0] = best["gain"]
+                    pt = {k: v for k, v in tuned["R"][name].items() if k != "edge"}
+                    tasks = [dict(base, steps=cfg.steps, settle=cfg.settle, band="R", r0=r0, seed=seed,
+                                  reconstructor=kind, model=model, name=per_r0(name), **dict(pt, gain=best["gain"]))
+                             for seed in cfg.seeds]
+                    new = executor.map(tasks, True, "table")
+                    for r in new:
+                        r["reconstructor"] = r.pop("name")
+                    runs = [r for r in runs if not (r["r0"] == r0 and r["reconstructor"] == per_r0(name))] + new
+    finally:
+        executor.close()
+    seconds = dict(res["seconds"], grow=time.perf_counter() - t0)
+    seconds["loops run"] = seconds.get("loops run", 0) + grown
+    out_res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=runs, seconds=seconds,
+                        tuning_runs=tuning_runs, edges_per_r0=edges_per_r0)
+    write_outputs(out_res, out)
+    print(out_res.table())
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--grow":
+        grow(sys.argv[2])
+    elif len(sys.argv) == 2:
+        main(sys.argv[1])
+    else:
+        sys.exit("usage: python docs/results/e2e_model2x_139.py OUTPUT_DIR; then ... --grow OUTPUT_DIR")
