@@ -9,11 +9,18 @@ while an optimum is on an edge) and every one's gain also retuned at each r0."""
 from e2e_fair import main     # the shared run (this script's directory is on sys.path)
 
 ROW = "mvm+nope (fine2 model)"
-#: One band: the 2x model is an R-band question (docs/spec.md 4.10: the mismatch that
-#: grows with the phase's amplitude).
+#: R band first: the 2x model is an R-band question (docs/spec.md 4.10: the mismatch that
+#: grows with the phase's amplitude). K band: issue 14's "no NOPE reconstructor loses more
+#: than 0.01 to the best linear one", at the tuning r0 only (so no per-r0 rows); the K
+#: grids of e2e_fair.py with its MVM optimum (0.84, reached there by growing) put in the
+#: grid, and two expansions (``python docs/results/e2e_model2x.py K OUTPUT_DIR``,
+#: committed as docs/results/e2e_model2x_K.*). The R rows at 13.9 cm:
+#: docs/results/e2e_model2x_139.py.
 BANDS = {
     "R": dict(r0s=(0.157, 0.097), retune_per_r0=("mvm", "mvm-og", ROW), gains=(0.2, 0.35, 0.5, 0.7, 1.0),
               r0_gains=(0.35, 0.5, 0.7, 1.0, 1.4), regularisations=(3e-2,), priors=(0.003, 0.01, 0.03)),
+    "K": dict(r0s=(0.157,), retune_per_r0=(), gains=(0.3, 0.45, 0.6, 0.84), r0_gains=(0.3, 0.45, 0.6, 0.84),
+              regularisations=(1e-2,), priors=(0.003, 0.01, 0.03), expansions=2),
 }
 
 if __name__ == "__main__":
