@@ -173,6 +173,11 @@ def main(argv=None) -> int:
             if name in ("seed", "nope", "fit"):
                 add(f"ELT {name} stage [us], 1 thread", med[1][s])
                 add(f"ELT {name} stage [us], 2 threads", med[2][s])
+            if name in ("seed", "fit"):
+                # the stage's median against one best-plan 160^2 transform of the same race
+                one = t["eighteen"][0] / 18
+                add(f"ELT {name} stage / 1 best-plan 160^2 transform, 1 thread", med[1][s] / one)
+                add(f"ELT {name} stage / 1 best-plan 160^2 transform, 2 threads", med[2][s] / one)
 
     targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25,
                "jitter": 1.05, "(speedup)": -1.6}

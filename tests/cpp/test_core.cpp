@@ -7,6 +7,8 @@
 // Prints one line per check and "N passed, M failed"; exit status 1 on any failure.
 #include <fwfs/fwfs.hpp>
 
+#include <Eigen/Dense>
+
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
@@ -925,6 +927,97 @@ void pool_nope_agrees() {
                        : "NOPE on a pool of 2: threaded == serial bitwise, no allocation, == one thread to rounding, double");
 }
 
+// NOPE's commands fit (commands_fit.hpp: nested-dissection order, supernodal L D L^T in
+// T, H_P^T row by row) against the same normal equations built here and solved densely
+// in double, for a bilinear, a Gaussian (couplings reaching further: a wider separator)
+// and a shifted mirror with frozen actuators. Bound: a Cholesky-type solve has a relative
+// error of at most ~ cond(A) k eps (k the entries per column of L: a few hundred here),
+// and in practice ~ cond(A) sqrt(k) eps; the bound cond(A) 100 eps (2-norm, relative to
+// the increment c - c0) is ~10-100x the errors seen and far below a wrong ordering or
+// split (an O(1) error). Also: frozen actuators keep c0 exactly, a pool of 2 gives the
+// bits of a serial pool and of no pool, and fit() allocates nothing.
+template <class T>
+void commands_fit_agrees() {
+  const int n = 64, D = 28;
+  const auto p64 = fwfs::disc_pupil(n, D);
+  std::vector<T> pupil(p64.begin(), p64.end());
+  fwfs::MirrorOptions bil, gau, moved;
+  gau.influence = fwfs::Influence::Gaussian;
+  moved.shift_x = 0.3, moved.shift_y = -0.2;
+  const fwfs::MirrorOptions* opts[3] = {&bil, &gau, &moved};
+  bool ok = true;
+  for (int which = 0; which < 3; ++which) {
+    fwfs::MirrorOptions mo = *opts[which];
+    if (which == 2) {
+      const fwfs::FriedDM<T> probe(D, n, pupil.data(), mo);
+      mo.frozen = {probe.active()[100], probe.active()[300]};
+    }
+    const fwfs::FriedDM<T> dm(D, n, pupil.data(), mo);
+    const double prior = 0.3;
+    fwfs::CommandsFit<T> fit(dm, prior);
+    const int na = dm.actuators();
+    const auto& px = dm.pupil_pixels();
+    const int np = static_cast<int>(px.size());
+    // the normal equations, densely
+    Eigen::MatrixXd Hp = Eigen::MatrixXd::Zero(np, na);
+    for (int k = 0; k < np; ++k)
+      for (typename std::decay_t<decltype(dm.influence())>::InnerIterator it(dm.influence(), px[k]); it; ++it)
+        Hp(k, it.col()) = double(it.value());
+    const Eigen::MatrixXd L = Eigen::MatrixXd(dm.laplacian());
+    Eigen::MatrixXd HtH = Hp.transpose() * Hp, LtL = L.transpose() * L;
+    const double mu = prior * HtH.trace() / LtL.trace(), eps = std::max(dm.regularisation(), 1e-9) * HtH.trace() / na;
+    Eigen::MatrixXd A = HtH + mu * LtL + eps * Eigen::MatrixXd::Identity(na, na);
+    std::vector<int> keep;
+    for (int a = 0; a < na; ++a)
+      if (!dm.frozen()[a]) keep.push_back(a);
+    const int nk = static_cast<int>(keep.size());
+    Eigen::MatrixXd Ak(nk, nk);
+    for (int i = 0; i < nk; ++i)
+      for (int j = 0; j < nk; ++j) Ak(i, j) = A(keep[i], keep[j]);
+    Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(Ak, Eigen::EigenvaluesOnly);
+    const double cond = es.eigenvalues().maxCoeff() / es.eigenvalues().minCoeff();
+    std::mt19937 rng(7 + which);
+    std::normal_distribution<double> g;
+    std::vector<T> phi(n * n), phi0(n * n), c0(na), c(na), cs(na), cn(na);
+    for (auto& v : phi) v = T(g(rng));
+    for (auto& v : phi0) v = T(0.3 * g(rng) + 2);  // a piston the fit removes
+    for (auto& v : c0) v = T(g(rng));
+    Eigen::VectorXd d(np);
+    for (int k = 0; k < np; ++k) d[k] = double(phi[px[k]]) - double(phi0[px[k]]);
+    d.array() -= d.mean();
+    const Eigen::VectorXd rhs = Hp.transpose() * d;
+    Eigen::VectorXd rk(nk);
+    for (int i = 0; i < nk; ++i) rk[i] = rhs[keep[i]];
+    const Eigen::VectorXd xk = Ak.ldlt().solve(rk);
+    fwfs::Pool pool(2);
+    fit.fit(phi.data(), phi0.data(), c0.data(), c.data(), &pool);
+    const long count = allocations_during([&] { fit.fit(phi.data(), phi0.data(), c0.data(), c.data(), &pool); });
+    pool.set_serial(true);
+    fit.fit(phi.data(), phi0.data(), c0.data(), cs.data(), &pool);
+    fit.fit(phi.data(), phi0.data(), c0.data(), cn.data());
+    double err = 0;
+    bool frozen_kept = true;
+    for (int a = 0; a < na; ++a)
+      if (dm.frozen()[a]) frozen_kept = frozen_kept && c[a] == c0[a];
+    for (int i = 0; i < nk; ++i) {
+      const double e = (double(c[keep[i]]) - double(c0[keep[i]])) - xk[i];
+      err += e * e;
+    }
+    const double rel = std::sqrt(err) / xk.norm(), bound = cond * 100 * std::numeric_limits<T>::epsilon();
+    const bool same = std::memcmp(c.data(), cs.data(), na * sizeof(T)) == 0 &&
+                      std::memcmp(c.data(), cn.data(), na * sizeof(T)) == 0;
+    std::printf("  commands fit %s, %s mirror: %d actuators, L %zu entries in %zu supernodes, cond %.3g; "
+                "against the dense double solve %.2g relative (bound %.2g); %ld allocations\n",
+                sizeof(T) == 4 ? "float" : "double", which == 0 ? "bilinear" : which == 1 ? "Gaussian" : "shifted+frozen",
+                na, fit.factor_entries(), fit.supernodes(), cond, rel, bound, count);
+    ok = ok && rel <= bound && same && frozen_kept && count == 0;
+  }
+  check(ok, sizeof(T) == 4 ? "commands fit == the dense double solve to rounding, pool of 2 == serial == none bitwise, "
+                             "frozen actuators kept, no allocation, float"
+                           : "commands fit == the dense double solve to rounding, pool of 2 == serial == none bitwise, "
+                             "frozen actuators kept, no allocation, double");
+}
+
 // The pipeline with threads = 2: no allocation in process() (refused frames and a swap
 // included); the same commands bit for bit threaded and serial; a refused frame changes
 // no state (the commands after it are those of a pipeline that never saw it, bitwise:
@@ -1061,6 +1154,8 @@ int main(int argc, char** argv) {
   pool_nope_agrees<double>();
   pipeline_threads<float>();
   pipeline_threads<double>();
+  commands_fit_agrees<float>();
+  commands_fit_agrees<double>();
   concurrency_tests();
   std::printf("%d passed, %d failed\n", g_passed, g_failed);
   return g_failed == 0 ? 0 : 1;

@@ -13,6 +13,17 @@
 // SPD system is factorised once; fit() does not allocate. The mirror's frozen actuators
 // (FriedDM's frozen(): stuck ones) keep c = c0: their rows and columns leave the system,
 // which is the same quadratic with c - c0 fixed at 0 there.
+//
+// The real-time solve (supernodal.hpp): the actuators are ordered by a nested dissection
+// of their grid (the couplings of the normal matrix reach `reach` actuators, read off
+// its pattern), L D L^T is stored in dense supernodes in T (float for the float
+// pipeline: the normal matrix's condition number is ~18 at the ELT case, so the float
+// solve's relative error, ~cond x 2^-24 ~ 1e-6, is far below the reconstruction's own;
+// measured in tests/test_pipeline.py), and H_P^T is kept row by row in that order with
+// the grid pixels' indices, so the gather of d, the piston removal and the permutation
+// are one pass. With a pool, the H_P^T product is split by actuator rows and the solve's
+// two top subtrees run on two threads: every output is the same operations in the same
+// order whatever the split (the same bits with 1 or 2 threads).
 #pragma once
 
 #include <Eigen/Core>
@@ -25,8 +36,9 @@
 #include <string>
 #include <vector>
 
-#include "ldlt.hpp"
 #include "mirror.hpp"
+#include "pool.hpp"
+#include "supernodal.hpp"
 
 namespace fwfs {
 
@@ -45,9 +57,9 @@ class CommandsFit {
     for (Eigen::Index k = 0; k < np; ++k)
       for (typename std::decay_t<decltype(H)>::InnerIterator it(H, pupil_[static_cast<std::size_t>(k)]); it; ++it)
         t.emplace_back(it.col(), k, double(it.value()));
-    hpt_.resize(na, np);
-    hpt_.setFromTriplets(t.begin(), t.end());
-    Eigen::SparseMatrix<double> A = hpt_ * hpt_.transpose();
+    Eigen::SparseMatrix<double> hpt(na, np);
+    hpt.setFromTriplets(t.begin(), t.end());
+    Eigen::SparseMatrix<double> A = hpt * hpt.transpose();
     const auto L = dm.laplacian();
     const Eigen::SparseMatrix<double> LtL = L.transpose() * L;
     double trace_h = 0, trace_l = 0;
@@ -60,42 +72,95 @@ class CommandsFit {
     if (std::find(frozen.begin(), frozen.end(), 1) != frozen.end()) {
       const auto keep = [&](Eigen::Index i) { return frozen[static_cast<std::size_t>(i)] == 0; };
       A.prune([&](Eigen::Index r, Eigen::Index c, double) { return keep(r) && keep(c); });
-      hpt_.prune([&](Eigen::Index r, Eigen::Index, double) { return keep(r); });
+      hpt.prune([&](Eigen::Index r, Eigen::Index, double) { return keep(r); });
       for (Eigen::Index i = 0; i < na; ++i)
         if (!keep(i)) A.coeffRef(i, i) = 1.0;
     }
-    ldlt_.compute(A, "CommandsFit: the fit's normal matrix");
-    delta_.resize(np);
-    rhs_.resize(na);
+    // the elimination order: a nested dissection of the actuator grid
+    const int side = dm.subapertures() + 1;
+    std::vector<int> ys(static_cast<std::size_t>(na)), xs(static_cast<std::size_t>(na));
+    for (Eigen::Index a = 0; a < na; ++a)
+      ys[static_cast<std::size_t>(a)] = dm.active()[static_cast<std::size_t>(a)] / side,
+      xs[static_cast<std::size_t>(a)] = dm.active()[static_cast<std::size_t>(a)] % side;
+    int reach = 1;
+    for (Eigen::Index j = 0; j < A.outerSize(); ++j)
+      for (Eigen::SparseMatrix<double>::InnerIterator it(A, j); it; ++it) {
+        const auto r = static_cast<std::size_t>(it.row()), c = static_cast<std::size_t>(j);
+        reach = std::max({reach, std::abs(ys[r] - ys[c]), std::abs(xs[r] - xs[c])});
+      }
+    const GridOrdering g = nested_dissection(ys, xs, reach);
+    position_.resize(static_cast<std::size_t>(na));
+    for (Eigen::Index p = 0; p < na; ++p) position_[static_cast<std::size_t>(g.order[static_cast<std::size_t>(p)])] = static_cast<int>(p);
+    Eigen::PermutationMatrix<Eigen::Dynamic, Eigen::Dynamic, int> P(na);
+    for (Eigen::Index a = 0; a < na; ++a) P.indices()[a] = position_[static_cast<std::size_t>(a)];
+    Eigen::SparseMatrix<double> Ap;
+    Ap = A.twistedBy(P);
+    ldlt_.compute(Ap, g.first_end, g.second_end, "CommandsFit: the fit's normal matrix");
+    // H_P^T row by row in elimination order, on the grid's pixel indices
+    const Eigen::SparseMatrix<double, Eigen::RowMajor> rows = hpt;
+    row_start_.assign(static_cast<std::size_t>(na) + 1, 0);
+    for (Eigen::Index p = 0; p < na; ++p) {
+      const Eigen::Index a = g.order[static_cast<std::size_t>(p)];
+      row_start_[static_cast<std::size_t>(p) + 1] = row_start_[static_cast<std::size_t>(p)] + static_cast<std::size_t>(rows.row(a).nonZeros());
+    }
+    row_pixel_.resize(row_start_.back());
+    row_weight_.resize(row_start_.back());
+    for (Eigen::Index p = 0; p < na; ++p) {
+      std::size_t k = row_start_[static_cast<std::size_t>(p)];
+      for (Eigen::SparseMatrix<double, Eigen::RowMajor>::InnerIterator it(rows, g.order[static_cast<std::size_t>(p)]); it; ++it, ++k) {
+        row_pixel_[k] = static_cast<int>(pupil_[static_cast<std::size_t>(it.col())]);
+        row_weight_[k] = static_cast<T>(it.value());
+      }
+    }
+    x_.assign(static_cast<std::size_t>(na), T(0));
   }
 
-  int actuators() const noexcept { return static_cast<int>(rhs_.size()); }
+  int actuators() const noexcept { return static_cast<int>(x_.size()); }
   /// The prior's absolute weight mu and the Tikhonov floor eps.
   double prior_weight() const noexcept { return mu_; }
   double floor() const noexcept { return eps_; }
+  /// The solve's factor: entries of L and supernodes (for the benchmarks).
+  std::size_t factor_entries() const noexcept { return ldlt_.factor_entries(); }
+  std::size_t supernodes() const noexcept { return ldlt_.supernodes(); }
+  /// Entries of H_P^T.
+  std::size_t influence_entries() const noexcept { return row_pixel_.size(); }
 
   /// c = c0 + the regularised fit of phi - phi0 (phases on the mirror's grid, c0 and c
-  /// of actuators() values; c may alias c0). No allocation.
-  void fit(const T* phi, const T* phi0, const T* c0, T* c) noexcept {
-    const Eigen::Index np = delta_.size();
+  /// of actuators() values; c may alias c0), split over `pool` when given (the same
+  /// bits with any pool or none). No allocation.
+  void fit(const T* phi, const T* phi0, const T* c0, T* c, const Pool* pool = nullptr) noexcept {
+    const std::size_t np = pupil_.size(), na = x_.size();
     double mean = 0;
-    for (Eigen::Index k = 0; k < np; ++k) {
-      const auto i = pupil_[static_cast<std::size_t>(k)];
-      delta_[k] = double(phi[i]) - double(phi0[i]);
-      mean += delta_[k];
+    for (std::size_t k = 0; k < np; ++k) {
+      const auto i = pupil_[k];
+      mean += double(phi[i]) - double(phi0[i]);
     }
-    delta_.array() -= mean / static_cast<double>(np);
-    rhs_.noalias() = hpt_ * delta_;
-    ldlt_.solve(rhs_.data(), rhs_.data());
-    for (Eigen::Index a = 0; a < rhs_.size(); ++a) c[a] = static_cast<T>(double(c0[a]) + rhs_[a]);
+    const T m = static_cast<T>(mean / static_cast<double>(np));
+    // rhs = H_P^T (d - mean(d)) in elimination order
+    T* x = x_.data();
+    detail::parallel_for(pool, na, 512, [&](std::size_t b, std::size_t e, int) {
+      for (std::size_t p = b; p < e; ++p) {
+        T v = 0;
+        for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
+          const int i = row_pixel_[k];
+          v += row_weight_[k] * ((phi[i] - phi0[i]) - m);
+        }
+        x[p] = v;
+      }
+    });
+    ldlt_.solve(x, pool);
+    for (std::size_t a = 0; a < na; ++a) c[a] = c0[a] + x[position_[a]];
   }
 
  private:
   std::vector<Eigen::Index> pupil_;
-  Eigen::SparseMatrix<double> hpt_;  // H_P^T: actuators x pupil pixels
-  SparseLdlt ldlt_;
+  std::vector<int> position_;            // actuator a's place in the elimination order
+  std::vector<std::size_t> row_start_;   // H_P^T, row p (elimination order) = entries [row_start_[p], row_start_[p + 1])
+  std::vector<int> row_pixel_;           // ... their grid pixels
+  std::vector<T> row_weight_;            // ... and influences
+  SupernodalLdlt<T> ldlt_;
   double mu_ = 0, eps_ = 0;
-  Eigen::VectorXd delta_, rhs_;
+  std::vector<T> x_;
 };
 
 }  // namespace fwfs

@@ -24,4 +24,5 @@
 #include "pool.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"
+#include "supernodal.hpp"
 #include "telemetry.hpp"

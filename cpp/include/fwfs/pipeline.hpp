@@ -311,7 +311,7 @@ class PipelineStages {
     const bool nope_ok = r.status == NopeStatus::Completed || r.status == NopeStatus::Discrepancy ||
                          r.status == NopeStatus::ZeroStep;
     if (nope_ok) {
-      fit_->fit(phi_.data(), phi0_.data(), c0_.data(), c);
+      fit_->fit(phi_.data(), phi0_.data(), c0_.data(), c, pool_.get());
     } else {
       std::copy(c0_.data(), c0_.data() + na, c);
       status = PipelineStatus::SeedOnly;
