@@ -27,7 +27,9 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
 * the same frame split over 2 threads (``Pipeline(threads=2)``: fwfs/pool.hpp, a worker
   spinning between frames) against the 1-thread frame, timed interleaved with it
   (target: 1 thread / 2 threads >= 1.6), and the per-stage medians of both (the
-  pipeline's records: NOPE is split over the threads, the seed and the fit are not).
+  pipeline's records: NOPE and the commands fit are split over the threads, the seed is
+  not), and the seed and fit stages' medians as multiples of one best-plan 160^2
+  transform (the eighteen's median / 18, same race).
   ``--pin A B`` pins the loop thread to CPU A and the worker to CPU B. The speedup needs
   two idle cores: on a loaded machine the worker's share waits for a core.
 

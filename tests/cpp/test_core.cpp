@@ -932,8 +932,9 @@ void pool_nope_agrees() {
 // in double, for a bilinear, a Gaussian (couplings reaching further: a wider separator)
 // and a shifted mirror with frozen actuators. Bound: a Cholesky-type solve has a relative
 // error of at most ~ cond(A) k eps (k the entries per column of L: a few hundred here),
-// and in practice ~ cond(A) sqrt(k) eps; the bound cond(A) 100 eps (2-norm, relative to
-// the increment c - c0) is ~10-100x the errors seen and far below a wrong ordering or
+// and in practice (a backward-stable solve of a well-conditioned system: cond ~20) a few
+// eps; the bound cond(A) 10 eps (2-norm, relative to the increment c - c0) is 25-100x
+// the errors seen (float 1.5-3e-7, double 1-2e-15) and far below a wrong ordering or
 // split (an O(1) error). Also: frozen actuators keep c0 exactly, a pool of 2 gives the
 // bits of a serial pool and of no pool, and fit() allocates nothing.
 template <class T>
@@ -1003,7 +1004,7 @@ void commands_fit_agrees() {
       const double e = (double(c[keep[i]]) - double(c0[keep[i]])) - xk[i];
       err += e * e;
     }
-    const double rel = std::sqrt(err) / xk.norm(), bound = cond * 100 * std::numeric_limits<T>::epsilon();
+    const double rel = std::sqrt(err) / xk.norm(), bound = cond * 10 * std::numeric_limits<T>::epsilon();
     const bool same = std::memcmp(c.data(), cs.data(), na * sizeof(T)) == 0 &&
                       std::memcmp(c.data(), cn.data(), na * sizeof(T)) == 0;
     std::printf("  commands fit %s, %s mirror: %d actuators, L %zu entries in %zu supernodes, cond %.3g; "

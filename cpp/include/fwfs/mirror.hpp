@@ -28,6 +28,7 @@
 #include <cstddef>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "ldlt.hpp"
@@ -130,6 +131,16 @@ class FriedDM {
     Eigen::SparseMatrix<double> H(static_cast<Eigen::Index>(grid) * grid, na);
     H.setFromTriplets(trip.begin(), trip.end());
     H_ = H.cast<T>();
+    H_.makeCompressed();
+    // the grid's rows with an influence: runs [first, end) of consecutive non-empty rows
+    // (phase() computes those and zeroes the rest)
+    for (Eigen::Index r = 0; r < H_.rows(); ++r) {
+      if (H_.outerIndexPtr()[r + 1] == H_.outerIndexPtr()[r]) continue;
+      if (!runs_.empty() && runs_.back().second == r)
+        runs_.back().second = r + 1;
+      else
+        runs_.emplace_back(r, r + 1);
+    }
     // the fit's normal equations on the pupil's pixels
     Eigen::SparseMatrix<double> Hp(static_cast<Eigen::Index>(pupil_.size()), na);
     {
@@ -172,18 +183,12 @@ class FriedDM {
   const std::vector<unsigned char>& frozen() const noexcept { return frozen_; }
 
   /// Mirror phase H c on the whole grid (M*M) for commands c (actuators()).
-  void phase(const T* commands, T* out) const noexcept {
-    Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out, H_.rows());
-    o.noalias() = H_ * Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(commands, H_.cols());
-  }
+  void phase(const T* commands, T* out) const noexcept { phase_rows(commands, out, 0, static_cast<std::size_t>(H_.rows())); }
   /// The same, the grid's rows of H split over the pool's shares (each output pixel is
   /// the same dot product whatever the split: the same bits as phase(commands, out)).
   void phase(const T* commands, T* out, const Pool* pool) const noexcept {
-    const Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>> c(commands, H_.cols());
     detail::parallel_for(pool, static_cast<std::size_t>(H_.rows()), 1024, [&](std::size_t b, std::size_t e, int) {
-      const auto r0 = static_cast<Eigen::Index>(b), len = static_cast<Eigen::Index>(e - b);
-      Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, 1>> o(out + b, len);
-      o.noalias() = H_.middleRows(r0, len) * c;
+      phase_rows(commands, out, b, e);
     });
   }
 
@@ -220,6 +225,28 @@ class FriedDM {
     return L;
   }
 
+  /// Rows [b, e) of H c: the rows outside the runs of non-empty rows are zero (most of
+  /// the grid: the pupil's surroundings), each other one a dot product in the order of
+  /// its stored entries (Eigen's order for a row-major product: the same bits).
+  void phase_rows(const T* c, T* out, std::size_t b, std::size_t e) const noexcept {
+    const auto* start = H_.outerIndexPtr();
+    const auto* index = H_.innerIndexPtr();
+    const T* value = H_.valuePtr();
+    std::size_t r = b;
+    for (const auto& run : runs_) {
+      const auto r0 = static_cast<std::size_t>(run.first), r1 = static_cast<std::size_t>(run.second);
+      if (r1 <= r) continue;
+      if (r0 >= e) break;
+      for (; r < r0; ++r) out[r] = T(0);
+      for (const std::size_t stop = std::min(r1, e); r < stop; ++r) {
+        T v = 0;
+        for (auto k = start[r]; k < start[r + 1]; ++k) v += value[k] * c[index[k]];
+        out[r] = v;
+      }
+    }
+    for (; r < e; ++r) out[r] = T(0);
+  }
+
   /// Least-squares commands for a phase (M*M) over the pupil's pixels.
   void fit(const T* phase, T* commands) noexcept {
     for (std::size_t k = 0; k < pupil_.size(); ++k) phase_p_[static_cast<Eigen::Index>(k)] = phase[pupil_[k]];
@@ -235,6 +262,7 @@ class FriedDM {
   std::vector<int> active_;
   std::vector<double> pos_y_, pos_x_;
   Eigen::SparseMatrix<T, Eigen::RowMajor> H_;
+  std::vector<std::pair<Eigen::Index, Eigen::Index>> runs_;  // runs [first, end) of non-empty rows of H_
   Eigen::SparseMatrix<double> hpt_;
   double pupil_influence_norm2_ = 0, regularisation_ = 0;
   double shift_y_ = 0, shift_x_ = 0;

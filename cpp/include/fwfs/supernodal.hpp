@@ -5,10 +5,11 @@
 // Why (measured at the ELT case, 4453 actuators, docs/spec.md section 5.5): the commands
 // fit's solve through Eigen's compressed-column walk (SimplicialLDLT, AMD) took ~500 us,
 // ~1 ns per entry of L in each triangular solve: an index load, a gathered and a
-// scattered value per multiply-add. In a supernode -- consecutive columns j .. j+w-1 with
-// one row pattern below them -- the entries form a dense block; a solve then streams
-// the block contiguously (an axpy per column forward, a dot product per column back) and
-// touches the index list once per block instead of once per entry.
+// scattered value per multiply-add. A supernode -- consecutive columns j .. j+w-1 stored
+// as one dense block over the union of their row patterns (a relaxed amalgamation: a few
+// stored zeros buy wide blocks) -- is solved by streaming the block contiguously (axpys
+// four columns at a time forward, dot products four columns at a time back, in fixed
+// SIMD lanes) and touches its index list once per block instead of once per entry.
 //
 // The ordering. nested_dissection() orders unknowns sitting on a square grid (integer
 // coordinates, couplings reaching at most `reach` grid steps along each axis): the box is
