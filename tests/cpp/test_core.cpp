@@ -955,7 +955,7 @@ void commands_fit_agrees() {
     }
     const fwfs::FriedDM<T> dm(D, n, pupil.data(), mo);
     const double prior = 0.3;
-    fwfs::CommandsFit<T> fit(dm, prior);
+    fwfs::CommandsFit<T, T> fit(dm, prior);  // the solve in T: float is the harder case
     const int na = dm.actuators();
     const auto& px = dm.pupil_pixels();
     const int np = static_cast<int>(px.size());

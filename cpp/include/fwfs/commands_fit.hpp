@@ -16,14 +16,18 @@
 //
 // The real-time solve (supernodal.hpp): the actuators are ordered by a nested dissection
 // of their grid (the couplings of the normal matrix reach `reach` actuators, read off
-// its pattern), L D L^T is stored in dense supernodes in T (float for the float
-// pipeline: the normal matrix's condition number is ~18 at the ELT case, so the float
-// solve's relative error, ~cond x 2^-24 ~ 1e-6, is far below the reconstruction's own;
-// measured in tests/test_pipeline.py), and H_P^T is kept row by row in that order with
-// the grid pixels' indices, so the gather of d, the piston removal and the permutation
-// are one pass. With a pool, the H_P^T product is split by actuator rows and the solve's
-// two top subtrees run on two threads: every output is the same operations in the same
-// order whatever the split (the same bits with 1 or 2 threads).
+// its pattern), L D L^T is stored in dense supernodes in S, and H_P^T is kept row by
+// row in that order with the grid pixels' indices, so the gather of d, the piston
+// removal and the permutation are one pass. S = float halves the factor's memory
+// traffic and its error is small (cond ~18 at the ELT case: ~cond x 2^-24 ~ 1e-6
+// relative, tested), but the pipeline keeps S = double: in the R-band 9.7 cm closed
+// loops of tests/test_sim_loop.py (NOPE far outside the pyramid's linear range) one of
+// four loops ended at Strehl 0.31 instead of 0.45 with a float solve (another at 0.67
+// instead of 0.65) -- those loops amplify any rounding change, and whether a float
+// solve costs Strehl on average there is not measured yet. With a pool, the H_P^T
+// product is split by actuator rows and the solve's two top subtrees run on two
+// threads: every output is the same operations in the same order whatever the split
+// (the same bits with 1 or 2 threads).
 #pragma once
 
 #include <Eigen/Core>
@@ -42,7 +46,9 @@
 
 namespace fwfs {
 
-template <class T>
+/// T: the pipeline's precision; S: the solve's (storage of L and H_P^T, arithmetic).
+/// The default, double, is the pipeline's choice for both precisions (see the note).
+template <class T, class S = double>
 class CommandsFit {
  public:
   /// dm: the mirror on the model's grid; prior: the relative weight of the Laplacian
@@ -109,10 +115,10 @@ class CommandsFit {
       std::size_t k = row_start_[static_cast<std::size_t>(p)];
       for (Eigen::SparseMatrix<double, Eigen::RowMajor>::InnerIterator it(rows, g.order[static_cast<std::size_t>(p)]); it; ++it, ++k) {
         row_pixel_[k] = static_cast<int>(pupil_[static_cast<std::size_t>(it.col())]);
-        row_weight_[k] = static_cast<T>(it.value());
+        row_weight_[k] = static_cast<S>(it.value());
       }
     }
-    x_.assign(static_cast<std::size_t>(na), T(0));
+    x_.assign(static_cast<std::size_t>(na), S(0));
   }
 
   int actuators() const noexcept { return static_cast<int>(x_.size()); }
@@ -135,21 +141,21 @@ class CommandsFit {
       const auto i = pupil_[k];
       mean += double(phi[i]) - double(phi0[i]);
     }
-    const T m = static_cast<T>(mean / static_cast<double>(np));
+    const S m = static_cast<S>(mean / static_cast<double>(np));
     // rhs = H_P^T (d - mean(d)) in elimination order
-    T* x = x_.data();
+    S* x = x_.data();
     detail::parallel_for(pool, na, 512, [&](std::size_t b, std::size_t e, int) {
       for (std::size_t p = b; p < e; ++p) {
-        T v = 0;
+        S v = 0;
         for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
           const int i = row_pixel_[k];
-          v += row_weight_[k] * ((phi[i] - phi0[i]) - m);
+          v += row_weight_[k] * ((S(phi[i]) - S(phi0[i])) - m);
         }
         x[p] = v;
       }
     });
     ldlt_.solve(x, pool);
-    for (std::size_t a = 0; a < na; ++a) c[a] = c0[a] + x[position_[a]];
+    for (std::size_t a = 0; a < na; ++a) c[a] = static_cast<T>(S(c0[a]) + x[position_[a]]);
   }
 
  private:
@@ -157,10 +163,10 @@ class CommandsFit {
   std::vector<int> position_;            // actuator a's place in the elimination order
   std::vector<std::size_t> row_start_;   // H_P^T, row p (elimination order) = entries [row_start_[p], row_start_[p + 1])
   std::vector<int> row_pixel_;           // ... their grid pixels
-  std::vector<T> row_weight_;            // ... and influences
-  SupernodalLdlt<T> ldlt_;
+  std::vector<S> row_weight_;            // ... and influences
+  SupernodalLdlt<S> ldlt_;
   double mu_ = 0, eps_ = 0;
-  std::vector<T> x_;
+  std::vector<S> x_;
 };
 
 }  // namespace fwfs
