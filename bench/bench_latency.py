@@ -27,7 +27,9 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
 * the same frame split over 2 threads (``Pipeline(threads=2)``: fwfs/pool.hpp, a worker
   spinning between frames) against the 1-thread frame, timed interleaved with it
   (target: 1 thread / 2 threads >= 1.6), and the per-stage medians of both (the
-  pipeline's records: NOPE is split over the threads, the seed and the fit are not).
+  pipeline's records: NOPE and the commands fit are split over the threads, the seed is
+  not), and the seed and fit stages' medians as multiples of one best-plan 160^2
+  transform (the eighteen's median / 18, same race).
   ``--pin A B`` pins the loop thread to CPU A and the worker to CPU B. The speedup needs
   two idle cores: on a loaded machine the worker's share waits for a core.
 
@@ -173,6 +175,11 @@ def main(argv=None) -> int:
             if name in ("seed", "nope", "fit"):
                 add(f"ELT {name} stage [us], 1 thread", med[1][s])
                 add(f"ELT {name} stage [us], 2 threads", med[2][s])
+            if name in ("seed", "fit"):
+                # the stage's median against one best-plan 160^2 transform of the same race
+                one = t["eighteen"][0] / 18
+                add(f"ELT {name} stage / 1 best-plan 160^2 transform, 1 thread", med[1][s] / one)
+                add(f"ELT {name} stage / 1 best-plan 160^2 transform, 2 threads", med[2][s] / one)
 
     targets = {"/ best plan": 1.1, "NOPE iteration": 1.15, "PCuReD 74x74 /": 1.0, "ELT pipeline frame /": 1.25,
                "jitter": 1.05, "(speedup)": -1.6}
