@@ -166,3 +166,156 @@ def test_stopping_table_on_a_local_cluster_equals_in_process(cluster, tmp_path):
     assert _content(there.auto_runs) == _content(here.auto_runs)      # the seeing estimates too
     assert there.table.conditions == here.table.conditions
     assert table(there) == table(here)
+
+
+# ---- the studies: compare-sensors, unseen-modes, nonlinear ------------------------------
+# A small grid (N = 48, D = 12: separated pyramid images, the Zernike dot not needed) and
+# few iterations keep each test to seconds; exact equality as above (every unit is a
+# function of its task alone, its FFTW plans estimated).
+STUDY_GRID = dict(N=48, D=12)
+
+
+def test_compare_sensors_on_a_local_cluster_equals_in_process(cluster, tmp_path):
+    import numpy as np
+
+    from fwfs_rt.studies import sensor_comparison as sc
+
+    kw = dict(STUDY_GRID, rms=0.2, seed=3, iterations=15, names=["pyramid", "x_roof", "iquad"],
+              progress=False)
+    here = in_fresh_interpreter("from fwfs_rt.studies import sensor_comparison as sc\n"
+                                f"r = sc.compare_sensors(workers=1, **{kw!r})\n"
+                                "result = (r.errors, r.residuals)", tmp_path)
+    there = sc.compare_sensors(scheduler=cluster, **kw)
+    for what, ref in zip(("errors", "residuals"), here):
+        got = getattr(there, what)
+        assert got.keys() == ref.keys() == {"noise-free", "photon noise"}
+        for noise in ref:
+            assert list(got[noise]) == kw["names"]                      # task order
+            for name in ref[noise]:
+                assert np.array_equal(got[noise][name], ref[noise][name]), (what, noise, name)
+    # the noise is drawn: the noisy case differs from the noise-free one
+    assert not np.array_equal(there.errors["photon noise"]["pyramid"],
+                              there.errors["noise-free"]["pyramid"])
+
+
+def test_unseen_modes_on_a_local_cluster_equals_in_process(cluster, tmp_path):
+    import numpy as np
+
+    from fwfs_rt.studies import unseen_modes as um
+
+    kw = dict(STUDY_GRID, names=["x_roof", "iquad", "pyramid"], count=2, progress=False)
+    here = in_fresh_interpreter("from fwfs_rt.studies import unseen_modes as um\n"
+                                f"r = um.unseen_modes(workers=1, **{kw!r})\n"
+                                "result = {k: getattr(r, k) for k in ('sigmas', 'modes', 'names', "
+                                "'null_dimension', 'null_zernike', 'weakest_seen')}", tmp_path)
+    there = um.unseen_modes(scheduler=cluster, **kw)
+    assert there.null_dimension["x_roof"] == STUDY_GRID["D"] - 1      # the known answer
+    for key, ref in here.items():
+        got = getattr(there, key)
+        assert list(got) == kw["names"], key
+        for name in ref:
+            if key in ("sigmas", "modes"):
+                assert np.array_equal(got[name], ref[name]), (key, name)
+            else:
+                assert got[name] == ref[name], (key, name)
+
+
+def test_nonlinear_on_a_local_cluster_equals_in_process(cluster, tmp_path):
+    import numpy as np
+
+    from fwfs_rt.studies import nonlinear as nl
+
+    kw = dict(STUDY_GRID, rms_values=(0.1, 1.0, 2.0), iterations=20, seed=2, progress=False)
+    here = in_fresh_interpreter("from fwfs_rt.studies import nonlinear as nl\n"
+                                f"result = nl.nonlinear_regime(workers=1, **{kw!r}).errors", tmp_path)
+    there = nl.nonlinear_regime(scheduler=cluster, **kw).errors
+    assert there.keys() == here.keys() == set(nl.METHODS)
+    for m in nl.METHODS:
+        assert np.array_equal(there[m], here[m]), m
+    assert there["linear"][0] < there["linear"][2]        # the points are the rms values'
+
+
+def test_study_commands_on_an_existing_cluster(cluster, tmp_path, capsys):
+    # each study's command line, given the cluster's address, writes the CSV that the
+    # command writes in one process (--workers 1, run in a fresh interpreter: see
+    # in_fresh_interpreter on FFTW's wisdom)
+    grid = ["--N", "48", "--D", "12"]
+    for argv, csv_name in ((["unseen-modes", "--modes", "2"], "unseen_modes.csv"),
+                           (["nonlinear", "--rms", "0.5", "1.5", "--iterations", "10"], "nonlinear.csv"),
+                           (["compare-sensors", "--N", "64", "--D", "16", "--iterations", "5"],
+                            "sensor_comparison.csv")):
+        argv = [argv[0], *grid, *argv[1:]]          # the last --N/--D given wins
+        a, b = tmp_path / f"{argv[0]}-cluster", tmp_path / f"{argv[0]}-here"
+        assert fwfs_rt.cli.main(argv + ["--scheduler", cluster.scheduler_address,
+                                        "--output", str(a)]) == 0
+        run = subprocess.run([sys.executable, "-m", "fwfs_rt", *argv, "--workers", "1",
+                              "--output", str(b)], capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr[-3000:]
+        assert (a / csv_name).read_text() == (b / csv_name).read_text(), argv[0]
+
+
+# ---- the issue's "done when": a cluster started by the distributed command line ---------
+def _stop(proc) -> None:
+    """End a process started by the test and the processes it spawned (its own session:
+    its process group), politely first."""
+    import os
+    import signal
+
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=20)
+
+
+def test_e2e_table_on_a_cluster_of_the_dask_command_line_equals_in_process(in_process, tmp_path):
+    """`dask scheduler` and `dask worker ADDRESS --nworkers 2 --nthreads 1` as separate
+    processes (the README's two commands; ``python -m dask`` is the ``dask`` command),
+    then ``fwfs-rt e2e --scheduler ADDRESS``: its CSV and table equal the one-process
+    run's. The scheduler picks a free port itself (``--port 0``) and writes its address
+    to a scheduler file; every process started here is ended, also when the test fails."""
+    import time
+
+    dask = [sys.executable, "-m", "dask"]
+    file = tmp_path / "scheduler.json"
+    logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("scheduler", "worker")}
+    procs = []
+    try:
+        procs.append(subprocess.Popen(dask + ["scheduler", "--port", "0", "--no-dashboard",
+                                              "--scheduler-file", str(file)], cwd=tmp_path,
+                                      stdout=logs["scheduler"], stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+        deadline = time.monotonic() + 120
+        while not (file.is_file() and file.stat().st_size):
+            assert procs[0].poll() is None, (tmp_path / "scheduler.log").read_text()
+            assert time.monotonic() < deadline, "the scheduler wrote no address in 120 s"
+            time.sleep(0.2)
+        time.sleep(0.2)                             # the file is written in one go; be safe
+        address = json.loads(file.read_text())["address"]
+        assert address.startswith("tcp://")
+        procs.append(subprocess.Popen(dask + ["worker", address, "--nworkers", "2", "--nthreads", "1",
+                                              "--no-dashboard"], cwd=tmp_path,
+                                      stdout=logs["worker"], stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+        with distributed.Client(address, timeout=60, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=180)
+            workers = client.scheduler_info()["workers"].values()
+            assert [w["nthreads"] for w in workers] == [1, 1]
+        out = tmp_path / "cluster"
+        run = subprocess.run([sys.executable, "-m", "fwfs_rt", "e2e", "--quick", "--seeds", "1",
+                              "--bands", "R", "--r0s", "0.097", "--scheduler", address,
+                              "--output", str(out)], capture_output=True, text=True, timeout=900)
+        assert run.returncode == 0, run.stderr[-3000:]
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        for f in logs.values():
+            f.close()
+    write_outputs(in_process, tmp_path / "local")
+    assert (out / "e2e.csv").read_bytes() == (tmp_path / "local" / "e2e.csv").read_bytes()
+    assert (out / "e2e_table.md").read_text() == (tmp_path / "local" / "e2e_table.md").read_text()

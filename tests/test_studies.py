@@ -59,6 +59,20 @@ def test_photon_noise_limits_the_error(comparison):
         assert comparison.final("noise-free", name) < noisy < 0.3
 
 
+def test_a_sensors_noise_is_its_own(comparison):
+    """Each sensor draws its photon noise from a seed of its own (the seed and its name):
+    alone, or after other sensors, it gets the same noise, so the same errors exactly
+    (the same process, the same FFTW plans)."""
+    alone = sc.compare_sensors(N=N, D=D, rms=0.2, seed=1, iterations=60, names=["iquad", "cone"],
+                               progress=False)
+    for name in ("iquad", "cone"):
+        for noise in ("noise-free", "photon noise"):
+            assert np.array_equal(alone.errors[noise][name], comparison.errors[noise][name])
+    # and the sensors' noises are not one draw: two sensors' seeds give different streams
+    a, b = (np.random.default_rng(sc.noise_seed(1, n)).random(4) for n in ("cone", "iquad"))
+    assert not np.array_equal(a, b)
+
+
 def test_comparison_outputs(comparison, tmp_path):
     paths = sc.write_outputs(comparison, tmp_path)
     assert all(p.is_file() and p.stat().st_size > 1000 for p in paths)
@@ -91,14 +105,16 @@ def test_nope_beats_linear_by_ten_at_one_radian():
 
 def test_cli_studies_run_and_validate(tmp_path, capsys):
     assert fwfs_rt.cli.main(["compare-sensors", "--N", "64", "--D", "16", "--iterations", "5",
-                             "--output", str(tmp_path)]) == 0
+                             "--workers", "1", "--output", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "wrote" in out and (tmp_path / "sensor_comparison.png").is_file()
     assert fwfs_rt.cli.main(["nonlinear", "--N", "64", "--D", "16", "--rms", "0.5",
-                             "--iterations", "5", "--output", str(tmp_path)]) == 0
+                             "--iterations", "5", "--workers", "1", "--output", str(tmp_path)]) == 0
     assert (tmp_path / "nonlinear.csv").is_file()
     for argv in (["compare-sensors", "--N", "64", "--D", "20"],        # Zernike needs N >= 4D
-                 ["nonlinear", "--rms", "-1"], ["unseen-modes", "--modes", "0"]):
+                 ["nonlinear", "--rms", "-1"], ["unseen-modes", "--modes", "0"],
+                 ["unseen-modes", "--workers", "0"], ["nonlinear", "--scheduler", "tcp://a b"],
+                 ["compare-sensors", "--scheduler", " "]):
         with pytest.raises(SystemExit) as exc:
             fwfs_rt.cli.main(argv + ["--output", str(tmp_path)])
         assert exc.value.code == 2

@@ -58,7 +58,8 @@ def _add_compare(subparsers) -> None:
         description="Every catalogue sensor, one von Karman phase in the linear regime, NOPE "
                     "from flat, noise-free and with photon noise. Writes sensor_comparison.png "
                     "(relative RMS error against iteration), sensor_residuals.png and "
-                    "sensor_comparison.csv, and prints a table.")
+                    "sensor_comparison.csv, and prints a table. Each sensor is one work unit of the "
+                    "Dask sweep (--workers, --scheduler).")
     _add_grid(p, 128, 32.0)
     p.add_argument("--rms", type=float, default=0.2, metavar="RAD",
                    help="phase rms over the pupil [rad] (default: %(default)g, linear regime)")
@@ -67,6 +68,7 @@ def _add_compare(subparsers) -> None:
                    help="photons per pupil pixel for the noisy case (default: %(default)g)")
     p.add_argument("--backend", choices=("cpp", "taichi"), default="cpp",
                    help="the C++ core or the Taichi prototype (default: %(default)s)")
+    _add_cluster(p)
     p.set_defaults(func=_cmd_compare, parser=p)
 
 
@@ -76,9 +78,11 @@ def _add_unseen(subparsers) -> None:
         description="For every catalogue sensor, the singular values and right singular "
                     "vectors of the Jacobian at a flat wavefront (piston removed): null-space "
                     "dimension, the Zernike modes inside it, the weakest seen modes. Writes "
-                    "unseen_modes.png and unseen_modes.csv, and prints a table.")
+                    "unseen_modes.png and unseen_modes.csv, and prints a table. Each sensor is one "
+                    "work unit of the Dask sweep (--workers, --scheduler).")
     _add_grid(p, 128, 32.0, seed=False)
     p.add_argument("--modes", type=int, default=4, help="weakest modes drawn per sensor (default: %(default)s)")
+    _add_cluster(p)
     p.set_defaults(func=_cmd_unseen, parser=p)
 
 
@@ -88,11 +92,13 @@ def _add_nonlinear(subparsers) -> None:
         description="For a 4-sided pyramid and phase rms 0.1 to 3 rad (noise-free), the "
                     "relative error of a linear reconstruction (least squares on the Jacobian "
                     "at flat), NOPE from flat and NOPE seeded by the linear result. Writes "
-                    "nonlinear.png and nonlinear.csv, and prints a table.")
+                    "nonlinear.png and nonlinear.csv, and prints a table. Each phase rms is one work "
+                    "unit of the Dask sweep (--workers, --scheduler).")
     _add_grid(p, 128, 32.0)
     p.add_argument("--iterations", type=int, default=100, help="NOPE iterations (default: %(default)s)")
     p.add_argument("--rms", type=float, nargs="+", default=[0.1, 0.5, 1.0, 1.5, 2.0, 3.0],
                    metavar="RAD", help="phase rms values [rad] (default: %(default)s)")
+    _add_cluster(p)
     p.set_defaults(func=_cmd_nonlinear, parser=p)
 
 
@@ -224,6 +230,17 @@ def _sweep_options(args, parser):
     if scheduler is not None and (not scheduler.strip() or any(c.isspace() for c in scheduler)):
         parser.error(f"--scheduler: expected an address such as tcp://host:8786, got {scheduler!r}")
     return workers, scheduler
+
+
+def _on_sweep(parser, fn, *args, **kw):
+    """``fn(*args, **kw)``, a study run on the sweep; a scheduler that cannot be reached
+    ends with a usage error naming --scheduler."""
+    try:
+        return fn(*args, **kw)
+    except ValueError as e:
+        if not str(e).startswith("scheduler:"):
+            raise
+        parser.error(f"--{e}")
 
 
 def _add_e2e(subparsers) -> None:
@@ -502,10 +519,11 @@ def _cmd_compare(args, parser) -> int:
         photons = real_number("--photons", args.photons, minimum=0.0, strict_minimum=True)
     except ValueError as e:
         parser.error(str(e))
+    workers, scheduler = _sweep_options(args, parser)
     from .studies import sensor_comparison as sc
 
-    res = sc.compare_sensors(N, D, rms=rms, seed=args.seed, iterations=iterations, photons=photons,
-                             backend=args.backend)
+    res = _on_sweep(parser, sc.compare_sensors, N, D, rms=rms, seed=args.seed, iterations=iterations,
+                    photons=photons, backend=args.backend, workers=workers, scheduler=scheduler)
     return _report(sc.table(res), sc.write_outputs(res, args.output))
 
 
@@ -517,9 +535,10 @@ def _cmd_unseen(args, parser) -> int:
         count = integer("--modes", args.modes, minimum=1, maximum=16)
     except ValueError as e:
         parser.error(str(e))
+    workers, scheduler = _sweep_options(args, parser)
     from .studies import unseen_modes as um
 
-    res = um.unseen_modes(N, D, count=count)
+    res = _on_sweep(parser, um.unseen_modes, N, D, count=count, workers=workers, scheduler=scheduler)
     return _report(um.table(res), um.write_outputs(res, args.output))
 
 
@@ -532,9 +551,11 @@ def _cmd_nonlinear(args, parser) -> int:
         rms = [real_number("--rms", r, minimum=0.0, strict_minimum=True) for r in args.rms]
     except ValueError as e:
         parser.error(str(e))
+    workers, scheduler = _sweep_options(args, parser)
     from .studies import nonlinear as nl
 
-    res = nl.nonlinear_regime(N, D, rms_values=rms, iterations=iterations, seed=args.seed)
+    res = _on_sweep(parser, nl.nonlinear_regime, N, D, rms_values=rms, iterations=iterations,
+                    seed=args.seed, workers=workers, scheduler=scheduler)
     return _report(nl.table(res), nl.write_outputs(res, args.output))
 
 

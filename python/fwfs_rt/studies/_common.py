@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import pathlib
 
 from .. import masks as masks_mod
@@ -18,6 +19,13 @@ def write_csv(path, header, rows) -> pathlib.Path:
         w.writerow(header)
         w.writerows(rows)
     return path
+
+
+@functools.lru_cache(maxsize=2)
+def catalogue(N: int, D: float) -> dict:
+    """``masks.catalogue(N, D)``, built once per process (a worker runs many units on
+    one grid); the masks are read, never written."""
+    return masks_mod.catalogue(N, D)
 
 
 def pick_sensors(N: int, D: float, names):

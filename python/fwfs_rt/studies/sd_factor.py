@@ -47,7 +47,7 @@ from ..cluster import Sweep
 from ..modes import NOLL_NAMES, zernike_basis
 from ..pupil import disc_pupil
 from ..sensor import Sensor
-from ._common import write_csv
+from ._common import catalogue as _catalogue, write_csv
 
 __all__ = ["SDFactor", "sd_factor", "sensitivity", "linear_range", "study_modes", "frequencies",
            "write_outputs",
@@ -128,11 +128,6 @@ def linear_range(sensor: Sensor, h, I0=None, tolerance: float = TOLERANCE) -> fl
 
 
 # ---- the work unit ----------------------------------------------------------------------
-@functools.lru_cache(maxsize=2)
-def _catalogue(N: int, D: float) -> dict:
-    return masks_mod.catalogue(N, D)
-
-
 def _masks(name: str, N: int, D: float, modulation: float):
     if modulation > 0:
         return masks_mod.pyramid(N, N // 4, modulation=modulation, D=D)

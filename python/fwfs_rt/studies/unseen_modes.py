@@ -9,20 +9,26 @@ mode. Where several singular values vanish (below 1e-8 of the largest: a true nu
 space, e.g. the x-roof, blind to every phase that varies along y only), the study
 reports its dimension and the Zernike mode lying most completely inside it; the x-roof's
 null space must contain the tilt along y: the check that the tool finds a known answer.
+
+Each sensor is one work unit of a :class:`fwfs_rt.cluster.Sweep` (this process, a local
+Dask cluster or an existing one); with the default estimated FFTW plans a unit's results
+are the same bit for bit wherever it ran.
 """
 
 from __future__ import annotations
 
+import functools
 import pathlib
 import sys
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..cluster import Sweep
 from ..modes import NOLL_NAMES, name_mode, zernike_basis
+from ..pupil import disc_pupil
 from ..sensor import Sensor
-from ._common import pick_sensors, write_csv
+from ._common import catalogue, pick_sensors, write_csv
 
 __all__ = ["UnseenModes", "unseen_modes", "write_outputs", "table"]
 
@@ -62,47 +68,60 @@ def piston_free_basis(n: int) -> np.ndarray:
     return H[:, 1:]
 
 
-def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
-                 progress=True, planner: str = "measure") -> UnseenModes:
-    """The weakest modes of each sensor (module docstring); planner: the sensors' FFTW
-    planning (``"estimate"`` gives the same plans, hence the same rounding, in every
-    process)."""
-    pupil, catalogue, names = pick_sensors(N, D, names)
+def _sensor_modes(N: int, D: float, count: int, planner: str, name: str) -> dict:
+    """One sensor (a work unit): the Jacobian's SVD and what the study reads from it."""
+    pupil = disc_pupil(N, D)
     on = pupil > 0
     zb = zernike_basis(pupil)
+    J, index = Sensor(pupil, catalogue(N, D)[name], dtype="float64", planner=planner).jacobian()
+    B = piston_free_basis(index.size)
+    _, s, vt = np.linalg.svd(J @ B, full_matrices=False)
+    weak = (B @ vt[::-1][:count].T).T          # weakest first, on the pupil pixels
+    maps = np.zeros((count, N, N))
+    maps[:, on] = weak
+    out = dict(sigmas=s / s[0], modes=maps, names=[name_mode(w, zb) for w in weak])
+    null = vt[s / s[0] < NULL_TOL]                # rows: null vectors in the B basis
+    out["null_dimension"] = int(null.shape[0])
+    if null.shape[0]:
+        frac = np.sum((null @ (B.T @ zb[1:].T)) ** 2, axis=0)   # Zernikes 2.. (no piston)
+        j = int(np.argmax(frac))
+        out["null_zernike"] = (NOLL_NAMES.get(j + 2, f"Z{j + 2}"), float(frac[j]))
+    else:
+        out["null_zernike"] = None
+    k = null.shape[0]
+    if k < s.size:
+        v = B @ vt[s.size - 1 - k]
+        z, f = name_mode(v, zb)
+        m = np.zeros((N, N))
+        m[on] = v
+        out["weakest_seen"] = (float(s[s.size - 1 - k] / s[0]), z, f, mean_frequency(m, D))
+    return out
+
+
+def unseen_modes(N: int = 128, D: float = 32, names=None, count: int = 4,
+                 progress=True, planner: str = "estimate", workers: int = 1,
+                 scheduler=None) -> UnseenModes:
+    """The weakest modes of each sensor (module docstring); planner: the sensors' FFTW
+    planning (``"estimate"``, the default, gives the same plans, hence the same rounding,
+    in every process).
+
+    Each sensor is one work unit of a :class:`fwfs_rt.cluster.Sweep` of `workers`
+    processes (1: this process) or at `scheduler`: the results are the same bit for bit
+    wherever they ran (with estimated plans). `progress` shows a bar of the sensors done
+    and then one line per sensor."""
+    pupil, _, names = pick_sensors(N, D, names)
     res = UnseenModes(N, D, count, pupil)
-    B = None
-    for i, name in enumerate(names):
-        t0 = time.perf_counter()
-        J, index = Sensor(pupil, catalogue[name], dtype="float64", planner=planner).jacobian()
-        if B is None:
-            B = piston_free_basis(index.size)
-        _, s, vt = np.linalg.svd(J @ B, full_matrices=False)
-        res.sigmas[name] = s / s[0]
-        weak = (B @ vt[::-1][:count].T).T          # weakest first, on the pupil pixels
-        maps = np.zeros((count, N, N))
-        maps[:, on] = weak
-        res.modes[name] = maps
-        res.names[name] = [name_mode(w, zb) for w in weak]
-        null = vt[s / s[0] < NULL_TOL]                # rows: null vectors in the B basis
-        res.null_dimension[name] = int(null.shape[0])
-        if null.shape[0]:
-            frac = np.sum((null @ (B.T @ zb[1:].T)) ** 2, axis=0)   # Zernikes 2.. (no piston)
-            j = int(np.argmax(frac))
-            res.null_zernike[name] = (NOLL_NAMES.get(j + 2, f"Z{j + 2}"), float(frac[j]))
-        else:
-            res.null_zernike[name] = None
-        k = null.shape[0]
-        if k < s.size:
-            v = B @ vt[s.size - 1 - k]
-            z, f = name_mode(v, zb)
-            m = np.zeros((N, N))
-            m[on] = v
-            res.weakest_seen[name] = (float(s[s.size - 1 - k] / s[0]), z, f,
-                                      mean_frequency(m, D))
-        if progress:
-            print(f"[{i + 1}/{len(names)}] {name}: {_summary(res, name)} "
-                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    unit = functools.partial(_sensor_modes, int(N), float(D), int(count), planner)
+    with Sweep(workers, scheduler) as sweep:
+        runs = sweep.map(unit, names, progress=progress, label="unseen-modes", unit="sensor")
+    for name, r in zip(names, runs):
+        for key in ("sigmas", "modes", "names", "null_dimension", "null_zernike"):
+            getattr(res, key)[name] = r[key]
+        if "weakest_seen" in r:
+            res.weakest_seen[name] = r["weakest_seen"]
+    if progress:
+        for name in names:
+            print(f"{name}: {_summary(res, name)}", file=sys.stderr)
     return res
 
 
