@@ -277,8 +277,9 @@ def test_e2e_table_on_a_cluster_of_the_dask_command_line_equals_in_process(in_pr
     """`dask scheduler` and `dask worker ADDRESS --nworkers 2 --nthreads 1` as separate
     processes (the README's two commands; ``python -m dask`` is the ``dask`` command),
     then ``fwfs-rt e2e --scheduler ADDRESS``: its CSV and table equal the one-process
-    run's. The scheduler picks a free port itself (``--port 0``) and writes its address
-    to a scheduler file; every process started here is ended, also when the test fails."""
+    run's. The scheduler listens on this machine only and picks free ports itself
+    (``--port 0``, ``--dashboard-address :0``) and writes its address to a scheduler
+    file; every process started here is ended, also when the test fails."""
     import time
 
     dask = [sys.executable, "-m", "dask"]
@@ -286,8 +287,9 @@ def test_e2e_table_on_a_cluster_of_the_dask_command_line_equals_in_process(in_pr
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("scheduler", "worker")}
     procs = []
     try:
-        procs.append(subprocess.Popen(dask + ["scheduler", "--port", "0", "--no-dashboard",
-                                              "--scheduler-file", str(file)], cwd=tmp_path,
+        procs.append(subprocess.Popen(dask + ["scheduler", "--host", "127.0.0.1", "--port", "0",
+                                              "--dashboard-address", ":0", "--scheduler-file", str(file)],
+                                      cwd=tmp_path,
                                       stdout=logs["scheduler"], stderr=subprocess.STDOUT,
                                       start_new_session=True))
         deadline = time.monotonic() + 120
@@ -299,7 +301,7 @@ def test_e2e_table_on_a_cluster_of_the_dask_command_line_equals_in_process(in_pr
         address = json.loads(file.read_text())["address"]
         assert address.startswith("tcp://")
         procs.append(subprocess.Popen(dask + ["worker", address, "--nworkers", "2", "--nthreads", "1",
-                                              "--no-dashboard"], cwd=tmp_path,
+                                              "--dashboard-address", ":0"], cwd=tmp_path,
                                       stdout=logs["worker"], stderr=subprocess.STDOUT,
                                       start_new_session=True))
         with distributed.Client(address, timeout=60, set_as_default=False) as client:
@@ -319,3 +321,21 @@ def test_e2e_table_on_a_cluster_of_the_dask_command_line_equals_in_process(in_pr
     write_outputs(in_process, tmp_path / "local")
     assert (out / "e2e.csv").read_bytes() == (tmp_path / "local" / "e2e.csv").read_bytes()
     assert (out / "e2e_table.md").read_text() == (tmp_path / "local" / "e2e_table.md").read_text()
+
+
+def _blas_threads(_task) -> list:
+    from threadpoolctl import threadpool_info
+
+    import numpy  # noqa: F401 -- loads the BLAS
+
+    return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] in ("blas", "openmp")})
+
+
+def test_work_units_are_single_threaded_here_and_on_workers(cluster):
+    """A work unit sees one BLAS/OpenMP thread in this process (Sweep(workers=1) limits
+    the pools while its tasks run) as on the workers (their environment): a BLAS on more
+    threads sums in other orders (measured: the unseen-modes SVD at N = 128)."""
+    with Sweep(workers=1) as sweep:
+        assert sweep.map(_blas_threads, [0, 1]) == [[1], [1]]
+    with Sweep(scheduler=cluster) as sweep:
+        assert sweep.map(_blas_threads, [0, 1, 2]) == [[1], [1], [1]]

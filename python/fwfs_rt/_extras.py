@@ -1,7 +1,8 @@
 """Optional dependencies. The core (sensor, masks, NOPE, mirror, MVM, PCuReD) needs numpy
 and scipy alone; the rest comes as extras of the package:
 
-    sim     aotools (phase screens), tqdm (progress): the simulator, the studies, the demo
+    sim     aotools (phase screens), tqdm (progress), threadpoolctl (one BLAS thread in a
+            sweep run in this process): the simulator, the studies, the demo
     plots   matplotlib: every figure
     taichi  taichi: the editable prototype (Sensor(..., backend="taichi"))
     fits    astropy: calibration files (fwfs_rt.calibration_file, Pipeline.save/load)
@@ -19,7 +20,7 @@ import importlib.util
 __all__ = ["EXTRAS", "require", "available", "progress_bar"]
 
 #: The module each extra provides, by extra.
-EXTRAS = {"sim": ("aotools", "tqdm"), "plots": ("matplotlib",), "taichi": ("taichi",), "fits": ("astropy",),
+EXTRAS = {"sim": ("aotools", "tqdm", "threadpoolctl"), "plots": ("matplotlib",), "taichi": ("taichi",), "fits": ("astropy",),
           "cluster": ("distributed",)}
 
 

@@ -11,7 +11,11 @@ sets them in its workers' environment; ``dask worker`` sets the same through its
 ``distributed.nanny.pre-spawn-environ`` defaults) and the sensors' FFTW plans made with
 one thread (the package's default).
 
-- ``Sweep(workers=1)``: in this process, one task after the other (no Dask needed).
+- ``Sweep(workers=1)``: in this process, one task after the other (no Dask needed), with
+  the BLAS/OpenMP thread pools limited to one thread while the tasks run
+  (``threadpoolctl``, the ``sim`` extra), as in a worker: a BLAS with other thread counts
+  may round differently (measured: the SVD of the unseen-modes study at N = 128 on 2
+  threads against 1; its null-space vectors then differ entirely).
 - ``Sweep(workers=n)``: a ``distributed.LocalCluster`` of `n` worker processes, started
   here and closed with the sweep.
 - ``Sweep(scheduler="tcp://host:8786")``: an existing cluster (started with ``dask
@@ -92,11 +96,15 @@ class Sweep:
         bar = progress_bar(total=len(tasks), desc=label, unit=unit) if progress else None
         try:
             if self._client is None:
+                # single-threaded here too: a BLAS with other thread counts sums in other
+                # orders (an SVD's null-space vectors then differ entirely)
+                limits = require("threadpoolctl", "sim", "a sweep in this process").threadpool_limits
                 out = []
-                for t in tasks:
-                    out.append(fn(t))
-                    if bar is not None:
-                        bar.update()
+                with limits(limits=1):
+                    for t in tasks:
+                        out.append(fn(t))
+                        if bar is not None:
+                            bar.update()
                 return out
             from distributed import as_completed
 
