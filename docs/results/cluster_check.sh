@@ -54,7 +54,7 @@ MD="$OUT/cluster_check.md"
 {
   echo "# Sweeps on a cluster of the Dask command line against one process"
   echo
-  echo "Made by \`bash docs/results/cluster_check.sh docs/results\` on $(date -u '+%Y-%m-%d %H:%M UTC')"
+  echo "Made by \`bash docs/results/cluster_check.sh docs/results${3:+ PYTHON '$CHECKS'}\` on $(date -u '+%Y-%m-%d %H:%M UTC')"
   echo "($(nproc) cores, load average at the start $(cut -d' ' -f1-3 /proc/loadavg), shared with other jobs)."
   echo "The cluster: \`dask scheduler --host 127.0.0.1 --port 0 --dashboard-address :0 --scheduler-file scheduler.json\`"
   echo "(address $ADDRESS) and \`dask worker $ADDRESS --nworkers 2 --nthreads 1 --dashboard-address :0\`"
