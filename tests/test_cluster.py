@@ -331,11 +331,18 @@ def _blas_threads(_task) -> list:
     return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] in ("blas", "openmp")})
 
 
+def _pools(_task) -> list:
+    from threadpoolctl import threadpool_info
+
+    return [(i["internal_api"], i["num_threads"], i["filepath"]) for i in threadpool_info()]
+
+
 def test_work_units_are_single_threaded_here_and_on_workers(cluster):
-    """A work unit sees one BLAS/OpenMP thread in this process (Sweep(workers=1) limits
-    the pools while its tasks run) as on the workers (their environment): a BLAS on more
+    """A work unit sees one BLAS/OpenMP thread in this process as on the workers (the
+    sweep limits the pools around every task; a worker's environment alone did not: a
+    pool loaded there by earlier tasks ran 2 threads in the full suite): a BLAS on more
     threads sums in other orders (measured: the unseen-modes SVD at N = 128)."""
     with Sweep(workers=1) as sweep:
         assert sweep.map(_blas_threads, [0, 1]) == [[1], [1]]
     with Sweep(scheduler=cluster) as sweep:
-        assert sweep.map(_blas_threads, [0, 1, 2]) == [[1], [1], [1]]
+        assert sweep.map(_blas_threads, [0, 1, 2]) == [[1], [1], [1]], sweep.map(_pools, [0, 1])

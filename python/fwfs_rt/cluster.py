@@ -11,9 +11,10 @@ sets them in its workers' environment; ``dask worker`` sets the same through its
 ``distributed.nanny.pre-spawn-environ`` defaults) and the sensors' FFTW plans made with
 one thread (the package's default).
 
-- ``Sweep(workers=1)``: in this process, one task after the other (no Dask needed), with
-  the BLAS/OpenMP thread pools limited to one thread while the tasks run
-  (``threadpoolctl``, the ``sim`` extra), as in a worker: a BLAS with other thread counts
+- ``Sweep(workers=1)``: in this process, one task after the other (no Dask needed).
+- Every task runs with the BLAS/OpenMP thread pools limited to one thread
+  (``threadpoolctl``, the ``sim`` extra), in this process and on a worker (on top of its
+  environment, which a pool loaded earlier may not follow): a BLAS with other thread counts
   may round differently (measured: the SVD of the unseen-modes study at N = 128 on 2
   threads against 1; its null-space vectors then differ entirely).
 - ``Sweep(workers=n)``: a ``distributed.LocalCluster`` of `n` worker processes, started
@@ -30,6 +31,7 @@ yet run are cancelled.
 
 from __future__ import annotations
 
+import functools
 import logging
 
 from ._extras import progress_bar, require
@@ -38,6 +40,18 @@ __all__ = ["Sweep", "THREAD_VARIABLES"]
 
 #: Environment variables that make BLAS/OpenMP single-threaded in a worker process.
 THREAD_VARIABLES = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _one_thread():
+    """A context in which the BLAS/OpenMP pools loaded in this process run one thread."""
+    return require("threadpoolctl", "sim", "a sweep's work unit").threadpool_limits(limits=1)
+
+
+def _single_threaded(fn, task):
+    """``fn(task)`` with the BLAS/OpenMP pools at one thread (on a worker: whatever the
+    pools loaded there before, or the worker's environment, say)."""
+    with _one_thread():
+        return fn(task)
 
 
 class Sweep:
@@ -98,9 +112,8 @@ class Sweep:
             if self._client is None:
                 # single-threaded here too: a BLAS with other thread counts sums in other
                 # orders (an SVD's null-space vectors then differ entirely)
-                limits = require("threadpoolctl", "sim", "a sweep in this process").threadpool_limits
                 out = []
-                with limits(limits=1):
+                with _one_thread():
                     for t in tasks:
                         out.append(fn(t))
                         if bar is not None:
@@ -108,7 +121,7 @@ class Sweep:
                 return out
             from distributed import as_completed
 
-            futures = self._client.map(fn, tasks, pure=False)
+            futures = self._client.map(functools.partial(_single_threaded, fn), tasks, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
             out = [None] * len(tasks)
             try:
