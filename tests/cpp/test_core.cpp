@@ -925,6 +925,106 @@ void pool_nope_agrees() {
                        : "NOPE on a pool of 2: threaded == serial bitwise, no allocation, == one thread to rounding, double");
 }
 
+// NOPE's fused iteration (Sensor's residual_fused, adjoint_fused, derivative_fused; the
+// next psi in the update's pass) against the plain calls of the same sensor, seen
+// through a model that has only the basic interface: the same iterates and residual
+// norms bit for bit (the same operations on each element, the norms in the same block
+// order), with and without pixel weights, one and two channels, steepest descent and a
+// fixed step, on one thread and on a pool of 2.
+template <class T>
+struct PlainSensor {  // the Sensor as a Model without its fused calls
+  using Real = T;
+  fwfs::Sensor<T>& s;
+  std::size_t unknowns() const { return s.unknowns(); }
+  std::size_t data_size() const { return s.data_size(); }
+  const std::vector<Eigen::Index>& support() const { return s.support(); }
+  void set_point(const T* x) { s.set_point(x); }
+  double residual(const T* f, T* rw) { return s.residual(f, rw); }
+  void adjoint_on_support(const T* rw, T* g) { s.adjoint_on_support(rw, g); }
+  double derivative(const T* h, T* out) { return s.derivative(h, out); }
+  const fwfs::Pool* pool() const { return s.pool(); }
+};
+
+template <class T>
+void nope_fused_equals_plain() {
+  const int n = 64;
+  const auto p64 = fwfs::disc_pupil(n, 20);
+  std::vector<T> pupil(p64.begin(), p64.end());
+  fwfs::FftOptions opt;
+  opt.planner = fwfs::Planner::Estimate;
+  auto two = fwfs::sample(fwfs::masks::pyramid(n, 16), n);
+  const auto other = fwfs::sample(fwfs::masks::pyramid(n, 12), n);
+  two.masks.push_back(other.masks[0]), two.weights.push_back(0.5);
+  std::vector<T> w(n * n, T(1));
+  w[20 * n + 30] = T(0), w[33 * n + 31] = T(2.5);
+  fwfs::Pool pool(2);
+  bool same = true, fewer = true;
+  int cases = 0;
+  for (int channels : {1, 2})
+    for (bool weighted : {false, true})
+      for (const fwfs::Pool* pp : {static_cast<const fwfs::Pool*>(nullptr), static_cast<const fwfs::Pool*>(&pool)})
+        for (fwfs::StepRule rule : {fwfs::StepRule::SteepestDescent, fwfs::StepRule::Fixed}) {
+          const auto masks = channels == 1 ? fwfs::sample(fwfs::masks::pyramid(n, 16), n) : two;
+          fwfs::Sensor<T> s(n, pupil.data(), masks, weighted ? w.data() : nullptr, opt, pp);
+          PlainSensor<T> plain{s};
+          fwfs::NopeOptions no;
+          no.iterations = 6, no.step = rule, no.fixed_step = 0.05;
+          fwfs::Nope<fwfs::Sensor<T>> nf(s, no);
+          fwfs::Nope<PlainSensor<T>> np(plain, no);
+          std::vector<T> truth(n * n), frame(n * n), a(n * n), b(n * n), ha(6 * n * n), hb(6 * n * n);
+          for (int i = 0; i < n * n; ++i) truth[i] = T(0.3 * std::sin(0.07 * i) * pupil[i]);
+          s.intensity(truth.data(), frame.data());
+          const auto c0 = pool.barriers();
+          const auto ra = nf.reconstruct(frame.data(), nullptr, a.data(), ha.data());
+          const auto c1 = pool.barriers();
+          const auto rb = np.reconstruct(frame.data(), nullptr, b.data(), hb.data());
+          const auto c2 = pool.barriers();
+          // on the pool, with steepest descent: 3 barriers fewer an iteration (one channel:
+          // the adjoint's product, ||g||^2 and the derivative's input, the psi pass; two
+          // channels: the last two), less the first psi pass
+          if (pp && rule == fwfs::StepRule::SteepestDescent)
+            fewer = fewer && (c2 - c1) - (c1 - c0) == static_cast<std::uint64_t>(channels == 1 ? 4 * 6 - 1 : 3 * 6 - 1);
+          bool ok = ra.iterations == rb.iterations && ra.residuals == rb.residuals && ra.status == rb.status &&
+                    std::memcmp(a.data(), b.data(), a.size() * sizeof(T)) == 0 &&
+                    std::memcmp(ha.data(), hb.data(), ha.size() * sizeof(T)) == 0;
+          for (int k = 0; ok && k < ra.residuals; ++k) ok = ra.residual_norms[k] == rb.residual_norms[k];
+          same = same && ok && ra.iterations == 6;
+          ++cases;
+        }
+  check(same && fewer && cases == 16,
+        sizeof(T) == 4 ? "NOPE fused iteration == the plain calls bitwise (16 cases), fewer pool barriers, float"
+                       : "NOPE fused iteration == the plain calls bitwise (16 cases), fewer pool barriers, double");
+}
+
+// detail::sincos (float), the phase's cos and sin of set_phase, against double std::cos,
+// std::sin: its reduction by pi/2 is exact to float rounding up to kSincosReduceLimit,
+// its polynomials ~1 ulp on [-pi/4, pi/4], so the error is a few float ulps of 1: the
+// bound 2 eps_32 = 2.4e-7. Beyond the limit (and for inf) std::sin/cos are used; NaN
+// gives NaN.
+void sincos_accuracy() {
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> wide(-fwfs::detail::kSincosReduceLimit, fwfs::detail::kSincosReduceLimit),
+      narrow(-10, 10);
+  const std::size_t m = 100000;
+  std::vector<float> x(m), c(m), s(m);
+  for (std::size_t i = 0; i < m; ++i) x[i] = static_cast<float>(i % 2 ? wide(rng) : narrow(rng));
+  x[0] = 0.f, x[1] = -0.f, x[2] = 1e-30f, x[3] = fwfs::detail::kSincosReduceLimit, x[4] = 1.5707964f;
+  fwfs::detail::sincos(x.data(), c.data(), s.data(), m);
+  double err = 0;
+  for (std::size_t i = 0; i < m; ++i)
+    err = std::max({err, std::abs(c[i] - std::cos(double(x[i]))), std::abs(s[i] - std::sin(double(x[i])))});
+  float y[4] = {1e5f, std::numeric_limits<float>::infinity(), std::numeric_limits<float>::quiet_NaN(), 1.0f}, cy[4], sy[4];
+  fwfs::detail::sincos(y, cy, sy, 4);  // a block beyond the limit: std::cos, std::sin
+  const bool big = cy[0] == std::cos(1e5f) && sy[0] == std::sin(1e5f) && std::isnan(cy[1]) && std::isnan(sy[2]) &&
+                   cy[3] == std::cos(1.0f);
+  float z[2] = {std::numeric_limits<float>::quiet_NaN(), 2.0f}, cz[2], sz[2];
+  fwfs::detail::sincos(z, cz, sz, 2);
+  const bool nan = std::isnan(cz[0]) && std::isnan(sz[0]) && std::abs(cz[1] - std::cos(2.0)) <= 2.4e-7;
+  std::printf("  sincos (float): max error %.3g against double (bound 2.4e-7)\n", err);
+  check(err <= 2.4e-7 && sz[1] != 0 && big && nan && s[0] == 0.f && c[0] == 1.f,
+        "sincos (float): within 2 eps_32 of double cos, sin; std:: beyond the limit; NaN gives NaN");
+}
+
 // The pipeline with threads = 2: no allocation in process() (refused frames and a swap
 // included); the same commands bit for bit threaded and serial; a refused frame changes
 // no state (the commands after it are those of a pipeline that never saw it, bitwise:
@@ -1059,6 +1159,9 @@ int main(int argc, char** argv) {
   pool_transforms_agree<double>();
   pool_nope_agrees<float>();
   pool_nope_agrees<double>();
+  nope_fused_equals_plain<float>();
+  nope_fused_equals_plain<double>();
+  sincos_accuracy();
   pipeline_threads<float>();
   pipeline_threads<double>();
   concurrency_tests();

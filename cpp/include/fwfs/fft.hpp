@@ -776,6 +776,10 @@ class Fft2 {
 /// runs every column, then only the rows of the box, so its result is right on those
 /// rows alone. Equal to the full transform to rounding (tests compare both paths).
 /// Each pass is chosen as Fft2's passes are (detail::Pass).
+/// forward() stages the column pass in a buffer of its own whose columns outside the
+/// box are zero once and for all (the row pass reads them from there, out of place:
+/// no zeroing of n - (c1 - c0) columns per call); a PrunedFft2 is therefore not
+/// re-entrant (one per thread, as its Sensor).
 template <class T>
 class PrunedFft2 {
  public:
@@ -798,8 +802,10 @@ class PrunedFft2 {
     // backward: all columns in place, then rows r0..r1 in place
     const int S = pool ? pool->shares() : 1;
     const std::size_t cg = detail::column_grain<T>();
+    // the row pass reads the staging buffer out of place and must leave it as it is (its
+    // columns outside the box stay zero): planned with the input preserved
     if (!cols_fwd_.plan(S, cg, n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) ||
-        !rows_fwd_.plan(S, 1, n, n, y, 1, n, y, 1, n, FFTW_FORWARD, flags, choose, false) ||
+        !rows_fwd_.plan(S, 1, n, n, y, 1, n, x, 1, n, FFTW_FORWARD, flags, choose, true) ||
         !cols_bwd_.plan(S, cg, n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, false) ||
         !rows_bwd_.plan(S, 1, n, r1 - r0, y + row0, 1, n, y + row0, 1, n, FFTW_BACKWARD, flags, choose, false)) {
       destroy_locked();
@@ -807,6 +813,7 @@ class PrunedFft2 {
     }
     if (!opt.wisdom_file.empty()) detail::fftw<T>::export_wisdom(opt.wisdom_file.c_str());
     for (const auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) description_ += p->description();
+    stage_ = AlignedBuffer<complex>(nn);  // zero; the column pass writes the box's columns only
   }
   PrunedFft2(const PrunedFft2&) = delete;
   PrunedFft2& operator=(const PrunedFft2&) = delete;
@@ -822,14 +829,9 @@ class PrunedFft2 {
   /// an AlignedBuffer), out = mul . F(in), the product taken in the row pass's copy out
   /// of its stack buffer when the pass is stack-buffered (no pass of its own).
   void forward(const complex* in, complex* out, const complex* mul = nullptr) const noexcept {
-    cols_fwd_.execute(pool_, in + c0_, out + c0_);
-    // each share zeroes its own rows outside the box's columns (they transform to zero),
-    // then transforms them
-    RowsJob job{this, out, mul};
-    if (rows_fwd_.shares() == 1 || !pool_)
-      for (int s = 0; s < rows_fwd_.shares(); ++s) RowsJob::run(&job, s, s + 1, 0);
-    else
-      pool_->run(static_cast<std::size_t>(rows_fwd_.shares()), &RowsJob::run, &job, 1);
+    complex* stage = stage_.data();
+    cols_fwd_.execute(pool_, in + c0_, stage + c0_);
+    rows_fwd_.execute(pool_, stage, out, mul);
   }
 
   /// data = F^-1(data) (unnormalised), in place, right on the box's rows only.
@@ -843,30 +845,11 @@ class PrunedFft2 {
   void destroy_locked() noexcept {
     for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) p->destroy();
   }
-  struct RowsJob {
-    const PrunedFft2* self;
-    complex* out;
-    const complex* mul;
-    static void run(void* c, std::size_t b, std::size_t e, int) {
-      const RowsJob& j = *static_cast<const RowsJob*>(c);
-      const PrunedFft2& f = *j.self;
-      for (std::size_t s = b; s < e; ++s) {
-        std::size_t r0, r1;  // the rows of share s: rows_fwd_'s split (n rows, grain 1)
-        Pool::share_range(static_cast<std::size_t>(f.n_), 1, f.rows_fwd_.shares(), static_cast<int>(s), r0, r1);
-        for (std::size_t r = r0; r < r1; ++r) {
-          complex* row = j.out + r * static_cast<std::size_t>(f.n_);
-          std::fill(row, row + f.c0_, complex(0));
-          std::fill(row + f.c1_, row + f.n_, complex(0));
-        }
-        f.rows_fwd_.execute_share(static_cast<int>(s), j.out, j.out, j.mul);
-      }
-    }
-  };
-
   int n_, r0_, r1_, c0_, c1_;
   const Pool* pool_;
   std::string description_;
   detail::SplitPass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
+  mutable AlignedBuffer<complex> stage_;  // forward's column pass; zero outside the box's columns
 };
 
 /// FFTW's own best in-place 2-D plan of n x n for the planning effort, with no flag

@@ -123,6 +123,15 @@ template <class M, class = void>
 struct has_pool : std::false_type {};
 template <class M>
 struct has_pool<M, std::void_t<decltype(std::declval<const M&>().pool())>> : std::true_type {};
+/// Does the model fuse the passes of one iteration (Sensor<T>: residual_fused,
+/// adjoint_fused, derivative_fused; see sensor.hpp)?
+template <class M, class = void>
+struct has_fused_iteration : std::false_type {};
+template <class M>
+struct has_fused_iteration<
+    M, std::void_t<decltype(std::declval<M&>().residual_fused(nullptr, nullptr)),
+                   decltype(std::declval<M&>().adjoint_fused(nullptr, nullptr, true)),
+                   decltype(std::declval<M&>().derivative_fused(nullptr))>> : std::true_type {};
 template <class M>
 const Pool* pool_of(const M& m) noexcept {
   if constexpr (has_pool<M>::value)
@@ -224,33 +233,61 @@ class Nope {
     const double bound = opt_.tau * opt_.delta;
     const auto& sup = model_.support();  // the unknowns the iteration updates
     const std::size_t ns = sup.size();
+    // With a model that fuses an iteration's passes and no bands (which filter g between
+    // the adjoint and the step), the residual, adjoint, ||g||^2 and derivative take the
+    // fused calls, and the next iteration's psi is written in the update's pass: the same
+    // values, bit for bit, in fewer passes (and pool barriers) per iteration.
+    constexpr bool fusable = detail::has_fused_iteration<Model>::value;
+    const bool fused = fusable && band_filters_.empty();
+    const bool sd = opt_.step == StepRule::SteepestDescent;
+    bool psi_ready = false;  // psi_ holds psi_k (written by the previous update's pass)
     for (int k = 0; k < opt_.iterations; ++k) {
       const T beta = static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0));
       T *phi = phi_.data(), *prev = prev_.data(), *psi = psi_.data(), *g = g_.data();
-      detail::parallel_for(pool_, ns, detail::kSumBlock, [&](std::size_t j0, std::size_t j1, int) {
-        for (std::size_t j = j0; j < j1; ++j) {
-          const auto i = sup[j];
-          psi[i] = phi[i] + beta * (phi[i] - prev[i]);
-        }
-      });
+      if (!psi_ready)
+        detail::parallel_for(pool_, ns, detail::kSumBlock, [&](std::size_t j0, std::size_t j1, int) {
+          for (std::size_t j = j0; j < j1; ++j) {
+            const auto i = sup[j];
+            psi[i] = phi[i] + beta * (phi[i] - prev[i]);
+          }
+        });
+      psi_ready = false;
       model_.set_point(psi);
-      residuals_[k] = std::sqrt(model_.residual(frame, r_.data()));  // r_ = W (s - F(psi))
+      double rr;  // r_ = W (s - F(psi)), rr = ||s - F(psi)||_W^2
+      if constexpr (fusable)
+        rr = fused ? model_.residual_fused(frame, r_.data()) : model_.residual(frame, r_.data());
+      else
+        rr = model_.residual(frame, r_.data());
+      residuals_[k] = std::sqrt(rr);
       rep.residuals = k + 1;
       if (discrepancy && residuals_[k] <= bound) {
         for (std::size_t j = 0; j < ns; ++j) phi[sup[j]] = psi[sup[j]];
         rep.status = NopeStatus::Discrepancy;
         break;
       }
-      model_.adjoint_on_support(r_.data(), g);  // g = F'(psi)^* r on the support
+      double gg = 0;  // ||g||^2 from the fused adjoint
+      if constexpr (fusable) {
+        if (fused)
+          gg = model_.adjoint_fused(r_.data(), g, sd);
+        else
+          model_.adjoint_on_support(r_.data(), g);
+      } else {
+        model_.adjoint_on_support(r_.data(), g);  // g = F'(psi)^* r on the support
+      }
       if constexpr (detail::has_grid_fft<Model>::value)
         if (!band_filters_.empty()) filter_band(static_cast<std::size_t>(k) % band_filters_.size());
       double omega = opt_.fixed_step;
-      if (opt_.step == StepRule::SteepestDescent) {
+      if (sd) {
         // ||g||^2 in blocks (reduce.hpp: the same bits with any pool)
-        const double num = detail::parallel_blocked_sum(
-            pool_, ns, partials_.data(), [](std::size_t, std::size_t) {},
-            [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
-        const double den = model_.derivative(g, dg_.data());  // ||F'(psi) g||_W^2
+        double num = gg, den;
+        if (!fused)
+          num = detail::parallel_blocked_sum(
+              pool_, ns, partials_.data(), [](std::size_t, std::size_t) {},
+              [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
+        if constexpr (fusable)
+          den = fused ? model_.derivative_fused(dg_.data()) : model_.derivative(g, dg_.data());
+        else
+          den = model_.derivative(g, dg_.data());  // ||F'(psi) g||_W^2
         if (!std::isfinite(num) || !std::isfinite(den)) {
           rep.status = NopeStatus::NonFiniteStep;
           break;
@@ -263,11 +300,19 @@ class Nope {
       }
       // x_{k+1} = psi + omega g, written over x_{k-1} (no longer needed), then swapped
       const T om = static_cast<T>(omega);
+      // the next psi = x_{k+1} + beta_{k+1} (x_{k+1} - x_k) in the same pass (fused)
+      const bool next = fused && k + 1 < opt_.iterations;
+      const T beta1 = static_cast<T>(((k + 1) - 1.0) / ((k + 1) + opt_.alpha - 1.0));  // beta_{k+1}, as above
       // sum of (v - v): 0 while every v is finite, NaN otherwise
       const double bad = detail::parallel_blocked_sum(
           pool_, ns, partials_.data(),
           [&](std::size_t j0, std::size_t j1) {
             for (std::size_t j = j0; j < j1; ++j) prev[sup[j]] = psi[sup[j]] + om * g[sup[j]];
+            if (next)
+              for (std::size_t j = j0; j < j1; ++j) {
+                const auto i = sup[j];
+                psi[i] = prev[i] + beta1 * (prev[i] - phi[i]);
+              }
           },
           [&](std::size_t j) {
             const T v = prev[sup[j]];
@@ -279,6 +324,7 @@ class Nope {
         break;
       }
       std::swap(phi_, prev_);
+      psi_ready = next;
       rep.iterations = k + 1;
       if (history) copy(phi_.data(), history + static_cast<std::size_t>(k) * nx_);
     }

@@ -144,6 +144,9 @@ class Pool {
     epoch_.fetch_add(1, std::memory_order_release);  // publishes the job's fields
     call(n, grain, 0, job, context);
     const int workers = shares_ - 1;
+    ++barriers_;
+    if (done_.load(std::memory_order_acquire) >= workers) return;  // no wait: the clock is not read
+    const auto t0 = std::chrono::steady_clock::now();
     // the workers' shares end about when the caller's does; a worker still busy after
     // kLateSpins pauses has lost its core (an oversubscribed machine): the caller then
     // yields between looks, so that the worker can be scheduled on this core
@@ -153,7 +156,15 @@ class Pool {
       else
         std::this_thread::yield();
     }
+    wait_ns_ += std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - t0).count();
   }
+
+  /// Barriers so far: run() calls split over the workers (not the serial ones), and the
+  /// time [ns] the calling thread spent waiting at them for the workers after its own
+  /// share (the cost of the split: a worker late to start or with more work). Kept by
+  /// the thread that calls run(), and to be read from it.
+  std::uint64_t barriers() const noexcept { return barriers_; }
+  std::int64_t barrier_wait_ns() const noexcept { return wait_ns_; }
 
   /// run() with a callable f(begin, end, share) (taken by reference: no copy, no allocation).
   template <class F>
@@ -229,6 +240,8 @@ class Pool {
   mutable PoolJob job_ = nullptr;
   mutable void* context_ = nullptr;
   mutable std::size_t n_ = 0, grain_ = 1;
+  mutable std::uint64_t barriers_ = 0;  // run()'s counters, the caller's (barriers(), barrier_wait_ns())
+  mutable std::int64_t wait_ns_ = 0;
   alignas(64) mutable std::atomic<std::uint64_t> epoch_{0};
   alignas(64) mutable std::atomic<int> done_{0};
 };

@@ -24,8 +24,11 @@
 #include <Eigen/Core>
 
 #include <algorithm>
+#include <cmath>
 #include <complex>
 #include <cstddef>
+#include <cstdint>
+#include <cstring>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -90,6 +93,60 @@ inline double real_conj_product(T* out, const std::complex<T>* a, const std::com
   // derivative too large for the precision overflows to inf, and NOPE's step guard stops
   if (pw) return parallel_blocked_sum<T>(pool, n, partials, write, [&](std::size_t i) { return pw[i] * out[i] * out[i]; });
   return parallel_blocked_sum<T>(pool, n, partials, write, [&](std::size_t i) { return out[i] * out[i]; });
+}
+
+/// Phase magnitudes above which sincos() hands a block to std::sin and std::cos (its
+/// reduction by pi/2 in three parts is exact to float rounding below this).
+constexpr float kSincosReduceLimit = 8192.0f;
+
+/// c = cos(x), s = sin(x) for n values, in one pass (float). The argument is reduced by
+/// multiples q of pi/2 (q rounded to nearest, pi/2 in three parts whose products with q
+/// are exact for |q| < 2^13, Cody and Waite), and both minimax polynomials on
+/// [-pi/4, pi/4] (sin: degree 7, cos: degree 8; the coefficients of Moshier's Cephes
+/// sinf/cosf) are evaluated once for the two results; the quadrant q mod 4 swaps and
+/// negates them. Branch-free: the loop vectorises (SSE2 included). Error: about 1 ulp of
+/// the result's scale (|err| <= 2.4e-7 measured in tests/cpp against double sin, cos).
+/// Eigen's sin() and cos() reduce and evaluate twice, in 2x the time (13 against ~5 us for
+/// a 74-pixel pupil's 4304 values). A block holding a value beyond kSincosReduceLimit
+/// (or inf) goes to std::sin and std::cos; NaN gives NaN.
+inline void sincos(const float* x, float* c, float* s, std::size_t n) noexcept {
+  int beyond = 0;  // values beyond the reduction's range, inf included (NaN compares false: it gives NaN below)
+  for (std::size_t i = 0; i < n; ++i) beyond += std::fabs(x[i]) > kSincosReduceLimit;
+  if (beyond) {
+    for (std::size_t i = 0; i < n; ++i) c[i] = std::cos(x[i]), s[i] = std::sin(x[i]);
+    return;
+  }
+  for (std::size_t i = 0; i < n; ++i) {
+    const float v = x[i];
+    const float q = (v * 0.636619772367581343f + 12582912.0f) - 12582912.0f;  // nearest integer to 2 v / pi
+    const std::int32_t qi = static_cast<std::int32_t>(q);
+    float r = v - q * 1.5703125f;
+    r = r - q * 4.837512969970703125e-4f;
+    r = r - q * 7.54978995489188216e-8f;
+    const float z = r * r;
+    const float sp = ((-1.9515295891e-4f * z + 8.3321608736e-3f) * z - 1.6666654611e-1f) * z * r + r;
+    const float cp = ((2.443315711809948e-5f * z - 1.388731625493765e-3f) * z + 4.166664568298827e-2f) * z * z -
+                     0.5f * z + 1.0f;
+    // the quadrant's swap and signs on the bits (a select the compiler vectorises):
+    // odd q swaps sin and cos; sin is negated in quadrants 2, 3, cos in 1, 2
+    std::uint32_t bs, bc;
+    std::memcpy(&bs, &sp, sizeof bs);
+    std::memcpy(&bc, &cp, sizeof bc);
+    const std::uint32_t odd = 0u - static_cast<std::uint32_t>(qi & 1);
+    std::uint32_t so = (bs & ~odd) | (bc & odd), co = (bc & ~odd) | (bs & odd);
+    so ^= static_cast<std::uint32_t>(qi & 2) << 30;
+    co ^= static_cast<std::uint32_t>((qi + 1) & 2) << 30;
+    std::memcpy(s + i, &so, sizeof so);
+    std::memcpy(c + i, &co, sizeof co);
+  }
+}
+
+/// The double version: Eigen's vectorised cos and sin.
+inline void sincos(const double* x, double* c, double* s, std::size_t n) noexcept {
+  using A = Eigen::Array<double, Eigen::Dynamic, 1>;
+  const Eigen::Map<const A> xm(x, static_cast<Eigen::Index>(n));
+  Eigen::Map<A>(c, static_cast<Eigen::Index>(n)) = xm.cos();
+  Eigen::Map<A>(s, static_cast<Eigen::Index>(n)) = xm.sin();
 }
 
 }  // namespace detail
@@ -188,13 +245,14 @@ class Sensor {
   /// Sets the phase phi [rad] (n*n) at which the operators below are evaluated. Only
   /// the pupil's pixels of phi are read.
   void set_phase(const T* phi) noexcept {
-    // gather the pupil's phases, take cos and sin with Eigen's vectorised kernels; u is
+    adjoint_input_ = false;
+    // gather the pupil's phases, take cos and sin in one vectorised pass (detail::sincos); u is
     // kept on the support only, and scattered into the zeroed spectrum buffer
     detail::parallel_for(pool_, support_.size(), kGrain, [&](std::size_t j0, std::size_t j1, int) {
       const auto b = static_cast<Eigen::Index>(j0), len = static_cast<Eigen::Index>(j1 - j0);
       for (Eigen::Index j = b; j < b + len; ++j) support_phase_[j] = phi[support_[j]];
-      support_cos_.segment(b, len) = support_phase_.segment(b, len).cos();
-      support_sin_.segment(b, len) = support_phase_.segment(b, len).sin();
+      detail::sincos(support_phase_.data() + b, support_cos_.data() + b, support_sin_.data() + b,
+                     static_cast<std::size_t>(len));
       for (Eigen::Index j = b; j < b + len; ++j) {
         const auto i = support_[j];
         const T a = pupil_[i];
@@ -256,6 +314,97 @@ class Sensor {
     return rr;
   }
 
+  // ---- NOPE's fused iteration (nope.hpp, detail::has_fused_iteration) ----
+  // The three calls of one steepest-descent iteration with their pointwise passes
+  // merged: the adjoint's product A . W r is taken in the residual's pass, ||g||^2 and
+  // the derivative's input -i g u in the adjoint's scatter. The same values as residual(),
+  // adjoint_on_support() and derivative() (the same operations on each element) and
+  // ||g||^2 in NOPE's own block order (reduce.hpp): the same bits, two to three passes
+  // and pool barriers fewer per iteration.
+
+  /// residual(frame, rw), and with one channel the adjoint's input A . rw kept for
+  /// adjoint_fused() (until the next set_phase()).
+  double residual_fused(const T* frame, T* rw) noexcept {
+    if (masks_.size() != 1) {
+      adjoint_input_ = false;
+      return residual(frame, rw);
+    }
+    const T* a = reinterpret_cast<const T*>(fields_[0].data());
+    T* wk = reinterpret_cast<T*>(work_.data());
+    const T wc = channel_weights_[0];
+    const T* w = weights_px_.data();
+    auto write = [&](std::size_t b0, std::size_t b1) {
+      for (std::size_t i = b0; i < b1; ++i) rw[i] = frame[i] - wc * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+    };
+    // as residual()'s last pass, then the weighted residual times A into work_ (the
+    // block is in L1), as adjoint_impl's product: segment(fields) * segment(rw)
+    double rr;
+    if (w)
+      rr = detail::parallel_blocked_sum(
+          pool_, nn_, partials_.data(),
+          [&](std::size_t b0, std::size_t b1) { write(b0, b1); },
+          [&](std::size_t i) {
+            const T wr = w[i] * rw[i];
+            const double term = double(wr) * rw[i];
+            rw[i] = wr;
+            wk[2 * i] = a[2 * i] * wr, wk[2 * i + 1] = a[2 * i + 1] * wr;
+            return term;
+          });
+    else
+      rr = detail::parallel_blocked_sum(
+          pool_, nn_, partials_.data(),
+          [&](std::size_t b0, std::size_t b1) {
+            write(b0, b1);
+            for (std::size_t i = b0; i < b1; ++i) wk[2 * i] = a[2 * i] * rw[i], wk[2 * i + 1] = a[2 * i + 1] * rw[i];
+          },
+          [&](std::size_t i) { return double(rw[i]) * rw[i]; });
+    adjoint_input_ = true;
+    return rr;
+  }
+
+  /// adjoint_on_support(rw, g) for the rw of the last residual_fused(); with `step`, also
+  /// returns ||g||^2 over the support (sum of double(g_i)^2 in blocks of kSumBlock support
+  /// pixels, reduce.hpp's order: NOPE's own sum, bit for bit) and keeps -i g u, the
+  /// input of derivative_fused(); without, returns 0.
+  double adjoint_fused(const T* rw, T* g, bool step) noexcept {
+    if (adjoint_input_) {  // work_ = A . rw already
+      fft_.forward_times(work_.data(), adjoint_mask_.data());
+      adjoint_out_ = work_.data();
+      if (pruned_)
+        pruned_->backward_rows(adjoint_out_);
+      else
+        fft_.backward(adjoint_out_);
+    } else {
+      adjoint_impl(rw, false);
+    }
+    adjoint_input_ = false;
+    if (!step) {
+      scatter_adjoint(g);
+      return 0.0;
+    }
+    // in real arithmetic on the interleaved parts (std::complex temporaries here were
+    // spilled and reloaded whole: a failed store forwarding per pixel, 10 ns each)
+    const T* acc = reinterpret_cast<const T*>(adjoint_out_);
+    const T* u = reinterpret_cast<const T*>(u_.data());
+    T* dir = reinterpret_cast<T*>(on_pupil_.data());
+    const auto* sup = support_.data();
+    return detail::parallel_blocked_sum(
+        pool_, support_.size(), partials_.data(),
+        [&](std::size_t j0, std::size_t j1) {
+          for (std::size_t j = j0; j < j1; ++j) {
+            const auto i = static_cast<std::size_t>(sup[j]);
+            const T ur = u[2 * j], ui = u[2 * j + 1];
+            const T gv = T(-2) * (ur * acc[2 * i + 1] - ui * acc[2 * i]);
+            g[i] = gv;
+            dir[2 * i] = gv * ui, dir[2 * i + 1] = -gv * ur;  // -i g u, as derivative()
+          }
+        },
+        [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
+  }
+
+  /// derivative(g, out) for the g of the last adjoint_fused(.., step = true).
+  double derivative_fused(T* out) noexcept { return derivative_from_pupil(out); }
+
   /// I'(phi) h at the current phase into out (n*n); out may alias h. Only the pupil's
   /// pixels of h are read. Returns ||I'(phi) h||_W^2.
   double derivative(const T* h, T* out) noexcept {
@@ -266,6 +415,12 @@ class Sensor {
         on_pupil_[i] = Complex(h[i] * u_[j].imag(), -h[i] * u_[j].real());
       }
     });
+    return derivative_from_pupil(out);
+  }
+
+ private:
+  // derivative()'s transforms and product from on_pupil_ = -i h u
+  double derivative_from_pupil(T* out) noexcept {
     const std::size_t nc = masks_.size();
     if (nc == 1)  // the mask product fused into the forward transform
       forward_on_pupil(work_.data(), masks_[0].data());
@@ -285,6 +440,7 @@ class Sensor {
     return norm2;
   }
 
+ public:
   /// I'(phi)^* r at the current phase into out (n*n, zero off the pupil); out may alias r.
   void adjoint(const T* r, T* out) noexcept {
     adjoint_impl(r, has_pixel_weights());
@@ -421,6 +577,7 @@ class Sensor {
   AlignedBuffer<Complex> spectrum_, work_, acc_;
   AlignedBuffer<Complex> adjoint_mask_;  // one channel: w conj(M), the adjoint's fused product
   Complex* adjoint_out_ = nullptr;       // where adjoint_impl left F^-1(...): acc_ or work_
+  bool adjoint_input_ = false;           // work_ holds A . rw from residual_fused()
   AlignedBuffer<Complex> u_;         // chi exp(-i phi) on the support (compact)
   AlignedBuffer<Complex> on_pupil_;  // FFT input; zero off the pupil, always
   std::unique_ptr<PrunedFft2<T>> pruned_;  // null when FftOptions::prune is off
