@@ -149,6 +149,26 @@ inline void sincos(const double* x, double* c, double* s, std::size_t n) noexcep
   Eigen::Map<A>(s, static_cast<Eigen::Index>(n)) = xm.sin();
 }
 
+/// real_conj_product(.., accumulate = false, norm = true, ..)'s norm alone: sum W v^2 for
+/// v = w Re(conj(a) b), v not stored (a pass that only reads: it vectorises, no store
+/// of n values). The same operations on each element and the same blocks: the same bits.
+template <class T>
+inline double real_conj_norm(const std::complex<T>* a, const std::complex<T>* b, T w, const T* pw, std::size_t n,
+                             const Pool* pool, double* partials) noexcept {
+  const T* x = reinterpret_cast<const T*>(a);
+  const T* y = reinterpret_cast<const T*>(b);
+  auto none = [](std::size_t, std::size_t) {};
+  if (pw)
+    return parallel_blocked_sum<T>(pool, n, partials, none, [&](std::size_t i) {
+      const T v = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+      return pw[i] * v * v;
+    });
+  return parallel_blocked_sum<T>(pool, n, partials, none, [&](std::size_t i) {
+    const T v = w * (x[2 * i] * y[2 * i] + x[2 * i + 1] * y[2 * i + 1]);
+    return v * v;
+  });
+}
+
 }  // namespace detail
 
 template <class T>
@@ -402,8 +422,10 @@ class Sensor {
         [&](std::size_t j) { return double(g[sup[j]]) * g[sup[j]]; });
   }
 
-  /// derivative(g, out) for the g of the last adjoint_fused(.., step = true).
-  double derivative_fused(T* out) noexcept { return derivative_from_pupil(out); }
+  /// ||I'(phi) g||_W^2, derivative(g, out)'s value, for the g of the last
+  /// adjoint_fused(.., step = true). out (n*n) is scratch: with one channel I'g is not
+  /// stored at all (NOPE needs its norm alone), with several it is left there.
+  double derivative_fused(T* out) noexcept { return derivative_from_pupil(out, false); }
 
   /// I'(phi) h at the current phase into out (n*n); out may alias h. Only the pupil's
   /// pixels of h are read. Returns ||I'(phi) h||_W^2.
@@ -420,7 +442,8 @@ class Sensor {
 
  private:
   // derivative()'s transforms and product from on_pupil_ = -i h u
-  double derivative_from_pupil(T* out) noexcept {
+  // (store: out receives I'h; else, with one channel, only its norm is computed)
+  double derivative_from_pupil(T* out, bool store = true) noexcept {
     const std::size_t nc = masks_.size();
     if (nc == 1)  // the mask product fused into the forward transform
       forward_on_pupil(work_.data(), masks_[0].data());
@@ -433,6 +456,9 @@ class Sensor {
           segment(work_, b, e) = segment(masks_[c], b, e) * segment(acc_, b, e);
         });
       fft_.backward(work_.data());
+      if (!store && nc == 1)
+        return detail::real_conj_norm(fields_[0].data(), work_.data(), T(2) * channel_weights_[0], weights_px_.data(),
+                                      nn_, pool_, partials_.data());
       // the last channel's pass also accumulates ||I'h||_W^2
       norm2 = detail::real_conj_product(out, fields_[c].data(), work_.data(), T(2) * channel_weights_[c], c > 0,
                                         c + 1 == nc, weights_px_.data(), nn_, pool_, partials_.data());
