@@ -22,6 +22,13 @@
 //     double residual(const T* s, T* rw);                 // rw = W (s - F(x)); returns ||s - F(x)||_W^2
 //     void adjoint_on_support(const T* rw, T* g);         // g = F'(x)^* rw on the support (rest untouched)
 //     double derivative(const T* h, T* out);              // out = F'(x) h; returns ||F'(x) h||_W^2
+// Optionally (detail::has_fused_iteration; Sensor<T> has them) the same three steps with
+// their pointwise passes merged, taken when no bands are set:
+//     double residual_fused(const T* s, T* rw);          // residual(), and the adjoint's input kept
+//     double adjoint_fused(const T* rw, T* g, bool step); // adjoint_on_support(); with step, returns
+//                                                         // ||g||^2 (NOPE's block order) and keeps -i g u
+//     double derivative_fused(T* scratch);                // ||F'(x) g||_W^2 for that g
+// They must give the same bits as the plain calls (tests/cpp checks the sensor's).
 // Only the support's entries of x and h are read by the model. A model may fold a
 // quadratic prior into the three terms (its residual rows, its gradient, its curvature):
 // the iteration is then the regularised one, unchanged. Models in the core: the
