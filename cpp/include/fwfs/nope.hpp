@@ -248,15 +248,17 @@ class Nope {
     const bool fused = fusable && band_filters_.empty();
     const bool sd = opt_.step == StepRule::SteepestDescent;
     bool psi_ready = false;  // psi_ holds psi_k (written by the previous update's pass)
+    // beta_k, and psi = phi + beta (phi - prev) at pixel i: written once, used by both passes
+    const auto beta_of = [&](int k) { return static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0)); };
+    const auto extrapolate = [](T* psi, const T* phi, const T* prev, T beta, Eigen::Index i) {
+      psi[i] = phi[i] + beta * (phi[i] - prev[i]);
+    };
     for (int k = 0; k < opt_.iterations; ++k) {
-      const T beta = static_cast<T>((k - 1.0) / (k + opt_.alpha - 1.0));
+      const T beta = beta_of(k);
       T *phi = phi_.data(), *prev = prev_.data(), *psi = psi_.data(), *g = g_.data();
       if (!psi_ready)
         detail::parallel_for(pool_, ns, detail::kSumBlock, [&](std::size_t j0, std::size_t j1, int) {
-          for (std::size_t j = j0; j < j1; ++j) {
-            const auto i = sup[j];
-            psi[i] = phi[i] + beta * (phi[i] - prev[i]);
-          }
+          for (std::size_t j = j0; j < j1; ++j) extrapolate(psi, phi, prev, beta, sup[j]);
         });
       psi_ready = false;
       model_.set_point(psi);
@@ -309,17 +311,14 @@ class Nope {
       const T om = static_cast<T>(omega);
       // the next psi = x_{k+1} + beta_{k+1} (x_{k+1} - x_k) in the same pass (fused)
       const bool next = fused && k + 1 < opt_.iterations;
-      const T beta1 = static_cast<T>(((k + 1) - 1.0) / ((k + 1) + opt_.alpha - 1.0));  // beta_{k+1}, as above
+      const T beta1 = beta_of(k + 1);
       // sum of (v - v): 0 while every v is finite, NaN otherwise
       const double bad = detail::parallel_blocked_sum(
           pool_, ns, partials_.data(),
           [&](std::size_t j0, std::size_t j1) {
             for (std::size_t j = j0; j < j1; ++j) prev[sup[j]] = psi[sup[j]] + om * g[sup[j]];
-            if (next)
-              for (std::size_t j = j0; j < j1; ++j) {
-                const auto i = sup[j];
-                psi[i] = prev[i] + beta1 * (prev[i] - phi[i]);
-              }
+            if (next)  // x_{k+1} is in prev, x_k in phi
+              for (std::size_t j = j0; j < j1; ++j) extrapolate(psi, prev, phi, beta1, sup[j]);
           },
           [&](std::size_t j) {
             const T v = prev[sup[j]];
