@@ -102,8 +102,8 @@ constexpr float kSincosReduceLimit = 8192.0f;
 /// c = cos(x), s = sin(x) for n values, in one pass (float). The argument is reduced by
 /// multiples q of pi/2 (q rounded to nearest, pi/2 in three parts whose products with q
 /// are exact for |q| < 2^13, Cody and Waite), and both minimax polynomials on
-/// [-pi/4, pi/4] (sin: degree 7, cos: degree 8; the coefficients of Moshier's Cephes
-/// sinf/cosf) are evaluated once for the two results; the quadrant q mod 4 swaps and
+/// [-pi/4, pi/4] (sin: degree 7, cos: degree 8; their coefficients fitted by
+/// bench/sincos_coefficients.py) are evaluated once for the two results; the quadrant q mod 4 swaps and
 /// negates them. Branch-free: the loop vectorises (SSE2 included). Error: about 1 ulp of
 /// the result's scale (|err| <= 2.4e-7 measured in tests/cpp against double sin, cos).
 /// Eigen's sin() and cos() reduce and evaluate twice, in 2x the time (13 against ~5 us for
@@ -124,9 +124,8 @@ inline void sincos(const float* x, float* c, float* s, std::size_t n) noexcept {
     r = r - q * 4.837512969970703125e-4f;
     r = r - q * 7.54978995489188216e-8f;
     const float z = r * r;
-    const float sp = ((-1.9515295891e-4f * z + 8.3321608736e-3f) * z - 1.6666654611e-1f) * z * r + r;
-    const float cp = ((2.443315711809948e-5f * z - 1.388731625493765e-3f) * z + 4.166664568298827e-2f) * z * z -
-                     0.5f * z + 1.0f;
+    const float sp = ((-1.9515286840e-4f * z + 8.3321612328e-3f) * z - 1.6666655242e-1f) * z * r + r;
+    const float cp = ((2.4438451874e-5f * z - 1.3887367677e-3f) * z + 4.1666645557e-2f) * z * z - 0.5f * z + 1.0f;
     // the quadrant's swap and signs on the bits (a select the compiler vectorises):
     // odd q swaps sin and cos; sin is negated in quadrants 2, 3, cos in 1, 2
     std::uint32_t bs, bc;
