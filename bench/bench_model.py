@@ -17,6 +17,14 @@ real-time form (``FineModel``, fine_model.hpp) and, for reference, the same oper
 already scaled (per-iteration = (t(K) - t(2)) / (K - 2), and the same for the
 detector pipeline's rows, so every row's fixed costs cancel alike).
 
+The fixed-step option (``step="fixed"``: no step derivative, 4 of the 6 transform
+applications of an iteration) gets its own row, its step calibrated on calibration frames
+apart from the timed ones (the step on a half-decade grid, then a quarter-octave one,
+minimising the median residual after 20 iterations from the MVM seed), and its
+convergence cost is measured on the timed frames: its residual after 20 iterations
+against steepest descent's, and the iterations it needs to reach steepest descent's
+residual at 20.
+
 A second table puts the design that the measured mismatch points to (docs/spec.md 4.10:
 the mirror's phase on a finer grid) beside it: NOPE in command space on the optics at
 ``m = 1`` and ``m = 2`` times the detector sampling (``OversampledNope``, float64, its
@@ -71,11 +79,17 @@ def main() -> None:
     fine_dm = FriedDM(D, fine, active=system.dm.active, dtype="float32")
     c0 = np.zeros(system.dm.actuators, np.float32)
     out = np.empty_like(c0)
-    for label, core in (("2x phase grid (fine2), FineModel", _core.FineNopeF32),
-                        ("2x phase grid, CommandModel", _core.CommandNopeF32)):
+    cal_rng = np.random.default_rng(2)
+    cal_frames = [system.instrument_frame(cal_rng.normal(size=system.dm.actuators) * 0.5) for _ in range(4)]
+    step = calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, cal_frames, a.iterations)
+    variants = (("2x phase grid (fine2), FineModel", _core.FineNopeF32, {}),
+                (f"2x phase grid (fine2), FineModel, fixed step {step:.3g}", _core.FineNopeF32,
+                 dict(step="fixed", fixed_step=step)),
+                ("2x phase grid, CommandModel", _core.CommandNopeF32, {}))
+    for label, core, opts in variants:
         sensors[label] = None
         for k in (lo, a.iterations):
-            c = core(fine_dm._core, fine_sensor._core, m, 0.01, k)
+            c = core(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
             flux = np.empty((N, N), np.float32)
             c.frame(c0, flux)
             scaled = [np.ascontiguousarray(f * (flux.sum() / f.sum()), dtype=np.float32) for f in frames]
@@ -99,6 +113,15 @@ def main() -> None:
     for name in sensors:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
               f"{per_it[name] / per_it['detector']:.2f} |")
+
+    s0, sd, fx, reach = convergence(fine_dm, fine_sensor, m, mvm, frames, a.iterations, step)
+    print(f"\nfixed step {step:.3g} (calibrated on 4 other frames) against steepest descent, from the MVM seed, "
+          f"on the {len(frames)} timed frames: residual after {a.iterations} iterations "
+          f"{np.median(fx / sd):.4f}x steepest descent's (median; {np.min(fx / sd):.4f}-{np.max(fx / sd):.4f}; "
+          f"the seed's {np.median(s0 / sd):.3f}x); "
+          f"iterations to reach steepest descent's residual at {a.iterations}: median "
+          f"{np.median(reach):.0f} ({np.min(reach):.0f}-{np.max(reach):.0f}; "
+          f"{3 * a.iterations} = not reached)")
 
     from fwfs_rt.reconstructors import NopeReconstructor, OversampledNope
 
@@ -146,6 +169,48 @@ def main() -> None:
     base = per_it["detector (NopeReconstructor)"]
     for name in recs:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {per_it[name] / base:.2f} |")
+
+
+def _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k, **opts):
+    """NOPE on the 2x model from the MVM seed (also the prior's centre), frames scaled to
+    the model's flux: each frame's residual norms (k + 1 values at most) and status."""
+    core = _core.FineNopeF32(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
+    N = frames[0].shape[0]
+    flux = np.empty((N, N), np.float32)
+    core.frame(np.zeros(fine_dm.actuators, np.float32), flux)
+    out = np.empty(fine_dm.actuators, np.float32)
+    runs = []
+    for f in frames:
+        c0 = np.ascontiguousarray(mvm.reconstruct(f), dtype=np.float32)
+        core.set_prior_centre(c0)
+        s = np.ascontiguousarray(f * (flux.sum() / f.sum()), dtype=np.float32)
+        _, status, norms = core.reconstruct(s, c0, out, None)
+        runs.append((np.asarray(norms), status))
+    return runs
+
+
+def calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, frames, k):
+    """The fixed step minimising the median residual after k iterations on `frames`: a
+    half-decade grid over 1e-8 .. 1e4, then quarter octaves around its best."""
+    def cost(w):
+        runs = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k, step="fixed", fixed_step=float(w))
+        return np.median([n[-1] if st == "completed" and np.isfinite(n[-1]) else np.inf for n, st in runs])
+    coarse = 10.0 ** np.arange(-8.0, 4.01, 0.5)
+    best = coarse[int(np.argmin([cost(w) for w in coarse]))]
+    fine = best * 2.0 ** np.arange(-2.0, 2.01, 0.25)
+    return float(fine[int(np.argmin([cost(w) for w in fine]))])
+
+
+def convergence(fine_dm, fine_sensor, m, mvm, frames, k, step):
+    """The seed's residual, steepest descent's and the fixed step's after k iterations, and
+    the iterations (up to 3 k) the fixed step needs to reach steepest descent's."""
+    steepest = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k + 1)
+    s0 = np.array([n[0] for n, _ in steepest])
+    sd = np.array([n[-1] for n, _ in steepest])
+    fixed = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, 3 * k + 1, step="fixed", fixed_step=step)
+    fx = np.array([n[k] for n, _ in fixed])
+    reach = np.array([next((i for i, v in enumerate(n) if v <= t), 3 * k) for (n, _), t in zip(fixed, sd)])
+    return s0, sd, fx, reach
 
 
 if __name__ == "__main__":

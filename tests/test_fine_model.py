@@ -50,6 +50,38 @@ def test_equals_the_command_model(optics, prior):
     assert ib[2][-1] < 0.8 * ib[2][0]          # and the iteration does fit the frame (prior or not)
 
 
+@pytest.mark.parametrize("masks, separable", [
+    (lambda n: fwfs_rt.masks.pyramid(n, n // 4), True),             # exp(2 pi i a (|kx| + |ky|) / n)
+    (lambda n: fwfs_rt.masks.n_sided_pyramid(n, 3, n / 4), False),  # a 3-sided pyramid is not separable
+    (lambda n: fwfs_rt.masks.cone(n, n / 4), False),                # nor is the cone
+])
+def test_both_paths_equal_the_command_model(masks, separable):
+    """The separable 1-D passes (one channel, M = a b^T) and the sensor's 2-D transforms
+    (any other mask) evaluate the same operator: frames, and 5 NOPE iterates, as
+    CommandModel's to float64 rounding (argued in test_equals_the_command_model)."""
+    fine = fwfs_rt.disc_pupil(M * N, M * D)
+    sensor = fwfs_rt.Sensor(fine, masks(M * N), dtype="float64", planner="estimate")
+    dm = fwfs_rt.FriedDM(D, fine, dtype="float64")
+    ref = _core.CommandNopeF64(dm._core, sensor._core, M, 0.1, 5)
+    fast = _core.FineNopeF64(dm._core, sensor._core, M, 0.1, 5)
+    assert fast.separable is separable
+    c = 0.5 * np.random.default_rng(4).normal(size=dm.actuators)
+    s, s2 = np.empty((N, N)), np.empty((N, N))
+    ref.frame(c, s)
+    fast.frame(c, s2)
+    # the separable path factors the stored mask (each factor within ~n eps of the
+    # sampled phase's own rounding): still ~1e-15 of the frame's scale
+    np.testing.assert_allclose(s2, s, rtol=0, atol=1e-13 * np.abs(s).max())
+    c0 = np.zeros(dm.actuators)
+    for core in (ref, fast):
+        core.set_prior_centre(c0)
+    a, b = np.empty(dm.actuators), np.empty(dm.actuators)
+    ha, hb = np.zeros((5, dm.actuators)), np.zeros((5, dm.actuators))
+    ref.reconstruct(s, c0, a, ha)
+    fast.reconstruct(s, c0, b, hb)
+    np.testing.assert_allclose(hb, ha, rtol=0, atol=1e-10 * np.abs(c).max())
+
+
 def test_float32(optics):
     sensor, dm = optics["float64"]
     s32, dm32 = optics["float32"]

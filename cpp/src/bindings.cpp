@@ -386,6 +386,10 @@ void bind_command_nope(py::module_& m, const char* name, const char* doc) {
              c.model.frame(o);
            },
            py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).");
+  if constexpr (std::is_same<Model<T>, fwfs::FineModel<T>>::value)
+    cls.def_property_readonly(
+        "separable", [](const C& c) { return c.model.separable(); },
+        "True when the optics run as separable 1-D passes (one channel, a separable mask: fine_model.hpp).");
   def_nope_calls(
       cls, [](C& c) -> fwfs::Nope<Model<T>>& { return c.nope; },
       [](C& c) {

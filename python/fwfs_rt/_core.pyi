@@ -147,9 +147,13 @@ class CommandNopeF64(_CommandNope):
 
 class FineNopeF32(CommandNopeF32):
     """CommandNopeF32's interface on the fine operator (fwfs/fine_model.hpp)."""
+    @property
+    def separable(self) -> bool: ...
 
 class FineNopeF64(CommandNopeF64):
     """CommandNopeF64's interface on the fine operator (fwfs/fine_model.hpp)."""
+    @property
+    def separable(self) -> bool: ...
 
 class _Pipeline:
     def __init__(self, calibration: dict) -> None: ...

@@ -201,7 +201,12 @@ void command_nope_no_allocation() {
   std::printf("  command-space NOPE (%s) %s: %ld allocations in 20 calls (%d iterations)\n",
               std::is_same<Model<T>, fwfs::FineModel<T>>::value ? "FineModel" : "CommandModel",
               sizeof(T) == 4 ? "float" : "double", count, iterations);
-  check((count == 0 || s.fft_may_allocate()) && iterations == 100, "no allocation in Nope<CommandModel>::reconstruct");
+  bool may_allocate = s.fft_may_allocate();
+  if constexpr (std::is_same<Model<T>, fwfs::FineModel<T>>::value) {
+    check(model.separable(), "FineModel: the pyramid's separable mask takes the 1-D passes");
+    may_allocate = may_allocate || model.fft_may_allocate();
+  }
+  check((count == 0 || may_allocate) && iterations == 100, "no allocation in Nope<CommandModel>::reconstruct");
 }
 
 // FFTW's solvers for some sizes (buffered, generic/Rader for large prime factors)

@@ -176,6 +176,10 @@ class Sensor {
   bool has_pixel_weights() const noexcept { return weights_px_.size() != 0; }
   const T* pupil() const noexcept { return pupil_.data(); }
   const T* pixel_weights() const noexcept { return weights_px_.data(); }
+  /// Channel c's sampled mask as stored (n*n, FFT order, the 1/n^2 of F^-1 folded in) and
+  /// its weight w_c: what a model evaluating the same optics its own way reads.
+  const Complex* mask(int c) const noexcept { return masks_[static_cast<std::size_t>(c)].data(); }
+  T channel_weight(int c) const noexcept { return channel_weights_[static_cast<std::size_t>(c)]; }
   /// The full-grid FFT plans (also usable by a solver on this sensor's grid).
   const Fft2<T>& fft() const noexcept { return fft_; }
   /// The pool the sensor's work is split over (null: none).
