@@ -22,8 +22,8 @@ applications of an iteration) gets its own row, its step calibrated on calibrati
 apart from the timed ones (the step on a half-decade grid, then a quarter-octave one,
 minimising the median residual after 20 iterations from the MVM seed), and its
 convergence cost is measured on the timed frames: its residual after 20 iterations
-against steepest descent's, and the iterations it needs to reach steepest descent's
-residual at 20.
+against steepest descent's, and the iterations each rule needs for 99 % of steepest
+descent's residual reduction in 20.
 
 A second table puts the design that the measured mismatch points to (docs/spec.md 4.10:
 the mirror's phase on a finer grid) beside it: NOPE in command space on the optics at
@@ -114,14 +114,13 @@ def main() -> None:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
               f"{per_it[name] / per_it['detector']:.2f} |")
 
-    s0, sd, fx, reach = convergence(fine_dm, fine_sensor, m, mvm, frames, a.iterations, step)
+    s0, sd, fx, r_sd, r_fx = convergence(fine_dm, fine_sensor, m, mvm, frames, a.iterations, step)
     print(f"\nfixed step {step:.3g} (calibrated on 4 other frames) against steepest descent, from the MVM seed, "
           f"on the {len(frames)} timed frames: residual after {a.iterations} iterations "
           f"{np.median(fx / sd):.4f}x steepest descent's (median; {np.min(fx / sd):.4f}-{np.max(fx / sd):.4f}; "
-          f"the seed's {np.median(s0 / sd):.3f}x); "
-          f"iterations to reach steepest descent's residual at {a.iterations}: median "
-          f"{np.median(reach):.0f} ({np.min(reach):.0f}-{np.max(reach):.0f}; "
-          f"{3 * a.iterations} = not reached)")
+          f"the seed's {np.median(s0 / sd):.3f}x); iterations to 99 % of steepest descent's residual reduction "
+          f"in {a.iterations}: steepest descent median {np.median(r_sd):.0f} ({np.min(r_sd):.0f}-{np.max(r_sd):.0f}), "
+          f"fixed step {np.median(r_fx):.0f} ({np.min(r_fx):.0f}-{np.max(r_fx):.0f}; {3 * a.iterations} = not reached)")
 
     from fwfs_rt.reconstructors import NopeReconstructor, OversampledNope
 
@@ -203,14 +202,19 @@ def calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, frames, k):
 
 def convergence(fine_dm, fine_sensor, m, mvm, frames, k, step):
     """The seed's residual, steepest descent's and the fixed step's after k iterations, and
-    the iterations (up to 3 k) the fixed step needs to reach steepest descent's."""
-    steepest = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k + 1)
-    s0 = np.array([n[0] for n, _ in steepest])
-    sd = np.array([n[-1] for n, _ in steepest])
+    the iterations each needs (up to 3 k) for 99 % of steepest descent's residual
+    reduction in k iterations (the residual ends on the model's mismatch floor, so
+    reaching steepest descent's exact value is a matter of its last digits)."""
+    steepest = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, 3 * k + 1)
     fixed = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, 3 * k + 1, step="fixed", fixed_step=step)
+    s0 = np.array([n[0] for n, _ in steepest])
+    sd = np.array([n[k] for n, _ in steepest])
     fx = np.array([n[k] for n, _ in fixed])
-    reach = np.array([next((i for i, v in enumerate(n) if v <= t), 3 * k) for (n, _), t in zip(fixed, sd)])
-    return s0, sd, fx, reach
+    target = sd + 0.01 * (s0 - sd)
+
+    def reach(runs):
+        return np.array([next((i for i, v in enumerate(n) if v <= t), 3 * k) for (n, _), t in zip(runs, target)])
+    return s0, sd, fx, reach(steepest), reach(fixed)
 
 
 if __name__ == "__main__":

@@ -31,35 +31,20 @@
 namespace fwfs {
 
 template <class T>
-class CommandModel {
- public:
-  using Real = T;
-  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+class CommandModel : public CommandModelBase<CommandModel<T>, T> {
+  using Base = CommandModelBase<CommandModel<T>, T>;
 
+ public:
   /// mirror: the Fried mirror on the fine grid; sensor: the optics on the same fine
   /// grid; bin: the oversampling m (the fine grid is m N); prior: relative weight of the
   /// Laplacian prior (0: none). Both objects are used, not copied, and must outlive
   /// the model (whose set_point changes the sensor's phase).
   CommandModel(const FriedDM<T>& mirror, Sensor<T>& sensor, int bin, double prior = 0.0)
-      : dm_(mirror), sensor_(sensor), m_(bin), na_(static_cast<std::size_t>(mirror.actuators())), prior_(mirror, prior) {
-    detail::check_command_model(mirror, sensor, bin, prior);
-    n_ = sensor.n() / bin;
+      : Base(mirror, sensor, bin, prior), dm_(mirror), sensor_(sensor) {
     const std::size_t fine = static_cast<std::size_t>(sensor.n()) * sensor.n();
     fine_phase_ = AlignedBuffer<T>(fine);
     fine_frame_ = AlignedBuffer<T>(fine);
     fine_grad_ = AlignedBuffer<T>(fine);
-    support_.resize(na_);
-    std::iota(support_.begin(), support_.end(), Eigen::Index(0));
-  }
-
-  int n() const noexcept { return n_; }
-  int bin() const noexcept { return m_; }
-  /// The prior's absolute weight mu (0 without a prior).
-  double prior_weight() const noexcept { return prior_.weight(); }
-
-  /// Centres the prior on commands c0 (actuators()); without a prior this does nothing.
-  void set_prior_centre(const T* c0) noexcept {
-    prior_.set_centre(c0);
   }
 
   /// The noise-free detector frame F(c) (N*N) at the current point.
@@ -68,26 +53,11 @@ class CommandModel {
     bin_down(fine_frame_.data(), out);
   }
 
-  // ---- NOPE's model interface (nope.hpp) ----
-  std::size_t unknowns() const noexcept { return na_; }
-  std::size_t data_size() const noexcept { return static_cast<std::size_t>(n_) * n_; }
-  const std::vector<Eigen::Index>& support() const noexcept { return support_; }
-
+  // ---- NOPE's model interface (nope.hpp; unknowns, data_size, support, residual: Base) ----
   void set_point(const T* c) noexcept {
     dm_.phase(c, fine_phase_.data());
     sensor_.set_phase(fine_phase_.data());
     prior_.set_point(c);
-  }
-
-  double residual(const T* s, T* r) noexcept {
-    frame(r);
-    const std::size_t nd = data_size();
-    double rr = 0;
-    for (std::size_t i = 0; i < nd; ++i) {
-      r[i] = s[i] - r[i];
-      rr += double(r[i]) * r[i];
-    }
-    return rr + prior_.residual();
   }
 
   void adjoint_on_support(const T* r, T* g) noexcept {
@@ -108,10 +78,7 @@ class CommandModel {
     dm_.phase(h, fine_phase_.data());
     sensor_.derivative(fine_phase_.data(), fine_frame_.data());
     bin_down(fine_frame_.data(), out);
-    const std::size_t nd = data_size();
-    double norm2 = 0;
-    for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
-    return norm2 + prior_.direction_norm2(h);
+    return this->direction_norm2(out, h);
   }
 
  private:
@@ -130,13 +97,12 @@ class CommandModel {
       }
   }
 
+  using Base::m_;
+  using Base::n_;
+  using Base::prior_;
   const FriedDM<T>& dm_;
   Sensor<T>& sensor_;
-  int m_, n_ = 0;
-  std::size_t na_;
-  std::vector<Eigen::Index> support_;
   AlignedBuffer<T> fine_phase_, fine_frame_, fine_grad_;
-  CommandPrior<T> prior_;
 };
 
 }  // namespace fwfs

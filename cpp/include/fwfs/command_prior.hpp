@@ -1,5 +1,6 @@
 // fwfs/command_prior.hpp -- what the two command-space models (command_model.hpp, the
-// definition; fine_model.hpp, its real-time form) share: their argument checks and the
+// definition; fine_model.hpp, its real-time form) share: their argument checks, their
+// scaffolding (CommandModelBase: the sizes, the support, the residual) and the
 // optional Laplacian prior mu ||L (c - c0)||^2 centred on c0, folded into the models' three
 // terms so that Nope<Model> runs the regularised iteration:
 //     residual:   ||s - F(c)||^2 + mu ||L (c - c0)||^2
@@ -15,8 +16,10 @@
 
 #include <cmath>
 #include <cstddef>
+#include <numeric>
 #include <stdexcept>
 #include <string>
+#include <vector>
 
 #include "mirror.hpp"
 #include "sensor.hpp"
@@ -100,6 +103,62 @@ class CommandPrior {
   double mu_ = 0;
   Eigen::SparseMatrix<T, Eigen::RowMajor> L_;
   Vector centre_, point_, res_, dir_, work_;  // res_ = L (c - c0) at the point
+};
+
+/// The scaffolding of a command-space model (CRTP: Derived provides frame(T* out), the
+/// noise-free detector frame at the current point): its sizes, its support (every
+/// actuator), the prior's centre and weight, and NOPE's residual (frame, difference,
+/// norm, the prior's rows). The argument checks run at construction.
+template <class Derived, class T>
+class CommandModelBase {
+ public:
+  using Real = T;
+  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+
+  int n() const noexcept { return n_; }
+  int bin() const noexcept { return m_; }
+  /// The prior's absolute weight mu (0 without a prior).
+  double prior_weight() const noexcept { return prior_.weight(); }
+  /// Centres the prior on commands c0 (actuators()); without a prior this does nothing.
+  void set_prior_centre(const T* c0) noexcept { prior_.set_centre(c0); }
+
+  // ---- NOPE's model interface (nope.hpp) ----
+  std::size_t unknowns() const noexcept { return na_; }
+  std::size_t data_size() const noexcept { return static_cast<std::size_t>(n_) * n_; }
+  const std::vector<Eigen::Index>& support() const noexcept { return support_; }
+
+  double residual(const T* s, T* r) noexcept {
+    static_cast<Derived&>(*this).frame(r);
+    const std::size_t nd = data_size();
+    double rr = 0;
+    for (std::size_t i = 0; i < nd; ++i) {
+      r[i] = s[i] - r[i];
+      rr += double(r[i]) * r[i];
+    }
+    return rr + prior_.residual();
+  }
+
+ protected:
+  CommandModelBase(const FriedDM<T>& mirror, const Sensor<T>& sensor, int bin, double prior)
+      : m_(bin), na_(static_cast<std::size_t>(mirror.actuators())), prior_(mirror, prior) {
+    detail::check_command_model(mirror, sensor, bin, prior);
+    n_ = sensor.n() / bin;
+    support_.resize(na_);
+    std::iota(support_.begin(), support_.end(), Eigen::Index(0));
+  }
+
+  /// ||out||^2 over the detector frame (a derivative F'(c) h) plus the prior's mu ||L h||^2.
+  double direction_norm2(const T* out, const T* h) noexcept {
+    const std::size_t nd = data_size();
+    double norm2 = 0;
+    for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
+    return norm2 + prior_.direction_norm2(h);
+  }
+
+  int m_, n_ = 0;
+  std::size_t na_;
+  std::vector<Eigen::Index> support_;
+  CommandPrior<T> prior_;
 };
 
 }  // namespace fwfs

@@ -58,11 +58,10 @@
 namespace fwfs {
 
 template <class T>
-class FineModel {
- public:
-  using Real = T;
-  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+class FineModel : public CommandModelBase<FineModel<T>, T> {
+  using Base = CommandModelBase<FineModel<T>, T>;
 
+ public:
   /// mirror: the Fried mirror on the fine grid; sensor: the optics on the same fine grid
   /// (the mirror's phase is taken on the sensor's pupil pixels); bin: the oversampling m (the fine grid
   /// is m N); prior: relative weight of the Laplacian prior (0: none). Both are used,
@@ -71,17 +70,13 @@ class FineModel {
   /// the sizes alone, the same in every process, as the loop's sensors).
   FineModel(const FriedDM<T>& mirror, Sensor<T>& sensor, int bin, double prior = 0.0,
             const FftOptions& fft = estimate_options())
-      : sensor_(sensor), m_(bin), na_(static_cast<std::size_t>(mirror.actuators())), prior_(mirror, prior) {
-    detail::check_command_model(mirror, sensor, bin, prior);
-    n_ = sensor.n() / bin;
+      : Base(mirror, sensor, bin, prior), sensor_(sensor) {
     fine_ = sensor.n();
     const std::size_t fine = static_cast<std::size_t>(fine_) * fine_;
     fine_phase_ = AlignedBuffer<T>(fine);
     fine_frame_ = AlignedBuffer<T>(fine);
     fine_grad_ = AlignedBuffer<T>(fine);
     for (std::size_t i = 0; i < fine; ++i) fine_phase_[i] = fine_grad_[i] = T(0);
-    support_.resize(na_);
-    std::iota(support_.begin(), support_.end(), Eigen::Index(0));
     // compact influence on the sensor's pupil pixels: rows (pixel -> actuators) and
     // columns (actuator -> pixels) of H_P
     const auto& pix = sensor.support();
@@ -112,16 +107,6 @@ class FineModel {
     return sep_ ? detail::may_allocate(sep_->description(), sizeof(T)) : sensor_.fft_may_allocate();
   }
 
-  int n() const noexcept { return n_; }
-  int bin() const noexcept { return m_; }
-  /// The prior's absolute weight mu (0 without a prior).
-  double prior_weight() const noexcept { return prior_.weight(); }
-
-  /// Centres the prior on commands c0 (actuators()); without a prior this does nothing.
-  void set_prior_centre(const T* c0) noexcept {
-    prior_.set_centre(c0);
-  }
-
   /// The noise-free detector frame F(c) (N*N) at the current point.
   void frame(T* out) noexcept {
     if (sep_) {
@@ -132,10 +117,7 @@ class FineModel {
     bin_down(fine_frame_.data(), out);
   }
 
-  // ---- NOPE's model interface (nope.hpp) ----
-  std::size_t unknowns() const noexcept { return na_; }
-  std::size_t data_size() const noexcept { return static_cast<std::size_t>(n_) * n_; }
-  const std::vector<Eigen::Index>& support() const noexcept { return support_; }
+  // ---- NOPE's model interface (nope.hpp; unknowns, data_size, support, residual: Base) ----
 
   void set_point(const T* c) noexcept {
     if (sep_) {
@@ -146,17 +128,6 @@ class FineModel {
     pupil_phase(c, fine_phase_.data());
     sensor_.set_phase(fine_phase_.data());
     prior_.set_point(c);
-  }
-
-  double residual(const T* s, T* r) noexcept {
-    frame(r);
-    const std::size_t nd = data_size();
-    double rr = 0;
-    for (std::size_t i = 0; i < nd; ++i) {
-      r[i] = s[i] - r[i];
-      rr += double(r[i]) * r[i];
-    }
-    return rr + prior_.residual();
   }
 
   void adjoint_on_support(const T* r, T* g) noexcept {
@@ -192,10 +163,7 @@ class FineModel {
     pupil_phase(h, fine_phase_.data());
     sensor_.derivative(fine_phase_.data(), fine_frame_.data());
     bin_down(fine_frame_.data(), out);
-    const std::size_t nd = data_size();
-    double norm2 = 0;
-    for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
-    return norm2 + prior_.direction_norm2(h);
+    return this->direction_norm2(out, h);
   }
 
  private:
@@ -420,7 +388,7 @@ class FineModel {
       in_rows_[box_[j]] = Complex(grad_[j] * u_[j].imag(), -grad_[j] * u_[j].real());
     apply_T(work_.data());
     bin_product(field_.data(), work_.data(), T(2) * weight_ / static_cast<T>(m_ * m_), out);
-    const std::size_t nd = data_size();
+    const std::size_t nd = this->data_size();
     return detail::lane_sum(0, nd, [&](std::size_t i) { return double(out[i]) * out[i]; });
   }
 
@@ -489,14 +457,16 @@ class FineModel {
     }
   }
 
+  using Base::m_;
+  using Base::n_;
+  using Base::na_;
+  using Base::prior_;
   Sensor<T>& sensor_;
-  int m_, n_ = 0, fine_ = 0;
-  std::size_t na_;
-  std::vector<Eigen::Index> support_, pix_;
+  int fine_ = 0;
+  std::vector<Eigen::Index> pix_;
   std::vector<int> row_start_, row_act_, col_start_, col_pix_;
   std::vector<T> row_val_, col_val_;
   AlignedBuffer<T> fine_phase_, fine_frame_, fine_grad_;
-  CommandPrior<T> prior_;
   // the separable path (null: the sensor's transforms)
   std::unique_ptr<Separable> sep_;
   int r0_ = 0, rows_ = 0;
