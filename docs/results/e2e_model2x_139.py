@@ -61,6 +61,73 @@ def _key(task):
     return json.dumps({k: v for k, v in task.items() if k not in ("name", "per_r0")}, sort_keys=True, default=float)
 
 
+def loop_settings(cfg):
+    """The settings every loop of the e2e run shares (run_e2e's), and those of its tuning loops."""
+    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
+                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
+                og_window=cfg.og_window)
+    return base, dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
+
+
+def spec_maker(tuned, band, tune, iterations):
+    """spec_base(name, r0): the per-r0 gain-tuning loop of reconstructor `name` (its tuned
+    values but the gain), fine2 NOPE on its model, the linear ones with `iterations`."""
+    def spec_base(name, r0):
+        p = {k: v for k, v in tuned[band][name].items() if k not in ("gain", "edge")}
+        if name == ROW:
+            return dict(tune, band=band, r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
+        return dict(tune, band=band, r0=r0, reconstructor=name, name=name, iterations=iterations, per_r0=True, **p)
+    return spec_base
+
+
+def retune_gains(executor, cfg, band, names, r0, spec_base, gain_per_r0, edges_per_r0):
+    """Stage 1: every reconstructor of `names` retuned in gain at `r0` on the tuning seed
+    (the grid grown past an edge as run_e2e does); records the chosen gains and edges and
+    returns the tuning loops."""
+    specs = [dict(band=band, name=name, r0=r0, grid={"gain": cfg.r0_gains}, base=spec_base(name, r0))
+             for name in names]
+    runs = _tune(specs, cfg.expansions, True, f"tuning per r0 at {r0 * 100:.1f} cm", executor)
+    for s in specs:
+        gain_per_r0[s["name"]][band][r0] = s["best"]["gain"]
+        edges_per_r0[s["name"]][band][r0] = bool(s["edge"])
+    return runs
+
+
+def table_tasks(table, band, r0, seeds, names, tuned, gain_per_r0, extra=lambda name, task: []):
+    """The table's loops at `r0`: per seed and reconstructor its tuned row and its per-r0
+    gain row, then what `extra(name, task)` adds after them."""
+    tasks = []
+    for seed in seeds:
+        for name in names:
+            kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
+            p = {k: v for k, v in tuned[band][name].items() if k != "edge"}
+            t = dict(table, band=band, r0=r0, seed=seed, reconstructor=kind, model=model, **p)
+            tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name][band][r0])]
+            tasks += extra(name, t)
+    return tasks
+
+
+def run_unique(executor, tasks):
+    """Runs each distinct loop of `tasks` once (a per-r0 row equal to its tuned row in every
+    parameter is the same loop) and returns the runs in the tasks' order, each named by its
+    task, with the number of loops run."""
+    unique = {}
+    for t in tasks:
+        unique.setdefault(_key(t), t)
+    done = dict(zip(unique, executor.map(list(unique.values()), True, "table")))
+    return [dict(done[_key(t)], name=t["name"]) for t in tasks], len(unique)
+
+
+def named(runs, table=True):
+    """The runs with their row's name as their reconstructor (the form of e2e.json); table
+    runs also lose the per-r0 flag that tuning runs keep."""
+    for r in runs:
+        r["reconstructor"] = r.pop("name", r["reconstructor"])
+        if table:
+            r.pop("per_r0", None)
+    return runs
+
+
 def main(out: str) -> None:
     prev, rg_tuned, rg_runs = _load()
     pc = prev["config"]
@@ -77,17 +144,8 @@ def main(out: str) -> None:
     edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in prev["edges_per_r0"].items()}
     gain_per_r0[RG] = {"R": {0.157: rg_tuned["gain"], 0.097: rg_tuned["gain"]}}   # pcured_rg_loop.md: 1 and 1
     edges_per_r0[RG] = {"R": {0.157: False, 0.097: False}}
-    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
-                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
-                og_window=cfg.og_window)
-    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
-    it = cfg.iterations["R"]
-
-    def spec_base(name, r0):
-        p = {k: v for k, v in tuned["R"][name].items() if k not in ("gain", "edge")}
-        if name == ROW:
-            return dict(tune, band="R", r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
-        return dict(tune, band="R", r0=r0, reconstructor=name, name=name, iterations=it, per_r0=True, **p)
+    base, tune = loop_settings(cfg)
+    spec_base = spec_maker(tuned, "R", tune, cfg.iterations["R"])
 
     seconds, new_tuning = {}, []
     executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
@@ -112,12 +170,8 @@ def main(out: str) -> None:
 
         # 1. per-r0 gains at 13.9 cm (all four), grown past an edge as run_e2e does
         t0 = time.perf_counter()
-        specs = [dict(band="R", name=name, r0=R0_NEW, grid={"gain": cfg.r0_gains}, base=spec_base(name, R0_NEW))
-                 for name in ("mvm", "mvm-og", RG, ROW)]
-        new_tuning += _tune(specs, cfg.expansions, True, "tuning per r0 at 13.9 cm", executor)
-        for s in specs:
-            gain_per_r0[s["name"]]["R"][R0_NEW] = s["best"]["gain"]
-            edges_per_r0[s["name"]]["R"][R0_NEW] = bool(s["edge"])
+        new_tuning += retune_gains(executor, cfg, "R", ("mvm", "mvm-og", RG, ROW), R0_NEW, spec_base,
+                                   gain_per_r0, edges_per_r0)
         seconds["tuning per r0 at 13.9 cm"] = time.perf_counter() - t0
 
         # 2. the fine2 per-r0 grid at 15.7 cm: its lower edge grown (one step, more while still best)
@@ -142,31 +196,24 @@ def main(out: str) -> None:
         # 3. the table at 13.9 cm (and the fine2 per-r0 row at 15.7 cm if its gain moved)
         t0 = time.perf_counter()
         table = dict(base, steps=cfg.steps, settle=cfg.settle)
-        tasks = []
-        for seed in cfg.seeds:
-            for name in ("mvm", ROW, "mvm-og", RG):
-                kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
-                p = {k: v for k, v in tuned["R"][name].items() if k != "edge"}
-                t = dict(table, band="R", r0=R0_NEW, seed=seed, reconstructor=kind, model=model, **p)
-                tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name]["R"][R0_NEW])]
-                if name == ROW and gain_per_r0[ROW]["R"][0.157] != prev["gain_per_r0"][ROW]["R"]["0.157"]:
-                    tasks.append(dict(t, r0=0.157, name=per_r0(name), gain=gain_per_r0[ROW]["R"][0.157]))
-        unique = {}
-        for t in tasks:
-            unique.setdefault(_key(t), t)
-        done = dict(zip(unique, executor.map(list(unique.values()), True, "table")))
-        runs = [dict(done[_key(t)], name=t["name"]) for t in tasks]
+        moved15 = gain_per_r0[ROW]["R"][0.157] != prev["gain_per_r0"][ROW]["R"]["0.157"]
+
+        def fine2_at_15(name, t):   # the fine2 per-r0 row at 15.7 cm again where its gain moved
+            if name == ROW and moved15:
+                return [dict(t, r0=0.157, name=per_r0(name), gain=gain_per_r0[ROW]["R"][0.157])]
+            return []
+
+        tasks = table_tasks(table, "R", R0_NEW, cfg.seeds, ("mvm", ROW, "mvm-og", RG), tuned, gain_per_r0,
+                            fine2_at_15)
+        runs, n_table = run_unique(executor, tasks)
         seconds["table"] = time.perf_counter() - t0
     finally:
         executor.close()
-    for r in runs:
-        r["reconstructor"] = r.pop("name")
-        r.pop("per_r0", None)
-    for r in new_tuning:
-        r["reconstructor"] = r.pop("name", r["reconstructor"])
+    named(runs)
+    named(new_tuning, table=False)
     moved = {(r["r0"], r["reconstructor"]) for r in runs}
     merged = [r for r in prev["runs"] + rg_runs if (r["r0"], r["reconstructor"]) not in moved] + runs
-    seconds["loops run"] = len(new_tuning) + len(unique)
+    seconds["loops run"] = len(new_tuning) + n_table
     res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=merged, seconds=seconds,
                     tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
     write_outputs(res, out)
@@ -189,10 +236,8 @@ def grow(out: str, rounds: int = 3) -> None:
     tuned = res["tuned"]
     gain_per_r0 = {k: {"R": {float(r0): g for r0, g in v["R"].items()}} for k, v in res["gain_per_r0"].items()}
     edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in res["edges_per_r0"].items()}
-    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
-                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
-                og_window=cfg.og_window)
-    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
+    base, tune = loop_settings(cfg)
+    spec_base = spec_maker(tuned, "R", tune, cfg.iterations["R"])
     tuning_runs, runs = list(res["tuning_runs"]), list(res["runs"])
     executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
     t0 = time.perf_counter()
@@ -203,9 +248,7 @@ def grow(out: str, rounds: int = 3) -> None:
                 if not edge:
                     continue
                 kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
-                p = {k: v for k, v in tuned["R"][name].items() if k not in ("gain", "edge")}
-                b = dict(tune, band="R", r0=r0, reconstructor=kind, name=name, per_r0=True,
-                         **({"model": model} if name == ROW else {"iterations": cfg.iterations["R"]}), **p)
+                b = spec_base(name, r0)
                 mine = [r for r in tuning_runs if r["reconstructor"] == name and r.get("per_r0") and r["r0"] == r0]
                 gains = sorted(r["gain"] for r in mine)
                 best = max(mine, key=lambda r: r["strehl"])

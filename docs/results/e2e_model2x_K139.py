@@ -19,17 +19,14 @@ import sys
 import time
 
 from fwfs_rt.cluster import Sweep
-from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, _tune, per_r0, write_outputs
+from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, per_r0, write_outputs
 
 from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
+from e2e_model2x_139 import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
 
 HERE = pathlib.Path(__file__).resolve().parent
 R0_NEW = 0.139
 NAMES = ("mvm", ROW, "mvm-og")
-
-
-def _key(task):
-    return json.dumps({k: v for k, v in task.items() if k not in ("name", "per_r0")}, sort_keys=True, default=float)
 
 
 def main(out: str) -> None:
@@ -47,16 +44,8 @@ def main(out: str) -> None:
     it = cfg.iterations["K"]
     gain_per_r0 = {k: {"K": {0.157: tuned["K"][k]["gain"]}} for k in NAMES}
     edges_per_r0 = {k: {"K": {0.157: bool(tuned["K"][k]["edge"] and "gain" in tuned["K"][k]["edge"])}} for k in NAMES}
-    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
-                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
-                og_window=cfg.og_window)
-    tune = dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
-
-    def spec_base(name, r0):
-        p = {k: v for k, v in tuned["K"][name].items() if k not in ("gain", "edge")}
-        if name == ROW:
-            return dict(tune, band="K", r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
-        return dict(tune, band="K", r0=r0, reconstructor=name, name=name, iterations=it, per_r0=True, **p)
+    base, tune = loop_settings(cfg)
+    spec_base = spec_maker(tuned, "K", tune, it)
 
     seconds, new_tuning = {}, []
     executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
@@ -71,39 +60,20 @@ def main(out: str) -> None:
         seconds["check"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        specs = [dict(band="K", name=name, r0=R0_NEW, grid={"gain": cfg.r0_gains}, base=spec_base(name, R0_NEW))
-                 for name in NAMES]
-        new_tuning += _tune(specs, cfg.expansions, True, "tuning per r0 at 13.9 cm", executor)
-        for s in specs:
-            gain_per_r0[s["name"]]["K"][R0_NEW] = s["best"]["gain"]
-            edges_per_r0[s["name"]]["K"][R0_NEW] = bool(s["edge"])
+        new_tuning += retune_gains(executor, cfg, "K", NAMES, R0_NEW, spec_base, gain_per_r0, edges_per_r0)
         seconds["tuning per r0 at 13.9 cm"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         table = dict(base, steps=cfg.steps, settle=cfg.settle)
-        tasks = []
-        for seed in cfg.seeds:
-            for name in NAMES:
-                kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
-                p = {k: v for k, v in tuned["K"][name].items() if k != "edge"}
-                t = dict(table, band="K", r0=R0_NEW, seed=seed, reconstructor=kind, model=model, **p)
-                tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name]["K"][R0_NEW])]
-        unique = {}
-        for t in tasks:
-            unique.setdefault(_key(t), t)
-        done = dict(zip(unique, executor.map(list(unique.values()), True, "table")))
-        runs = [dict(done[_key(t)], name=t["name"]) for t in tasks]
+        runs, n_table = run_unique(executor, table_tasks(table, "K", R0_NEW, cfg.seeds, NAMES, tuned, gain_per_r0))
         seconds["table"] = time.perf_counter() - t0
     finally:
         executor.close()
-    for r in runs:
-        r["reconstructor"] = r.pop("name")
-        r.pop("per_r0", None)
-    for r in new_tuning:
-        r["reconstructor"] = r.pop("name", r["reconstructor"])
+    named(runs)
+    named(new_tuning, table=False)
     old = list(prev["runs"])
     old += [dict(r, reconstructor=per_r0(r["reconstructor"])) for r in prev["runs"]]   # 15.7 cm: the same loops
-    seconds["loops run"] = len(new_tuning) + len(unique)
+    seconds["loops run"] = len(new_tuning) + n_table
     res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=old + runs, seconds=seconds,
                     tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
     write_outputs(res, out)
