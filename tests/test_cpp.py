@@ -51,10 +51,16 @@ def test_example_with_add_subdirectory(workdir):
     assert "pyramid N=128" in out
 
 
-def test_cpp_core_tests(workdir):
-    _build(ROOT / "tests" / "cpp", workdir / "cpptests")
-    out = _run([str(workdir / "cpptests" / "test_core")])
-    assert "0 failed" in out and "FAIL" not in out, out
+def test_cpp_core_tests_under_undefined_sanitizer(workdir):
+    """The C++ core tests (which interpose malloc to count allocations, so no ASan here)
+    in the Release build under UBSan: every check, the allocation counts included, and no
+    undefined behaviour. One build serves both (UBSan does not interpose malloc; the
+    uninstrumented Release core is what every Python test exercises)."""
+    flags = "-fsanitize=undefined -fno-sanitize-recover=all"
+    _build(ROOT / "tests" / "cpp", workdir / "cpptests_ubsan", f"-DCMAKE_CXX_FLAGS={flags}")
+    out = _run([str(workdir / "cpptests_ubsan" / "test_core")])
+    assert "allocation counting on" in out, out
+    assert out.rstrip().endswith(" 0 failed") and "FAIL" not in out, out
 
 
 def test_example_under_address_and_undefined_sanitizers(workdir):
@@ -64,14 +70,6 @@ def test_example_under_address_and_undefined_sanitizers(workdir):
            f"-DCMAKE_CXX_FLAGS={SANITIZERS}", build_type="RelWithDebInfo")
     out = _run([str(workdir / "ex_asan" / "pyramid_example")], env=ASAN_ENV)
     assert "adjoint identity" in out
-
-
-def test_cpp_core_tests_under_undefined_sanitizer(workdir):
-    """The C++ tests (which interpose malloc, so no ASan) under UBSan."""
-    flags = "-fsanitize=undefined -fno-sanitize-recover=all"
-    _build(ROOT / "tests" / "cpp", workdir / "cpptests_ubsan", f"-DCMAKE_CXX_FLAGS={flags}")
-    out = _run([str(workdir / "cpptests_ubsan" / "test_core")])
-    assert "0 failed" in out, out
 
 
 # ---- ASan + UBSan and TSan builds of the C++ tests -------------------------------------
