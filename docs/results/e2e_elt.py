@@ -20,6 +20,7 @@ the FFT screens (``screens="fft"``).
 import argparse
 import csv
 import json
+import os
 import pathlib
 import sys
 import time
@@ -100,7 +101,7 @@ def combine(out: pathlib.Path, band: str) -> list:
         c = res.config
         lines += [f"## r0 = {c.r0s[0] * 100:.1f} cm", "",
                   f"`{meta.get('command', '')}` ({meta.get('wall_s', 0) / 60:.0f} min wall, {c.workers} workers, "
-                  f"a loaded 2-core machine). Table: seeds {list(c.seeds)}, {c.steps} steps ({c.settle} "
+                  f"{meta.get('machine', 'a loaded 2-core machine')}). Table: seeds {list(c.seeds)}, {c.steps} steps ({c.settle} "
                   f"settling); tuning on seed {c.tuning_seed}, {c.tuning_steps} steps ({c.tuning_settle} "
                   "settling).", "", res.table(), "",
                   "Every loop (the residual and the open loop: rms over the pupil at 2.2 um [rad], "
@@ -111,7 +112,8 @@ def combine(out: pathlib.Path, band: str) -> list:
                   f"{r['marechal']:.3f} | {r['residual_rms']:.2f} | {r['open_loop_rms']:.2f} |"
                   for what, rs in (("tuning", res.tuning_runs), ("table", res.runs)) for r in rs]
         per = res.seconds.get("per step", {})
-        lines += ["", "Time per step [ms] (mean over the table's loops, loaded machine): " + "; ".join(
+        lines += ["", f"Time per step [ms] (mean over the table's loops, {meta.get('machine', 'loaded machine')}): "
+                  + "; ".join(
             f"{name}: " + ", ".join(f"{k} {v * 1e3:.0f}" for k, v in parts_.items()) for name, parts_ in per.items()),
                   "", "Stages [s]: " + ", ".join(f"{k} {v:.0f}" for k, v in res.seconds.items() if k != "per step"),
                   ""]
@@ -120,12 +122,14 @@ def combine(out: pathlib.Path, band: str) -> list:
     return results
 
 
-def write(res, out: pathlib.Path, band: str, wall: float) -> None:
-    """One r0's JSON (with the command and wall time), then the combined files."""
+def write(res, out: pathlib.Path, band: str, wall: float, load: float) -> None:
+    """One r0's JSON (with the command, wall time and the machine's load average before the
+    run), then the combined files."""
     out.mkdir(parents=True, exist_ok=True)
     r0 = res.config.r0s[0]
     j = res.to_json()
-    j["run"] = {"command": "python docs/results/e2e_elt.py " + " ".join(sys.argv[1:]), "wall_s": wall}
+    j["run"] = {"command": "python docs/results/e2e_elt.py " + " ".join(sys.argv[1:]), "wall_s": wall,
+                "machine": f"load average {load:.1f} before the run, on 2 cores"}
     (out / f"e2e_elt_{band}_r0_{r0 * 100:.1f}.json").write_text(json.dumps(j, indent=1, default=float))
     combine(out, band)
 
@@ -158,7 +162,7 @@ def main() -> None:
     r0s = tuple(args.r0s) if args.r0s else spec.pop("r0s")
     spec.pop("r0s", None)
     for r0 in r0s:
-        t0 = time.time()
+        t0, load = time.time(), os.getloadavg()[0]
         cfg = E2EConfig(telescope=telescope, bands=(args.band,), r0s=(r0,), tuning_r0=r0,
                         reconstructors=("mvm", "mvm+nope"), model_calibrated=(), retune_per_r0=(),
                         seeds=tuple(args.seeds), tuning_seed=0, steps=args.steps, settle=min(60, args.steps // 3),
@@ -169,7 +173,7 @@ def main() -> None:
         print(res.table(), flush=True)
         print(f"[{time.strftime('%H:%M:%S')}] stages [s]: "
               + json.dumps({k: v for k, v in res.seconds.items() if k != "per step"}), flush=True)
-        write(res, args.output, args.band, time.time() - t0)
+        write(res, args.output, args.band, time.time() - t0, load)
         print(f"[{time.strftime('%H:%M:%S')}] wall {time.time() - t0:.0f} s", flush=True)
 
 
