@@ -593,7 +593,10 @@ class Plan2 {
   ~Plan2() { destroy(); }
 
   /// Caller holds planner_mutex(). See Pass::plan for `choose` and `preserve`.
-  bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve, int shares = 1) {
+  /// cols_first (split plans only, shares > 1): the column pass first, then the row pass
+  /// (Fft2's backward transform: see Fft2's note on the split passes' orientation).
+  bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve, int shares = 1,
+            bool cols_first = false) {
     destroy();
     nn_ = static_cast<std::size_t>(n0) * n1;
     const bool in_place = in == out;
@@ -601,7 +604,12 @@ class Plan2 {
     auto* i = reinterpret_cast<WC*>(in);
     auto* o = reinterpret_cast<WC*>(out);
     if (shares > 1) {
-      if (!plan_passes(rows_, cols_, shares, n0, n1, in, out, sign, flags, choose, preserve)) return false;
+      cols_first_ = cols_first;
+      const bool ok = cols_first ? cols_.plan(shares, column_grain<T>(), n0, n1, in, n1, 1, out, n1, 1, sign, flags,
+                                              choose, preserve) &&
+                                       rows_.plan(shares, 1, n1, n0, out, 1, n1, out, 1, n1, sign, flags, choose, false)
+                                 : plan_passes(rows_, cols_, shares, n0, n1, in, out, sign, flags, choose, preserve);
+      if (!ok) return false;
       passes_ = true;
     } else {
       p2_ = W::plan_2d(n0, n1, i, o, sign, flags | FFTW_NO_BUFFERING | keep);
@@ -636,6 +644,8 @@ class Plan2 {
     description_.clear();
     if (p2_)
       describe<T>(p2_, description_);
+    else if (cols_first_)
+      description_ = "(fwfs-column-row-passes\n" + cols_.description() + rows_.description() + ")\n";
     else
       description_ = "(fwfs-row-column-passes\n" + rows_.description() + cols_.description() + ")\n";
     return true;
@@ -655,6 +665,9 @@ class Plan2 {
           o[2 * j + 1] = mr * bi + mi * br;
         }
       }
+    } else if (cols_first_) {
+      cols_.execute(pool, in, out);
+      rows_.execute(pool, out, out, mul);
     } else {
       rows_.execute(pool, in, out);
       cols_.execute(pool, out, out, mul);
@@ -668,6 +681,7 @@ class Plan2 {
     p2_ = nullptr;
     rows_.destroy(), cols_.destroy();
     passes_ = false;
+    cols_first_ = false;
   }
 
  private:
@@ -680,6 +694,7 @@ class Plan2 {
   typename W::plan p2_ = nullptr;
   SplitPass<T> rows_, cols_;
   bool passes_ = false;
+  bool cols_first_ = false;  // split plan: the column pass first
   std::size_t nn_ = 0;
   std::string description_;
 };
@@ -687,6 +702,18 @@ class Plan2 {
 }  // namespace detail
 
 /// In-place 2-D complex FFT of n0 x n1 (rows x columns), planned once.
+///
+/// Split over a pool (shares > 1), every transform is a row pass in bands of rows and a
+/// column pass in bands of columns, and the order of the two passes is chosen so that
+/// each share's data stays in its core's cache across transforms: the forward transform
+/// runs rows then columns (it takes a field in row bands, as the pointwise passes over
+/// the flat array leave it, and leaves its spectrum in column bands), the backward
+/// columns then rows (it takes the spectrum in the forward's column bands and leaves the
+/// field in row bands). A forward-backward pair then moves a quarter of the array
+/// between the two cores twice (the one exchange a 2-D transform cannot avoid, once
+/// per transform), where rows-then-columns both ways moved it four times: measured with
+/// bench/nope_split.cpp, a column pass over data the other core wrote took 1.5-1.7x its
+/// time over its own (README, "Latency against FFTW's best plan").
 template <class T>
 class Fft2 {
   using W = detail::fftw<T>;
@@ -709,7 +736,7 @@ class Fft2 {
     // out of place, input preserved (FFTW's default for complex transforms)
     const int shares = pool ? pool->shares() : 1;
     if (!fwd_.plan(n0, n1, s, s, FFTW_FORWARD, flags, choose, false, shares) ||
-        !bwd_.plan(n0, n1, s, s, FFTW_BACKWARD, flags, choose, false, shares) ||
+        !bwd_.plan(n0, n1, s, s, FFTW_BACKWARD, flags, choose, false, shares, /*cols_first=*/true) ||
         !fwd_oop_.plan(n0, n1, s, s2, FFTW_FORWARD, flags, choose, true, shares)) {
       destroy_locked();
       throw std::runtime_error("Fft2: FFTW could not make a plan");
@@ -775,11 +802,13 @@ class Fft2 {
 /// the column transforms of the box's columns only, then every row; backward_rows()
 /// runs every column, then only the rows of the box, so its result is right on those
 /// rows alone. Equal to the full transform to rounding (tests compare both paths).
-/// Each pass is chosen as Fft2's passes are (detail::Pass).
-/// forward() stages the column pass in a buffer of its own whose columns outside the
-/// box are zero once and for all (the row pass reads them from there, out of place:
-/// no zeroing of n - (c1 - c0) columns per call); a PrunedFft2 is therefore not
-/// re-entrant (one per thread, as its Sensor).
+/// Each pass is chosen as Fft2's passes are (detail::Pass). Split over a pool, forward()
+/// runs the box's rows first, then every column instead (the orientation of Fft2's split
+/// forward, which keeps each share's data in its core's cache: see Fft2's note).
+/// forward() stages its first pass in a buffer of its own whose columns (rows) outside the
+/// box are zero once and for all (the second pass reads them from there, out of place:
+/// no zeroing per call); a PrunedFft2 is therefore not re-entrant (one per thread, as its
+/// Sensor).
 template <class T>
 class PrunedFft2 {
  public:
@@ -802,18 +831,32 @@ class PrunedFft2 {
     // backward: all columns in place, then rows r0..r1 in place
     const int S = pool ? pool->shares() : 1;
     const std::size_t cg = detail::column_grain<T>();
-    // the row pass reads the staging buffer out of place and must leave it as it is (its
-    // columns outside the box stay zero): planned with the input preserved
-    if (!cols_fwd_.plan(S, cg, n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) ||
-        !rows_fwd_.plan(S, 1, n, n, y, 1, n, x, 1, n, FFTW_FORWARD, flags, choose, true) ||
+    // the second pass reads the staging buffer out of place and must leave it as it is
+    // (outside the box it stays zero): planned with the input preserved. Split over a
+    // pool (S > 1) the forward runs the box's rows first, then every column (the field
+    // comes in row bands and its spectrum leaves in column bands, as Fft2's split forward:
+    // see Fft2's note); on one thread the box's columns first, then every row (a row pass
+    // is cheaper than a column pass, so the full pass is the row pass).
+    rows_first_ = S > 1;
+    const bool fwd_ok =
+        rows_first_
+            ? rows_fwd_.plan(S, 1, n, r1 - r0, x + row0, 1, n, y + row0, 1, n, FFTW_FORWARD, flags, choose, true) &&
+                  cols_fwd_.plan(S, cg, n, n, y, n, 1, x, n, 1, FFTW_FORWARD, flags, choose, true)
+            : cols_fwd_.plan(S, cg, n, c1 - c0, x + c0, n, 1, y + c0, n, 1, FFTW_FORWARD, flags, choose, true) &&
+                  rows_fwd_.plan(S, 1, n, n, y, 1, n, x, 1, n, FFTW_FORWARD, flags, choose, true);
+    if (!fwd_ok ||
         !cols_bwd_.plan(S, cg, n, n, y, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, false) ||
         !rows_bwd_.plan(S, 1, n, r1 - r0, y + row0, 1, n, y + row0, 1, n, FFTW_BACKWARD, flags, choose, false)) {
       destroy_locked();
       throw std::runtime_error("PrunedFft2: FFTW could not make a plan");
     }
     if (!opt.wisdom_file.empty()) detail::fftw<T>::export_wisdom(opt.wisdom_file.c_str());
-    for (const auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) description_ += p->description();
-    stage_ = AlignedBuffer<complex>(nn);  // zero; the column pass writes the box's columns only
+    if (rows_first_)
+      for (const auto* p : {&rows_fwd_, &cols_fwd_}) description_ += p->description();
+    else
+      for (const auto* p : {&cols_fwd_, &rows_fwd_}) description_ += p->description();
+    for (const auto* p : {&cols_bwd_, &rows_bwd_}) description_ += p->description();
+    stage_ = AlignedBuffer<complex>(nn);  // zero; the first pass writes the box's columns (rows) only
   }
   PrunedFft2(const PrunedFft2&) = delete;
   PrunedFft2& operator=(const PrunedFft2&) = delete;
@@ -830,6 +873,12 @@ class PrunedFft2 {
   /// of its stack buffer when the pass is stack-buffered (no pass of its own).
   void forward(const complex* in, complex* out, const complex* mul = nullptr) const noexcept {
     complex* stage = stage_.data();
+    if (rows_first_) {
+      const std::size_t row0 = static_cast<std::size_t>(r0_) * n_;
+      rows_fwd_.execute(pool_, in + row0, stage + row0);
+      cols_fwd_.execute(pool_, stage, out, mul);
+      return;
+    }
     cols_fwd_.execute(pool_, in + c0_, stage + c0_);
     rows_fwd_.execute(pool_, stage, out, mul);
   }
@@ -849,7 +898,9 @@ class PrunedFft2 {
   const Pool* pool_;
   std::string description_;
   detail::SplitPass<T> cols_fwd_, rows_fwd_, cols_bwd_, rows_bwd_;
-  mutable AlignedBuffer<complex> stage_;  // forward's column pass; zero outside the box's columns
+  bool rows_first_ = false;  // forward: the box's rows, then every column (split over a pool)
+  // forward's first pass; zero outside the box's columns (one thread) or rows (split)
+  mutable AlignedBuffer<complex> stage_;
 };
 
 /// FFTW's own best in-place 2-D plan of n x n for the planning effort, with no flag

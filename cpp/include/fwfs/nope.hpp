@@ -230,12 +230,14 @@ class Nope {
     else
       std::fill(phi_.data(), phi_.data() + nx_, T(0));
     copy(phi_.data(), prev_.data());
-    for (std::size_t i = 0; i < nd_; ++i)
-      if (!std::isfinite(frame[i])) {
-        rep.status = NopeStatus::NonFiniteFrame;
-        finish(out, /*store=*/false);
-        return rep;
-      }
+    // sum of (v - v) over the frame: 0 while every v is finite, NaN otherwise (inf - inf
+    // is NaN); in independent partial sums, so the check vectorises (one test per value
+    // with an early exit did not: ~20 us of a 3-iteration call at N = 160)
+    if (detail::lane_sum<T>(0, nd_, [&](std::size_t i) { return frame[i] - frame[i]; }) != T(0)) {
+      rep.status = NopeStatus::NonFiniteFrame;
+      finish(out, /*store=*/false);
+      return rep;
+    }
     const bool discrepancy = opt_.tau > 0.0;
     const double bound = opt_.tau * opt_.delta;
     const auto& sup = model_.support();  // the unknowns the iteration updates
@@ -346,7 +348,7 @@ class Nope {
   void finish(T* out, bool store) noexcept {
     copy(phi_.data(), out);
     if (store) {
-      copy(phi_.data(), warm_.data());
+      if (opt_.warm_start) copy(phi_.data(), warm_.data());  // read by the next call only then
       has_warm_ = true;
     }
   }

@@ -51,6 +51,21 @@
 
 namespace fwfs {
 
+#if defined(FWFS_POOL_TRACE)
+/// Profiling only (bench/nope_split.cpp defines FWFS_POOL_TRACE): after every split
+/// run(), the pool calls this hook with each share's start and end (steady_clock ns) and
+/// the time the caller published the job. Never compiled into the library.
+using PoolTraceHook = void (*)(int shares, std::int64_t published, const std::int64_t* start, const std::int64_t* end);
+inline PoolTraceHook& pool_trace_hook() {
+  static PoolTraceHook h = nullptr;
+  return h;
+}
+inline std::int64_t pool_trace_now() noexcept {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+#endif
+
 #if defined(CPU_SETSIZE)
 constexpr int kPoolCpus = CPU_SETSIZE;  ///< CPU numbers a pin may name: [0, kPoolCpus)
 #else
@@ -141,8 +156,23 @@ class Pool {
     }
     job_ = job, context_ = context, n_ = n, grain_ = grain;
     done_.store(0, std::memory_order_relaxed);
+#if defined(FWFS_POOL_TRACE)
+    const std::int64_t published = pool_trace_now();
+    struct Report {  // hands the shares' times to the hook when run() returns
+      const Pool& p;
+      std::int64_t at;
+      ~Report() {
+        if (pool_trace_hook()) pool_trace_hook()(p.shares_, at, p.trace_start_, p.trace_end_);
+      }
+    } report{*this, published};
+    epoch_.fetch_add(1, std::memory_order_release);
+    trace_start_[0] = pool_trace_now();
+    call(n, grain, 0, job, context);
+    trace_end_[0] = pool_trace_now();
+#else
     epoch_.fetch_add(1, std::memory_order_release);  // publishes the job's fields
     call(n, grain, 0, job, context);
+#endif
     const int workers = shares_ - 1;
     ++barriers_;
     if (done_.load(std::memory_order_acquire) >= workers) return;  // no wait: the clock is not read
@@ -207,7 +237,13 @@ class Pool {
       if (e != seen) {
         seen = e;
         if (stop_.load(std::memory_order_relaxed)) return;
+#if defined(FWFS_POOL_TRACE)
+        trace_start_[share] = pool_trace_now();
         call(n_, grain_, share, job_, context_);
+        trace_end_[share] = pool_trace_now();
+#else
+        call(n_, grain_, share, job_, context_);
+#endif
         done_.fetch_add(1, std::memory_order_release);
         last = clock::now();
         continue;
@@ -242,6 +278,9 @@ class Pool {
   mutable std::size_t n_ = 0, grain_ = 1;
   mutable std::uint64_t barriers_ = 0;  // run()'s counters, the caller's (barriers(), barrier_wait_ns())
   mutable std::int64_t wait_ns_ = 0;
+#if defined(FWFS_POOL_TRACE)
+  mutable std::int64_t trace_start_[kMaxPoolThreads] = {}, trace_end_[kMaxPoolThreads] = {};
+#endif
   alignas(64) mutable std::atomic<std::uint64_t> epoch_{0};
   alignas(64) mutable std::atomic<int> done_{0};
 };
