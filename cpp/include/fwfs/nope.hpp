@@ -169,7 +169,8 @@ class Nope {
         dg_(nd_),
         residuals_(static_cast<std::size_t>(std::clamp(opt_.iterations, 0, kMaxNopeIterations)), 0.0),
         pool_(detail::pool_of(model)),
-        partials_(detail::sum_blocks(model.support().size())) {
+        partials_(detail::sum_blocks(model.support().size())),
+        frame_partials_(detail::sum_blocks(nd_)) {
     if (opt_.iterations < 1 || opt_.iterations > kMaxNopeIterations)
       throw std::invalid_argument("iterations: must be in [1, " + std::to_string(kMaxNopeIterations) + "], got " +
                                   std::to_string(opt_.iterations));
@@ -222,18 +223,25 @@ class Nope {
   NopeReport reconstruct(const T* frame, const T* x0, T* out, T* history = nullptr) noexcept {
     NopeReport rep;
     rep.residual_norms = residuals_.data();
-    // the start
-    if (x0)
-      copy(x0, phi_.data());
-    else if (opt_.warm_start && has_warm_)
-      copy(warm_.data(), phi_.data());
-    else
-      std::fill(phi_.data(), phi_.data() + nx_, T(0));
-    copy(phi_.data(), prev_.data());
+    // the start, in phi and prev, split over the model's pool as its passes are (each share
+    // writes the part of the arrays it works on afterwards: no cache line crosses cores)
+    {
+      const T* from = x0 ? x0 : (opt_.warm_start && has_warm_) ? warm_.data() : nullptr;
+      T *phi = phi_.data(), *prev = prev_.data();
+      detail::parallel_for(pool_, nx_, detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
+        if (from)
+          std::copy(from + b, from + e, phi + b);
+        else
+          std::fill(phi + b, phi + e, T(0));
+        std::copy(phi + b, phi + e, prev + b);
+      });
+    }
     // sum of (v - v) over the frame: 0 while every v is finite, NaN otherwise (inf - inf
     // is NaN); in independent partial sums, so the check vectorises (one test per value
     // with an early exit did not: ~20 us of a 3-iteration call at N = 160)
-    if (detail::lane_sum<T>(0, nd_, [&](std::size_t i) { return frame[i] - frame[i]; }) != T(0)) {
+    if (detail::parallel_blocked_sum<T>(
+            pool_, nd_, frame_partials_.data(), [](std::size_t, std::size_t) {},
+            [&](std::size_t i) { return frame[i] - frame[i]; }) != 0.0) {
       rep.status = NopeStatus::NonFiniteFrame;
       finish(out, /*store=*/false);
       return rep;
@@ -345,12 +353,17 @@ class Nope {
     if (from != to) std::copy(from, from + nx_, to);
   }
 
+  // out = the result, and the warm state (read by the next call only with warm_start),
+  // split over the pool as the start
   void finish(T* out, bool store) noexcept {
-    copy(phi_.data(), out);
-    if (store) {
-      if (opt_.warm_start) copy(phi_.data(), warm_.data());  // read by the next call only then
-      has_warm_ = true;
-    }
+    const T* phi = phi_.data();
+    T* warm = store && opt_.warm_start ? warm_.data() : nullptr;
+    if (phi != out || warm)
+      detail::parallel_for(pool_, nx_, detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
+        if (phi != out) std::copy(phi + b, phi + e, out + b);
+        if (warm) std::copy(phi + b, phi + e, warm + b);
+      });
+    if (store) has_warm_ = true;
   }
 
   // g <- support . F^-1(H_b F(g)) (the weight and 1/N^2 are folded into H_b)
@@ -374,6 +387,7 @@ class Nope {
   bool has_warm_ = false;
   const Pool* pool_;                 // the model's pool (null: none)
   AlignedBuffer<double> partials_;   // block sums over the support (reduce.hpp)
+  AlignedBuffer<double> frame_partials_;  // block sums over the frame (its finiteness check)
   AlignedBuffer<Complex> band_work_;
   std::vector<AlignedBuffer<T>> band_filters_;
 };
