@@ -148,6 +148,10 @@ def test_non_finite_frame_keeps_the_last_good_state(pupil, truth):
     frame = s.intensity(truth)
     solver = fwfs_rt.Nope(s, iterations=5, warm_start=True)
     first = solver.reconstruct(frame)
+    for value in (np.inf, -np.inf):  # the check is a sum of v - v: inf - inf is NaN too
+        bad = frame.copy()
+        bad[-1, -1] = value
+        assert solver.reconstruct(bad).status == "non_finite_frame"
     bad = frame.copy()
     bad[3, 4] = np.nan
     res = solver.reconstruct(bad)
