@@ -869,8 +869,9 @@ class PrunedFft2 {
   bool may_allocate() const { return detail::may_allocate(description_, sizeof(T)); }
 
   /// out = F(in) for `in` zero outside the box (in is left unchanged); with `mul` (n*n,
-  /// an AlignedBuffer), out = mul . F(in), the product taken in the row pass's copy out
-  /// of its stack buffer when the pass is stack-buffered (no pass of its own).
+  /// an AlignedBuffer), out = mul . F(in), the product taken in the second pass's copy
+  /// out of its stack buffer (the row pass on one thread, the column pass split) when the
+  /// pass is stack-buffered (no pass of its own).
   void forward(const complex* in, complex* out, const complex* mul = nullptr) const noexcept {
     complex* stage = stage_.data();
     if (rows_first_) {
