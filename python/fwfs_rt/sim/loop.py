@@ -68,10 +68,14 @@ CALIBRATIONS = ("instrument", "model")
 #: fitted to instrument frames (:mod:`fwfs_rt.calibrated`, "calibrated"), or the
 #: truth's own oversampled optics in command space ("fine": OversampledNope, a study
 #: tool at ~300x the cost), or the optics in command space on a grid only FINE2_M = 2
+SUBPIXEL_M = 2
 #: times the detector's ("fine2": the mirror's phase on a 2x grid, float32; docs/spec.md
-#: section 4.11).
-MODELS = ("detector", "calibrated", "fine", "fine2")
+#: section 4.11), or the sub-pixel phase model ("subpixel": the mirror's phase at the 2 x 2
+#: fine points of each pixel, the optics on the detector grid, NumPy; docs/spec.md
+#: section 4.12).
+MODELS = ("detector", "calibrated", "fine", "fine2", "subpixel")
 FINE2_M = 2
+SUBPIXEL_M = 2
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -97,7 +101,7 @@ class LoopConfig:
     background: float = 0.000321      # [photons per pixel and frame]
     regularisation: float = 1e-2      # the MVM's relative Laplacian regularisation
     calibration: str = "instrument"   # the MVM's and PCuReD's calibration: "instrument" or "model"
-    model: str = "detector"           # NOPE's forward model: "detector", "calibrated", "fine" or "fine2"
+    model: str = "detector"           # NOPE's forward model: "detector", "calibrated", "fine", "fine2" or "subpixel"
     og_amplitude: float = 0.05        # mvm-og: each probe's peak, pupil rms [rad at the sensing wavelength]
     og_window: int = 100              # mvm-og: frames per optical-gain estimate (the update period)
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
@@ -495,6 +499,13 @@ class LoopSystem:
             seed = self.linear(kind.split("+")[0], regularisation, photons, calibration)
             return OversampledNope(seed, self.masks, m=FINE2_M, iterations=iterations, prior=prior,
                                    warm_after=warm_after, dtype="float32")
+        if kind.endswith("+nope") and model == "subpixel":
+            from ..reconstructors.subpixel import SubpixelNope
+
+            if warm_after is not None:
+                raise ValueError("warm_after: the subpixel model's NOPE starts every frame from its seed")
+            seed = self.linear(kind.split("+")[0], regularisation, photons, calibration)
+            return SubpixelNope(seed, m=SUBPIXEL_M, iterations=iterations, prior=prior)
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
         base = kind.split("+")[0]

@@ -1,0 +1,141 @@
+"""The sub-pixel phase model (``--model subpixel``, fwfs_rt.reconstructors.subpixel;
+docs/spec.md section 4.12): its focal field is the fine field's spectrum on the
+detector's focal grid (checked against a 2N-point transform of the fine grid), its
+derivative and adjoint are those of its frame (finite differences, the adjoint
+identity), it sees waffle where the detector grid does not, and NOPE on it runs in the
+loop and refuses bad input."""
+
+import numpy as np
+import pytest
+
+from fwfs_rt.reconstructors.subpixel import SubpixelModel, SubpixelNope
+from fwfs_rt.sim.loop import SUBPIXEL_M, LoopConfig, LoopSystem, Telescope
+
+
+@pytest.fixture(scope="module")
+def system():
+    return LoopSystem(Telescope(diameter=4.0, subapertures=8, os=4))
+
+
+@pytest.fixture(scope="module")
+def model(system):
+    return SubpixelModel(system.model, system.dm, m=2)
+
+
+def test_spectrum_is_the_fine_transform_at_the_base_band(system, model):
+    """U(k) = m^-2 sum_ab ramp_ab(k) F(u_ab)(k) is the 2N-point DFT of the fine field at
+    the detector grid's frequencies k (FFT order, index k mod 2N), referred to the pixel
+    centres: the fine pixel j sits at j/2 - 1/4 detector pixels, so a factor
+    exp(+2 pi i (ky + kx) / (4N)) moves the transform's origin there. Two ways of summing
+    the same float64 products: they agree to ~1e-16 of the spectrum's scale."""
+    N = system.model.N
+    c = 0.7 * np.random.default_rng(0).normal(size=system.dm.actuators)
+    u = model.chi * np.exp(-1j * model._phase(c))
+    U = model._spectrum(u)
+    k = (np.fft.fftfreq(N) * N).astype(int)
+    big = np.fft.fft2(u)[np.ix_(k % (2 * N), k % (2 * N))]
+    ky, kx = np.meshgrid(k, k, indexing="ij")
+    ref = big * np.exp(2j * np.pi * (ky + kx) / (4 * N)) / 4
+    np.testing.assert_allclose(U, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    # and the frame is that field through the detector grid's masks
+    masks, weights = system.model.mask_set
+    frame = sum(w * np.abs(np.fft.ifft2(np.fft.ifftshift(m) * ref)) ** 2 for m, w in zip(masks, weights))
+    np.testing.assert_allclose(model.frame(c), frame, rtol=0, atol=1e-13 * frame.max())
+
+
+def test_derivative_and_adjoint(system, model):
+    """Central differences of the frame at step e: truncation ~ e^2 |F'''| / 6 (phases of
+    order 1: ~1e-10 relative at e = 1e-5) plus rounding ~ 1e-16 |F| / e (~1e-11): the
+    derivative agrees to 1e-7 relative with two decades to spare. The adjoint identity
+    <r, F' h> = <F'^* r, h> holds to float64 rounding of the sums (1e-12 relative)."""
+    rng = np.random.default_rng(1)
+    c = 0.6 * rng.normal(size=system.dm.actuators)
+    h = rng.normal(size=system.dm.actuators)
+    r = rng.normal(size=(system.model.N,) * 2)
+    model.set_point(c)
+    d, g = model.derivative(h), model.adjoint(r)
+    e = 1e-5
+    fd = (model.frame(c + e * h) - model.frame(c - e * h)) / (2 * e)
+    assert np.linalg.norm(fd - d) <= 1e-7 * np.linalg.norm(d)
+    model.set_point(c)
+    np.testing.assert_allclose(np.sum(r * d), g @ h, rtol=1e-12)
+
+
+def test_sees_waffle(system, model):
+    """A waffle of the mirror (checkerboard commands) is zero at every detector pixel's
+    centre (the mean of its four corners), so the detector model's push-pull response to
+    it is nothing but its second-order frame change (~0), while the truth responds; the
+    sub-pixel model's response is of the truth's size (measured at this scale: 0.9 of it,
+    the detector model's ~1e-13 of it)."""
+    n1 = system.dm.n + 1
+    waffle = ((-1.0) ** np.add.outer(np.arange(n1), np.arange(n1))).ravel()[system.dm.active.ravel()]
+    a = 0.01
+
+    def response(frame):
+        p, m = frame(a * waffle), frame(-a * waffle)
+        return np.linalg.norm(p / p.sum() - m / m.sum()) / (2 * a)
+
+    truth = response(system.instrument_frame)
+    detector = response(lambda c: system.model.intensity(system.dm.phase(c)))
+    subpixel = response(model.frame)
+    assert detector < 1e-3 * truth
+    assert 0.5 * truth < subpixel < 2 * truth
+
+
+def test_nope_in_the_loop(system):
+    rec = system.reconstructor("mvm+nope", model="subpixel", iterations=10, prior=0.01)
+    assert isinstance(rec, SubpixelNope) and rec.m == SUBPIXEL_M
+    assert LoopConfig(model="subpixel").model == "subpixel"
+    # on the truth's noise-free frame of a mirror shape, 10 iterations from the seed
+    # reduce the model's frame residual (its mismatch with the truth, ~11 % of the frame
+    # at this small scale, stays: 0.424 -> 0.413 measured)
+    c = 0.3 * np.random.default_rng(1).normal(size=system.dm.actuators)
+    frame = system.instrument_frame(c)
+    out = rec.reconstruct(frame)
+    seed = rec.seed.reconstruct(frame)
+    scaled = frame * rec._flux / frame.sum()
+    assert np.linalg.norm(rec.model_frame(out) - scaled) < np.linalg.norm(rec.model_frame(seed) - scaled)
+    # on the model's own frame the same 10 iterations (no prior) fit it: measured 0.029 ->
+    # 0.012, a factor 2.4; steepest descent on a well-posed fit must at least halve it
+    free = SubpixelNope(rec.seed, iterations=10)
+    own = free.model_frame(c)
+    x, status, done = free.iterate(own, seed, seed)
+    assert (status, done) == ("completed", 10)
+    assert np.linalg.norm(free.model_frame(x) - own) < 0.5 * np.linalg.norm(free.model_frame(seed) - own)
+    assert np.all(np.isfinite(out)) and rec.last_status == "completed" and rec.last_iterations == 10
+    # frames without finite, positive flux are refused (by the seed, as OversampledNope's)
+    bad = frame.copy()
+    bad[0, 0] = np.nan
+    for f in (bad, np.zeros_like(frame)):
+        with pytest.raises(ValueError, match="frame"):
+            rec.reconstruct(f)
+
+
+def test_save_load(system, tmp_path):
+    rec = system.reconstructor("mvm+nope", model="subpixel", iterations=3, prior=0.03)
+    rec.save(tmp_path / "s.npz")
+    back = SubpixelNope.load(tmp_path / "s.npz", system.model, system.dm)
+    frame = system.instrument_frame(0.2 * np.ones(system.dm.actuators))
+    np.testing.assert_array_equal(back.reconstruct(frame), rec.reconstruct(frame))
+    assert (back.m, back.iterations, back.prior) == (2, 3, 0.03)
+
+
+def test_bad_input(system):
+    seed = system.linear("mvm", 3e-2)
+    with pytest.raises(ValueError, match="seed"):
+        SubpixelNope(object())
+    with pytest.raises(ValueError, match="m"):
+        SubpixelNope(seed, m=0)
+    with pytest.raises(ValueError, match="iterations"):
+        SubpixelNope(seed, iterations=0)
+    with pytest.raises(ValueError, match="prior"):
+        SubpixelNope(seed, prior=-1.0)
+    rec = SubpixelNope(seed, iterations=2)
+    with pytest.raises(ValueError, match="commands"):
+        rec.model_frame(np.zeros(3))
+    with pytest.raises(ValueError, match="start"):
+        rec.reconstruct(system.instrument_frame(np.zeros(system.dm.actuators)), start=np.zeros(3))
+    with pytest.raises(ValueError, match="warm_after"):
+        system.reconstructor("mvm+nope", model="subpixel", engine="python", warm_after=5)
+    with pytest.raises(ValueError, match="model"):
+        LoopConfig(model="subpixels")
