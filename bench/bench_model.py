@@ -31,9 +31,15 @@ the mirror's phase on a finer grid) beside it: NOPE in command space on the opti
 C++ ``CommandModel``), against detector-model NOPE through the same Python API
 (``NopeReconstructor``, float64), per iteration = (t(20) - t(2)) / 18.
 
+The sub-pixel phase model (docs/spec.md 4.12, ``--model subpixel``: the optics on the
+detector grid, the mirror's phase at the 2 x 2 fine points of each pixel) has its row in
+the first table: its real-time form (``SubpixelModel``, subpixel_model.hpp) through the
+core's NOPE call, float32, as the fine2 rows. ``--first-table`` prints that table alone
+(no fixed-step calibration, no Python-API table, no floor).
+
 Run::
 
-    .venv/bin/python bench/bench_model.py [--rounds 15] [--calls 200] [--subapertures 16]
+    .venv/bin/python bench/bench_model.py [--rounds 15] [--calls 200] [--subapertures 16] [--first-table]
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--subapertures", type=int, default=16)
+    ap.add_argument("--first-table", action="store_true", help="the per-iteration table alone")
     a = ap.parse_args()
     system = LoopSystem(Telescope(subapertures=a.subapertures))
     mvm = system.linear("mvm", 3e-2, calibration="model")
@@ -81,15 +88,24 @@ def main() -> None:
     out = np.empty_like(c0)
     cal_rng = np.random.default_rng(2)
     cal_frames = [system.instrument_frame(cal_rng.normal(size=system.dm.actuators) * 0.5) for _ in range(4)]
-    step = calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, cal_frames, a.iterations)
-    variants = (("2x phase grid (fine2), FineModel", _core.FineNopeF32, {}),
-                (f"2x phase grid (fine2), FineModel, fixed step {step:.3g}", _core.FineNopeF32,
-                 dict(step="fixed", fixed_step=step)),
-                ("2x phase grid, CommandModel", _core.CommandNopeF32, {}))
-    for label, core, opts in variants:
+    step = None if a.first_table else calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, cal_frames, a.iterations)
+    det32 = Sensor(system.model.pupil, system.model.mask_set, dtype="float32")
+    chi32 = np.ascontiguousarray(fine, dtype=np.float32)
+
+    def fine_core(core, **opts):
+        return lambda k: core(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
+
+    variants = [("2x phase grid (fine2), FineModel", fine_core(_core.FineNopeF32))]
+    if step is not None:
+        variants.append((f"2x phase grid (fine2), FineModel, fixed step {step:.3g}",
+                         fine_core(_core.FineNopeF32, step="fixed", fixed_step=step)))
+    variants += [("2x phase grid, CommandModel", fine_core(_core.CommandNopeF32)),
+                 ("sub-pixel phase (subpixel), SubpixelModel",
+                  lambda k: _core.SubpixelNopeF32(fine_dm._core, det32._core, m, chi32, 0.01, k))]
+    for label, make in variants:
         sensors[label] = None
         for k in (lo, a.iterations):
-            c = core(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
+            c = make(k)
             flux = np.empty((N, N), np.float32)
             c.frame(c0, flux)
             scaled = [np.ascontiguousarray(f * (flux.sum() / f.sum()), dtype=np.float32) for f in frames]
@@ -113,6 +129,8 @@ def main() -> None:
     for name in sensors:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
               f"{per_it[name] / per_it['detector']:.2f} |")
+    if a.first_table:
+        return
 
     s0, sd, fx, r_sd, r_fx = convergence(fine_dm, fine_sensor, m, mvm, frames, a.iterations, step)
     print(f"\nfixed step {step:.3g} (calibrated on 4 other frames) against steepest descent, from the MVM seed, "
@@ -142,7 +160,6 @@ def main() -> None:
     # detector grid, the core's calls on preallocated float32 arrays: t(derivative) -
     # t(intensity) is one application of I'(phi) (an FFT pair and the pointwise products;
     # the phase set-up and the call overhead cancel)
-    det32 = Sensor(system.model.pupil, system.model.mask_set, dtype="float32")
     rng = np.random.default_rng(1)
     pairs = {}
     for k, (sen, n) in {"detector grid": (det32, N), "2x grid": (fine_sensor, m * N)}.items():

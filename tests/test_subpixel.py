@@ -139,3 +139,58 @@ def test_bad_input(system):
         system.reconstructor("mvm+nope", model="subpixel", engine="python", warm_after=5)
     with pytest.raises(ValueError, match="model"):
         LoopConfig(model="subpixels")
+
+
+@pytest.mark.parametrize("dtype, frame_tol, tol", [("float64", 1e-13, 1e-12), ("float32", 2e-6, 2e-5)])
+def test_core_equals_the_reference(system, dtype, frame_tol, tol):
+    """The real-time form (fwfs/subpixel_model.hpp) against the NumPy reference: the same
+    sums in another order. float64: frames, derivative and adjoint to ~1e-16 relative
+    (measured 4-8e-16; bounds 1e-13 / 1e-12); 8 NOPE iterations with the prior amplify a
+    perturbation by at most a few per step (measured 3e-16 of the commands' scale; bound
+    1e-10). float32: eps = 6e-8 times the few-term sums and the transforms' log2 N
+    stages: measured 1.7-3e-7 for the frame and its derivative and adjoint (bounds 2e-6,
+    2e-5); the iterates to 1e-3 as fine2's float32 test (measured 9e-8)."""
+    seed = system.linear("mvm", 3e-2)
+    ref = SubpixelNope(seed, iterations=8, prior=0.3)
+    core = SubpixelNope(seed, iterations=8, prior=0.3, dtype=dtype)
+    assert core._core.prior_weight == pytest.approx(ref.mu, rel=1e-12)
+    rng = np.random.default_rng(2)
+    na, N = system.dm.actuators, system.model.N
+    c = 0.6 * rng.normal(size=na)
+    f0 = ref.model_frame(c)
+    np.testing.assert_allclose(core.model_frame(c), f0, rtol=0, atol=frame_tol * np.abs(f0).max())
+    h, r = rng.normal(size=na), rng.normal(size=(N, N))
+    ref.model.set_point(c)
+    d0, g0 = ref.model.derivative(h), ref.model.adjoint(r)
+    T = np.dtype(dtype)
+    d1, g1 = np.empty((N, N), T), np.empty(na, T)
+    core._core.set_prior_centre(c.astype(T))          # the prior's gradient is 0 at its centre
+    norm2 = core._core.derivative(c.astype(T), h.astype(T), d1)
+    core._core.adjoint(c.astype(T), r.astype(T), g1)
+    assert np.linalg.norm(d1 - d0) <= tol * np.linalg.norm(d0)
+    assert np.linalg.norm(g1 - g0) <= tol * np.linalg.norm(g0)
+    assert norm2 == pytest.approx(np.sum(d0 ** 2) + ref.mu * np.sum((ref._L @ h) ** 2), rel=10 * tol)
+    frame = system.instrument_frame(0.3 * rng.normal(size=na))
+    a, b = ref.reconstruct(frame), core.reconstruct(frame)
+    assert ref.last_status == core.last_status == "completed"
+    np.testing.assert_allclose(b, a, rtol=0, atol=(1e-10 if dtype == "float64" else 1e-3) * np.abs(a).max())
+
+
+def test_core_bad_input(system):
+    from fwfs_rt import _core
+
+    seed = system.linear("mvm", 3e-2)
+    with pytest.raises(ValueError, match="dtype"):
+        SubpixelNope(seed, dtype="int8")
+    rec = SubpixelNope(seed, iterations=2, dtype="float32")
+    with pytest.raises(ValueError, match="fine_pupil"):      # not the fine grid's size
+        _core.SubpixelNopeF32(rec._core_dm._core, rec._core_sensor._core, 2,
+                              np.ones((3, 3), np.float32), 0.0, 2)
+    with pytest.raises(ValueError, match="mirror"):          # a mirror not on m times the sensor's grid
+        _core.SubpixelNopeF32(rec._core_dm._core, rec._core_sensor._core, 3,
+                              np.ascontiguousarray(rec.model.chi, np.float32), 0.0, 2)
+    with pytest.raises(ValueError, match="prior"):
+        _core.SubpixelNopeF32(rec._core_dm._core, rec._core_sensor._core, 2,
+                              np.ascontiguousarray(rec.model.chi, np.float32), -1.0, 2)
+    with pytest.raises(ValueError, match="commands"):
+        rec.model_frame(np.zeros(3))

@@ -399,6 +399,86 @@ void bind_command_nope(py::module_& m, const char* name, const char* doc) {
       [](C& c) { return std::vector<py::ssize_t>{static_cast<py::ssize_t>(c.model.unknowns())}; });
 }
 
+/// NOPE on the sub-pixel phase model (fwfs/subpixel_model.hpp): the model and its solver.
+template <class T>
+struct SubpixelNope {
+  std::vector<T> fine_pupil;
+  fwfs::SubpixelModel<T> model;
+  fwfs::Nope<fwfs::SubpixelModel<T>> nope;
+  SubpixelNope(const fwfs::FriedDM<T>& dm, const fwfs::Sensor<T>& sensor, int m, std::vector<T> chi, double prior,
+               fwfs::NopeOptions o)
+      : fine_pupil(std::move(chi)), model(dm, sensor, m, fine_pupil.data(), prior), nope(model, std::move(o)) {}
+};
+
+template <class T>
+void bind_subpixel_nope(py::module_& m, const char* name) {
+  using C = SubpixelNope<T>;
+  py::class_<C> cls(m, name,
+                    "NOPE on the sub-pixel phase model in command space (see fwfs/subpixel_model.hpp); use "
+                    "fwfs_rt.reconstructors.SubpixelNope.");
+  cls.def(py::init([](const fwfs::FriedDM<T>& dm, const fwfs::Sensor<T>& sensor, int bin, const py::object& fine_pupil,
+                      double prior, int iterations, double alpha) {
+            const auto g = static_cast<py::ssize_t>(dm.grid());
+            const T* chi = checked<T>(fine_pupil, square(g), "fine_pupil");
+            std::vector<T> copy(chi, chi + static_cast<std::size_t>(g) * g);
+            auto o = nope_options(iterations, alpha, "steepest", 1.0, 0.0, 0.0, false);
+            py::gil_scoped_release release;
+            return new C(dm, sensor, bin, std::move(copy), prior, std::move(o));
+          }),
+          py::arg("mirror"), py::arg("sensor"), py::arg("bin"), py::arg("fine_pupil"), py::arg("prior"),
+          py::arg("iterations"), py::arg("alpha") = 3.0, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
+      .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
+      .def_property_readonly("fft_may_allocate", [](const C& c) { return c.model.fft_may_allocate(); })
+      .def("set_prior_centre",
+           [](C& c, const py::object& c0) {
+             c.model.set_prior_centre(checked<T>(c0, vec(static_cast<py::ssize_t>(c.model.unknowns())), "c0"));
+           },
+           py::arg("c0"))
+      .def("frame",
+           [](C& c, const py::object& commands, const py::object& out) {
+             const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
+             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
+             separate(out, "out", {{commands, "commands"}});
+             py::gil_scoped_release release;
+             c.model.set_point(x);
+             c.model.frame(o);
+           },
+           py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).")
+      .def("derivative",
+           [](C& c, const py::object& commands, const py::object& h, const py::object& out) {
+             const auto na = static_cast<py::ssize_t>(c.model.unknowns());
+             const T* x = checked<T>(commands, vec(na), "commands");
+             const T* d = checked<T>(h, vec(na), "h");
+             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
+             separate(out, "out", {{commands, "commands"}, {h, "h"}});
+             py::gil_scoped_release release;
+             c.model.set_point(x);
+             return c.model.derivative(d, o);
+           },
+           py::arg("commands"), py::arg("h"), py::arg("out"),
+           "F'(c) h into out (N, N); returns ||F'(c) h||^2 plus the prior's mu ||L h||^2.")
+      .def("adjoint",
+           [](C& c, const py::object& commands, const py::object& r, const py::object& out) {
+             const auto na = static_cast<py::ssize_t>(c.model.unknowns());
+             const T* x = checked<T>(commands, vec(na), "commands");
+             const T* rr = checked<T>(r, square(c.model.n()), "r");
+             T* o = checked<T>(out, vec(na), "out", Access::Write);
+             separate(out, "out", {{commands, "commands"}, {r, "r"}});
+             py::gil_scoped_release release;
+             c.model.set_point(x);
+             c.model.adjoint_on_support(rr, o);
+           },
+           py::arg("commands"), py::arg("r"), py::arg("out"),
+           "F'(c)^* r into out (actuators), minus the prior's gradient mu L^T L (c - c0).");
+  def_nope_calls(
+      cls, [](C& c) -> fwfs::Nope<fwfs::SubpixelModel<T>>& { return c.nope; },
+      [](C& c) {
+        const auto n = static_cast<py::ssize_t>(c.model.n());
+        return std::vector<py::ssize_t>{n, n};
+      },
+      [](C& c) { return std::vector<py::ssize_t>{static_cast<py::ssize_t>(c.model.unknowns())}; });
+}
+
 template <class T>
 void bind_mirror(py::module_& m, const char* name) {
   using M = fwfs::FriedDM<T>;
@@ -1008,6 +1088,8 @@ PYBIND11_MODULE(_core, m) {
   bind_command_nope<double>(m, "CommandNopeF64", command_doc);
   bind_command_nope<float, fwfs::FineModel>(m, "FineNopeF32", fine_doc);
   bind_command_nope<double, fwfs::FineModel>(m, "FineNopeF64", fine_doc);
+  bind_subpixel_nope<float>(m, "SubpixelNopeF32");
+  bind_subpixel_nope<double>(m, "SubpixelNopeF64");
   bind_mirror<float>(m, "FriedDMF32");
   bind_mirror<double>(m, "FriedDMF64");
   bind_mvm<float>(m, "MVMF32");

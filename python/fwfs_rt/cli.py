@@ -191,8 +191,9 @@ def _add_loop(subparsers) -> None:
                         "the real-time model calibrated on the instrument's flat and push-pull "
                         "frames, the truth's oversampled optics in command space (~300x the "
                         "cost; as mvm+nope-fine), or fine2: the optics in command space on a 2x "
-                        "phase grid, float32 (~4-6x the detector model's cost per iteration) "
-                        "(default: %(default)s)")
+                        "phase grid, float32 (~4-6x the detector model's cost per iteration), or "
+                        "subpixel: the mirror's phase at 2x2 points per pixel, the optics on the "
+                        "detector grid, float32 (~3.5x) (default: %(default)s)")
     p.add_argument("--og-amplitude", type=float, default=d.og_amplitude,
                    help="mvm-og: each probe's peak, pupil-rms phase [rad at the sensing "
                         "wavelength] (default: %(default)g)")
@@ -273,7 +274,8 @@ def _add_e2e(subparsers) -> None:
                    help="NOPE's forward models: each NOPE reconstructor gets a row per model, "
                         "tuned alike (detector: the plain name; calibrated: fitted to the "
                         "instrument's flat and push-pull frames; fine: the truth's oversampled "
-                        "optics, ~300x the cost; fine2: the optics on a 2x phase grid) "
+                        "optics, ~300x the cost; fine2: the optics on a 2x phase grid; subpixel: "
+                        "the mirror's phase at 2x2 points per pixel on the detector grid's optics) "
                         "(default: detector)")
     p.add_argument("--expansions", type=int, default=3,
                    help="how many times a tuning grid may grow past an edge optimum (default: %(default)s)")

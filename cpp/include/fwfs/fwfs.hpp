@@ -24,5 +24,6 @@
 #include "pool.hpp"
 #include "pupil.hpp"
 #include "sensor.hpp"
+#include "subpixel_model.hpp"
 #include "supernodal.hpp"
 #include "telemetry.hpp"

@@ -22,8 +22,11 @@ Derivative and adjoint (``E_ab`` the adjoint field at the fine points):
     F'(c)^* r  = H_m^T (2 Im(u conj(E)))
 
 NOPE's iteration and its Laplacian prior are those of the command-space models (section
-4.8), the prior's weight ``mu = prior trace(H_m^T H_m) / trace(L^T L)`` as fine2's. This
-module is the NumPy reference (float64); it is what the closed-loop runs use.
+4.8), the prior's weight ``mu = prior trace(H_m^T H_m) / trace(L^T L)`` as fine2's.
+:class:`SubpixelModel` is the NumPy reference (float64); :class:`SubpixelNope` runs either
+it (``dtype=None``) or the model's real-time form in the C++ core
+(``fwfs/subpixel_model.hpp``, ``dtype="float32"`` or ``"float64"``: no allocation per
+call, equal to the reference to rounding, tests/test_subpixel.py).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import time
 
 import numpy as np
 
+from .. import _core
 from .._checks import MAX_ITERATIONS, integer, real_array, real_number
 from ..mirror import FriedDM
 from ..pupil import disc_pupil
@@ -119,20 +123,36 @@ class SubpixelNope(Reconstructor):
     linear `seed` (an :class:`fwfs_rt.MVM` or :class:`fwfs_rt.PCuReD` on the detector
     model), `iterations` steepest-descent steps with Nesterov extrapolation (`alpha`) per
     frame, the Laplacian `prior` centred on the seed's commands; `m` fine points per pixel
-    side. Frames are scaled to the model's flat-frame flux."""
+    side. Frames are scaled to the model's flat-frame flux. dtype: None runs the NumPy
+    reference (float64); ``"float32"`` or ``"float64"`` the C++ core's real-time form."""
 
     FILE_KIND = "subpixel-nope"
     PARTS = ("seed", "nope")
 
-    def __init__(self, seed, m: int = 2, iterations: int = 10, prior: float = 0.0, alpha: float = 3.0):
+    def __init__(self, seed, m: int = 2, iterations: int = 10, prior: float = 0.0, alpha: float = 3.0,
+                 dtype=None):
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
         self.iterations = integer("iterations", iterations, minimum=1, maximum=MAX_ITERATIONS)
         self.prior = real_number("prior", prior, minimum=0.0)
         self.alpha = real_number("alpha", alpha, minimum=3.0)
+        if dtype not in (None, "float32", "float64", np.float32, np.float64):
+            raise ValueError(f"dtype: expected None (the NumPy reference), 'float32' or 'float64', got {dtype!r}")
+        self.dtype = None if dtype is None else np.dtype(dtype)
         self.model = SubpixelModel(self.sensor, self.dm, m=m)
         self.m = self.model.m
+        self._core = None
+        if self.dtype is not None:
+            from ..sensor import Sensor
+
+            name = self.dtype.name
+            self._core_sensor = Sensor(self.sensor.pupil, self.sensor.mask_set, dtype=name, planner=self.sensor.planner)
+            self._core_dm = FriedDM(self.dm.n, self.model.chi, active=self.dm.active, dtype=name)
+            core = _core.SubpixelNopeF32 if self.dtype == np.float32 else _core.SubpixelNopeF64
+            self._core = core(self._core_dm._core, self._core_sensor._core, self.m,
+                              np.ascontiguousarray(self.model.chi, dtype=self.dtype), self.prior,
+                              self.iterations, self.alpha)
         L = self.dm.laplacian_sparse()
         self._LtL = (L.T @ L).tocsr()
         tr = float(self._LtL.diagonal().sum())
@@ -143,8 +163,14 @@ class SubpixelNope(Reconstructor):
         self.last_timings = dict.fromkeys(self.PARTS, 0.0)
 
     def model_frame(self, commands) -> np.ndarray:
-        """The model's noise-free detector frame ``F(c)`` (N, N) for `commands`."""
-        return self.model.frame(real_array("commands", commands, (self.dm.actuators,), np.float64))
+        """The model's noise-free detector frame ``F(c)`` (N, N) for `commands` (float64;
+        from the C++ core in its dtype when it runs)."""
+        if self._core is None:
+            return self.model.frame(real_array("commands", commands, (self.dm.actuators,), np.float64))
+        c = real_array("commands", commands, (self.dm.actuators,), self.dtype)
+        out = np.empty((self.sensor.N, self.sensor.N), dtype=self.dtype)
+        self._core.frame(c, out)
+        return out.astype(np.float64)
 
     def estimate_shift(self, delta_commands) -> np.ndarray:
         """How :attr:`last_estimate` moves when the applied commands change: by that change."""
@@ -188,7 +214,14 @@ class SubpixelNope(Reconstructor):
             self.last_timings = dict(zip(self.PARTS, (t1 - t0, 0.0)))
             return c0
         x0 = c0 if start is None else real_array("start", start, (self.dm.actuators,), np.float64)
-        out, status, iters = self.iterate(s * (self._flux / total), c0, x0)
+        if self._core is None:
+            out, status, iters = self.iterate(s * (self._flux / total), c0, x0)
+        else:
+            self._core.set_prior_centre(c0.astype(self.dtype))
+            res = np.empty(self.dm.actuators, dtype=self.dtype)
+            iters, status, _ = self._core.reconstruct(np.ascontiguousarray(s * (self._flux / total), dtype=self.dtype),
+                                                      np.ascontiguousarray(x0, dtype=self.dtype), res, None)
+            out = res.astype(np.float64)
         self.last_status, self.last_iterations = status, iters
         if status == "completed":
             self.last_estimate = out.copy()
@@ -198,13 +231,13 @@ class SubpixelNope(Reconstructor):
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
         return dict(seed_arrays(self.seed), m=self.m, iterations=self.iterations, prior=self.prior,
-                    alpha=self.alpha)
+                    alpha=self.alpha, dtype="" if self.dtype is None else self.dtype.name)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "SubpixelNope":
         return cls(seed_from_arrays(z, sensor, dm), m=int(z["m"]), iterations=int(z["iterations"]),
-                   prior=float(z["prior"]), alpha=float(z["alpha"]))
+                   prior=float(z["prior"]), alpha=float(z["alpha"]), dtype=str(z["dtype"]) or None)
 
     def __repr__(self) -> str:
-        return (f"SubpixelNope(seed={type(self.seed).__name__}, m={self.m}, "
-                f"iterations={self.iterations}, prior={self.prior:g})")
+        return (f"SubpixelNope(seed={type(self.seed).__name__}, m={self.m}, iterations={self.iterations}, "
+                f"prior={self.prior:g}, dtype={None if self.dtype is None else self.dtype.name!r})")
