@@ -5,9 +5,9 @@ e2e_subpixel_R.json and .md there (committed in docs/results/).
 
 The procedure of docs/results/e2e_model2x.py, for the new row only: the baselines' loops
 (the instrument-calibrated MVM, mvm-og, row-global PCuReD and fine2, every gain retuned
-per r0) are read from docs/results/e2e_model2x_R.json (15.7, 9.7 cm) and
-e2e_model2x_R139.json (13.9 cm), and one of their tuning loops is rerun here (the MVM at
-9.7 cm, gain 1.4: it must reproduce). The subpixel model is tuned on seed 0 (220 steps,
+per r0) are read from docs/results/e2e_model2x_R139.json (all three r0; its 15.7 and
+9.7 cm loops are those of e2e_model2x_R.json), and one of their tuning loops is rerun
+here (the MVM at 9.7 cm, gain 1.4, in e2e_model2x_R.json: it must reproduce). The subpixel model is tuned on seed 0 (220 steps,
 settle 100) over gain and prior grids that must leave the optimum interior (the prior at
 15.7 cm and 9.7 cm; the gain at every r0), then run on the table's seeds 1 and 2 (300
 steps, settle 100), 20 iterations, the MVM seed's regularisation 0.03. Its loops run on
@@ -63,7 +63,7 @@ def check_task() -> dict:
 def baselines() -> dict:
     """(r0, seed) -> {row: Strehl} of the stored baseline runs, each at its per-r0 gain."""
     out: dict = {}
-    for name, r0s in (("e2e_model2x_R.json", (0.157, 0.097)), ("e2e_model2x_R139.json", (0.139,))):
+    for name, r0s in (("e2e_model2x_R139.json", R0S),):     # it holds the 15.7 and 9.7 cm rows too
         for r in json.loads((HERE / name).read_text())["runs"]:
             if r["r0"] in r0s and r["reconstructor"].endswith("(per-r0 gain)"):
                 out.setdefault((r["r0"], r["seed"]), {})[r["reconstructor"].replace(" (per-r0 gain)", "")] = r["strehl"]
@@ -131,7 +131,7 @@ def write(runs, out: pathlib.Path) -> None:
                                                                       for c in cells) + " |")
     md = [f"# {ROW}, R band (docs/results/e2e_subpixel_R.py)", "",
           "Strehl (K band), seeds 1 and 2, 300 steps; every reconstructor at its per-r0 gain; the "
-          "baselines' loops from docs/results/e2e_model2x_R.json and e2e_model2x_R139.json.", "",
+          "baselines' loops from docs/results/e2e_model2x_R139.json.", "",
           *lines, "", f"Check: the MVM's tuning loop at 9.7 cm, gain 1.4, rerun here: {check:.6f} "
           f"(stored {stored_check():.6f}).", "", "Tuning (seed 0, 220 steps):", "", *tuning, ""]
     out.mkdir(parents=True, exist_ok=True)

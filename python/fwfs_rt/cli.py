@@ -193,7 +193,7 @@ def _add_loop(subparsers) -> None:
                         "cost; as mvm+nope-fine), or fine2: the optics in command space on a 2x "
                         "phase grid, float32 (~4-6x the detector model's cost per iteration), or "
                         "subpixel: the mirror's phase at 2x2 points per pixel, the optics on the "
-                        "detector grid, float32 (~3.5x) (default: %(default)s)")
+                        "detector grid (~3.5-4x) (default: %(default)s)")
     p.add_argument("--og-amplitude", type=float, default=d.og_amplitude,
                    help="mvm-og: each probe's peak, pupil-rms phase [rad at the sensing "
                         "wavelength] (default: %(default)g)")

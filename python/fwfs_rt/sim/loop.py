@@ -69,20 +69,22 @@ CALIBRATIONS = ("instrument", "model")
 #: truth's own oversampled optics in command space ("fine": OversampledNope, a study
 #: tool at ~300x the cost), or the optics in command space on a grid only FINE2_M = 2
 SUBPIXEL_M = 2
-#: The subpixel model's precision in the loop: "float32", the C++ core's real-time form
-#: (None: the NumPy float64 reference, which the tuned loops of docs/results/e2e_subpixel_R
-#: ran on; the float32 core reproduces them, README "The sub-pixel phase model").
-SUBPIXEL_DTYPE = "float32"
+#: The subpixel model in the loop: the C++ core's real-time form in float64, which
+#: reproduces the loops of docs/results/e2e_subpixel_R (run on the NumPy float64 reference,
+#: None) to 1e-5 in Strehl; "float32" is the form the bench times, whose loops differ by
+#: up to ~0.01 on the tuning seed (README, "The sub-pixel phase model").
+SUBPIXEL_DTYPE = "float64"
 #: times the detector's ("fine2": the mirror's phase on a 2x grid, float32; docs/spec.md
 #: section 4.11), or the sub-pixel phase model ("subpixel": the mirror's phase at the 2 x 2
 #: fine points of each pixel, the optics on the detector grid; docs/spec.md section 4.12).
 MODELS = ("detector", "calibrated", "fine", "fine2", "subpixel")
 FINE2_M = 2
 SUBPIXEL_M = 2
-#: The subpixel model's precision in the loop: "float32", the C++ core's real-time form
-#: (None: the NumPy float64 reference, which the tuned loops of docs/results/e2e_subpixel_R
-#: ran on; the float32 core reproduces them, README "The sub-pixel phase model").
-SUBPIXEL_DTYPE = "float32"
+#: The subpixel model in the loop: the C++ core's real-time form in float64, which
+#: reproduces the loops of docs/results/e2e_subpixel_R (run on the NumPy float64 reference,
+#: None) to 1e-5 in Strehl; "float32" is the form the bench times, whose loops differ by
+#: up to ~0.01 on the tuning seed (README, "The sub-pixel phase model").
+SUBPIXEL_DTYPE = "float64"
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
