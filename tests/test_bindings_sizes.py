@@ -88,6 +88,11 @@ def _objects():
         o["MVM" + suf] = mvm
         o["CommandNope" + suf] = getattr(_core, "CommandNope" + suf)(dm_core, sensor._core, 1, 0.1, ITER)
         o["FineNope" + suf] = getattr(_core, "FineNope" + suf)(dm_core, sensor._core, 1, 0.1, ITER)
+        fine = fwfs_rt.disc_pupil(2 * N, 2 * D)               # the sub-pixel model's 2x fine points
+        fdm = fwfs_rt.FriedDM(D, fine, dtype=np.dtype(t).name)
+        o["_fine_pupil"], o["_fine_dm" + suf] = fine, fdm
+        o["SubpixelNope" + suf] = getattr(_core, "SubpixelNope" + suf)(fdm._core, sensor._core, 2, fine.astype(t),
+                                                                       0.1, ITER)
         o["Pipeline" + suf] = fwfs_rt.Pipeline(sensor, fwfs_rt.FriedDM(D, pupil), iterations=ITER,
                                                dtype=np.dtype(t).name)._core
         o["Fft" + suf] = getattr(_core, "Fft" + suf)(N)
@@ -150,6 +155,21 @@ def _specs(o):
             "frame": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),
         }
         specs["FineNope" + suf] = specs["CommandNope" + suf]   # the same interface (fine_model.hpp)
+        fdm = o["_fine_dm" + suf]
+        nf = fdm.actuators
+        fsq = (2 * N, 2 * N)
+        specs["SubpixelNope" + suf] = {
+            "__init__": Spec([fdm._core, o["Sensor" + suf], 2, A("fine_pupil", fsq, t, valid=o["_fine_pupil"]),
+                              0.1, ITER], kind="init"),
+            "reconstruct": Spec([A("frame", sq, t), A("phi0", (nf,), t, optional=True), A("out", (nf,), t, out=True),
+                                 A("history", (ITER, nf), t, out=True, optional=True)]),
+            "time_calls": Spec([A("frame", sq, t), Count("calls")]),
+            "reset": Spec([]),
+            "set_prior_centre": Spec([A("c0", (nf,), t)]),
+            "frame": Spec([A("commands", (nf,), t), A("out", sq, t, out=True)]),
+            "derivative": Spec([A("commands", (nf,), t), A("h", (nf,), t), A("out", sq, t, out=True)]),
+            "adjoint": Spec([A("commands", (nf,), t), A("r", sq, t), A("out", (nf,), t, out=True)]),
+        }
         specs["FriedDM" + suf] = {
             "__init__": Spec([D, A("pupil", sq, t, sets_size=True, valid=o["_pupil"]), "bilinear", None, 1e-6, []], kind="init"),
             "phase": Spec([A("commands", (na,), t), A("out", sq, t, out=True)]),
