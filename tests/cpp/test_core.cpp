@@ -211,6 +211,49 @@ void command_nope_no_allocation() {
   check((count == 0 || may_allocate) && iterations == 100, "no allocation in Nope<CommandModel>::reconstruct");
 }
 
+// NOPE on the sub-pixel phase model (subpixel_model.hpp): the optics on the detector
+// grid, the mirror's phase at the 2 x 2 fine points of each pixel, the Laplacian prior
+template <class T>
+void subpixel_nope_no_allocation() {
+  const int n = 24, m = 2, d = 8;
+  const auto fine64 = fwfs::disc_pupil(m * n, m * d);
+  const auto det64 = fwfs::disc_pupil(n, d);
+  std::vector<T> fine(fine64.begin(), fine64.end()), det(det64.begin(), det64.end());
+  fwfs::FftOptions opt;
+  opt.planner = fwfs::Planner::Estimate;
+  fwfs::Sensor<T> s(n, det.data(), fwfs::sample(fwfs::masks::pyramid(n, 6), n), nullptr, opt);
+  fwfs::FriedDM<T> dm(d, m * n, fine.data());
+  fwfs::SubpixelModel<T> model(dm, s, m, fine.data(), 0.3);
+  fwfs::NopeOptions no;
+  no.iterations = 5;
+  fwfs::Nope<fwfs::SubpixelModel<T>> solver(model, no);
+  const int na = dm.actuators();
+  std::vector<T> c0(na), truth(na), frame(n * n), out(na);
+  for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
+  model.set_point(truth.data());
+  model.frame(frame.data());
+  model.set_prior_centre(c0.data());
+  solver.reconstruct(frame.data(), c0.data(), out.data());
+  int iterations = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 20; ++k) {
+      model.set_prior_centre(c0.data());
+      iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
+    }
+  });
+  std::printf("  sub-pixel NOPE %s: %ld allocations in 20 calls (%d iterations)\n", sizeof(T) == 4 ? "float" : "double",
+              count, iterations);
+  check((count == 0 || model.fft_may_allocate()) && iterations == 100,
+        "no allocation in Nope<SubpixelModel>::reconstruct");
+  bool refused = false;
+  try {
+    fwfs::SubpixelModel<T> bad(dm, s, 3, fine.data());
+  } catch (const std::invalid_argument&) {
+    refused = true;
+  }
+  check(refused, "SubpixelModel: a mirror not on m times the sensor's grid is refused");
+}
+
 // FFTW's solvers for some sizes (buffered, generic/Rader for large prime factors)
 // take heap memory at execution. Measured plans depend on timings, so the sweep checks
 // the detector instead: every plan that allocated must say may_allocate(); and estimated
@@ -1249,6 +1292,8 @@ int main(int argc, char** argv) {
   command_nope_no_allocation<double>();
   command_nope_no_allocation<float, fwfs::FineModel>();
   command_nope_no_allocation<double, fwfs::FineModel>();
+  subpixel_nope_no_allocation<float>();
+  subpixel_nope_no_allocation<double>();
   mirror_and_mvm_no_allocation();
   mvm_and_pcured_statuses();
   pcured_replay_equals_reference();
