@@ -30,9 +30,10 @@ import sys
 import time
 
 from fwfs_rt.cluster import Sweep
-from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _grown, _Loops, _tune, per_r0, write_outputs
+from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _grown, _Loops, per_r0, write_outputs
 
 from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
+from e2e_model2x_stages import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
 
 HERE = pathlib.Path(__file__).resolve().parent
 R0_NEW = 0.139
@@ -55,77 +56,6 @@ def _load():
                                 strehl=float(r["strehl"]), marechal=float(r["marechal"]),
                                 residual_rms=float(r["residual_rms"]), open_loop_rms=float(r["open_loop_rms"])))
     return prev, rg_tuned, rg_runs
-
-
-def _key(task):
-    return json.dumps({k: v for k, v in task.items() if k not in ("name", "per_r0")}, sort_keys=True, default=float)
-
-
-def loop_settings(cfg):
-    """The settings every loop of the e2e run shares (run_e2e's), and those of its tuning loops."""
-    base = dict(photons=cfg.photons, read_noise=cfg.read_noise, background=cfg.background, regularisation=1e-2,
-                iterations=5, prior=0.1, calibration=cfg.calibration, og_amplitude=cfg.og_amplitude,
-                og_window=cfg.og_window)
-    return base, dict(base, seed=cfg.tuning_seed, steps=cfg.tuning_steps, settle=cfg.tuning_settle)
-
-
-def spec_maker(tuned, band, tune, iterations):
-    """spec_base(name, r0): the per-r0 gain-tuning loop of reconstructor `name` (its tuned
-    values but the gain), fine2 NOPE on its model, the linear ones with `iterations`."""
-    def spec_base(name, r0):
-        p = {k: v for k, v in tuned[band][name].items() if k not in ("gain", "edge")}
-        if name == ROW:
-            return dict(tune, band=band, r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
-        return dict(tune, band=band, r0=r0, reconstructor=name, name=name, iterations=iterations, per_r0=True, **p)
-    return spec_base
-
-
-def retune_gains(executor, cfg, band, names, r0, spec_base, gain_per_r0, edges_per_r0):
-    """Stage 1: every reconstructor of `names` retuned in gain at `r0` on the tuning seed
-    (the grid grown past an edge as run_e2e does); records the chosen gains and edges and
-    returns the tuning loops."""
-    specs = [dict(band=band, name=name, r0=r0, grid={"gain": cfg.r0_gains}, base=spec_base(name, r0))
-             for name in names]
-    runs = _tune(specs, cfg.expansions, True, f"tuning per r0 at {r0 * 100:.1f} cm", executor)
-    for s in specs:
-        gain_per_r0[s["name"]][band][r0] = s["best"]["gain"]
-        edges_per_r0[s["name"]][band][r0] = bool(s["edge"])
-    return runs
-
-
-def table_tasks(table, band, r0, seeds, names, tuned, gain_per_r0, extra=lambda name, task: []):
-    """The table's loops at `r0`: per seed and reconstructor its tuned row and its per-r0
-    gain row, then what `extra(name, task)` adds after them."""
-    tasks = []
-    for seed in seeds:
-        for name in names:
-            kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
-            p = {k: v for k, v in tuned[band][name].items() if k != "edge"}
-            t = dict(table, band=band, r0=r0, seed=seed, reconstructor=kind, model=model, **p)
-            tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name][band][r0])]
-            tasks += extra(name, t)
-    return tasks
-
-
-def run_unique(executor, tasks):
-    """Runs each distinct loop of `tasks` once (a per-r0 row equal to its tuned row in every
-    parameter is the same loop) and returns the runs in the tasks' order, each named by its
-    task, with the number of loops run."""
-    unique = {}
-    for t in tasks:
-        unique.setdefault(_key(t), t)
-    done = dict(zip(unique, executor.map(list(unique.values()), True, "table")))
-    return [dict(done[_key(t)], name=t["name"]) for t in tasks], len(unique)
-
-
-def named(runs, table=True):
-    """The runs with their row's name as their reconstructor (the form of e2e.json); table
-    runs also lose the per-r0 flag that tuning runs keep."""
-    for r in runs:
-        r["reconstructor"] = r.pop("name", r["reconstructor"])
-        if table:
-            r.pop("per_r0", None)
-    return runs
 
 
 def main(out: str) -> None:

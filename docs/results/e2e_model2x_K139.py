@@ -22,7 +22,7 @@ from fwfs_rt.cluster import Sweep
 from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, per_r0, write_outputs
 
 from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
-from e2e_model2x_139 import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
+from e2e_model2x_stages import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
 
 HERE = pathlib.Path(__file__).resolve().parent
 R0_NEW = 0.139
