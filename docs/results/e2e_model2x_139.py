@@ -30,10 +30,11 @@ import sys
 import time
 
 from fwfs_rt.cluster import Sweep
-from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _grown, _Loops, per_r0, write_outputs
+from fwfs_rt.sim.e2e import E2EConfig, _grown, _Loops, per_r0
 
 from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
-from e2e_model2x_stages import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
+from e2e_model2x_stages import (check_stored, config_from, finish, loop_settings, named, per_band, retune_gains,
+                                spec_maker, table_stage)
 
 HERE = pathlib.Path(__file__).resolve().parent
 R0_NEW = 0.139
@@ -70,8 +71,7 @@ def main(out: str) -> None:
                     priors=tuple(pc["priors"]), expansions=pc["expansions"], workers=2)
     assert tuple(BANDS["R"]["r0_gains"]) == cfg.r0_gains, "e2e_model2x.py changed since e2e_model2x_R.json"
     tuned = {"R": dict(prev["tuned"]["R"], **{RG: rg_tuned})}
-    gain_per_r0 = {k: {"R": {float(r0): g for r0, g in v["R"].items()}} for k, v in prev["gain_per_r0"].items()}
-    edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in prev["edges_per_r0"].items()}
+    gain_per_r0, edges_per_r0 = per_band(prev["gain_per_r0"], "R"), per_band(prev["edges_per_r0"], "R")
     gain_per_r0[RG] = {"R": {0.157: rg_tuned["gain"], 0.097: rg_tuned["gain"]}}   # pcured_rg_loop.md: 1 and 1
     edges_per_r0[RG] = {"R": {0.157: False, 0.097: False}}
     base, tune = loop_settings(cfg)
@@ -80,22 +80,14 @@ def main(out: str) -> None:
     seconds, new_tuning = {}, []
     executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
     try:
-        # 0. reproducibility of the stored tuning (two of its loops, bit for bit)
+        # 0. reproducibility of the stored tuning (two of its loops): the MVM's loop is the
+        # same bits; fine2's C++ model has had rounding-level changes since (command_prior.hpp,
+        # the FineNope guards), which a 220-step closed loop amplifies to a few 1e-4 of
+        # Strehl: accepted below 1e-3, under the 1.1e-3 between the stored optimum (0.25) and
+        # its neighbour (0.2), and reported
         t0 = time.perf_counter()
-        stored = {(r["reconstructor"], r["r0"], r["gain"], r.get("prior"), bool(r.get("per_r0"))): r["strehl"]
-                  for r in prev["tuning_runs"]}
-        checks = [dict(spec_base(ROW, 0.157), gain=0.25), dict(spec_base("mvm", 0.157), gain=0.7)]
-        for c, r in zip(checks, executor.map(checks, True, "check: stored tuning loops")):
-            want = stored[(c["name"], 0.157, c["gain"], r["prior"], True)]
-            print(f"check {c['name']} gain {c['gain']}: {r['strehl']!r} stored {want!r}")
-            # the MVM's loop is the same bits; fine2's C++ model has had rounding-level changes
-            # since (command_prior.hpp, the FineNope guards), which a 220-step closed loop
-            # amplifies to a few 1e-4 of Strehl: accepted below 1e-3, under the 1.1e-3 between
-            # the stored optimum (0.25) and its neighbour (0.2), and reported
-            tol = 1e-12 if c["name"] == "mvm" else 1e-3
-            if abs(r["strehl"] - want) > tol:
-                raise SystemExit("the stored tuning does not reproduce with this code: rerun e2e_model2x.py instead")
-            new_tuning.append(r)
+        checks = [(dict(spec_base(ROW, 0.157), gain=0.25), 1e-3), (dict(spec_base("mvm", 0.157), gain=0.7), 1e-12)]
+        new_tuning += check_stored(executor, prev["tuning_runs"], checks, "e2e_model2x.py")
         seconds["check"] = time.perf_counter() - t0
 
         # 1. per-r0 gains at 13.9 cm (all four), grown past an edge as run_e2e does
@@ -124,8 +116,6 @@ def main(out: str) -> None:
         seconds["fine2 per-r0 gain at 15.7 cm"] = time.perf_counter() - t0
 
         # 3. the table at 13.9 cm (and the fine2 per-r0 row at 15.7 cm if its gain moved)
-        t0 = time.perf_counter()
-        table = dict(base, steps=cfg.steps, settle=cfg.settle)
         moved15 = gain_per_r0[ROW]["R"][0.157] != prev["gain_per_r0"][ROW]["R"]["0.157"]
 
         def fine2_at_15(name, t):   # the fine2 per-r0 row at 15.7 cm again where its gain moved
@@ -133,22 +123,15 @@ def main(out: str) -> None:
                 return [dict(t, r0=0.157, name=per_r0(name), gain=gain_per_r0[ROW]["R"][0.157])]
             return []
 
-        tasks = table_tasks(table, "R", R0_NEW, cfg.seeds, ("mvm", ROW, "mvm-og", RG), tuned, gain_per_r0,
-                            fine2_at_15)
-        runs, n_table = run_unique(executor, tasks)
-        seconds["table"] = time.perf_counter() - t0
+        runs, n_table = table_stage(executor, cfg, "R", R0_NEW, ("mvm", ROW, "mvm-og", RG), tuned, gain_per_r0,
+                                    seconds, fine2_at_15)
     finally:
         executor.close()
-    named(runs)
     named(new_tuning, table=False)
     moved = {(r["r0"], r["reconstructor"]) for r in runs}
     merged = [r for r in prev["runs"] + rg_runs if (r["r0"], r["reconstructor"]) not in moved] + runs
     seconds["loops run"] = len(new_tuning) + n_table
-    res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=merged, seconds=seconds,
-                    tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
-    write_outputs(res, out)
-    print(res.table())
-    print("seconds:", json.dumps(seconds))
+    finish(cfg, tuned, gain_per_r0, edges_per_r0, merged, prev["tuning_runs"] + new_tuning, seconds, out)
 
 
 def grow(out: str, rounds: int = 3) -> None:
@@ -158,14 +141,9 @@ def grow(out: str, rounds: int = 3) -> None:
     the chosen gain moves, that row's table loops are rerun; the outputs are rewritten."""
     d = pathlib.Path(out)
     res = json.loads((d / "e2e.json").read_text())
-    c = dict(res["config"])
-    from fwfs_rt.sim.loop import Telescope
-
-    c["telescope"] = Telescope(**c["telescope"])
-    cfg = E2EConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
+    cfg = config_from(res["config"])
     tuned = res["tuned"]
-    gain_per_r0 = {k: {"R": {float(r0): g for r0, g in v["R"].items()}} for k, v in res["gain_per_r0"].items()}
-    edges_per_r0 = {k: {"R": {float(r0): e for r0, e in v["R"].items()}} for k, v in res["edges_per_r0"].items()}
+    gain_per_r0, edges_per_r0 = per_band(res["gain_per_r0"], "R"), per_band(res["edges_per_r0"], "R")
     base, tune = loop_settings(cfg)
     spec_base = spec_maker(tuned, "R", tune, cfg.iterations["R"])
     tuning_runs, runs = list(res["tuning_runs"]), list(res["runs"])
@@ -210,10 +188,7 @@ def grow(out: str, rounds: int = 3) -> None:
         executor.close()
     seconds = dict(res["seconds"], grow=time.perf_counter() - t0)
     seconds["loops run"] = seconds.get("loops run", 0) + grown
-    out_res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=runs, seconds=seconds,
-                        tuning_runs=tuning_runs, edges_per_r0=edges_per_r0)
-    write_outputs(out_res, out)
-    print(out_res.table())
+    finish(cfg, tuned, gain_per_r0, edges_per_r0, runs, tuning_runs, seconds, out)
 
 
 if __name__ == "__main__":

@@ -19,10 +19,10 @@ import sys
 import time
 
 from fwfs_rt.cluster import Sweep
-from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, per_r0, write_outputs
+from fwfs_rt.sim.e2e import E2EConfig, _Loops, per_r0
 
 from e2e_model2x import BANDS, ROW     # this script's directory is on sys.path
-from e2e_model2x_stages import loop_settings, named, retune_gains, run_unique, spec_maker, table_tasks
+from e2e_model2x_stages import check_stored, finish, loop_settings, named, retune_gains, spec_maker, table_stage
 
 HERE = pathlib.Path(__file__).resolve().parent
 R0_NEW = 0.139
@@ -44,41 +44,28 @@ def main(out: str) -> None:
     it = cfg.iterations["K"]
     gain_per_r0 = {k: {"K": {0.157: tuned["K"][k]["gain"]}} for k in NAMES}
     edges_per_r0 = {k: {"K": {0.157: bool(tuned["K"][k]["edge"] and "gain" in tuned["K"][k]["edge"])}} for k in NAMES}
-    base, tune = loop_settings(cfg)
-    spec_base = spec_maker(tuned, "K", tune, it)
+    spec_base = spec_maker(tuned, "K", loop_settings(cfg)[1], it)
 
     seconds, new_tuning = {}, []
     executor = _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
     try:
         t0 = time.perf_counter()
-        want = [r["strehl"] for r in prev["tuning_runs"] if r["reconstructor"] == "mvm" and r["gain"] == 0.84][0]
-        r = executor.map([dict(spec_base("mvm", 0.157), gain=0.84)], True, "check: a stored tuning loop")[0]
-        print(f"check mvm gain 0.84: {r['strehl']!r} stored {want!r}")
-        if abs(r["strehl"] - want) > 1e-12:
-            raise SystemExit("the stored tuning does not reproduce with this code: rerun e2e_model2x.py K instead")
-        new_tuning.append(r)
+        check = dict(spec_base("mvm", 0.157), gain=0.84)
+        new_tuning += check_stored(executor, prev["tuning_runs"], [(check, 1e-12)], "e2e_model2x.py K")
         seconds["check"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         new_tuning += retune_gains(executor, cfg, "K", NAMES, R0_NEW, spec_base, gain_per_r0, edges_per_r0)
         seconds["tuning per r0 at 13.9 cm"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        table = dict(base, steps=cfg.steps, settle=cfg.settle)
-        runs, n_table = run_unique(executor, table_tasks(table, "K", R0_NEW, cfg.seeds, NAMES, tuned, gain_per_r0))
-        seconds["table"] = time.perf_counter() - t0
+        runs, n_table = table_stage(executor, cfg, "K", R0_NEW, NAMES, tuned, gain_per_r0, seconds)
     finally:
         executor.close()
-    named(runs)
     named(new_tuning, table=False)
     old = list(prev["runs"])
     old += [dict(r, reconstructor=per_r0(r["reconstructor"])) for r in prev["runs"]]   # 15.7 cm: the same loops
     seconds["loops run"] = len(new_tuning) + n_table
-    res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=old + runs, seconds=seconds,
-                    tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
-    write_outputs(res, out)
-    print(res.table())
-    print("seconds:", json.dumps(seconds))
+    finish(cfg, tuned, gain_per_r0, edges_per_r0, old + runs, prev["tuning_runs"] + new_tuning, seconds, out)
 
 
 if __name__ == "__main__":

@@ -99,27 +99,50 @@ def named(runs, table=True):
 
 
 def stored_run(runs, task):
-    """The stored run of `task` among `runs` (a tuning loop: its name is its reconstructor,
-    its per-r0 flag kept), or a ValueError naming the task."""
-    want = dict(task, reconstructor=task["name"])
-    want.pop("name")
-    hits = [r for r in runs if all(k in r and r[k] == v for k, v in want.items())
-            and bool(r.get("per_r0")) == bool(want.get("per_r0"))]
+    """The first stored run of `task` among `runs` (the loop alone: its row's name or the
+    per-r0 flag of a tuning loop change nothing in it), or a ValueError naming the task."""
+    want = {k: v for k, v in task.items() if k not in ("name", "reconstructor", "per_r0")}
+    names = {task["name"], per_r0(task["name"])}
+    hits = [r for r in runs if r["reconstructor"] in names and all(k in r and r[k] == v for k, v in want.items())]
     if not hits:
-        raise ValueError(f"task: no stored run of {want!r}")
+        raise ValueError(f"task: no stored run of {task!r}")
     return hits[0]
 
 
-def check_stored(executor, stored_runs, task, tol):
-    """Reruns one stored loop `task` and raises SystemExit unless its Strehl is within `tol`
-    of the stored one (tol 1e-12: bit for bit); returns the new run."""
-    want = stored_run(stored_runs, task)["strehl"]
-    r = executor.map([task], True, "check: a stored tuning loop")[0]
-    print(f"check {task['name']} at {task['r0'] * 100:.1f} cm, gain {task['gain']}: {r['strehl']!r} "
-          f"stored {want!r}")
-    if abs(r["strehl"] - want) > tol:
-        raise SystemExit("the stored tuning does not reproduce with this code: rerun its script instead")
-    return r
+def check_stored(executor, stored_runs, checks, script):
+    """Reruns stored loops, `checks` a list of (task, tol), in one sweep and raises
+    SystemExit (naming `script`, which makes them again) unless each Strehl is within its
+    tol of the stored one (tol 1e-12: bit for bit); returns the new runs."""
+    tasks = [t for t, _ in checks]
+    runs = executor.map(tasks, True, "check: stored tuning loops")
+    for (task, tol), r in zip(checks, runs):
+        want = stored_run(stored_runs, task)["strehl"]
+        print(f"check {task['name']} at {task['r0'] * 100:.1f} cm, gain {task['gain']}: {r['strehl']!r} "
+              f"stored {want!r}")
+        if abs(r["strehl"] - want) > tol:
+            raise SystemExit(f"the stored tuning does not reproduce with this code: rerun {script} instead")
+    return runs
+
+
+def table_stage(executor, cfg, band, r0, names, tuned, gain_per_r0, seconds, extra=lambda name, task: []):
+    """Stage 2: the table's loops at `r0` (:func:`table_tasks`, each distinct loop once),
+    timed into `seconds`; returns the runs named by their rows and the number of loops run."""
+    t0 = time.perf_counter()
+    base, _ = loop_settings(cfg)
+    table = dict(base, steps=cfg.steps, settle=cfg.settle)
+    runs, n_table = run_unique(executor, table_tasks(table, band, r0, cfg.seeds, names, tuned, gain_per_r0, extra))
+    seconds["table"] = time.perf_counter() - t0
+    return named(runs), n_table
+
+
+def finish(cfg, tuned, gain_per_r0, edges_per_r0, runs, tuning_runs, seconds, out) -> E2EResult:
+    """The result written to `out` (e2e.*), its table and stage times printed."""
+    res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=runs, seconds=seconds,
+                    tuning_runs=tuning_runs, edges_per_r0=edges_per_r0)
+    write_outputs(res, out)
+    print(res.table())
+    print("seconds:", json.dumps(seconds))
+    return res
 
 
 def config_from(stored: dict, **changes) -> E2EConfig:
@@ -160,15 +183,14 @@ def add_r0(stored: str, band: str, r0_new: float, names: tuple, grids: dict, exp
     cfg = config_from(pc, r0s=r0s, workers=workers)
     tuned = prev["tuned"]
     gain_per_r0, edges_per_r0 = per_band(prev["gain_per_r0"], band), per_band(prev["edges_per_r0"], band)
-    base, tune = loop_settings(cfg)
-    spec_base = spec_maker(tuned, band, tune, cfg.iterations[band])
+    spec_base = spec_maker(tuned, band, loop_settings(cfg)[1], cfg.iterations[band])
 
     seconds, new_tuning = {}, []
     executor = executor or _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
     try:
         t0 = time.perf_counter()
         check = dict(spec_base("mvm", cfg.tuning_r0), gain=tuned[band]["mvm"]["gain"])
-        new_tuning.append(check_stored(executor, prev["tuning_runs"], check, 1e-12))
+        new_tuning += check_stored(executor, prev["tuning_runs"], [(check, 1e-12)], f"the script of {stored}")
         seconds["check"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -176,18 +198,10 @@ def add_r0(stored: str, band: str, r0_new: float, names: tuple, grids: dict, exp
                                    grids=grids, expansions=expansions)
         seconds[f"tuning per r0 at {r0_new * 100:.1f} cm"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        table = dict(base, steps=cfg.steps, settle=cfg.settle)
-        runs, n_table = run_unique(executor, table_tasks(table, band, r0_new, cfg.seeds, names, tuned, gain_per_r0))
-        seconds["table"] = time.perf_counter() - t0
+        runs, n_table = table_stage(executor, cfg, band, r0_new, names, tuned, gain_per_r0, seconds)
     finally:
         executor.close()
-    named(runs)
     named(new_tuning, table=False)
     seconds["loops run"] = len(new_tuning) + n_table
-    res = E2EResult(config=cfg, tuned=tuned, gain_per_r0=gain_per_r0, runs=prev["runs"] + runs, seconds=seconds,
-                    tuning_runs=prev["tuning_runs"] + new_tuning, edges_per_r0=edges_per_r0)
-    write_outputs(res, out)
-    print(res.table())
-    print("seconds:", json.dumps(seconds))
-    return res
+    return finish(cfg, tuned, gain_per_r0, edges_per_r0, prev["runs"] + runs, prev["tuning_runs"] + new_tuning,
+                  seconds, out)
