@@ -20,7 +20,13 @@ from e2e_model2x_stages import add_r0
 
 GRIDS = {"mvm": (0.45, 0.6, 0.84), ROW: (0.45, 0.6, 0.84), "mvm-og": (0.214, 0.3, 0.45)}
 
+
+def main(out: str, executor=None):
+    """The run (`executor`: the loops' executor, default a local Sweep of 2 workers)."""
+    return add_r0("e2e_model2x_K139.json", "K", 0.097, ("mvm", ROW, "mvm-og"), GRIDS, 4, out, executor=executor)
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit("usage: python docs/results/e2e_model2x_K97.py OUTPUT_DIR")
-    add_r0("e2e_model2x_K139.json", "K", 0.097, ("mvm", ROW, "mvm-og"), GRIDS, 4, sys.argv[1])
+    main(sys.argv[1])

@@ -22,7 +22,14 @@ from e2e_model2x_stages import add_r0
 
 GRIDS = {"mvm": (0.7, 1.0, 1.4), "mvm-og": (0.35, 0.5, 0.7), ROW: (0.25, 0.35, 0.5), "pcured-rg": (0.7, 1.0, 1.4)}
 
+
+def main(out: str, executor=None):
+    """The run (`executor`: the loops' executor, default a local Sweep of 2 workers)."""
+    return add_r0("e2e_model2x_R139.json", "R", 0.12, ("mvm", ROW, "mvm-og", "pcured-rg"), GRIDS, 4, out,
+                  executor=executor)
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit("usage: python docs/results/e2e_model2x_R120.py OUTPUT_DIR")
-    add_r0("e2e_model2x_R139.json", "R", 0.12, ("mvm", ROW, "mvm-og", "pcured-rg"), GRIDS, 4, sys.argv[1])
+    main(sys.argv[1])
