@@ -15,7 +15,8 @@ ROW = "mvm+nope (fine2 model)"
 #: grids of e2e_fair.py with its MVM optimum (0.84, reached there by growing) put in the
 #: grid, and two expansions (``python docs/results/e2e_model2x.py K OUTPUT_DIR``,
 #: committed as docs/results/e2e_model2x_K.*). The R rows at 13.9 cm:
-#: docs/results/e2e_model2x_139.py.
+#: docs/results/e2e_model2x_139.py, at 12 cm: e2e_model2x_R120.py; the K rows at 13.9 cm:
+#: e2e_model2x_K139.py, at 9.7 cm: e2e_model2x_K97.py (shared stages: e2e_model2x_stages.py).
 BANDS = {
     "R": dict(r0s=(0.157, 0.097), retune_per_r0=("mvm", "mvm-og", ROW), gains=(0.2, 0.35, 0.5, 0.7, 1.0),
               r0_gains=(0.35, 0.5, 0.7, 1.0, 1.4), regularisations=(3e-2,), priors=(0.003, 0.01, 0.03)),
