@@ -4,9 +4,10 @@ and the outputs it writes are compared with the committed files (.csv, .md and .
 for byte, .json less its wall times). A check that a change to the scripts' shared code
 (e2e_model2x_stages.py) leaves every stored table as it was, without running a loop:
 
-    python docs/results/e2e_model2x_replay.py R139 K139 R120 K97
+    python docs/results/e2e_model2x_replay.py R139 K139 R120 K97 Kdet
 
-exits 1 if any output differs. (A loop stored twice -- a rerun check, a tuned and a per-r0
+exits 1 if any output differs (Kdet: docs/results/e2e_detector_K.py, the detector-model
+rows next to the stored MVM rows of e2e_model2x_K97.json). (A loop stored twice -- a rerun check, a tuned and a per-r0
 row of one loop -- is answered by the copy of the task's name and per-r0 flag, the latest
 first: their Strehls agree bit for bit except fine2's 15.7 cm check in R139, 2e-4 after
 rounding-level C++ changes, where the rerun is the one the script made.)
@@ -67,8 +68,12 @@ def _compare(out, stem):
     return same and a == b
 
 
+#: The scripts outside the e2e_model2x_* names: which -> the stem of the script and its outputs.
+STEMS = {"Kdet": "e2e_detector_K"}
+
+
 def replay(which: str) -> bool:
-    stem = f"e2e_model2x_{which}"
+    stem = STEMS.get(which, f"e2e_model2x_{which}")
     d = json.loads((HERE / f"{stem}.json").read_text())
     loops = StoredLoops(d["runs"] + d["tuning_runs"])
     out = pathlib.Path(tempfile.mkdtemp(prefix=f"replay_{which}_"))
@@ -81,18 +86,18 @@ def replay(which: str) -> bool:
         mod.main(str(out))
         if which == "R139":
             mod.grow(str(out))
-    elif which in ("R120", "K97"):
+    elif which in ("R120", "K97", "Kdet"):
         import importlib
 
         importlib.import_module(stem).main(str(out), executor=loops)
     else:
-        raise ValueError(f"which: expected R139, K139, R120 or K97, got {which!r}")
+        raise ValueError(f"which: expected R139, K139, R120, K97 or Kdet, got {which!r}")
     print(f"{which}: {len(loops.tasks)} loops asked, stored 'loops run' {d['seconds'].get('loops run')}")
     return _compare(out, stem)
 
 
 if __name__ == "__main__":
     if len(sys.argv) < 2:
-        sys.exit("usage: python docs/results/e2e_model2x_replay.py R139|K139|R120|K97 ...")
+        sys.exit("usage: python docs/results/e2e_model2x_replay.py R139|K139|R120|K97|Kdet ...")
     results = [replay(w) for w in sys.argv[1:]]
     sys.exit(0 if all(results) else 1)

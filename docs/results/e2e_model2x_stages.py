@@ -1,8 +1,9 @@
 """The stages the 2x-model result scripts share (docs/results/e2e_model2x_139.py,
-e2e_model2x_K139.py, e2e_model2x_R120.py, e2e_model2x_K97.py): the loops' settings, the
-per-r0 gain retuning, the table's tasks, one run per distinct loop, the rows' naming, the
-check that a stored tuning reproduces, and :func:`add_r0` -- one more r0 added to a stored
-2x-model table by the same procedure.
+e2e_model2x_K139.py, e2e_model2x_R120.py, e2e_model2x_K97.py, e2e_detector_K.py): the
+loops' settings, the per-r0 gain retuning, the table's tasks, one run per distinct loop, the
+rows' naming, the check that a stored tuning reproduces, :func:`add_r0` -- one more r0
+added to a stored 2x-model table by the same procedure -- and :func:`add_row` -- one more
+reconstructor added to a stored table's linear rows by the same procedure.
 
 A loop depends on its task alone (:mod:`fwfs_rt.cluster`), so a stored result's tuning
 stages need not run again: a script reads the stored tuned values, reruns one of their
@@ -14,9 +15,7 @@ import pathlib
 import time
 
 from fwfs_rt.cluster import Sweep
-from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, _tune, per_r0, write_outputs
-
-from e2e_model2x import ROW     # this script's directory is on sys.path
+from fwfs_rt.sim.e2e import E2EConfig, E2EResult, _Loops, _split_row, _tune, per_r0, write_outputs
 
 HERE = pathlib.Path(__file__).resolve().parent
 #: What a run adds to its task (the rest of a stored run is its task).
@@ -37,11 +36,13 @@ def loop_settings(cfg):
 
 def spec_maker(tuned, band, tune, iterations):
     """spec_base(name, r0): the per-r0 gain-tuning loop of reconstructor `name` (its tuned
-    values but the gain), fine2 NOPE on its model, the linear ones with `iterations`."""
+    values but the gain), a NOPE row on its row's model (fine2 for ROW, the detector model
+    for "mvm+nope"), the linear ones with `iterations`."""
     def spec_base(name, r0):
         p = {k: v for k, v in tuned[band][name].items() if k not in ("gain", "edge")}
-        if name == ROW:
-            return dict(tune, band=band, r0=r0, reconstructor="mvm+nope", name=name, model="fine2", per_r0=True, **p)
+        kind, model = _split_row(name)
+        if kind.endswith("+nope"):
+            return dict(tune, band=band, r0=r0, reconstructor=kind, name=name, model=model, per_r0=True, **p)
         return dict(tune, band=band, r0=r0, reconstructor=name, name=name, iterations=iterations, per_r0=True, **p)
     return spec_base
 
@@ -50,16 +51,18 @@ def retune_gains(executor, cfg, band, names, r0, spec_base, gain_per_r0, edges_p
                  expansions=None):
     """Stage 1: every reconstructor of `names` retuned in gain at `r0` on the tuning seed
     (the grid grown past an edge as run_e2e does); records the chosen gains and edges and
-    returns the tuning loops. grids: name -> its gain grid (default: every name on
+    returns the tuning loops. r0: one r0, or a tuple of them (their searches in one sweep,
+    each grown on its own). grids: name -> its gain grid (default: every name on
     ``cfg.r0_gains``); expansions: how often a grid may grow (default ``cfg.expansions``)."""
     grids = grids or {}
-    specs = [dict(band=band, name=name, r0=r0, grid={"gain": grids.get(name, cfg.r0_gains)},
-                  base=spec_base(name, r0)) for name in names]
+    r0s = r0 if isinstance(r0, tuple) else (r0,)
+    specs = [dict(band=band, name=name, r0=x, grid={"gain": grids.get(name, cfg.r0_gains)},
+                  base=spec_base(name, x)) for x in r0s for name in names]
     runs = _tune(specs, cfg.expansions if expansions is None else expansions, True,
-                 f"tuning per r0 at {r0 * 100:.1f} cm", executor)
+                 "tuning per r0 at " + ", ".join(f"{x * 100:.1f}" for x in r0s) + " cm", executor)
     for s in specs:
-        gain_per_r0[s["name"]][band][r0] = s["best"]["gain"]
-        edges_per_r0[s["name"]][band][r0] = bool(s["edge"])
+        gain_per_r0[s["name"]][band][s["r0"]] = s["best"]["gain"]
+        edges_per_r0[s["name"]][band][s["r0"]] = bool(s["edge"])
     return runs
 
 
@@ -69,7 +72,7 @@ def table_tasks(table, band, r0, seeds, names, tuned, gain_per_r0, extra=lambda 
     tasks = []
     for seed in seeds:
         for name in names:
-            kind, model = ("mvm+nope", "fine2") if name == ROW else (name, "detector")
+            kind, model = _split_row(name)
             p = {k: v for k, v in tuned[band][name].items() if k != "edge"}
             t = dict(table, band=band, r0=r0, seed=seed, reconstructor=kind, model=model, **p)
             tasks += [dict(t, name=name), dict(t, name=per_r0(name), gain=gain_per_r0[name][band][r0])]
@@ -205,3 +208,69 @@ def add_r0(stored: str, band: str, r0_new: float, names: tuple, grids: dict, exp
     seconds["loops run"] = len(new_tuning) + n_table
     return finish(cfg, tuned, gain_per_r0, edges_per_r0, prev["runs"] + runs, prev["tuning_runs"] + new_tuning,
                   seconds, out)
+
+
+def add_row(stored: str, band: str, name: str, tuned_row: dict, linear: tuple, grids: dict, expansions: int,
+            check: dict, out: str, workers: int = 2, executor=None) -> E2EResult:
+    """One more reconstructor, `name` (a NOPE row: "mvm+nope" for the detector model), next
+    to the linear rows `linear` of the stored table `stored` (a file of docs/results, the form
+    of e2e.json), at every r0 of that table, by the procedure that made its rows:
+
+    0. the stored linear rows are reused (their loops depend on their tasks alone); checked
+       by rerunning the stored loop `check` (a task of its runs or tuning runs: a dict of
+       name, r0, gain), which must give the stored Strehl bit for bit;
+    1. `name` at its tuned values `tuned_row` (gain, prior, iterations, regularisation,
+       edge: chosen at the tuning r0 on the tuning seed) keeps its tuned gain at the tuning
+       r0 and is retuned in gain at every other r0 on the tuning seed, over ``grids[name]``
+       grown past an edge up to `expansions` times (all r0s in one sweep);
+    2. its table at every r0: seeds paired, at its tuned gain and at its per-r0 gain (one
+       loop where they are equal);
+
+    written to `out` (e2e.*) with the stored rows of `linear` (and their tuned values and
+    per-r0 gains). executor: the loops' executor (default: a local Sweep of `workers`)."""
+    prev = json.loads((HERE / stored).read_text())
+    pc = prev["config"]
+    kind, model = _split_row(name)
+    if not kind.endswith("+nope"):
+        raise ValueError(f"name: expected a NOPE row (e.g. 'mvm+nope'), got {name!r}")
+    missing = [k for k in ("gain", "prior", "iterations", "regularisation") if k not in tuned_row]
+    if missing:
+        raise ValueError(f"tuned_row: expected the keys gain, prior, iterations, regularisation; missing {missing}")
+    r0s = tuple(pc["r0s"])
+    cfg = config_from(pc, reconstructors=tuple(linear) + (kind,), models=(model,), model_calibrated=(),
+                      retune_per_r0=tuple(linear) + (name,), r0_gains=tuple(grids[name]), workers=workers)
+    tuned = {band: dict({k: prev["tuned"][band][k] for k in linear}, **{name: dict(tuned_row)})}
+    gain_per_r0 = {k: per_band({k: prev["gain_per_r0"][k]}, band)[k] for k in linear}
+    edges_per_r0 = {k: per_band({k: prev["edges_per_r0"][k]}, band)[k] for k in linear}
+    gain_per_r0[name] = {band: {cfg.tuning_r0: tuned_row["gain"]}}
+    edges_per_r0[name] = {band: {cfg.tuning_r0: bool(tuned_row.get("edge"))}}
+    spec_base = spec_maker(tuned, band, loop_settings(cfg)[1], cfg.iterations[band])
+    keep = set(linear) | {per_r0(k) for k in linear}
+    old_runs = [r for r in prev["runs"] if r["band"] == band and r["reconstructor"] in keep]
+
+    seconds, new_tuning = {}, []
+    executor = executor or _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
+    try:
+        t0 = time.perf_counter()
+        task = dict(spec_base(check["name"], check["r0"]), gain=check["gain"])
+        new_tuning += check_stored(executor, prev["runs"] + prev["tuning_runs"], [(task, 1e-12)],
+                                   f"the script of {stored}")
+        seconds["check"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        others = tuple(r0 for r0 in r0s if r0 != cfg.tuning_r0)
+        new_tuning += retune_gains(executor, cfg, band, (name,), others, spec_base, gain_per_r0, edges_per_r0,
+                                   grids=grids, expansions=expansions)
+        seconds["tuning per r0"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        base, _ = loop_settings(cfg)
+        table = dict(base, steps=cfg.steps, settle=cfg.settle)
+        tasks = [t for r0 in r0s for t in table_tasks(table, band, r0, cfg.seeds, (name,), tuned, gain_per_r0)]
+        runs, n_table = run_unique(executor, tasks)
+        seconds["table"] = time.perf_counter() - t0
+    finally:
+        executor.close()
+    named(new_tuning, table=False)
+    seconds["loops run"] = len(new_tuning) + n_table
+    return finish(cfg, tuned, gain_per_r0, edges_per_r0, old_runs + named(runs), new_tuning, seconds, out)
