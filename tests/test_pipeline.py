@@ -94,6 +94,41 @@ def test_float32_to_its_precision(parts):
         assert np.max(np.abs(a - b)) < 1e-4 * np.max(np.abs(a))
 
 
+def test_fit_precisions(parts):
+    # the commands fit's solve in double, in float32, and in float32 with one step of
+    # iterative refinement in double, inside a float64 pipeline so that the fit is the
+    # only difference (gain 1, leak 1: the commands are the frame's reconstruction c;
+    # the seed's c0 from a pipeline without NOPE). A backward-stable solve of the normal
+    # equations has a relative error (2-norm, of the increment c - c0) of a few cond x eps
+    # (tests/cpp commands_fit_agrees: 1.5-3e-7 in float32 at cond ~20; here cond 20,
+    # measured 3e-7 - 1.4e-6 after 3 NOPE iterations): the bound 10 cond eps_32 = 2.4e-5.
+    # One refinement step squares the float32 solve's relative error (~1e-12) and adds the
+    # double residual's rounding (cond eps_64): measured 2-7e-14, bound 1e-10.
+    sensor, dm, mvm, frames = parts
+    H = dm.influence_matrix()
+    HtH, L = (H.T @ H).toarray(), dm.laplacian_sparse().toarray()
+    LtL = L.T @ L
+    mu = 0.3 * np.trace(HtH) / np.trace(LtL)
+    eig = np.linalg.eigvalsh(HtH + mu * LtL + max(dm.regularisation, 1e-9) * np.trace(HtH) / len(HtH) * np.eye(len(HtH)))
+    cond = eig[-1] / eig[0]
+    kw = dict(seed=mvm, gain=1.0, leak=1.0, prior=0.3, dtype="float64")
+    seed = fwfs_rt.Pipeline(sensor, dm, iterations=0, **kw)
+    pipes = {p: fwfs_rt.Pipeline(sensor, dm, iterations=3, fit_precision=p, **kw)
+             for p in fwfs_rt.Pipeline.FIT_PRECISIONS}
+    assert pipes["float"].fit_precision == "float" and seed.fit_precision == "auto"
+    eps32 = np.finfo(np.float32).eps
+    for frame in frames:
+        c0 = seed.process(frame).commands
+        c = {p: pipe.process(frame).commands for p, pipe in pipes.items()}
+        x = np.linalg.norm(c["double"] - c0)
+        assert np.linalg.norm(c["float"] - c["double"]) <= 10 * cond * eps32 * x
+        assert np.linalg.norm(c["float"] - c["double"]) > 0           # a float32 solve indeed
+        assert np.linalg.norm(c["float-refined"] - c["double"]) <= 1e-10 * x
+        np.testing.assert_array_equal(c["auto"], c["double"])         # a float64 pipeline's own
+    with pytest.raises(ValueError, match="fit_precision"):
+        fwfs_rt.Pipeline(sensor, dm, seed=mvm, fit_precision="half")
+
+
 def test_pcured_seed_equals_the_core_pcured(parts):
     sensor, dm, _, frames = parts
     pc = fwfs_rt.PCuReD(sensor, dm, training=3, photons=None)

@@ -755,6 +755,16 @@ fwfs::Calibration<T> calibration_from(const py::dict& d) {
   c.options.lock_factor = o["lock_factor"].cast<double>();
   c.options.lock_frames = o["lock_frames"].cast<int>();
   c.options.lock_memory = o["lock_memory"].cast<int>();
+  // the fit's precision: a choice of the solve, not of the calibration (absent: the default)
+  if (d.contains("fit_precision") && !d["fit_precision"].is_none()) {
+    const auto p = d["fit_precision"].cast<std::string>();
+    bool known = false;
+    for (auto f : {fwfs::FitPrecision::Auto, fwfs::FitPrecision::Double, fwfs::FitPrecision::Float,
+                   fwfs::FitPrecision::FloatRefined})
+      if (p == fwfs::to_string(f)) c.options.fit_precision = f, known = true;
+    if (!known)
+      throw py::value_error("fit_precision: expected 'auto', 'double', 'float' or 'float-refined', got '" + p + "'");
+  }
   // the threads a frame is split over: the machine's, not the calibration's (absent:
   // one thread)
   if (d.contains("pool") && !d["pool"].is_none()) {
@@ -1047,6 +1057,7 @@ PYBIND11_MODULE(_core, m) {
     d["lock_frames"] = o.lock_frames;
     d["lock_memory"] = o.lock_memory;
     d["threads"] = o.threads;
+    d["fit_precision"] = std::string(fwfs::to_string(o.fit_precision));
     return d;
   }();
   bind_fft<float>(m, "FftF32");

@@ -94,6 +94,14 @@ class Pipeline:
     are the machine's settings, not the calibration's: :attr:`calibration` and its file
     do not hold them.
 
+    fit_precision: the commands fit's solve (fwfs/commands_fit.hpp): ``"auto"`` (the
+    default: the pipeline's `dtype`; a float32 pipeline's fit in float32 costs no Strehl
+    measurably in paired closed loops, README "The commands fit in float32"),
+    ``"double"``, ``"float"`` (its factor and arithmetic in float32) or
+    ``"float-refined"`` (float32 solves with one step of iterative refinement in double:
+    the double solve's accuracy, but measured slower than it). A choice of the solve, like
+    `threads`: not held by :attr:`calibration` or its file.
+
     ``iterations="auto"`` (docs/spec.md section 4.9): the count and the prior come from a
     stopping-index table and the seeing estimated from the pipeline's own data. `auto`:
     a :class:`fwfs_rt.stopping.AutoIterations` on this `dm`, or the dict of its other
@@ -117,7 +125,8 @@ class Pipeline:
                  dtype="float32", telemetry: int = _DEFAULTS["telemetry"], telemetry_frames: bool = False,
                  lock_factor: float | None = None, lock_frames: int = _DEFAULTS["lock_frames"],
                  lock_memory: int = _DEFAULTS["lock_memory"], auto=None, delay: int = 2,
-                 threads: int = _DEFAULTS["threads"], pin=None):
+                 threads: int = _DEFAULTS["threads"], pin=None,
+                 fit_precision: str = _DEFAULTS["fit_precision"]):
         if not isinstance(sensor, Sensor):
             raise ValueError(f"sensor: expected a fwfs_rt.Sensor, got {type(sensor).__name__}")
         if not isinstance(dm, FriedDM) or dm.pupil.shape != (sensor.N, sensor.N):
@@ -126,6 +135,7 @@ class Pipeline:
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         N = sensor.N
         self._pool = self._pool_form(threads, pin)
+        self._fit_precision = self._fit_precision_form(fit_precision)
         self.auto, self._delay = None, integer("delay", delay, minimum=1)
         if isinstance(iterations, str) and iterations == "auto":
             self.auto = self._make_auto(auto, dm)
@@ -213,6 +223,20 @@ class Pipeline:
         return dict(seed="mvm-slopes" if seed.signal_kind == "slopes" else "mvm",
                     R=np.ascontiguousarray(seed.R, dtype), reference=np.ascontiguousarray(seed.reference, dtype))
 
+    #: the commands fit's solves (fwfs/commands_fit.hpp; README "The commands fit in float32")
+    FIT_PRECISIONS = ("auto", "double", "float", "float-refined")
+
+    @classmethod
+    def _fit_precision_form(cls, fit_precision) -> str:
+        if not isinstance(fit_precision, str) or fit_precision not in cls.FIT_PRECISIONS:
+            raise ValueError(f"fit_precision: expected one of {cls.FIT_PRECISIONS}, got {fit_precision!r}")
+        return fit_precision
+
+    @property
+    def fit_precision(self) -> str:
+        """The commands fit's solve: 'auto', 'double', 'float' or 'float-refined'."""
+        return self._fit_precision
+
     @staticmethod
     def _pool_form(threads, pin) -> dict:
         t = integer("threads", threads, minimum=1, maximum=_core.MAX_POOL_THREADS)
@@ -232,7 +256,8 @@ class Pipeline:
         self._dtype = np.dtype(cal["dtype"])
         cls = _core.PipelineF32 if self._dtype == np.float32 else _core.PipelineF64
         self._pool = getattr(self, "_pool", None) or self._pool_form(1, None)
-        self._core = cls(dict(self._core_form(cal), pool=self._pool))
+        self._fit_precision = getattr(self, "_fit_precision", None) or _DEFAULTS["fit_precision"]
+        self._core = cls(dict(self._core_form(cal), pool=self._pool, fit_precision=self._fit_precision))
         self.auto = getattr(self, "auto", None)
         self._delay = getattr(self, "_delay", 2)
         self._history = [np.zeros(self._core.actuators) for _ in range(self._delay)]
@@ -259,10 +284,11 @@ class Pipeline:
         return core
 
     @classmethod
-    def from_calibration(cls, cal: dict, threads: int = 1, pin=None) -> "Pipeline":
+    def from_calibration(cls, cal: dict, threads: int = 1, pin=None,
+                         fit_precision: str = _DEFAULTS["fit_precision"]) -> "Pipeline":
         """A pipeline from a calibration dict (as :attr:`calibration` or
-        :func:`fwfs_rt.calibration_file.read_calibration` return); `threads`, `pin` as
-        the constructor's."""
+        :func:`fwfs_rt.calibration_file.read_calibration` return); `threads`, `pin`,
+        `fit_precision` as the constructor's."""
         cal = dict(cal)
         N = integer("n", cal["n"], minimum=2)
         sensor = Sensor(cal["pupil"], cal["masks"], dtype=cal["dtype"], threads=cal["fft"]["threads"],
@@ -278,6 +304,7 @@ class Pipeline:
             raise ValueError(f"pupil: expected ({N}, {N}), got {sensor.pupil.shape}")
         self = cls.__new__(cls)
         self._pool = cls._pool_form(threads, pin)
+        self._fit_precision = cls._fit_precision_form(fit_precision)
         self._build(cal, sensor, dm, None)
         return self
 
@@ -475,7 +502,7 @@ class Pipeline:
             cal = {k: v for k, v in cal.items() if k not in ("R", "reference", "taps_x", "taps_y",
                                                               "reference_x", "reference_y", "domains")}
             cal.update(self._seed_arrays(seed, cal["dtype"]))
-        if not self._core.offer(dict(self._core_form(cal), pool=self._pool)):
+        if not self._core.offer(dict(self._core_form(cal), pool=self._pool, fit_precision=self._fit_precision)):
             raise ValueError("seed: the new calibration's frame size or actuator count differs")
         self._cal, self.seed = cal, seed if seed is not None else self.seed
         if mirror is not None:

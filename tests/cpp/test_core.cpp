@@ -941,7 +941,8 @@ void pool_nope_agrees() {
 // eps; the bound cond(A) 10 eps (2-norm, relative to the increment c - c0) is 25-100x
 // the errors seen (float 1.5-3e-7, double 1-2e-15) and far below a wrong ordering or
 // split (an O(1) error). Also: frozen actuators keep c0 exactly, a pool of 2 gives the
-// bits of a serial pool and of no pool, and fit() allocates nothing.
+// bits of a serial pool and of no pool, and fit() allocates nothing; the same for the
+// float factor with a step of iterative refinement in double (its bound below).
 template <class T>
 void commands_fit_agrees() {
   const int n = 64, D = 28;
@@ -1017,6 +1018,34 @@ void commands_fit_agrees() {
                 sizeof(T) == 4 ? "float" : "double", which == 0 ? "bilinear" : which == 1 ? "Gaussian" : "shifted+frozen",
                 na, fit.factor_entries(), fit.supernodes(), cond, rel, bound, count);
     ok = ok && rel <= bound && same && frozen_kept && count == 0;
+    // the float factor with one step of iterative refinement in double: the error after
+    // a step is the float solve's relative error squared (<= (cond 10 eps_float)^2 ~
+    // 1e-10 here; seen ~1e-13) plus the residual's double rounding (cond 10 eps_double),
+    // plus the output's rounding to T (T = float: the float bound itself)
+    fwfs::CommandsFit<T, float> refined(dm, prior, 1);
+    const double ef = 10 * cond * std::numeric_limits<float>::epsilon();
+    const double rbound = std::max(ef * ef + cond * 10 * std::numeric_limits<double>::epsilon(),
+                                   sizeof(T) == 4 ? bound : 0.0);
+    std::vector<T> r2(na), rs(na);
+    refined.fit(phi.data(), phi0.data(), c0.data(), c.data(), &pool);
+    const long rcount = allocations_during([&] { refined.fit(phi.data(), phi0.data(), c0.data(), c.data(), &pool); });
+    pool.set_serial(true);
+    refined.fit(phi.data(), phi0.data(), c0.data(), rs.data(), &pool);
+    pool.set_serial(false);
+    refined.fit(phi.data(), phi0.data(), c0.data(), r2.data());
+    double rerr = 0;
+    for (int a = 0; a < na; ++a)
+      if (dm.frozen()[a]) frozen_kept = frozen_kept && c[a] == c0[a];
+    for (int i = 0; i < nk; ++i) {
+      const double e = (double(c[keep[i]]) - double(c0[keep[i]])) - xk[i];
+      rerr += e * e;
+    }
+    const double rrel = std::sqrt(rerr) / xk.norm();
+    const bool rsame = std::memcmp(c.data(), rs.data(), na * sizeof(T)) == 0 &&
+                       std::memcmp(c.data(), r2.data(), na * sizeof(T)) == 0;
+    std::printf("    float solve + 1 refinement step: %.2g relative (bound %.2g); %ld allocations\n", rrel, rbound,
+                rcount);
+    ok = ok && rrel <= rbound && rsame && frozen_kept && rcount == 0;
   }
   check(ok, sizeof(T) == 4 ? "commands fit == the dense double solve to rounding, pool of 2 == serial == none bitwise, "
                              "frozen actuators kept, no allocation, float"

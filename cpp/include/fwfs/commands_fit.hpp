@@ -20,12 +20,17 @@
 // row in that order with the grid pixels' indices, so the gather of d, the piston
 // removal and the permutation are one pass. S = float halves the factor's memory
 // traffic and its error is small (cond ~18 at the ELT case: ~cond x 2^-24 ~ 1e-6
-// relative, tested), but the pipeline keeps S = double: in the R-band 9.7 cm closed
-// loops of tests/test_sim_loop.py (NOPE far outside the pyramid's linear range) one of
-// four loops ended at Strehl 0.31 instead of 0.45 with a float solve (another at 0.67
-// instead of 0.65) -- those loops amplify any rounding change, and whether a float
-// solve costs Strehl on average there is not measured yet. With a pool, the H_P^T
-// product is split by actuator rows and the solve's two top subtrees run on two
+// relative, tested). Whether that costs Strehl was measured in paired closed loops
+// (bench/fit_precision_loops.py, README "The commands fit in float32"): 288 pairs (4 and 8 m,
+// R 9.7 / 15.7 cm and K 15.7 cm, MVM and PCuReD seeds) differ by +0.0007 +- 0.0016 on
+// average; single R-band 9.7 cm loops move by up to 0.2 either way (those loops amplify
+// any rounding change). `refine` > 0 adds steps of iterative refinement: the right-hand
+// side and the residual b - A x in double (A kept in double, rows in elimination order),
+// each correction solved with the float factor: double accuracy (measured 1e-14; the
+// same loops as the double solve in all 288 pairs), but each step costs a second float
+// solve and the product with A, so it is slower than the double solve (measured 1.4x).
+// The pipeline's choice: PipelineOptions::fit_precision. With a pool, the H_P^T product
+// (and A's) is split by actuator rows and the solve's two top subtrees run on two
 // threads: every output is the same operations in the same order whatever the split
 // (the same bits with 1 or 2 threads).
 #pragma once
@@ -47,15 +52,20 @@
 namespace fwfs {
 
 /// T: the pipeline's precision; S: the solve's (storage of L and H_P^T, arithmetic).
-/// The default, double, is the pipeline's choice for both precisions (see the note).
 template <class T, class S = double>
 class CommandsFit {
  public:
   /// dm: the mirror on the model's grid; prior: the relative weight of the Laplacian
   /// prior (>= 0; 0 is the plain least-squares fit above the floor).
-  CommandsFit(const FriedDM<T>& dm, double prior) : pupil_(dm.pupil_pixels()) {
+  /// refine: steps of iterative refinement (0, 1 or 2): the right-hand side and the
+  /// residual of the normal equations in double, each correction solved in S (with S =
+  /// float: double accuracy from a float factor, see the note on precision).
+  CommandsFit(const FriedDM<T>& dm, double prior, int refine = 0) : pupil_(dm.pupil_pixels()), refine_(refine) {
     if (!(std::isfinite(prior) && prior >= 0))
       throw std::invalid_argument("prior: must be finite and >= 0, got " + std::to_string(prior));
+    if (refine < 0 || refine > kMaxRefine)
+      throw std::invalid_argument("refine: expected 0 to " + std::to_string(kMaxRefine) + " steps, got " +
+                                  std::to_string(refine));
     const auto na = static_cast<Eigen::Index>(dm.actuators());
     const auto np = static_cast<Eigen::Index>(pupil_.size());
     const auto& H = dm.influence();  // grid pixels x actuators, row-major
@@ -119,6 +129,25 @@ class CommandsFit {
       }
     }
     x_.assign(static_cast<std::size_t>(na), S(0));
+    if (refine_ > 0) {
+      // the normal matrix in elimination order, row by row (it is symmetric: its
+      // compressed columns are its rows), and H_P^T's weights in double
+      a_start_.assign(static_cast<std::size_t>(na) + 1, 0);
+      a_col_.clear(), a_val_.clear();
+      for (Eigen::Index p = 0; p < na; ++p) {
+        for (Eigen::SparseMatrix<double>::InnerIterator it(Ap, p); it; ++it)
+          a_col_.push_back(static_cast<int>(it.row())), a_val_.push_back(it.value());
+        a_start_[static_cast<std::size_t>(p) + 1] = a_col_.size();
+      }
+      weight_d_.resize(row_start_.back());
+      for (Eigen::Index p = 0; p < na; ++p) {
+        std::size_t k = row_start_[static_cast<std::size_t>(p)];
+        for (Eigen::SparseMatrix<double, Eigen::RowMajor>::InnerIterator it(rows, g.order[static_cast<std::size_t>(p)]); it; ++it, ++k)
+          weight_d_[k] = it.value();
+      }
+      b_.assign(static_cast<std::size_t>(na), 0.0);
+      xd_.assign(static_cast<std::size_t>(na), 0.0);
+    }
   }
 
   int actuators() const noexcept { return static_cast<int>(x_.size()); }
@@ -130,6 +159,9 @@ class CommandsFit {
   std::size_t supernodes() const noexcept { return ldlt_.supernodes(); }
   /// Entries of H_P^T.
   std::size_t influence_entries() const noexcept { return row_pixel_.size(); }
+  /// Steps of iterative refinement (constructor's refine).
+  int refinement() const noexcept { return refine_; }
+  static constexpr int kMaxRefine = 2;
 
   /// c = c0 + the regularised fit of phi - phi0 (phases on the mirror's grid, c0 and c
   /// of actuators() values; c may alias c0), split over `pool` when given (the same
@@ -141,6 +173,7 @@ class CommandsFit {
       const auto i = pupil_[k];
       mean += double(phi[i]) - double(phi0[i]);
     }
+    if (refine_ > 0) return fit_refined(phi, phi0, c0, c, mean / static_cast<double>(np), pool);
     const S m = static_cast<S>(mean / static_cast<double>(np));
     // rhs = H_P^T (d - mean(d)) in elimination order
     S* x = x_.data();
@@ -159,6 +192,41 @@ class CommandsFit {
   }
 
  private:
+  // the fit with refine_ steps: b = H_P^T (d - m) and x in double; x = solve_S(b), then
+  // refine_ times r = b - A x (double), x += solve_S(r). Each row's sum is one thread's
+  // fixed sequence: the same bits with any split.
+  void fit_refined(const T* phi, const T* phi0, const T* c0, T* c, double m, const Pool* pool) noexcept {
+    const std::size_t na = x_.size();
+    double* b = b_.data();
+    double* xd = xd_.data();
+    S* x = x_.data();
+    detail::parallel_for(pool, na, 512, [&](std::size_t lo, std::size_t hi, int) {
+      for (std::size_t p = lo; p < hi; ++p) {
+        double v = 0;
+        for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
+          const int i = row_pixel_[k];
+          v += weight_d_[k] * ((double(phi[i]) - double(phi0[i])) - m);
+        }
+        b[p] = v;
+        x[p] = static_cast<S>(v);
+      }
+    });
+    ldlt_.solve(x, pool);
+    for (std::size_t p = 0; p < na; ++p) xd[p] = double(x[p]);
+    for (int step = 0; step < refine_; ++step) {
+      detail::parallel_for(pool, na, 512, [&](std::size_t lo, std::size_t hi, int) {
+        for (std::size_t p = lo; p < hi; ++p) {
+          double v = b[p];
+          for (std::size_t k = a_start_[p]; k < a_start_[p + 1]; ++k) v -= a_val_[k] * xd[a_col_[k]];
+          x[p] = static_cast<S>(v);
+        }
+      });
+      ldlt_.solve(x, pool);
+      for (std::size_t p = 0; p < na; ++p) xd[p] += double(x[p]);
+    }
+    for (std::size_t a = 0; a < na; ++a) c[a] = static_cast<T>(double(c0[a]) + xd[position_[a]]);
+  }
+
   std::vector<Eigen::Index> pupil_;
   std::vector<int> position_;            // actuator a's place in the elimination order
   std::vector<std::size_t> row_start_;   // H_P^T, row p (elimination order) = entries [row_start_[p], row_start_[p + 1])
@@ -167,6 +235,11 @@ class CommandsFit {
   SupernodalLdlt<S> ldlt_;
   double mu_ = 0, eps_ = 0;
   std::vector<S> x_;
+  int refine_ = 0;
+  // refinement only: the normal matrix (elimination order, rows), H_P^T in double, b, x
+  std::vector<std::size_t> a_start_;
+  std::vector<int> a_col_;
+  std::vector<double> a_val_, weight_d_, b_, xd_;
 };
 
 }  // namespace fwfs

@@ -101,6 +101,23 @@ inline const char* to_string(SeedKind s) noexcept {
   return "unknown";
 }
 
+/// The commands fit's solve (commands_fit.hpp): Auto, the pipeline's own precision T
+/// (float32 pipelines solve in float: no Strehl cost measured in paired closed loops,
+/// README "The commands fit in float32"); double; float (the factor and the arithmetic
+/// in float32); float with one step of iterative refinement in double (the double
+/// solve's accuracy, but slower than it: measured, not a default).
+enum class FitPrecision { Auto, Double, Float, FloatRefined };
+
+inline const char* to_string(FitPrecision p) noexcept {
+  switch (p) {
+    case FitPrecision::Auto: return "auto";
+    case FitPrecision::Double: return "double";
+    case FitPrecision::Float: return "float";
+    case FitPrecision::FloatRefined: return "float-refined";
+  }
+  return "unknown";
+}
+
 /// Options of a pipeline. All defaults live here.
 struct PipelineOptions {
   int iterations = 3;            ///< NOPE iterations per frame (0: the seed alone)
@@ -118,6 +135,7 @@ struct PipelineOptions {
   int lock_memory = 100;         ///< the running level's averaging length, and the frames before detection starts [frames]
   int threads = 1;               ///< threads one frame is split over (fwfs/pool.hpp): the loop's and threads - 1 spinning workers
   std::vector<int> pin;          ///< the workers' CPUs (threads - 1 values), or empty: not pinned
+  FitPrecision fit_precision = FitPrecision::Auto;  ///< the commands fit's solve
 };
 
 /// Everything a pipeline is built from: what a calibration file holds.
@@ -236,7 +254,13 @@ class PipelineStages {
       no.iterations = opt_.iterations;
       no.alpha = opt_.alpha;
       nope_ = std::make_unique<Nope<Sensor<T>>>(sensor_, no);
-      fit_ = std::make_unique<CommandsFit<T>>(dm_, opt_.prior);
+      const bool in_double = opt_.fit_precision == FitPrecision::Double ||
+                             (opt_.fit_precision == FitPrecision::Auto && sizeof(T) == sizeof(double));
+      if (in_double)
+        fit_ = std::make_unique<CommandsFit<T>>(dm_, opt_.prior);
+      else
+        fit32_ = std::make_unique<CommandsFit<T, float>>(dm_, opt_.prior,
+                                                         opt_.fit_precision == FitPrecision::FloatRefined ? 1 : 0);
     }
   }
 
@@ -311,7 +335,10 @@ class PipelineStages {
     const bool nope_ok = r.status == NopeStatus::Completed || r.status == NopeStatus::Discrepancy ||
                          r.status == NopeStatus::ZeroStep;
     if (nope_ok) {
-      fit_->fit(phi_.data(), phi0_.data(), c0_.data(), c, pool_.get());
+      if (fit_)
+        fit_->fit(phi_.data(), phi0_.data(), c0_.data(), c, pool_.get());
+      else
+        fit32_->fit(phi_.data(), phi0_.data(), c0_.data(), c, pool_.get());
     } else {
       std::copy(c0_.data(), c0_.data() + na, c);
       status = PipelineStatus::SeedOnly;
@@ -405,7 +432,8 @@ class PipelineStages {
   std::unique_ptr<MVM<T>> mvm_;
   std::unique_ptr<PCuReD<T>> pcured_;
   std::unique_ptr<Nope<Sensor<T>>> nope_;
-  std::unique_ptr<CommandsFit<T>> fit_;
+  std::unique_ptr<CommandsFit<T>> fit_;            // fit_precision double
+  std::unique_ptr<CommandsFit<T, float>> fit32_;   // ... float, float-refined
   AlignedBuffer<T> pre_, scaled_, phi0_, phi_, ref_frame_, c0_, sx_, sy_;
   std::vector<T> background_, inv_flat_, ref_x_, ref_y_;
   std::vector<std::size_t> good_, bad_;
