@@ -87,8 +87,9 @@ class Pipeline:
 
     threads: the threads one frame is split over (fwfs/pool.hpp; README "Latency"): the
     calling thread and ``threads - 1`` workers made here that spin between frames (a
-    core each); the transforms' row and column passes and the pointwise passes are
-    split, the seed, the fit and the controller are not. pin: the workers' CPUs
+    core each); the transforms' row and column passes, the pointwise passes and the
+    commands fit (its products with H_P^T and the two halves of its solve) are split, the
+    seed and the controller are not. pin: the workers' CPUs
     (``threads - 1`` CPU numbers; None: not pinned; the calling thread is the caller's
     to pin). The commands equal those of one thread to rounding (other FFT plans). Both
     are the machine's settings, not the calibration's: :attr:`calibration` and its file
