@@ -21,13 +21,13 @@
 // removal and the permutation are one pass. S = float halves the factor's memory
 // traffic and its error is small (cond ~18 at the ELT case: ~cond x 2^-24 ~ 1e-6
 // relative, tested). Whether that costs Strehl was measured in paired closed loops
-// (bench/fit_precision_loops.py, README "The commands fit in float32"): 288 pairs (4 and 8 m,
-// R 9.7 / 15.7 cm and K 15.7 cm, MVM and PCuReD seeds) differ by +0.0007 +- 0.0016 on
-// average; single R-band 9.7 cm loops move by up to 0.2 either way (those loops amplify
-// any rounding change). `refine` > 0 adds steps of iterative refinement: the right-hand
+// (bench/fit_precision_loops.py, README "The commands fit in float32"): 384 pairs (4 and
+// 8 m, R 9.7 / 15.7 cm and K 15.7 cm, MVM and PCuReD seeds) differ by +0.0002 +- 0.0012
+// on average (R 15.7 cm alone: -0.0015 +- 0.0006); single R-band 9.7 cm loops move by up
+// to 0.2 either way (those loops amplify any rounding change). `refine` > 0 adds steps of iterative refinement: the right-hand
 // side and the residual b - A x in double (A kept in double, rows in elimination order),
 // each correction solved with the float factor: double accuracy (measured 1e-14; the
-// same loops as the double solve in all 288 pairs), but each step costs a second float
+// same Strehl as the double solve in all 384 pairs), but each step costs a second float
 // solve and the product with A, so it is slower than the double solve (measured 1.4x).
 // The pipeline's choice: PipelineOptions::fit_precision. With a pool, the H_P^T product
 // (and A's) is split by actuator rows and the solve's two top subtrees run on two
