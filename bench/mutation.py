@@ -60,8 +60,12 @@ T_PIPE = ("tests/test_pipeline.py",)
 MUTANTS = [
     Mutant("nope-alpha", H + "nope.hpp", "(k - 1.0) / (k + opt_.alpha - 1.0)", "(k - 1.0) / (k + 3.0 - 1.0)",
            "NOPE ignores its Nesterov parameter alpha (always 3)", T_NOPE),
-    Mutant("nope-step-weights", H + "sensor.hpp", "c + 1 == nc, weights_px_.data(), nn_);", "c + 1 == nc, static_cast<const T*>(nullptr), nn_);",
-           "the step denominator ||I' g||_W^2 computed without the pixel weights", T_NOPE),
+    Mutant("nope-step-weights", H + "sensor.hpp", "      return pw[i] * v * v;", "      return v * v;",
+           "the step denominator ||I' g||_W^2 without the pixel weights (the fused pass: one channel, no bands)",
+           T_NOPE),
+    Mutant("nope-step-weights-unfused", H + "sensor.hpp", "c + 1 == nc, weights_px_.data(), nn_, pool_, partials_.data());",
+           "c + 1 == nc, static_cast<const T*>(nullptr), nn_, pool_, partials_.data());",
+           "the step denominator without the pixel weights (the unfused pass: several channels, or bands)", T_NOPE),
     Mutant("binding-sensor-shape", B, 'const T* hp = checked<T>(h, square(s.n()), "h");',
            "const T* hp = static_cast<const T*>(py::reinterpret_borrow<py::array>(h).data());",
            "a shape check removed from a sensor binding (derivative's h)", T_SIZES),
@@ -83,8 +87,9 @@ MUTANTS = [
            "if (valid_[i] && !std::isfinite(sx[i])) return PCuReDStatus::NonFiniteSlopes;",
            "PCuReD checks sx only for NaN/inf", T_LIN),
     Mutant("pcured-piston", H + "pcured.hpp",
-           "mean /= static_cast<double>(active_.empty() ? std::size_t{1} : active_.size());  // the piston",
-           "mean = 0;", "PCuReD keeps the piston (in the replay reconstruct() runs)", T_LIN),
+           "    return detail::lane_sum(0, na, [&](std::size_t a) { return double(c[a]); }) /",
+           "    return 0.0 * detail::lane_sum(0, na, [&](std::size_t a) { return double(c[a]); }) /",
+           "PCuReD keeps the piston (piston() returns 0: the replay and the reference pass)", T_LIN),
     Mutant("geometry-slope-y", H + "geometry.hpp", "gy += slope_y_[i] * v;", "gy += slope_x_[i] * v;",
            "y slopes computed with the x coefficients", ("tests/test_geometry.py",)),
     Mutant("sensor-channel-weight", H + "sensor.hpp", "o = channel_weights_[0] * cmap(fields_[0]).abs2();",
@@ -152,15 +157,30 @@ def check_hidden():
     assert out.startswith(str(SRC)), f"the tests would import {out}, not the mutant"
 
 
+def stale_mutants() -> list[str]:
+    """The mutants whose text is not in their file exactly once, or would not change it:
+    one line each (empty: every mutant applies)."""
+    out = []
+    for m in MUTANTS:
+        n = (ROOT / m.path).read_text().count(m.old)
+        if n != 1 or m.old == m.new:
+            out.append(f"  {m.name}: {m.old!r} found {n} times in {m.path}" + (" (no change)" if m.old == m.new else ""))
+    return out
+
+
 def main(argv):
     if "--list" in argv:
         for m in MUTANTS:
             print(f"{m.name:24s} {m.path}: {m.models}")
         return 0
+    unknown = [a for a in argv if a not in {m.name for m in MUTANTS}]
+    if unknown:
+        raise SystemExit(f"unknown mutants {unknown}; --list prints them")
     chosen = [m for m in MUTANTS if not argv or m.name in argv]
-    for m in MUTANTS:   # every mutant must still match its source line exactly once
-        n = (ROOT / m.path).read_text().count(m.old)
-        assert n == 1, f"{m.name}: '{m.old}' found {n} times in {m.path}"
+    stale = stale_mutants()
+    if stale:   # every mutant, chosen or not: a stale one is an error, never a silent skip
+        raise SystemExit("mutants whose source text is not found exactly once (update them to today's source):\n"
+                         + "\n".join(stale))
     prepare()
     assert build(), "the unmutated copy does not build"
     check_hidden()
