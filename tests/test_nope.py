@@ -71,6 +71,21 @@ def test_iterates_match_the_papers_formula(pupil, truth, step, alpha, weights):
     np.testing.assert_array_equal(got.phase, got.history[-1])
 
 
+def test_weighted_steps_on_a_sensor_of_two_channels(pupil, truth):
+    # two_roofs (2 channels): the step's denominator ||I'(psi) g||_W^2 is summed in the
+    # unfused pass over the channels (the one-channel pyramid above takes the fused
+    # one), with the pixel weights of the test above; float64, same bound (FFT rounding)
+    pw = 0.2 + 1.6 * np.random.default_rng(4).random((N, N))
+    pw[::7, ::5] = 0.0
+    s = _sensor("two_roofs", pupil, pixel_weights=pw)
+    frame = s.intensity(truth)
+    got = fwfs_rt.Nope(s, iterations=8).reconstruct(frame, record=True)
+    ref = reference_nope(s, frame, 8)
+    assert got.iterations == 8 and got.status == "completed"
+    for k in range(8):
+        np.testing.assert_allclose(got.history[k], ref[k], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("name", SENSOR_NAMES)
 def test_converges_for_every_sensor_without_unseen_modes(name, pupil, truth):
     s = _sensor(name, pupil)
