@@ -77,6 +77,7 @@ def test_example_under_address_and_undefined_sanitizers(workdir):
 # themselves: these builds define FWFS_TEST_NO_ALLOCATION_COUNTER and run the same code
 # with the counts not measured (the plain and UBSan builds above check them).
 
+@pytest.mark.slow   # test_core.cpp built again, under ASan + UBSan (README, "Tests")
 def test_cpp_core_tests_under_address_and_undefined_sanitizers(workdir):
     """Every C++ core test (sensors, NOPE, mirror, MVM, PCuReD, the pipeline with refused
     frames and swaps, the concurrency tests) under ASan + UBSan: no out-of-bounds
@@ -99,6 +100,7 @@ def test_cpp_core_tests_under_address_and_undefined_sanitizers(workdir):
 TSAN_ENV = dict(os.environ, TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1")
 
 
+@pytest.mark.slow   # test_core.cpp built again, with clang under TSan (README, "Tests")
 def test_cpp_concurrency_tests_under_thread_sanitizer(workdir):
     """The concurrency tests (`test_core concurrency`: a calibration swapped from another
     thread while frames are processed, the telemetry ring drained by another thread, one

@@ -44,6 +44,7 @@ def fuzz(tmp_path_factory):
     return bench_fuzz, build, seeds, work
 
 
+@pytest.mark.slow   # the fuzzers' clang build and 2 x 20 s of fuzzing (README, "Tests")
 @pytest.mark.parametrize("target", ["calibration", "process"])
 def test_fuzz_target_finds_nothing(fuzz, target):
     bench_fuzz, build, seeds, work = fuzz
