@@ -45,9 +45,13 @@ def test_mvm_statuses(parts):
     np.testing.assert_allclose(out, 1e3, rtol=1e-5)
 
 
-def test_pcured_statuses(parts):
+@pytest.mark.parametrize("kwargs", [dict(taps="derived"),
+                                    dict(preprocessing="row-global", training=100, photons=None)])
+def test_pcured_statuses(parts, kwargs):
+    # both preprocessings check the slopes, each in its own code (the row-global one
+    # before its row operators; the mutant pcured-sy-guard survived without it)
     sensor, dm = parts
-    pc = fwfs_rt.PCuReD(sensor, dm, taps="derived")
+    pc = fwfs_rt.PCuReD(sensor, dm, **kwargs)
     n, na = pc.n, dm.actuators
     valid = pc._valid
     i, j = np.argwhere(valid)[len(np.argwhere(valid)) // 2]
@@ -58,6 +62,8 @@ def test_pcured_statuses(parts):
             s[which][i, j] = value
             assert pc._core.reconstruct(s["sx"], s["sy"], out) == "non_finite_slopes", (which, value)
             assert (out == SENTINEL).all()
+    if "preprocessing" in kwargs:
+        return
     big = np.full((n, n), 3e38, np.float32)      # finite slopes whose cumulative sums leave float
     assert pc._core.reconstruct(big, big, out) == "non_finite_result" and (out == SENTINEL).all()
     outside = np.argwhere(~valid)
