@@ -68,12 +68,6 @@ CALIBRATIONS = ("instrument", "model")
 #: fitted to instrument frames (:mod:`fwfs_rt.calibrated`, "calibrated"), or the
 #: truth's own oversampled optics in command space ("fine": OversampledNope, a study
 #: tool at ~300x the cost), or the optics in command space on a grid only FINE2_M = 2
-SUBPIXEL_M = 2
-#: The subpixel model in the loop: the C++ core's real-time form in float64, which
-#: reproduces the loops of docs/results/e2e_subpixel_R (run on the NumPy float64 reference,
-#: None) to 1e-5 in Strehl; "float32" is the form the bench times, whose loops differ by
-#: up to ~0.01 on the tuning seed (README, "The sub-pixel phase model").
-SUBPIXEL_DTYPE = "float64"
 #: times the detector's ("fine2": the mirror's phase on a 2x grid, float32; docs/spec.md
 #: section 4.11), or the sub-pixel phase model ("subpixel": the mirror's phase at the 2 x 2
 #: fine points of each pixel, the optics on the detector grid; docs/spec.md section 4.12).
