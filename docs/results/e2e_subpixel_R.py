@@ -14,6 +14,17 @@ steps, settle 100), 20 iterations, the MVM seed's regularisation 0.03. Its loops
 the model's NumPy float64 reference (``SUBPIXEL_DTYPE = None``; the float32 core is
 checked against it on one tuning loop, ``--check-float32``).
 
+``--precision float32`` (before OUTPUT_DIR) runs the subpixel model's loops on the C++
+core's float32 form instead (``SUBPIXEL_DTYPE = "float32"``, as the real-time pipeline and
+the bench run it) and writes e2e_subpixel_R_f32.json and .md, whose table adds the paired
+differences against the float64 rows of docs/results/e2e_subpixel_R.json. ``--r0 0.097,...``
+runs only those r0 (the outputs then hold only them; ``--assemble`` joins such runs,
+reading either lists of _run results or the ``runs`` of an output .json). A best gain on
+its grid's edge grows the grid by one gain beyond it (x1.4 or /1.4) until the optimum is
+interior; the prior column is reported, with whether the prior 0.01 is its best.
+``--prior P`` (0.003 to 0.1) tunes the gain and runs the seeds at the prior P instead, its
+column checked at P's neighbours on PRIOR_LADDER; the outputs' names end in _priorP.
+
 ``--assemble OUTPUT_DIR RUNS.json ...`` writes the outputs from the runs of these same
 tasks made elsewhere (each file a list of _run results), checking that every task is
 there once.
@@ -37,6 +48,8 @@ R0S = (0.157, 0.139, 0.097)
 GAINS = {0.157: (0.143, 0.2, 0.25, 0.35, 0.5), 0.139: (0.143, 0.2, 0.25, 0.35), 0.097: (0.25, 0.35, 0.5)}
 PRIORS = (0.003, 0.01, 0.03)         # checked at the best gain of the 0.01 column (15.7 and 9.7 cm)
 PRIOR = 0.01
+#: --prior P tunes and runs at P instead, its column checked at P's two neighbours here.
+PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3)
 BASE = dict(photons=1e4, read_noise=1.0, background=0.000321, regularisation=0.03, calibration="instrument",
             og_amplitude=0.05, og_window=100, band="R", iterations=20)
 ROW = "mvm+nope (subpixel model)"
@@ -81,31 +94,64 @@ def _key(t) -> tuple:
     return (t["reconstructor"], t["r0"], t["gain"], t["prior"], t["seed"], t["steps"])
 
 
+def _gain_rows(runs, r0) -> list:
+    return [r for r in runs if r["seed"] == 0 and r["r0"] == r0 and r["prior"] == PRIOR
+            and r["reconstructor"] == "mvm+nope" and r["steps"] == 220]
+
+
+def r0s_of(runs) -> tuple:
+    return tuple(r0 for r0 in R0S if _gain_rows(runs, r0))
+
+
+def edge_growth(runs) -> list:
+    """The gains to add (r0, gain) where a best gain is on its grid's edge."""
+    out = []
+    for r0 in r0s_of(runs):
+        rows = _gain_rows(runs, r0)
+        grid = sorted(r["gain"] for r in rows)
+        top = max(rows, key=lambda r: r["strehl"])["gain"]
+        if top == grid[0]:
+            out.append((r0, round(top / 1.4, 3)))
+        elif top == grid[-1]:
+            out.append((r0, round(top * 1.4, 3)))
+    return out
+
+
 def best_gains(runs) -> dict:
-    best = {}
-    for r0 in R0S:
-        rows = [r for r in runs if r["seed"] == 0 and r["r0"] == r0 and r["prior"] == PRIOR
-                and r["reconstructor"] == "mvm+nope"]
-        top = max(rows, key=lambda r: r["strehl"])
-        if top["gain"] in (min(GAINS[r0]), max(GAINS[r0])):
-            raise RuntimeError(f"r0 {r0}: the best gain {top['gain']} is on the grid's edge: grow it")
-        best[r0] = top["gain"]
-    return best
+    if edge_growth(runs):
+        raise RuntimeError(f"a best gain is on its grid's edge: grow it ({edge_growth(runs)})")
+    return {r0: max(_gain_rows(runs, r0), key=lambda r: r["strehl"])["gain"] for r0 in r0s_of(runs)}
 
 
-def write(runs, out: pathlib.Path) -> None:
+def stored_float64() -> dict:
+    """(r0, seed) -> Strehl of the float64 table's subpixel rows (docs/results/e2e_subpixel_R.json)."""
+    d = json.loads((HERE / "e2e_subpixel_R.json").read_text())
+    return {(row["r0"], int(seed)): v for row in d["table"] for seed, v in row["subpixel"].items()}
+
+
+def write(runs, out: pathlib.Path, precision: str = "float64") -> None:
     best = best_gains(runs)
+    r0s = r0s_of(runs)
     by = {_key(r): r for r in runs}
+    priors = []
     for r0 in (0.157, 0.097):
+        if r0 not in r0s:
+            continue
         col = {p: by[_key(_task(r0, best[r0], p, 0, 220))]["strehl"] for p in PRIORS}
-        if max(col, key=col.get) != PRIOR:
-            raise RuntimeError(f"r0 {r0}: the prior {PRIOR} is not the best of {col}")
+        top = max(col, key=col.get)
+        priors.append(f"{100 * r0:.1f} cm, gain {best[r0]}: " + ", ".join(f"prior {p} {v:.4f}" for p, v in col.items())
+                      + (f": the prior {PRIOR} is the best." if top == PRIOR else
+                         f": the prior {PRIOR} is NOT the best ({top} is)."))
     check = by[_key(check_task())]["strehl"]
     base = baselines()
+    f32 = precision == "float32"
+    f64 = stored_float64() if f32 else {}
     lines = ["| r0 | subpixel NOPE (gain) | MVM | mvm-og | pcured-rg | fine2 NOPE | subpixel - MVM, per seed "
-             "| - mvm-og | - pcured-rg | - fine2 | subpixel / fine2 |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| - mvm-og | - pcured-rg | - fine2 | subpixel / fine2 |"
+             + (" float32 - float64, per seed |" if f32 else ""),
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if f32 else "")]
     table = []
-    for r0 in R0S:
+    for r0 in r0s:
         s = {seed: by[_key(_task(r0, best[r0], PRIOR, seed, 300))]["strehl"] for seed in (1, 2)}
         b = {seed: base[(r0, seed)] for seed in (1, 2)}
         row = dict(r0=r0, gain=best[r0], subpixel=s, baselines=b)
@@ -118,49 +164,94 @@ def write(runs, out: pathlib.Path) -> None:
                      f"{mean(cols['mvm-og']):.3f} | {mean(cols['pcured-rg']):.3f} | "
                      f"{mean(cols['mvm+nope (fine2 model)']):.3f} | {diff('mvm')} | {diff('mvm-og')} | "
                      f"{diff('pcured-rg')} | {diff('mvm+nope (fine2 model)')} | "
-                     f"{mean(s) / mean(cols['mvm+nope (fine2 model)']):.3f} |")
-    tuning = ["| r0 | prior | " + " | ".join(f"gain {g}" for g in sorted({g for v in GAINS.values() for g in v}))
-              + " |", "|---|---|" + "---|" * len({g for v in GAINS.values() for g in v})]
-    all_gains = sorted({g for v in GAINS.values() for g in v})
-    for r0 in R0S:
+                     f"{mean(s) / mean(cols['mvm+nope (fine2 model)']):.3f} |"
+                     + (" " + ", ".join(f"{s[seed] - f64[(r0, seed)]:+.3f}" for seed in (1, 2)) + " |" if f32 else ""))
+        if f32:
+            row["float64"] = {seed: f64[(r0, seed)] for seed in (1, 2)}
+    all_gains = sorted({r["gain"] for r0 in r0s for r in _gain_rows(runs, r0)})
+    tuning = ["| r0 | prior | " + " | ".join(f"gain {g}" for g in all_gains) + " |",
+              "|---|---|" + "---|" * len(all_gains)]
+    for r0 in r0s:
         for p in PRIORS:
             cells = [by.get(_key(_task(r0, g, p, 0, 220))) for g in all_gains]
             if all(c is None for c in cells):
                 continue
             tuning.append(f"| {100 * r0:.1f} cm | {p} | " + " | ".join("" if c is None else f"{c['strehl']:.4f}"
                                                                       for c in cells) + " |")
-    md = [f"# {ROW}, R band (docs/results/e2e_subpixel_R.py)", "",
+    stem = ("e2e_subpixel_R_f32" if f32 else "e2e_subpixel_R") + ("" if PRIOR == 0.01 else f"_prior{PRIOR:g}")
+    form = ("the C++ core's float32 form (`SUBPIXEL_DTYPE = \"float32\"`, `--precision float32`); the float64 "
+            "rows from docs/results/e2e_subpixel_R.json" if f32 else "the NumPy float64 reference")
+    flags = (" --precision float32" if f32 else "") + ("" if PRIOR == 0.01 else f" --prior {PRIOR:g}")
+    md = [f"# {ROW}, R band (docs/results/e2e_subpixel_R.py{flags})", "",
+          *([f"Prior {PRIOR:g} (tuned and run at it); the float64 rows compared are the prior 0.01's.", ""]
+            if PRIOR != 0.01 else []),
           "Strehl (K band), seeds 1 and 2, 300 steps; every reconstructor at its per-r0 gain; the "
-          "baselines' loops from docs/results/e2e_model2x_R139.json.", "",
+          "baselines' loops from docs/results/e2e_model2x_R139.json. The subpixel model's loops on "
+          f"{form}.", "",
           *lines, "", f"Check: the MVM's tuning loop at 9.7 cm, gain 1.4, rerun here: {check:.6f} "
-          f"(stored {stored_check():.6f}).", "", "Tuning (seed 0, 220 steps):", "", *tuning, ""]
+          f"(stored {stored_check():.6f}).", "", "Tuning (seed 0, 220 steps):", "", *tuning, "",
+          *(["Prior (seed 0, 220 steps, at the best gain):", "", *[f"- {p}" for p in priors], ""] if priors else [])]
     out.mkdir(parents=True, exist_ok=True)
-    (out / "e2e_subpixel_R.md").write_text("\n".join(md))
-    (out / "e2e_subpixel_R.json").write_text(json.dumps(dict(best_gain=best, prior=PRIOR, table=table,
-                                                             check=check, runs=runs), indent=1, default=str))
+    (out / f"{stem}.md").write_text("\n".join(md))
+    (out / f"{stem}.json").write_text(json.dumps(dict(precision=precision, best_gain=best, prior=PRIOR, table=table,
+                                                      check=check, runs=runs), indent=1, default=str))
     print("\n".join(md))
 
 
-def run(tasks) -> list:
+#: The subpixel model's form in the loops: --precision's value -> SUBPIXEL_DTYPE.
+PRECISIONS = {"float64": None, "float32": "float32"}
+
+
+def run(tasks, precision: str = "float64") -> list:
+    from functools import partial
     from multiprocessing import Pool
 
     with Pool(2) as pool:
-        return [dict(r, nope=None) for r in pool.map(_one, tasks)]
+        return [dict(r, nope=None) for r in pool.map(partial(_one, precision=precision), tasks)]
 
 
-def _one(task) -> dict:
-    loop.SUBPIXEL_DTYPE = None
+def _one(task, precision: str = "float64") -> dict:
+    loop.SUBPIXEL_DTYPE = PRECISIONS[precision]
     return _run(Telescope(), task)
 
 
+def _runs_of(path) -> list:
+    d = json.loads(pathlib.Path(path).read_text())
+    return d["runs"] if isinstance(d, dict) else d
+
+
 def main() -> None:
+    global PRIOR, PRIORS
     args = sys.argv[1:]
+    precision, r0s = "float64", R0S
+    while args[:1] in (["--precision"], ["--r0"], ["--prior"]) and len(args) >= 2:
+        if args[0] == "--prior":
+            try:
+                PRIOR = float(args[1])
+            except ValueError:
+                PRIOR = None
+            if PRIOR not in PRIOR_LADDER[1:-1]:
+                raise SystemExit(f"--prior: expected one of {PRIOR_LADDER[1:-1]}, got {args[1]!r}")
+            i = PRIOR_LADDER.index(PRIOR)
+            PRIORS = PRIOR_LADDER[i - 1:i + 2]
+        elif args[0] == "--precision":
+            if args[1] not in PRECISIONS:
+                raise SystemExit(f"--precision: expected one of {sorted(PRECISIONS)}, got {args[1]!r}")
+            precision = args[1]
+        else:
+            try:
+                r0s = tuple(float(v) for v in args[1].split(","))
+            except ValueError:
+                raise SystemExit(f"--r0: expected comma-separated r0 in metres among {R0S}, got {args[1]!r}")
+            if not r0s or any(r0 not in R0S for r0 in r0s):
+                raise SystemExit(f"--r0: expected comma-separated r0 in metres among {R0S}, got {args[1]!r}")
+        args = args[2:]
     if args[:1] == ["--assemble"] and len(args) >= 3:
-        runs = [r for f in args[2:] for r in json.loads(pathlib.Path(f).read_text())]
+        runs = [r for f in args[2:] for r in _runs_of(f)]
         keys = [_key(r) for r in runs]
         if len(set(keys)) != len(keys):
             raise SystemExit("--assemble: a task is there twice")
-        write(runs, pathlib.Path(args[1]))
+        write(runs, pathlib.Path(args[1]), precision)
         return
     if args[:1] == ["--check-float32"]:
         t = _task(0.097, 0.35, PRIOR, 0, 220)
@@ -169,14 +260,20 @@ def main() -> None:
             print(dt, _run(Telescope(), t)["strehl"])
         return
     if len(args) != 1:
-        raise SystemExit("usage: python docs/results/e2e_subpixel_R.py OUTPUT_DIR | --assemble OUTPUT_DIR RUNS... "
+        raise SystemExit("usage: python docs/results/e2e_subpixel_R.py [--precision float64|float32] [--r0 R0,...] "
+                         "[--prior P] OUTPUT_DIR | [--precision P] [--prior P] --assemble OUTPUT_DIR RUNS... "
                          "| --check-float32")
     t0 = time.time()
-    runs = run([check_task()] + tuning_tasks())
+    runs = run([check_task()] + [t for t in tuning_tasks() if t["r0"] in r0s], precision)
+    while edge_growth(runs):
+        runs += run([_task(r0, g, PRIOR, 0, 220) for r0, g in edge_growth(runs)], precision)
     best = best_gains(runs)
-    runs += run([t for t in tuning_tasks(best) if _key(t) not in {_key(r) for r in runs}]
-                + [_task(r0, best[r0], PRIOR, seed, 300) for r0 in R0S for seed in (1, 2)])
-    write(runs, pathlib.Path(args[0]))
+    runs += run([t for t in tuning_tasks(best) if t["r0"] in r0s and _key(t) not in {_key(r) for r in runs}]
+                + [_task(r0, best[r0], PRIOR, seed, 300) for r0 in r0s for seed in (1, 2)], precision)
+    out = pathlib.Path(args[0])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "runs.json").write_text(json.dumps(runs, default=str))     # for --assemble, should write() refuse
+    write(runs, out, precision)
     print(f"wall {time.time() - t0:.0f} s")
 
 
