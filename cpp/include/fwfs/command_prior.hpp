@@ -19,6 +19,7 @@
 #include <numeric>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "mirror.hpp"
@@ -40,6 +41,38 @@ void check_command_model(const FriedDM<T>& mirror, const Sensor<T>& sensor, int 
     throw std::invalid_argument("bin: must divide the sensor's grid " + std::to_string(sensor.n()));
   if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
 }
+
+/// The mirror's influence H_P on a set of pixels (pix: grid-pixel indices into the rows
+/// of H, row-major grid pixels x actuators) in compact form: rows (pixel j -> its
+/// actuators, entries [row_start[j], row_start[j + 1]) of row_act / row_val; for H_P c)
+/// and columns (actuator a -> its pixels' places j in pix, entries
+/// [col_start[a], col_start[a + 1]) of col_pix / col_val; for H_P^T v), each in the
+/// order of H's stored entries. Built at construction of the models that use it.
+template <class T>
+struct CompactInfluence {
+  std::vector<int> row_start, row_act, col_start, col_pix;
+  std::vector<T> row_val, col_val;
+
+  CompactInfluence() = default;
+  CompactInfluence(const Eigen::SparseMatrix<T, Eigen::RowMajor>& H, const std::vector<Eigen::Index>& pix,
+                   std::size_t actuators) {
+    std::vector<std::vector<std::pair<int, T>>> cols(actuators);
+    row_start.assign(1, 0);
+    for (std::size_t j = 0; j < pix.size(); ++j) {
+      for (typename Eigen::SparseMatrix<T, Eigen::RowMajor>::InnerIterator it(H, pix[j]); it; ++it) {
+        row_act.push_back(static_cast<int>(it.col()));
+        row_val.push_back(it.value());
+        cols[static_cast<std::size_t>(it.col())].emplace_back(static_cast<int>(j), it.value());
+      }
+      row_start.push_back(static_cast<int>(row_act.size()));
+    }
+    col_start.assign(1, 0);
+    for (const auto& c : cols) {
+      for (const auto& e : c) col_pix.push_back(e.first), col_val.push_back(e.second);
+      col_start.push_back(static_cast<int>(col_pix.size()));
+    }
+  }
+};
 
 }  // namespace detail
 

@@ -80,22 +80,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     // compact influence on the sensor's pupil pixels: rows (pixel -> actuators) and
     // columns (actuator -> pixels) of H_P
     const auto& pix = sensor.support();
-    const auto& H = mirror.influence();  // row-major, grid pixels x actuators
-    row_start_.assign(1, 0);
-    std::vector<std::vector<std::pair<int, T>>> cols(na_);
-    for (std::size_t j = 0; j < pix.size(); ++j) {
-      for (typename std::decay_t<decltype(H)>::InnerIterator it(H, pix[j]); it; ++it) {
-        row_act_.push_back(static_cast<int>(it.col()));
-        row_val_.push_back(it.value());
-        cols[static_cast<std::size_t>(it.col())].emplace_back(static_cast<int>(j), it.value());
-      }
-      row_start_.push_back(static_cast<int>(row_act_.size()));
-    }
-    col_start_.assign(1, 0);
-    for (const auto& c : cols) {
-      for (const auto& e : c) col_pix_.push_back(e.first), col_val_.push_back(e.second);
-      col_start_.push_back(static_cast<int>(col_pix_.size()));
-    }
+    inf_ = detail::CompactInfluence<T>(mirror.influence(), pix, na_);
     pix_ = pix;
     setup_separable(fft);
   }
@@ -152,7 +137,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     const T* v = fine_grad_.data();
     for (std::size_t a = 0; a < na_; ++a) {
       T acc = 0;
-      for (int k = col_start_[a]; k < col_start_[a + 1]; ++k) acc += col_val_[k] * v[pix_[col_pix_[k]]];
+      for (int k = inf_.col_start[a]; k < inf_.col_start[a + 1]; ++k) acc += inf_.col_val[k] * v[pix_[inf_.col_pix[k]]];
       g[a] = acc;
     }
     prior_.subtract_gradient(g);
@@ -332,7 +317,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     const std::size_t np = pix_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T acc = 0;
-      for (int k = row_start_[j]; k < row_start_[j + 1]; ++k) acc += row_val_[k] * c[row_act_[k]];
+      for (int k = inf_.row_start[j]; k < inf_.row_start[j + 1]; ++k) acc += inf_.row_val[k] * c[inf_.row_act[k]];
       out[j] = acc;
     }
   }
@@ -419,7 +404,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     }
     for (std::size_t a = 0; a < na_; ++a) {
       T acc = 0;
-      for (int k = col_start_[a]; k < col_start_[a + 1]; ++k) acc += col_val_[k] * grad_[col_pix_[k]];
+      for (int k = inf_.col_start[a]; k < inf_.col_start[a + 1]; ++k) acc += inf_.col_val[k] * grad_[inf_.col_pix[k]];
       g[a] = acc;
     }
   }
@@ -429,7 +414,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     const std::size_t np = pix_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T acc = 0;
-      for (int k = row_start_[j]; k < row_start_[j + 1]; ++k) acc += row_val_[k] * c[row_act_[k]];
+      for (int k = inf_.row_start[j]; k < inf_.row_start[j + 1]; ++k) acc += inf_.row_val[k] * c[inf_.row_act[k]];
       out[pix_[j]] = acc;
     }
   }
@@ -464,8 +449,7 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
   Sensor<T>& sensor_;
   int fine_ = 0;
   std::vector<Eigen::Index> pix_;
-  std::vector<int> row_start_, row_act_, col_start_, col_pix_;
-  std::vector<T> row_val_, col_val_;
+  detail::CompactInfluence<T> inf_;  // H_P's compact rows and columns
   AlignedBuffer<T> fine_phase_, fine_frame_, fine_grad_;
   // the separable path (null: the sensor's transforms)
   std::unique_ptr<Separable> sep_;

@@ -85,22 +85,7 @@ class SubpixelModel {
     if (on != pix.size()) throw std::invalid_argument("fine_pupil: must be non-zero exactly on the mirror's pupil");
     pruned_ = std::make_unique<PrunedFft2<T>>(n_, r0, r1, c0, c1, fft);
     // compact influence rows (pixel -> actuators) and columns (actuator -> pixels)
-    const auto& H = mirror.influence();
-    std::vector<std::vector<std::pair<int, T>>> cols(na_);
-    row_start_.assign(1, 0);
-    for (std::size_t j = 0; j < pix.size(); ++j) {
-      for (typename std::decay_t<decltype(H)>::InnerIterator it(H, pix[j]); it; ++it) {
-        row_act_.push_back(static_cast<int>(it.col()));
-        row_val_.push_back(it.value());
-        cols[static_cast<std::size_t>(it.col())].emplace_back(static_cast<int>(j), it.value());
-      }
-      row_start_.push_back(static_cast<int>(row_act_.size()));
-    }
-    col_start_.assign(1, 0);
-    for (const auto& c : cols) {
-      for (const auto& e : c) col_pix_.push_back(e.first), col_val_.push_back(e.second);
-      col_start_.push_back(static_cast<int>(col_pix_.size()));
-    }
+    inf_ = detail::CompactInfluence<T>(mirror.influence(), pix, na_);
     // the ramps with m^-2 folded in, and their conjugates for the adjoint
     for (int q = 0; q < q2; ++q) {
       ramp_.emplace_back(nn);
@@ -150,7 +135,7 @@ class SubpixelModel {
     const std::size_t np = chi_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T phi = 0;
-      for (int k = row_start_[j]; k < row_start_[j + 1]; ++k) phi += row_val_[k] * c[row_act_[k]];
+      for (int k = inf_.row_start[j]; k < inf_.row_start[j + 1]; ++k) phi += inf_.row_val[k] * c[inf_.row_act[k]];
       u_[j] = Complex(chi_[j] * std::cos(phi), -chi_[j] * std::sin(phi));
     }
     spectrum(u_.data());
@@ -211,7 +196,7 @@ class SubpixelModel {
     }
     for (std::size_t a = 0; a < na_; ++a) {
       T s = 0;
-      for (int k = col_start_[a]; k < col_start_[a + 1]; ++k) s += col_val_[k] * dphi_[col_pix_[k]];
+      for (int k = inf_.col_start[a]; k < inf_.col_start[a + 1]; ++k) s += inf_.col_val[k] * dphi_[inf_.col_pix[k]];
       g[a] = s;
     }
     prior_.subtract_gradient(g);
@@ -222,7 +207,7 @@ class SubpixelModel {
     const std::size_t np = chi_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T d = 0;
-      for (int k = row_start_[j]; k < row_start_[j + 1]; ++k) d += row_val_[k] * h[row_act_[k]];
+      for (int k = inf_.row_start[j]; k < inf_.row_start[j + 1]; ++k) d += inf_.row_val[k] * h[inf_.row_act[k]];
       dphi_[j] = d;
     }
     spectrum(u_.data(), true);
@@ -296,8 +281,7 @@ class SubpixelModel {
   std::vector<int> pix_q_;
   std::vector<std::size_t> pix_d_;
   std::vector<T> chi_;
-  std::vector<int> row_start_, row_act_, col_start_, col_pix_;
-  std::vector<T> row_val_, col_val_;
+  detail::CompactInfluence<T> inf_;  // H_P's compact rows and columns
   std::vector<AlignedBuffer<Complex>> ramp_, aramp_, fields_, A_;  // per fine point q / per channel
   AlignedBuffer<Complex> spec_, work_, acc_, u_;
   AlignedBuffer<T> dphi_;
