@@ -42,6 +42,26 @@ void check_command_model(const FriedDM<T>& mirror, const Sensor<T>& sensor, int 
   if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
 }
 
+/// NOPE's data residual: r = s - r (r holding the model's frame F(c) on entry, n values)
+/// in place; returns ||r||^2, accumulated in double in index order.
+template <class T>
+double subtract_from_data(const T* s, T* r, std::size_t n) noexcept {
+  double rr = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    r[i] = s[i] - r[i];
+    rr += double(r[i]) * r[i];
+  }
+  return rr;
+}
+
+/// ||x||^2 over n values, accumulated in double in index order.
+template <class T>
+double data_norm2(const T* x, std::size_t n) noexcept {
+  double s = 0;
+  for (std::size_t i = 0; i < n; ++i) s += double(x[i]) * x[i];
+  return s;
+}
+
 /// The mirror's influence H_P on a set of pixels (pix: grid-pixel indices into the rows
 /// of H, row-major grid pixels x actuators) in compact form: rows (pixel j -> its
 /// actuators, entries [row_start[j], row_start[j + 1]) of row_act / row_val; for H_P c)
@@ -162,13 +182,7 @@ class CommandModelBase {
 
   double residual(const T* s, T* r) noexcept {
     static_cast<Derived&>(*this).frame(r);
-    const std::size_t nd = data_size();
-    double rr = 0;
-    for (std::size_t i = 0; i < nd; ++i) {
-      r[i] = s[i] - r[i];
-      rr += double(r[i]) * r[i];
-    }
-    return rr + prior_.residual();
+    return detail::subtract_from_data(s, r, data_size()) + prior_.residual();
   }
 
  protected:
@@ -182,10 +196,7 @@ class CommandModelBase {
 
   /// ||out||^2 over the detector frame (a derivative F'(c) h) plus the prior's mu ||L h||^2.
   double direction_norm2(const T* out, const T* h) noexcept {
-    const std::size_t nd = data_size();
-    double norm2 = 0;
-    for (std::size_t i = 0; i < nd; ++i) norm2 += double(out[i]) * out[i];
-    return norm2 + prior_.direction_norm2(h);
+    return detail::data_norm2(out, data_size()) + prior_.direction_norm2(h);
   }
 
   int m_, n_ = 0;

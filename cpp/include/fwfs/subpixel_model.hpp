@@ -162,13 +162,7 @@ class SubpixelModel {
 
   double residual(const T* s, T* r) noexcept {
     frame(r);
-    const std::size_t nd = data_size();
-    double rr = 0;
-    for (std::size_t i = 0; i < nd; ++i) {
-      r[i] = s[i] - r[i];
-      rr += double(r[i]) * r[i];
-    }
-    return rr + prior_.residual();
+    return detail::subtract_from_data(s, r, data_size()) + prior_.residual();
   }
 
   /// g = F'(c)^* r (actuators), minus the prior's gradient.
@@ -222,9 +216,7 @@ class SubpixelModel {
       for (std::size_t i = 0; i < nn; ++i)
         out[i] += w2 * (a[i].real() * work_[i].real() + a[i].imag() * work_[i].imag());
     }
-    double norm2 = 0;
-    for (std::size_t i = 0; i < nn; ++i) norm2 += double(out[i]) * out[i];
-    return norm2 + prior_.direction_norm2(h);
+    return detail::data_norm2(out, nn) + prior_.direction_norm2(h);
   }
 
  private:
