@@ -347,6 +347,27 @@ void bind_nope(py::module_& m, const char* name) {
   def_nope_calls(cls, [](N& n) -> N& { return n; }, square, square);
 }
 
+/// The calls of a model-and-solver class C (c.model: a command-space model) that set the
+/// prior's centre and evaluate the model's frame: set_prior_centre(c0), frame(commands, out).
+template <class T, class C>
+void def_model_calls(py::class_<C>& cls) {
+  cls.def("set_prior_centre",
+          [](C& c, const py::object& c0) {
+            c.model.set_prior_centre(checked<T>(c0, vec(static_cast<py::ssize_t>(c.model.unknowns())), "c0"));
+          },
+          py::arg("c0"))
+      .def("frame",
+           [](C& c, const py::object& commands, const py::object& out) {
+             const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
+             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
+             separate(out, "out", {{commands, "commands"}});
+             py::gil_scoped_release release;
+             c.model.set_point(x);
+             c.model.frame(o);
+           },
+           py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).");
+}
+
 /// NOPE on the command-space oversampled model: the model and its solver in one object.
 /// Model: fwfs::CommandModel<T> or its real-time form fwfs::FineModel<T> (fine_model.hpp).
 template <class T, template <class> class Model = fwfs::CommandModel>
@@ -370,22 +391,8 @@ void bind_command_nope(py::module_& m, const char* name, const char* doc) {
           py::arg("mirror"), py::arg("sensor"), py::arg("bin"), py::arg("prior"), py::arg("iterations"),
           py::arg("alpha") = 3.0, py::arg("step") = "steepest", py::arg("fixed_step") = 1.0,
           py::arg("warm_start") = false, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
-      .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
-      .def("set_prior_centre",
-           [](C& c, const py::object& c0) {
-             c.model.set_prior_centre(checked<T>(c0, vec(static_cast<py::ssize_t>(c.model.unknowns())), "c0"));
-           },
-           py::arg("c0"))
-      .def("frame",
-           [](C& c, const py::object& commands, const py::object& out) {
-             const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
-             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
-             separate(out, "out", {{commands, "commands"}});
-             py::gil_scoped_release release;
-             c.model.set_point(x);
-             c.model.frame(o);
-           },
-           py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).");
+      .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); });
+  def_model_calls<T>(cls);
   if constexpr (std::is_same<Model<T>, fwfs::FineModel<T>>::value)
     cls.def_property_readonly(
         "separable", [](const C& c) { return c.model.separable(); },
@@ -428,23 +435,9 @@ void bind_subpixel_nope(py::module_& m, const char* name) {
           py::arg("mirror"), py::arg("sensor"), py::arg("bin"), py::arg("fine_pupil"), py::arg("prior"),
           py::arg("iterations"), py::arg("alpha") = 3.0, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
       .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
-      .def_property_readonly("fft_may_allocate", [](const C& c) { return c.model.fft_may_allocate(); })
-      .def("set_prior_centre",
-           [](C& c, const py::object& c0) {
-             c.model.set_prior_centre(checked<T>(c0, vec(static_cast<py::ssize_t>(c.model.unknowns())), "c0"));
-           },
-           py::arg("c0"))
-      .def("frame",
-           [](C& c, const py::object& commands, const py::object& out) {
-             const T* x = checked<T>(commands, vec(static_cast<py::ssize_t>(c.model.unknowns())), "commands");
-             T* o = checked<T>(out, square(c.model.n()), "out", Access::Write);
-             separate(out, "out", {{commands, "commands"}});
-             py::gil_scoped_release release;
-             c.model.set_point(x);
-             c.model.frame(o);
-           },
-           py::arg("commands"), py::arg("out"), "The model's noise-free detector frame F(c) (N, N).")
-      .def("derivative",
+      .def_property_readonly("fft_may_allocate", [](const C& c) { return c.model.fft_may_allocate(); });
+  def_model_calls<T>(cls);
+  cls.def("derivative",
            [](C& c, const py::object& commands, const py::object& h, const py::object& out) {
              const auto na = static_cast<py::ssize_t>(c.model.unknowns());
              const T* x = checked<T>(commands, vec(na), "commands");
