@@ -59,6 +59,33 @@ def seed_from_arrays(z: dict, sensor, dm):
     return cls._from_arrays({k[5:]: v for k, v in z.items() if k.startswith("seed_")}, sensor, dm)
 
 
+def frame_and_total(rec, frame, t0: float, t1: float):
+    """A seed-and-NOPE reconstruction's frame check on `rec` (two-part ``PARTS``): the frame
+    as float64 and its sum, ``last_estimate`` cleared; when the sum is not finite or not
+    > 0, records the refusal (``last_status`` "non_finite_frame", no iterations, the seed's
+    time t1 - t0) and returns None for the sum."""
+    s = np.asarray(frame, dtype=np.float64)
+    total = s.sum()
+    rec.last_estimate = None
+    if not np.isfinite(total) or total <= 0:
+        rec.last_status, rec.last_iterations = "non_finite_frame", 0
+        rec.last_timings = dict(zip(rec.PARTS, (t1 - t0, 0.0)))
+        return s, None
+    return s, total
+
+
+def record_nope_result(rec, out: np.ndarray, status: str, iterations: int, t0: float, t1: float) -> np.ndarray:
+    """Records a seed-and-NOPE reconstruction's outcome on `rec` (two-part ``PARTS``: the
+    seed from t0 to t1, NOPE from t1 to now): ``last_status``, ``last_iterations``,
+    ``last_estimate`` (a copy of `out` when NOPE completed) and ``last_timings``; returns
+    `out`."""
+    rec.last_status, rec.last_iterations = status, iterations
+    if status == "completed":
+        rec.last_estimate = out.copy()
+    rec.last_timings = dict(zip(rec.PARTS, (t1 - t0, time.perf_counter() - t1)))
+    return out
+
+
 def deprecated_warm_after(warm_after, owner: str):
     """The former `warm_after` argument of the iterative reconstructors: the warm restart
     is the loop's now (``closed_loop(..., warm_after=k)``); kept as a default for it."""

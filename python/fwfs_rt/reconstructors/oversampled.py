@@ -37,7 +37,7 @@ from ..pupil import disc_pupil
 from ..sensor import Sensor
 from .base import Reconstructor
 from .mvm import MVM
-from .nope import deprecated_warm_after, seed_arrays, seed_from_arrays
+from .nope import deprecated_warm_after, frame_and_total, record_nope_result, seed_arrays, seed_from_arrays
 from .pcured import PCuReD
 
 __all__ = ["OversampledNope"]
@@ -106,12 +106,8 @@ class OversampledNope(Reconstructor):
         t0 = time.perf_counter()
         c0 = self.seed.reconstruct(frame).astype(np.float64)
         t1 = time.perf_counter()
-        s = np.asarray(frame, dtype=np.float64)
-        total = s.sum()
-        self.last_estimate = None
-        if not np.isfinite(total) or total <= 0:
-            self.last_status, self.last_iterations = "non_finite_frame", 0
-            self.last_timings = dict(zip(self.PARTS, (t1 - t0, 0.0)))
+        s, total = frame_and_total(self, frame, t0, t1)
+        if total is None:
             return c0
         s = np.ascontiguousarray(s * (self._flux / total), dtype=self.dtype)
         self._core.set_prior_centre(c0.astype(self.dtype))
@@ -119,11 +115,7 @@ class OversampledNope(Reconstructor):
         out = np.empty(self.dm.actuators, dtype=self.dtype)
         iters, status, _ = self._core.reconstruct(s, np.ascontiguousarray(x0, dtype=self.dtype), out, None)
         out = out.astype(np.float64)
-        self.last_status, self.last_iterations = status, iters
-        if status == "completed":
-            self.last_estimate = out.copy()
-        self.last_timings = dict(zip(self.PARTS, (t1 - t0, time.perf_counter() - t1)))
-        return out
+        return record_nope_result(self, out, status, iters, t0, t1)
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:

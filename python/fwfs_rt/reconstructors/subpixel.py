@@ -41,7 +41,7 @@ from ..mirror import FriedDM
 from ..pupil import disc_pupil
 from .base import Reconstructor
 from .mvm import MVM
-from .nope import seed_arrays, seed_from_arrays
+from .nope import frame_and_total, record_nope_result, seed_arrays, seed_from_arrays
 from .pcured import PCuReD
 
 __all__ = ["SubpixelModel", "SubpixelNope"]
@@ -206,12 +206,8 @@ class SubpixelNope(Reconstructor):
         t0 = time.perf_counter()
         c0 = np.asarray(self.seed.reconstruct(frame), dtype=np.float64)
         t1 = time.perf_counter()
-        s = np.asarray(frame, dtype=np.float64)
-        total = s.sum()
-        self.last_estimate = None
-        if not np.isfinite(total) or total <= 0:
-            self.last_status, self.last_iterations = "non_finite_frame", 0
-            self.last_timings = dict(zip(self.PARTS, (t1 - t0, 0.0)))
+        s, total = frame_and_total(self, frame, t0, t1)
+        if total is None:
             return c0
         x0 = c0 if start is None else real_array("start", start, (self.dm.actuators,), np.float64)
         if self._core is None:
@@ -222,11 +218,7 @@ class SubpixelNope(Reconstructor):
             iters, status, _ = self._core.reconstruct(np.ascontiguousarray(s * (self._flux / total), dtype=self.dtype),
                                                       np.ascontiguousarray(x0, dtype=self.dtype), res, None)
             out = res.astype(np.float64)
-        self.last_status, self.last_iterations = status, iters
-        if status == "completed":
-            self.last_estimate = out.copy()
-        self.last_timings = dict(zip(self.PARTS, (t1 - t0, time.perf_counter() - t1)))
-        return out
+        return record_nope_result(self, out, status, iters, t0, t1)
 
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
