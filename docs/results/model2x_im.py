@@ -13,6 +13,8 @@ from fwfs_rt.sim.loop import FINE2_M, LoopSystem, Telescope
 
 
 def interaction(frame, actuators, amplitude=0.01):
+    """The push-pull interaction matrix (pixels x actuators) of `frame` (commands ->
+    detector frame), each frame normalised by its sum."""
     cols = []
     for a in range(actuators):
         c = np.zeros(actuators)

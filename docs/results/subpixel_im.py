@@ -30,6 +30,7 @@ from fwfs_rt.mirror import FriedDM
 from fwfs_rt.pupil import disc_pupil
 from fwfs_rt.reconstructors import OversampledNope
 from fwfs_rt.sim.loop import FINE2_M, LoopSystem, Telescope
+from model2x_im import interaction     # the same push-pull matrix (this script's directory is on sys.path)
 
 OFFSETS = ((-0.25, -0.25), (-0.25, 0.25), (0.25, -0.25), (0.25, 0.25))   # (dy, dx) of fine point (a, b)
 
@@ -69,16 +70,6 @@ class SubpixelPrototype:
                 for r in self.ramps:
                     out += w * np.abs(np.fft.ifft2(np.conj(r) * M * U)) ** 2 / 4
         return out
-
-
-def interaction(frame, actuators, amplitude=0.01):
-    cols = []
-    for a in range(actuators):
-        c = np.zeros(actuators)
-        c[a] = amplitude
-        p, m = frame(c), frame(-c)
-        cols.append((p / p.sum() - m / m.sum()).ravel() / (2 * amplitude))
-    return np.array(cols).T
 
 
 def main() -> None:
