@@ -23,6 +23,7 @@
 #include <random>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 // The allocation counter interposes the C library's allocation functions, which the
@@ -170,6 +171,31 @@ void nope_no_allocation() {
   check((count == 0 || s.fft_may_allocate()) && iterations == 100, "no allocation in Nope<Sensor>::reconstruct");
 }
 
+// NOPE (5 iterations) on a command-space model (unknowns: the mirror's commands, with the
+// Laplacian prior centred on the start): one call to warm up, then the heap allocations
+// counted over 20 calls from the same start, and the iterations they ran (100 expected).
+template <class Model>
+std::pair<long, int> command_nope_allocations(Model& model, int na, int nd) {
+  using T = typename Model::Real;
+  fwfs::NopeOptions no;
+  no.iterations = 5;
+  fwfs::Nope<Model> solver(model, no);
+  std::vector<T> c0(na), truth(na), frame(nd), out(na);
+  for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
+  model.set_point(truth.data());
+  model.frame(frame.data());
+  model.set_prior_centre(c0.data());
+  solver.reconstruct(frame.data(), c0.data(), out.data());
+  int iterations = 0;
+  const long count = allocations_during([&] {
+    for (int k = 0; k < 20; ++k) {
+      model.set_prior_centre(c0.data());
+      iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
+    }
+  });
+  return {count, iterations};
+}
+
 // NOPE on the command-space oversampled model (mirror commands as the unknowns, the
 // optics on a 2x finer grid binned to the detector, with the Laplacian prior), as
 // CommandModel and in its real-time form FineModel (fine_model.hpp)
@@ -183,23 +209,7 @@ void command_nope_no_allocation() {
   fwfs::Sensor<T> s(m * n, fine.data(), fwfs::sample(fwfs::masks::pyramid(m * n, m * 6), m * n), nullptr, opt);
   fwfs::FriedDM<T> dm(d, m * n, fine.data());
   Model<T> model(dm, s, m, 0.3);
-  fwfs::NopeOptions no;
-  no.iterations = 5;
-  fwfs::Nope<Model<T>> solver(model, no);
-  const int na = dm.actuators();
-  std::vector<T> c0(na), truth(na), frame(n * n), out(na);
-  for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
-  model.set_point(truth.data());
-  model.frame(frame.data());
-  model.set_prior_centre(c0.data());
-  solver.reconstruct(frame.data(), c0.data(), out.data());
-  int iterations = 0;
-  const long count = allocations_during([&] {
-    for (int k = 0; k < 20; ++k) {
-      model.set_prior_centre(c0.data());
-      iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
-    }
-  });
+  const auto [count, iterations] = command_nope_allocations(model, dm.actuators(), n * n);
   std::printf("  command-space NOPE (%s) %s: %ld allocations in 20 calls (%d iterations)\n",
               std::is_same<Model<T>, fwfs::FineModel<T>>::value ? "FineModel" : "CommandModel",
               sizeof(T) == 4 ? "float" : "double", count, iterations);
@@ -224,23 +234,7 @@ void subpixel_nope_no_allocation() {
   fwfs::Sensor<T> s(n, det.data(), fwfs::sample(fwfs::masks::pyramid(n, 6), n), nullptr, opt);
   fwfs::FriedDM<T> dm(d, m * n, fine.data());
   fwfs::SubpixelModel<T> model(dm, s, m, fine.data(), 0.3);
-  fwfs::NopeOptions no;
-  no.iterations = 5;
-  fwfs::Nope<fwfs::SubpixelModel<T>> solver(model, no);
-  const int na = dm.actuators();
-  std::vector<T> c0(na), truth(na), frame(n * n), out(na);
-  for (int a = 0; a < na; ++a) truth[a] = T(0.3 * std::sin(0.7 * a)), c0[a] = T(0.8) * truth[a];
-  model.set_point(truth.data());
-  model.frame(frame.data());
-  model.set_prior_centre(c0.data());
-  solver.reconstruct(frame.data(), c0.data(), out.data());
-  int iterations = 0;
-  const long count = allocations_during([&] {
-    for (int k = 0; k < 20; ++k) {
-      model.set_prior_centre(c0.data());
-      iterations += solver.reconstruct(frame.data(), c0.data(), out.data()).iterations;
-    }
-  });
+  const auto [count, iterations] = command_nope_allocations(model, dm.actuators(), n * n);
   std::printf("  sub-pixel NOPE %s: %ld allocations in 20 calls (%d iterations)\n", sizeof(T) == 4 ? "float" : "double",
               count, iterations);
   check((count == 0 || model.fft_may_allocate()) && iterations == 100,

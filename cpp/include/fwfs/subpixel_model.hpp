@@ -84,6 +84,14 @@ class SubpixelModel {
     for (std::size_t i = 0; i < static_cast<std::size_t>(fine) * fine; ++i) on += fine_pupil[i] != T(0);
     if (on != pix.size()) throw std::invalid_argument("fine_pupil: must be non-zero exactly on the mirror's pupil");
     pruned_ = std::make_unique<PrunedFft2<T>>(n_, r0, r1, c0, c1, fft);
+    // the pupil pixels of each fine point q, in pupil order: q_pix_[q_start_[q] ..
+    // q_start_[q + 1]) (the adjoint visits each q's pixels only)
+    q_start_.assign(static_cast<std::size_t>(q2) + 1, 0);
+    for (int q = 0; q < q2; ++q) {
+      for (std::size_t j = 0; j < pix_q_.size(); ++j)
+        if (pix_q_[j] == q) q_pix_.push_back(static_cast<int>(j));
+      q_start_[static_cast<std::size_t>(q) + 1] = static_cast<int>(q_pix_.size());
+    }
     // compact influence rows (pixel -> actuators) and columns (actuator -> pixels)
     inf_ = detail::CompactInfluence<T>(mirror.influence(), pix, na_);
     // the ramps with m^-2 folded in, and their conjugates for the adjoint
@@ -179,14 +187,15 @@ class SubpixelModel {
       const Complex* mk = sensor_.mask(ch);
       for (std::size_t i = 0; i < nn; ++i) acc_[i] += std::conj(mk[i]) * work_[i];
     }
-    const std::size_t np = chi_.size();
     const int q2 = m_ * m_;
     for (int q = 0; q < q2; ++q) {
       const Complex* ar = aramp_[static_cast<std::size_t>(q)].data();
       for (std::size_t i = 0; i < nn; ++i) work_[i] = ar[i] * acc_[i];
       pruned_->backward_rows(work_.data());  // right on the pupil box's rows
-      for (std::size_t j = 0; j < np; ++j)
-        if (pix_q_[j] == q) dphi_[j] = T(2) * std::imag(u_[j] * std::conj(work_[pix_d_[j]]));
+      for (int k = q_start_[static_cast<std::size_t>(q)]; k < q_start_[static_cast<std::size_t>(q) + 1]; ++k) {
+        const auto j = static_cast<std::size_t>(q_pix_[static_cast<std::size_t>(k)]);
+        dphi_[j] = T(2) * std::imag(u_[j] * std::conj(work_[pix_d_[j]]));
+      }
     }
     for (std::size_t a = 0; a < na_; ++a) {
       T s = 0;
@@ -270,7 +279,7 @@ class SubpixelModel {
   CommandPrior<T> prior_;
   Fft2<T> fft_;
   std::unique_ptr<PrunedFft2<T>> pruned_;
-  std::vector<int> pix_q_;
+  std::vector<int> pix_q_, q_start_, q_pix_;
   std::vector<std::size_t> pix_d_;
   std::vector<T> chi_;
   detail::CompactInfluence<T> inf_;  // H_P's compact rows and columns
