@@ -211,7 +211,7 @@ def add_r0(stored: str, band: str, r0_new: float, names: tuple, grids: dict, exp
 
 
 def add_row(stored: str, band: str, name: str, tuned_row: dict, linear: tuple, grids: dict, expansions: int,
-            check: dict, out: str, workers: int = 2, executor=None) -> E2EResult:
+            check: dict, out: str, workers: int = 2, executor=None, tuning_runs: tuple = ()) -> E2EResult:
     """One more reconstructor, `name` (a NOPE row: "mvm+nope" for the detector model), next
     to the linear rows `linear` of the stored table `stored` (a file of docs/results, the form
     of e2e.json), at every r0 of that table, by the procedure that made its rows:
@@ -227,7 +227,9 @@ def add_row(stored: str, band: str, name: str, tuned_row: dict, linear: tuple, g
        loop where they are equal);
 
     written to `out` (e2e.*) with the stored rows of `linear` (and their tuned values and
-    per-r0 gains). executor: the loops' executor (default: a local Sweep of `workers`)."""
+    per-r0 gains). executor: the loops' executor (default: a local Sweep of `workers`; closed
+    at the end). tuning_runs: the loops that chose `tuned_row` when the caller ran them
+    (written first among the output's tuning runs, counted among its loops run)."""
     prev = json.loads((HERE / stored).read_text())
     pc = prev["config"]
     kind, model = _split_row(name)
@@ -248,7 +250,7 @@ def add_row(stored: str, band: str, name: str, tuned_row: dict, linear: tuple, g
     keep = set(linear) | {per_r0(k) for k in linear}
     old_runs = [r for r in prev["runs"] if r["band"] == band and r["reconstructor"] in keep]
 
-    seconds, new_tuning = {}, []
+    seconds, new_tuning = {}, list(tuning_runs)
     executor = executor or _Loops(Sweep(cfg.workers), cfg.telescope, cfg.calibration_cache)
     try:
         t0 = time.perf_counter()
