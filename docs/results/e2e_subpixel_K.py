@@ -3,6 +3,9 @@ K band at 15.7, 13.9 and 9.7 cm against the instrument-calibrated MVM (issue 14'
 target): ``python docs/results/e2e_subpixel_K.py OUTPUT_DIR`` writes e2e.* and e2e_subpixel_K.md (the
 table, then every tuning loop) there (committed as docs/results/e2e_subpixel_K.json and
 .md); ``--md OUTPUT_DIR`` writes that .md again from the e2e.json there.
+``--side GAIN PRIOR`` (a side check outside the procedure) runs the table's seeds at every
+r0 at that gain and prior (the other settings the table's) and prints one line per loop:
+r0, seed, gain, prior, Strehl, and its difference to the stored MVM row.
 
 The subpixel model's loops run on the C++ core's float32 form, as the real-time pipeline
 runs it (``fwfs_rt.sim.loop.SUBPIXEL_DTYPE = "float32"``, set in each worker by
@@ -133,6 +136,28 @@ def main(out: str):
     return res
 
 
+def side(gain: float, prior: float) -> list:
+    """The --side check: seeds 1, 2 at every r0 at `gain`, `prior`, paired with the stored MVM."""
+    from e2e_model2x_stages import stored_run
+
+    prev = json.loads((HERE / STORED).read_text())
+    cfg = config_from(prev["config"])
+    base, _ = loop_settings(cfg)
+    tasks = [dict(base, steps=cfg.steps, settle=cfg.settle, band="K", r0=r0, seed=seed, reconstructor="mvm+nope",
+                  model="subpixel", gain=gain, prior=prior, iterations=cfg.iterations["K"], regularisation=0.01)
+             for r0 in cfg.r0s for seed in cfg.seeds]
+    ex = PoolLoops(2, PRECISION)
+    ex.keep_open = False
+    try:
+        runs = ex.map(tasks, False, "side")
+    finally:
+        ex.close()
+    for r in runs:
+        m = stored_run(prev["runs"], dict(name="mvm (per-r0 gain)", r0=r["r0"], seed=r["seed"]))["strehl"]
+        print("side", r["r0"], r["seed"], gain, prior, repr(r["strehl"]), f"{r['strehl'] - m:+.5f}", flush=True)
+    return runs
+
+
 def write_md(out: str) -> None:
     """OUTPUT_DIR/e2e_subpixel_K.md: e2e_table.md, then the subpixel row's tuning loops."""
     out = pathlib.Path(out)
@@ -159,9 +184,11 @@ def write_md(out: str) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--md":
+    if len(sys.argv) == 4 and sys.argv[1] == "--side":
+        side(float(sys.argv[2]), float(sys.argv[3]))
+    elif len(sys.argv) == 3 and sys.argv[1] == "--md":
         write_md(sys.argv[2])
     elif len(sys.argv) == 2:
         main(sys.argv[1])
     else:
-        sys.exit("usage: python docs/results/e2e_subpixel_K.py OUTPUT_DIR | --md OUTPUT_DIR")
+        sys.exit("usage: python docs/results/e2e_subpixel_K.py OUTPUT_DIR | --md OUTPUT_DIR | --side GAIN PRIOR")
