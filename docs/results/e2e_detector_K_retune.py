@@ -44,7 +44,8 @@ import numpy as np
 
 from fwfs_rt.sim.e2e import _tune
 
-from e2e_model2x_stages import _key, check_stored, config_from, loop_settings, stored_run   # this directory is on sys.path
+# this script's directory is on sys.path
+from e2e_model2x_stages import _key, check_stored, config_from, loop_settings, stored_run
 from e2e_subpixel_K import PoolLoops
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -201,7 +202,8 @@ def write(out, cfg, det, mvm, runs, table_runs, old_runs, stages, chosen, second
         k = (r["r0"], r["iterations"], r["prior"], r["gain"], r["reconstructor"])
         if r["reconstructor"] == "mvm+nope" and k not in seen:
             seen.add(k)
-            md.append(f"| {r['r0'] * 100:.1f} cm | {r['iterations']} | {r['prior']} | {r['gain']} | {r['strehl']:.4f} |")
+            md.append(f"| {r['r0'] * 100:.1f} cm | {r['iterations']} | {r['prior']} | {r['gain']} "
+                      f"| {r['strehl']:.4f} |")
     md += ["", "seconds: " + json.dumps({k: round(v) for k, v in seconds.items()}), ""]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)

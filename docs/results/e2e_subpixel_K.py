@@ -41,7 +41,8 @@ from fwfs_rt.cluster import _single_threaded
 from fwfs_rt.sim.e2e import _tune
 from fwfs_rt.sim.loop import Telescope
 
-from e2e_model2x_stages import RESULT_KEYS, _key, add_row, config_from, loop_settings, spec_maker   # this directory is on sys.path
+# this script's directory is on sys.path
+from e2e_model2x_stages import RESULT_KEYS, _key, add_row, config_from, loop_settings, spec_maker
 from e2e_subpixel_R import _one
 
 HERE = pathlib.Path(__file__).resolve().parent
