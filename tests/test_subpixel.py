@@ -194,3 +194,94 @@ def test_core_bad_input(system):
                               np.ascontiguousarray(rec.model.chi, np.float32), -1.0, 2)
     with pytest.raises(ValueError, match="commands"):
         rec.model_frame(np.zeros(3))
+
+
+def test_fixed_step(system):
+    """``step=omega`` replaces steepest descent's step by omega. One iteration from the
+    seed (x0 = c0: no extrapolation, the prior's gradient 0 at its centre) is exactly
+    ``c0 + omega F'(c0)^* (s - F(c0))`` on the NumPy reference; the steepest step there is
+    ``||g||^2 / ||F' g||^2`` (measured ~5 on these frames), so a step of 1.0 gives another
+    point. Over 6 iterations with the prior, the fixed-step iteration driven over the C++
+    core's calls agrees with the reference: float64 to ~1e-15 per operation amplified by
+    a few per iteration (bound 1e-10, as the steepest test above); float32 to eps ~6e-8
+    times the transforms' sums and that amplification (bound 1e-3, as above)."""
+    seed = system.linear("mvm", 3e-2)
+    rng = np.random.default_rng(4)
+    frame = system.instrument_frame(0.3 * rng.normal(size=system.dm.actuators))
+    one = SubpixelNope(seed, iterations=1, prior=0.1, step=1.0)
+    c0 = seed.reconstruct(frame)
+    s = frame * one._flux / frame.sum()
+    g = one.model.adjoint(s - one.model.set_point(c0))
+    np.testing.assert_allclose(one.reconstruct(frame), c0 + 1.0 * g, rtol=0, atol=1e-12 * np.abs(c0).max())
+    steep = SubpixelNope(seed, iterations=1, prior=0.1).reconstruct(frame)
+    assert np.linalg.norm(steep - (c0 + g)) > 0.1 * np.linalg.norm(g)
+    ref = SubpixelNope(seed, iterations=6, prior=0.1, step=2.0)
+    a = ref.reconstruct(frame)
+    assert ref.last_status == "completed" and ref.last_iterations == 6
+    for dtype, tol in (("float64", 1e-10), ("float32", 1e-3)):
+        core = SubpixelNope(seed, iterations=6, prior=0.1, step=2.0, dtype=dtype)
+        assert core._core.prior_weight == 0.0            # the prior is added in iterate()
+        b = core.reconstruct(frame)
+        assert core.last_status == "completed" and core.last_iterations == 6
+        np.testing.assert_allclose(b, a, rtol=0, atol=tol * np.abs(a).max())
+    # a non-finite update (here a NaN gradient, put in by hand) stops the iteration with its
+    # last finite iterate, on both paths: the seed, at the first iteration
+    class NanAdjoint:
+        def __init__(self, core):
+            self.core = core
+
+        def frame(self, c, out):
+            self.core.frame(c, out)
+
+        def adjoint(self, c, r, out):
+            out[:] = np.nan
+
+    for dtype in (None, "float32"):
+        rec = SubpixelNope(seed, iterations=3, step=2.0, dtype=dtype)
+        if dtype is None:
+            rec.model.adjoint = lambda r: np.full(system.dm.actuators, np.nan)
+        else:
+            rec._core = NanAdjoint(rec._core)
+        out = rec.reconstruct(frame)
+        assert (rec.last_status, rec.last_iterations) == ("non_finite_step", 0)
+        np.testing.assert_allclose(out, c0, rtol=0, atol=1e-6 * np.abs(c0).max())
+    for bad in (0.0, -1.0, np.nan, np.inf, "fixed", True, None):
+        with pytest.raises(ValueError, match="step"):
+            SubpixelNope(seed, step=bad)
+
+
+def test_fixed_step_in_the_loop(system, tmp_path):
+    """LoopConfig(nope_step=omega) reaches the command-space models; None (the default)
+    leaves them on steepest descent, bit for bit the reconstructor made without it."""
+    import fwfs_rt.sim.loop as loop
+    from fwfs_rt.reconstructors import OversampledNope
+
+    frame = system.instrument_frame(0.2 * np.random.default_rng(6).normal(size=system.dm.actuators))
+    for model, cls in (("subpixel", SubpixelNope), ("fine2", OversampledNope)):
+        plain = system.reconstructor("mvm+nope", model=model, iterations=4, prior=0.01)
+        default = system.reconstructor("mvm+nope", model=model, iterations=4, prior=0.01, nope_step=None)
+        fixed = system.reconstructor("mvm+nope", model=model, iterations=4, prior=0.01, nope_step=2.38)
+        assert isinstance(fixed, cls) and fixed.step == 2.38 and plain.step == default.step == "steepest"
+        np.testing.assert_array_equal(default.reconstruct(frame), plain.reconstruct(frame))
+        assert not np.array_equal(fixed.reconstruct(frame), plain.reconstruct(frame))
+        fixed.save(tmp_path / f"{model}.npz")
+        back = cls.load(tmp_path / f"{model}.npz", system.model, system.dm)
+        assert back.step == 2.38
+        np.testing.assert_array_equal(back.reconstruct(frame), fixed.reconstruct(frame))
+    assert loop.LoopConfig().nope_step is None
+    kw = dict(steps=6, settle=2, iterations=3, prior=0.01, model="subpixel")
+    a = loop.closed_loop(system=system, reconstructor="mvm+nope", **kw)
+    b = loop.closed_loop(system=system, reconstructor="mvm+nope", nope_step=None, **kw)
+    c = loop.closed_loop(system=system, reconstructor="mvm+nope", nope_step=2.38, **kw)
+    np.testing.assert_array_equal(a.residual_rms, b.residual_rms)
+    assert not np.array_equal(a.residual_rms, c.residual_rms)
+    # refused by name: not a positive finite number, or a model whose NOPE has no step rule
+    for bad in (0.0, -2.0, np.nan, "2.38"):
+        with pytest.raises(ValueError, match="nope_step"):
+            LoopConfig(model="subpixel", nope_step=bad)
+    with pytest.raises(ValueError, match="nope_step"):
+        LoopConfig(model="detector", nope_step=2.38)
+    with pytest.raises(ValueError, match="nope_step"):
+        system.reconstructor("mvm", model="subpixel", nope_step=2.38)
+    with pytest.raises(ValueError, match="nope_step"):
+        system.reconstructor("mvm+nope", model="calibrated", nope_step=2.38)

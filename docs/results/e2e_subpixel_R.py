@@ -25,6 +25,17 @@ interior; the prior column is reported, with whether the prior 0.01 is its best.
 ``--prior P`` (0.003 to 0.1) tunes the gain and runs the seeds at the prior P instead, its
 column checked at P's neighbours on PRIOR_LADDER; the outputs' names end in _priorP.
 
+``--step fixed`` (with ``--precision float32``) runs NOPE with a fixed step instead of
+steepest descent (``LoopConfig(nope_step=...)``: no derivative of the model per iteration)
+and writes e2e_subpixel_R_f32_fixed.json and .md. The step is tuned jointly with the gain
+on seed 0 (220 steps, prior 0.01) over a rectangular grid per r0: steps on STEP_LADDER (a
+half-octave ladder around 2.38, the fixed step bench/bench_model.py calibrates for fine2),
+starting at its three middle values, gains starting at the steepest-descent float32
+optimum and its neighbours (FIXED_GAINS); while the best (gain, step) sits on an edge
+of either, the grid grows by one value beyond it (gain x1.4 or /1.4, the next ladder
+step) until it is interior in both. Its table adds the paired differences against the
+steepest-descent float32 rows of docs/results/e2e_subpixel_R_f32.json.
+
 ``--assemble OUTPUT_DIR RUNS.json ...`` writes the outputs from the runs of these same
 tasks made elsewhere (each file a list of _run results), checking that every task is
 there once.
@@ -53,11 +64,20 @@ PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3)
 BASE = dict(photons=1e4, read_noise=1.0, background=0.000321, regularisation=0.03, calibration="instrument",
             og_amplitude=0.05, og_window=100, band="R", iterations=20)
 ROW = "mvm+nope (subpixel model)"
+#: --step fixed: the fixed NOPE steps tried (half-octaves around 2.38) and the first gains.
+STEP_LADDER = tuple(round(2.38 * 2 ** (k / 2), 3) for k in range(-6, 7))
+FIRST_STEPS = (1.683, 2.38, 3.366)
+FIXED_GAINS = {0.157: (0.143, 0.2, 0.25), 0.139: (0.2, 0.25, 0.35), 0.097: (0.25, 0.35, 0.5)}
+#: --step's value: None (steepest descent) or "fixed".
+STEP = None
 
 
-def _task(r0, gain, prior, seed, steps):
-    return dict(BASE, r0=r0, gain=gain, prior=prior, seed=seed, steps=steps, settle=100,
-                reconstructor="mvm+nope", model="subpixel")
+def _task(r0, gain, prior, seed, steps, nope_step=None):
+    t = dict(BASE, r0=r0, gain=gain, prior=prior, seed=seed, steps=steps, settle=100,
+             reconstructor="mvm+nope", model="subpixel")
+    if nope_step is not None:
+        t["nope_step"] = nope_step
+    return t
 
 
 def tuning_tasks(best=None) -> list:
@@ -91,7 +111,148 @@ def stored_check() -> float:
 
 
 def _key(t) -> tuple:
-    return (t["reconstructor"], t["r0"], t["gain"], t["prior"], t["seed"], t["steps"])
+    return (t["reconstructor"], t["r0"], t["gain"], t["prior"], t["seed"], t["steps"], t.get("nope_step"))
+
+
+# ---- --step fixed: the joint (gain, step) tuning ------------------------------------------
+def _fixed_rows(runs, r0) -> list:
+    return [r for r in runs if r["seed"] == 0 and r["r0"] == r0 and r["prior"] == PRIOR
+            and r["reconstructor"] == "mvm+nope" and r["steps"] == 220 and r.get("nope_step") is not None]
+
+
+def fixed_grid(runs, r0) -> tuple:
+    """The (gains, steps) of the rectangular grid run so far at r0 (the first grid if none)."""
+    rows = _fixed_rows(runs, r0)
+    if not rows:
+        return FIXED_GAINS[r0], FIRST_STEPS
+    return tuple(sorted({r["gain"] for r in rows})), tuple(sorted({r["nope_step"] for r in rows}))
+
+
+def fixed_tuning_tasks(runs, r0s) -> list:
+    """The grid's loops at each r0 not run yet, after growing it where the best is on an edge."""
+    have = {_key(r) for r in runs}
+    out = []
+    for r0 in r0s:
+        gains, steps = fixed_grid(runs, r0)
+        rows = _fixed_rows(runs, r0)
+        if rows and len(rows) == len(gains) * len(steps):
+            top = max(rows, key=lambda r: r["strehl"])
+            g, st = top["gain"], top["nope_step"]
+            if g == gains[0]:
+                gains = (round(g / 1.4, 3),) + gains
+            elif g == gains[-1]:
+                gains = gains + (round(g * 1.4, 3),)
+            i = STEP_LADDER.index(st)
+            if st == steps[0]:
+                if i == 0:
+                    raise RuntimeError(f"the best step at {r0} is the ladder's first ({st}): extend STEP_LADDER")
+                steps = (STEP_LADDER[i - 1],) + steps
+            elif st == steps[-1]:
+                if i == len(STEP_LADDER) - 1:
+                    raise RuntimeError(f"the best step at {r0} is the ladder's last ({st}): extend STEP_LADDER")
+                steps = steps + (STEP_LADDER[i + 1],)
+        out += [t for g in gains for st in steps
+                if _key(t := _task(r0, g, PRIOR, 0, 220, st)) not in have]
+    return out
+
+
+def fixed_best(runs) -> dict:
+    """r0 -> (gain, step), the best on each r0's grid; RuntimeError if any is not interior."""
+    out = {}
+    for r0 in r0s_of_fixed(runs):
+        gains, steps = fixed_grid(runs, r0)
+        rows = _fixed_rows(runs, r0)
+        if len(rows) != len(gains) * len(steps):
+            raise RuntimeError(f"the (gain, step) grid at {r0} is incomplete")
+        top = max(rows, key=lambda r: r["strehl"])
+        if top["gain"] in (gains[0], gains[-1]) or top["nope_step"] in (steps[0], steps[-1]):
+            raise RuntimeError(f"the best (gain, step) at {r0} is on its grid's edge: grow it")
+        out[r0] = (top["gain"], top["nope_step"])
+    return out
+
+
+def r0s_of_fixed(runs) -> tuple:
+    return tuple(r0 for r0 in R0S if _fixed_rows(runs, r0))
+
+
+def stored_float32() -> dict:
+    """(r0, seed) -> Strehl of the steepest-descent float32 rows (docs/results/e2e_subpixel_R_f32.json),
+    and r0 -> their gain."""
+    d = json.loads((HERE / "e2e_subpixel_R_f32.json").read_text())
+    return ({(row["r0"], int(seed)): v for row in d["table"] for seed, v in row["subpixel"].items()},
+            {row["r0"]: row["gain"] for row in d["table"]})
+
+
+def write_fixed(runs, out: pathlib.Path) -> None:
+    best = fixed_best(runs)
+    r0s = r0s_of_fixed(runs)
+    by = {_key(r): r for r in runs}
+    check = by[_key(check_task())]["strehl"]
+    base = baselines()
+    sd, sd_gain = stored_float32()
+    mean = lambda d: float(np.mean(list(d.values())))        # noqa: E731
+    fine2 = "mvm+nope (fine2 model)"
+    lines = ["| r0 | fixed step: Strehl (gain, step) | steepest, float32 (gain) | MVM | fine2 NOPE "
+             "| fixed - MVM, per seed | - fine2 | - steepest | fixed / fine2 | steepest / fine2 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    table, priors = [], []
+    for r0 in r0s:
+        g, st = best[r0]
+        s = {seed: by[_key(_task(r0, g, PRIOR, seed, 300, st))]["strehl"] for seed in (1, 2)}
+        b = {seed: base[(r0, seed)] for seed in (1, 2)}
+        d = {seed: sd[(r0, seed)] for seed in (1, 2)}
+        table.append(dict(r0=r0, gain=g, nope_step=st, subpixel_fixed=s, steepest_float32=d, baselines=b))
+        cols = {k: {seed: b[seed][k] for seed in (1, 2)} for k in ("mvm", fine2)}
+        diff = lambda o: ", ".join(f"{s[seed] - o[seed]:+.3f}" for seed in (1, 2))   # noqa: E731
+        lines.append(f"| {100 * r0:.1f} cm | {mean(s):.3f} ({g}, {st}) | {mean(d):.3f} ({sd_gain[r0]}) | "
+                     f"{mean(cols['mvm']):.3f} | {mean(cols[fine2]):.3f} | {diff(cols['mvm'])} | "
+                     f"{diff(cols[fine2])} | {diff(d)} | {mean(s) / mean(cols[fine2]):.3f} | "
+                     f"{mean(d) / mean(cols[fine2]):.3f} |")
+        if r0 in (0.157, 0.097):
+            col = {p: by[_key(_task(r0, g, p, 0, 220, st))]["strehl"] for p in PRIORS}
+            top = max(col, key=col.get)
+            priors.append(f"{100 * r0:.1f} cm, gain {g}, step {st}: "
+                          + ", ".join(f"prior {p} {v:.4f}" for p, v in col.items())
+                          + (f": the prior {PRIOR} is the best." if top == PRIOR else
+                             f": the prior {PRIOR} is NOT the best ({top} is)."))
+    tuning = []
+    for r0 in r0s:
+        gains, steps = fixed_grid(runs, r0)
+        tuning += [f"{100 * r0:.1f} cm, prior {PRIOR}:", "",
+                   "| step | " + " | ".join(f"gain {x}" for x in gains) + " |", "|---|" + "---|" * len(gains)]
+        tuning += [f"| {st} | " + " | ".join(f"{by[_key(_task(r0, x, PRIOR, 0, 220, st))]['strehl']:.4f}"
+                                             for x in gains) + " |" for st in steps]
+        tuning.append("")
+    md = [f"# {ROW}, fixed NOPE step, R band (docs/results/e2e_subpixel_R.py --precision float32 --step fixed)", "",
+          "Strehl (K band), seeds 1 and 2, 300 steps; every reconstructor at its per-r0 gain; the baselines' "
+          "loops from docs/results/e2e_model2x_R139.json, the steepest-descent rows from "
+          "docs/results/e2e_subpixel_R_f32.json. The subpixel model's loops on the C++ core's float32 form, "
+          "20 iterations of a fixed step (`LoopConfig(nope_step=...)`), gain and step tuned jointly.", "",
+          *lines, "", f"Check: the MVM's tuning loop at 9.7 cm, gain 1.4, rerun here: {check:.6f} "
+          f"(stored {stored_check():.6f}).", "", "Tuning (seed 0, 220 steps), Strehl per (step, gain):", "",
+          *tuning, *(["Prior (seed 0, 220 steps, at the best gain and step):", "", *[f"- {p}" for p in priors], ""]
+                     if priors else [])]
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "e2e_subpixel_R_f32_fixed"
+    (out / f"{stem}.md").write_text("\n".join(md))
+    (out / f"{stem}.json").write_text(json.dumps(dict(precision="float32", step="fixed", prior=PRIOR,
+                                                      best={str(k): v for k, v in best.items()}, table=table,
+                                                      check=check, runs=runs), indent=1, default=str))
+    print("\n".join(md))
+
+
+def run_fixed(r0s, out: pathlib.Path) -> None:
+    runs = run([check_task()], "float32")
+    while tasks := fixed_tuning_tasks(runs, r0s):
+        runs += run(tasks, "float32")
+        (out / "runs.json").write_text(json.dumps(runs, default=str))
+    best = fixed_best(runs)
+    extra = [_task(r0, best[r0][0], p, 0, 220, best[r0][1]) for r0 in r0s if r0 in (0.157, 0.097)
+             for p in PRIORS if p != PRIOR]
+    runs += run(extra + [_task(r0, best[r0][0], PRIOR, seed, 300, best[r0][1]) for r0 in r0s for seed in (1, 2)],
+                "float32")
+    (out / "runs.json").write_text(json.dumps(runs, default=str))
+    write_fixed(runs, out)
 
 
 def _gain_rows(runs, r0) -> list:
@@ -221,11 +382,15 @@ def _runs_of(path) -> list:
 
 
 def main() -> None:
-    global PRIOR, PRIORS
+    global PRIOR, PRIORS, STEP
     args = sys.argv[1:]
     precision, r0s = "float64", R0S
-    while args[:1] in (["--precision"], ["--r0"], ["--prior"]) and len(args) >= 2:
-        if args[0] == "--prior":
+    while args[:1] in (["--precision"], ["--r0"], ["--prior"], ["--step"]) and len(args) >= 2:
+        if args[0] == "--step":
+            if args[1] != "fixed":
+                raise SystemExit(f"--step: expected 'fixed' (steepest descent is the default), got {args[1]!r}")
+            STEP = "fixed"
+        elif args[0] == "--prior":
             try:
                 PRIOR = float(args[1])
             except ValueError:
@@ -246,12 +411,24 @@ def main() -> None:
             if not r0s or any(r0 not in R0S for r0 in r0s):
                 raise SystemExit(f"--r0: expected comma-separated r0 in metres among {R0S}, got {args[1]!r}")
         args = args[2:]
+    if STEP == "fixed" and (precision != "float32" or PRIOR != 0.01):
+        raise SystemExit("--step fixed: runs with --precision float32 at the prior 0.01")
     if args[:1] == ["--assemble"] and len(args) >= 3:
         runs = [r for f in args[2:] for r in _runs_of(f)]
+        if STEP == "fixed":       # each run has the check loop: the same loop twice must agree bit for bit
+            once = {}
+            for r in runs:
+                if _key(r) in once and once[_key(r)]["strehl"] != r["strehl"]:
+                    raise SystemExit(f"--assemble: the task {_key(r)} is there twice, with different results")
+                once[_key(r)] = r
+            runs = list(once.values())
         keys = [_key(r) for r in runs]
         if len(set(keys)) != len(keys):
             raise SystemExit("--assemble: a task is there twice")
-        write(runs, pathlib.Path(args[1]), precision)
+        if STEP == "fixed":
+            write_fixed(runs, pathlib.Path(args[1]))
+        else:
+            write(runs, pathlib.Path(args[1]), precision)
         return
     if args[:1] == ["--check-float32"]:
         t = _task(0.097, 0.35, PRIOR, 0, 220)
@@ -261,9 +438,15 @@ def main() -> None:
         return
     if len(args) != 1:
         raise SystemExit("usage: python docs/results/e2e_subpixel_R.py [--precision float64|float32] [--r0 R0,...] "
-                         "[--prior P] OUTPUT_DIR | [--precision P] [--prior P] --assemble OUTPUT_DIR RUNS... "
-                         "| --check-float32")
+                         "[--prior P] [--step fixed] OUTPUT_DIR | [--precision P] [--prior P] [--step fixed] "
+                         "--assemble OUTPUT_DIR RUNS... | --check-float32")
     t0 = time.time()
+    if STEP == "fixed":
+        out = pathlib.Path(args[0])
+        out.mkdir(parents=True, exist_ok=True)
+        run_fixed(r0s, out)
+        print(f"wall {time.time() - t0:.0f} s")
+        return
     runs = run([check_task()] + [t for t in tuning_tasks() if t["r0"] in r0s], precision)
     while edge_growth(runs):
         runs += run([_task(r0, g, PRIOR, 0, 220) for r0, g in edge_growth(runs)], precision)

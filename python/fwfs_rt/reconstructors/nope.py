@@ -249,3 +249,13 @@ class NopeReconstructor(Reconstructor):
     def __repr__(self) -> str:
         return (f"NopeReconstructor(seed={type(self.seed).__name__}, iterations={self.iterations}, "
                 f"prior={self.prior:g})")
+
+
+def nope_step_rule(step, name: str = "step"):
+    """A command-space NOPE's step rule: ``"steepest"``, or a fixed step (a finite number
+    > 0, returned as float); ValueError naming `name` otherwise."""
+    if isinstance(step, str):
+        if step != "steepest":
+            raise ValueError(f"{name}: expected 'steepest' or a finite number > 0, got {step!r}")
+        return step
+    return real_number(name, step, minimum=0.0, strict_minimum=True)

@@ -37,7 +37,8 @@ from ..pupil import disc_pupil
 from ..sensor import Sensor
 from .base import Reconstructor
 from .mvm import MVM
-from .nope import deprecated_warm_after, frame_and_total, record_nope_result, seed_arrays, seed_from_arrays
+from .nope import (deprecated_warm_after, frame_and_total, nope_step_rule, record_nope_result, seed_arrays,
+                   seed_from_arrays)
 from .pcured import PCuReD
 
 __all__ = ["OversampledNope"]
@@ -59,7 +60,7 @@ class OversampledNope(Reconstructor):
     PARTS = ("seed", "nope")
 
     def __init__(self, seed, masks, m: int = 4, iterations: int = 10, prior: float = 0.0,
-                 alpha: float = 3.0, warm_after: int | None = None, dtype="float64"):
+                 alpha: float = 3.0, warm_after: int | None = None, dtype="float64", step="steepest"):
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
@@ -71,6 +72,7 @@ class OversampledNope(Reconstructor):
         if dtype not in ("float32", "float64", np.float32, np.float64):
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
         self.dtype = np.dtype(dtype)
+        self.step = nope_step_rule(step)
         N, D = self.sensor.N, self.dm.n
         fine = disc_pupil(self.m * N, self.m * D)
         ms = masks if isinstance(masks, MaskSet) else masks(self.m * N, self.m * D)
@@ -81,8 +83,10 @@ class OversampledNope(Reconstructor):
         self.fine_dm = FriedDM(D, fine, active=self.dm.active, dtype=self.dtype.name)
         # the real-time form of the model (fwfs/fine_model.hpp; equal to CommandModel to rounding)
         core = _core.FineNopeF32 if self.dtype == np.float32 else _core.FineNopeF64
+        fixed = self.step != "steepest"
         self._core = core(self.fine_dm._core, self.fine_sensor._core, self.m, self.prior,
-                                          self.iterations, self.alpha)
+                          self.iterations, self.alpha, step="fixed" if fixed else "steepest",
+                          fixed_step=self.step if fixed else 1.0)
         self._flux = float(self.model_frame(np.zeros(self.dm.actuators)).sum())
         self.last_status, self.last_iterations, self.last_estimate = "ok", 0, None
         self.last_timings = dict.fromkeys(self.PARTS, 0.0)
@@ -122,15 +126,17 @@ class OversampledNope(Reconstructor):
         ms = self.fine_sensor.mask_set
         return dict(seed_arrays(self.seed), m=self.m, iterations=self.iterations,
                     prior=self.prior, alpha=self.alpha, dtype=self.dtype.name, fine_masks=np.stack(ms.masks),
-                    fine_weights=ms.weights, fine_name=ms.name)
+                    fine_weights=ms.weights, fine_name=ms.name, step=0.0 if self.step == "steepest" else self.step)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "OversampledNope":
         seed = seed_from_arrays(z, sensor, dm)
         ms = MaskSet(tuple(z["fine_masks"]), z["fine_weights"], name=str(z["fine_name"]))
         return cls(seed, ms, m=int(z["m"]), iterations=int(z["iterations"]), prior=float(z["prior"]),
-                   alpha=float(z["alpha"]), dtype=str(z["dtype"]) if "dtype" in z else "float64")
+                   alpha=float(z["alpha"]), dtype=str(z["dtype"]) if "dtype" in z else "float64",
+                   step=float(z["step"]) if "step" in z and float(z["step"]) > 0 else "steepest")
 
     def __repr__(self) -> str:
         return (f"OversampledNope(seed={type(self.seed).__name__}, m={self.m}, "
-                f"iterations={self.iterations}, prior={self.prior:g}, dtype={self.dtype.name!r})")
+                f"iterations={self.iterations}, prior={self.prior:g}, dtype={self.dtype.name!r}, "
+                f"step={self.step!r})")

@@ -41,10 +41,11 @@ from ..mirror import FriedDM
 from ..pupil import disc_pupil
 from .base import Reconstructor
 from .mvm import MVM
-from .nope import frame_and_total, record_nope_result, seed_arrays, seed_from_arrays
+from .nope import frame_and_total, nope_step_rule, record_nope_result, seed_arrays, seed_from_arrays
 from .pcured import PCuReD
 
 __all__ = ["SubpixelModel", "SubpixelNope"]
+
 
 
 class SubpixelModel:
@@ -124,13 +125,21 @@ class SubpixelNope(Reconstructor):
     model), `iterations` steepest-descent steps with Nesterov extrapolation (`alpha`) per
     frame, the Laplacian `prior` centred on the seed's commands; `m` fine points per pixel
     side. Frames are scaled to the model's flat-frame flux. dtype: None runs the NumPy
-    reference (float64); ``"float32"`` or ``"float64"`` the C++ core's real-time form."""
+    reference (float64); ``"float32"`` or ``"float64"`` the C++ core's real-time form.
+
+    step: ``"steepest"`` (the steepest-descent step ``omega_k = ||g||^2 / ||F' g||^2``,
+    one derivative of the model per iteration) or a positive number, a fixed step
+    ``omega`` [rad^2 per frame unit^2 at the model's flux] that skips the derivative (5 of
+    the iteration's 15 transforms). The C++ core's binding runs steepest descent only,
+    so with a fixed step and a dtype the iteration runs here, in that dtype, over the
+    core's frame and adjoint calls (the core made without the prior; its gradient added
+    here): the update of fwfs::Nope's StepRule::Fixed, to rounding."""
 
     FILE_KIND = "subpixel-nope"
     PARTS = ("seed", "nope")
 
     def __init__(self, seed, m: int = 2, iterations: int = 10, prior: float = 0.0, alpha: float = 3.0,
-                 dtype=None):
+                 dtype=None, step="steepest"):
         if not isinstance(seed, (MVM, PCuReD)):
             raise ValueError(f"seed: expected a fwfs_rt.MVM or fwfs_rt.PCuReD, got {type(seed).__name__}")
         self.seed, self.sensor, self.dm = seed, seed.sensor, seed.dm
@@ -140,6 +149,7 @@ class SubpixelNope(Reconstructor):
         if dtype not in (None, "float32", "float64", np.float32, np.float64):
             raise ValueError(f"dtype: expected None (the NumPy reference), 'float32' or 'float64', got {dtype!r}")
         self.dtype = None if dtype is None else np.dtype(dtype)
+        self.step = nope_step_rule(step)
         self.model = SubpixelModel(self.sensor, self.dm, m=m)
         self.m = self.model.m
         self._core = None
@@ -150,9 +160,11 @@ class SubpixelNope(Reconstructor):
             self._core_sensor = Sensor(self.sensor.pupil, self.sensor.mask_set, dtype=name, planner=self.sensor.planner)
             self._core_dm = FriedDM(self.dm.n, self.model.chi, active=self.dm.active, dtype=name)
             core = _core.SubpixelNopeF32 if self.dtype == np.float32 else _core.SubpixelNopeF64
+            # a fixed step drives the core's model calls from iterate(), whose prior is added
+            # there: the binding's adjoint takes the prior's gradient from the last residual
             self._core = core(self._core_dm._core, self._core_sensor._core, self.m,
-                              np.ascontiguousarray(self.model.chi, dtype=self.dtype), self.prior,
-                              self.iterations, self.alpha)
+                              np.ascontiguousarray(self.model.chi, dtype=self.dtype),
+                              self.prior if self.step == "steepest" else 0.0, self.iterations, self.alpha)
         L = self.dm.laplacian_sparse()
         self._LtL = (L.T @ L).tocsr()
         tr = float(self._LtL.diagonal().sum())
@@ -178,7 +190,10 @@ class SubpixelNope(Reconstructor):
 
     def iterate(self, s, c0, x0) -> tuple[np.ndarray, str, int]:
         """`iterations` NOPE steps on the frame `s` (model flux) from `x0`, the prior
-        centred on `c0`: (commands, status, iterations done)."""
+        centred on `c0`: (commands, status, iterations done). On the NumPy reference, or,
+        with a fixed step and a dtype, on the C++ core's model in that dtype."""
+        if self._core is not None:
+            return self._iterate_core(s, c0, x0)
         x_prev = x = np.array(x0, dtype=np.float64)
         for k in range(self.iterations):
             beta = (k - 1) / (k + self.alpha - 1)
@@ -187,6 +202,12 @@ class SubpixelNope(Reconstructor):
             g = self.model.adjoint(r)
             if self.mu > 0:
                 g -= self.mu * (self._LtL @ (psi - c0))
+            if self.step != "steepest":
+                new = psi + self.step * g
+                if not np.isfinite(new).all():
+                    return x, "non_finite_step", k
+                x_prev, x = x, new
+                continue
             dg = self.model.derivative(g)
             den = float(np.sum(dg ** 2)) + (self.mu * float(np.sum((self._L @ g) ** 2)) if self.mu > 0 else 0.0)
             num = float(g @ g)
@@ -199,6 +220,33 @@ class SubpixelNope(Reconstructor):
             x_prev, x = x, new
         return x, "completed", self.iterations
 
+    def _iterate_core(self, s, c0, x0) -> tuple[np.ndarray, str, int]:
+        """The fixed-step iteration in the core's dtype ``T`` over its frame and adjoint
+        calls, as fwfs::Nope runs StepRule::Fixed: ``psi = x + beta (x - x_prev)``,
+        ``g = F'(psi)^* (s - F(psi)) - mu L^T L (psi - c0)``, ``x <- psi + omega g``, every
+        vector in ``T`` (the prior's gradient summed in float64, then rounded to ``T``)."""
+        if self.step == "steepest":
+            raise RuntimeError("_iterate_core: the core runs steepest descent itself (reconstruct)")
+        T = self.dtype
+        N = self.sensor.N
+        s = np.ascontiguousarray(s, dtype=T)
+        c0 = np.asarray(c0, dtype=T).astype(np.float64)
+        om = T.type(self.step)
+        x_prev = x = np.array(x0, dtype=T)
+        f, g = np.empty((N, N), dtype=T), np.empty(self.dm.actuators, dtype=T)
+        for k in range(self.iterations):
+            beta = T.type((k - 1.0) / (k + self.alpha - 1.0))
+            psi = np.ascontiguousarray(x + beta * (x - x_prev), dtype=T)
+            self._core.frame(psi, f)
+            self._core.adjoint(psi, np.ascontiguousarray(s - f), g)
+            if self.mu > 0:
+                g -= (self.mu * (self._LtL @ (psi.astype(np.float64) - c0))).astype(T)
+            new = psi + om * g
+            if not np.isfinite(new).all():
+                return x.astype(np.float64), "non_finite_step", k
+            x_prev, x = x, new
+        return x.astype(np.float64), "completed", self.iterations
+
     def reconstruct(self, frame, start=None) -> np.ndarray:
         """Mirror commands (float64, actuators) for a detector frame (N, N), background
         subtracted (scaled here to the model's flux); `start`: NOPE's start commands
@@ -210,7 +258,7 @@ class SubpixelNope(Reconstructor):
         if total is None:
             return c0
         x0 = c0 if start is None else real_array("start", start, (self.dm.actuators,), np.float64)
-        if self._core is None:
+        if self._core is None or self.step != "steepest":
             out, status, iters = self.iterate(s * (self._flux / total), c0, x0)
         else:
             self._core.set_prior_centre(c0.astype(self.dtype))
@@ -223,13 +271,16 @@ class SubpixelNope(Reconstructor):
     # ---- persistence ------------------------------------------------------------------
     def _arrays(self) -> dict:
         return dict(seed_arrays(self.seed), m=self.m, iterations=self.iterations, prior=self.prior,
-                    alpha=self.alpha, dtype="" if self.dtype is None else self.dtype.name)
+                    alpha=self.alpha, dtype="" if self.dtype is None else self.dtype.name,
+                    step=0.0 if self.step == "steepest" else self.step)
 
     @classmethod
     def _from_arrays(cls, z, sensor, dm) -> "SubpixelNope":
         return cls(seed_from_arrays(z, sensor, dm), m=int(z["m"]), iterations=int(z["iterations"]),
-                   prior=float(z["prior"]), alpha=float(z["alpha"]), dtype=str(z["dtype"]) or None)
+                   prior=float(z["prior"]), alpha=float(z["alpha"]), dtype=str(z["dtype"]) or None,
+                   step=float(z["step"]) if "step" in z and float(z["step"]) > 0 else "steepest")
 
     def __repr__(self) -> str:
         return (f"SubpixelNope(seed={type(self.seed).__name__}, m={self.m}, iterations={self.iterations}, "
-                f"prior={self.prior:g}, dtype={None if self.dtype is None else self.dtype.name!r})")
+                f"prior={self.prior:g}, dtype={None if self.dtype is None else self.dtype.name!r}, "
+                f"step={self.step!r})")

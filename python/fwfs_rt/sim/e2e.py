@@ -341,6 +341,8 @@ def _run(telescope: Telescope, task: dict, cache=None) -> dict:
                                "regularisation", "iterations", "prior", "calibration", "og_amplitude",
                                "og_window")}
     kw["model"] = task.get("model", "detector")
+    if task.get("nope_step") is not None:       # a fixed NOPE step (command-space models)
+        kw["nope_step"] = task["nope_step"]
     res = closed_loop(system, task["reconstructor"], atmosphere=_ATMOSPHERES[akey].copy(r0),
                       sensing=BANDS[task["band"]], seed=seed, **kw)
     tail = res.residual_rms[task["settle"]:]

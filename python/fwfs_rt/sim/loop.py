@@ -79,6 +79,9 @@ SUBPIXEL_M = 2
 #: None) to 1e-5 in Strehl; "float32" is the form the bench times, whose loops differ by
 #: up to ~0.01 on the tuning seed (README, "The sub-pixel phase model").
 SUBPIXEL_DTYPE = "float64"
+#: The models whose NOPE may take a fixed step (``LoopConfig(nope_step=...)``): the
+#: command-space ones (OversampledNope, SubpixelNope); the pipeline's runs steepest descent.
+NOPE_STEP_MODELS = ("fine", "fine2", "subpixel")
 #: Three frozen-flow layers (fraction of r0^(-5/3), speed [m/s], direction [deg]): a
 #: ground layer carrying most of the turbulence and two faster ones aloft.
 DEFAULT_LAYERS = (Layer(0.6, 8.0, 0.0), Layer(0.25, 12.0, 60.0), Layer(0.15, 18.0, 135.0))
@@ -109,6 +112,7 @@ class LoopConfig:
     og_window: int = 100              # mvm-og: frames per optical-gain estimate (the update period)
     iterations: int = DEFAULT_ITERATIONS   # NOPE iterations per frame
     prior: float = DEFAULT_PRIOR      # relative weight of NOPE's commands-fit prior
+    nope_step: float | None = None    # command-space NOPE (NOPE_STEP_MODELS): a fixed step (None: steepest descent)
     warm_after: int | None = None     # NOPE: warm restart from this frame on (None: never)
     saturation: float | None = None   # pipeline: a pixel's saturated reading [model units] (None: no check)
     max_saturated: float = 0.0        # pipeline: the fraction of pixels that may be saturated
@@ -145,6 +149,11 @@ class LoopConfig:
         integer("og_window", self.og_window, minimum=4)
         integer("iterations", self.iterations, minimum=1)
         real_number("prior", self.prior, minimum=0.0)
+        if self.nope_step is not None:
+            real_number("nope_step", self.nope_step, minimum=0.0, strict_minimum=True)
+            if self.model not in NOPE_STEP_MODELS:
+                raise ValueError(f"nope_step: a fixed step needs a command-space model {NOPE_STEP_MODELS}, "
+                                 f"got model={self.model!r}")
         if self.warm_after is not None:
             integer("warm_after", self.warm_after, minimum=1)
         if self.saturation is not None:
@@ -472,7 +481,8 @@ class LoopSystem:
                       photons: float | None = LoopConfig.photons, warm_after: int | None = None,
                       engine: str = "pipeline", calibration: str = LoopConfig.calibration,
                       og_amplitude: float = LoopConfig.og_amplitude, og_window: int = LoopConfig.og_window,
-                      model: str = LoopConfig.model, **pipeline_options):
+                      model: str = LoopConfig.model, nope_step: float | None = LoopConfig.nope_step,
+                      **pipeline_options):
         """One of :data:`RECONSTRUCTORS` (frame in, commands out). The paper's four run
         through the real-time pipeline in float32 (:class:`fwfs_rt.Pipeline`: the seed
         alone, or `iterations` NOPE iterations per frame from the seed's phase and the fit
@@ -489,11 +499,19 @@ class LoopSystem:
         integrates and adds its probes). model: NOPE's forward model for ``"mvm+nope"`` and
         ``"pcured+nope"`` (:data:`MODELS`): the detector-sampled model, the calibrated one
         (:meth:`calibrated_model`; the same pipeline on the fitted sensor) or ``"fine"``
-        (command space on the truth's oversampling, as ``"mvm+nope-fine"``)."""
+        (command space on the truth's oversampling, as ``"mvm+nope-fine"``). nope_step: a
+        fixed NOPE step for the command-space models (:data:`NOPE_STEP_MODELS`, and
+        ``"mvm+nope-fine"``); None: steepest descent."""
         if kind not in RECONSTRUCTORS:
             raise ValueError(f"reconstructor: expected one of {RECONSTRUCTORS}, got {kind!r}")
         if model not in MODELS:
             raise ValueError(f"model: expected one of {MODELS}, got {model!r}")
+        step = "steepest"
+        if nope_step is not None:
+            step = real_number("nope_step", nope_step, minimum=0.0, strict_minimum=True)
+            if not (kind == "mvm+nope-fine" or (kind.endswith("+nope") and model in NOPE_STEP_MODELS)):
+                raise ValueError(f"nope_step: a fixed step needs NOPE on a command-space model {NOPE_STEP_MODELS} "
+                                 f"(or mvm+nope-fine), got reconstructor {kind!r} with model={model!r}")
         if kind.endswith("+nope") and model == "fine":
             kind = kind + "-fine"
         if kind.endswith("+nope") and model == "fine2":
@@ -501,14 +519,15 @@ class LoopSystem:
 
             seed = self.linear(kind.split("+")[0], regularisation, photons, calibration)
             return OversampledNope(seed, self.masks, m=FINE2_M, iterations=iterations, prior=prior,
-                                   warm_after=warm_after, dtype="float32")
+                                   warm_after=warm_after, dtype="float32", step=step)
         if kind.endswith("+nope") and model == "subpixel":
             from ..reconstructors.subpixel import SubpixelNope
 
             if warm_after is not None:
                 raise ValueError("warm_after: the subpixel model's NOPE starts every frame from its seed")
             seed = self.linear(kind.split("+")[0], regularisation, photons, calibration)
-            return SubpixelNope(seed, m=SUBPIXEL_M, iterations=iterations, prior=prior, dtype=SUBPIXEL_DTYPE)
+            return SubpixelNope(seed, m=SUBPIXEL_M, iterations=iterations, prior=prior, dtype=SUBPIXEL_DTYPE,
+                                step=step)
         if engine not in ("pipeline", "python"):
             raise ValueError(f"engine: expected 'pipeline' or 'python', got {engine!r}")
         base = kind.split("+")[0]
@@ -531,7 +550,7 @@ class LoopSystem:
             from ..reconstructors import OversampledNope
 
             return OversampledNope(linear, self.masks, m=self.telescope.os, iterations=iterations,
-                                   prior=prior, warm_after=warm_after)
+                                   prior=prior, warm_after=warm_after, step=step)
         return linear
 
 
@@ -642,6 +661,7 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
         recon = system.reconstructor(kind, regularisation=cfg.regularisation, iterations=cfg.iterations,
                                      prior=cfg.prior, photons=cfg.photons, calibration=cfg.calibration,
                                      og_amplitude=cfg.og_amplitude, og_window=cfg.og_window, model=cfg.model,
+                                     nope_step=cfg.nope_step,
                                      engine="python" if cfg.warm_after is not None else "pipeline",
                                      saturation=cfg.saturation, max_saturated=cfg.max_saturated,
                                      lock_factor=cfg.lock_factor)
@@ -682,6 +702,8 @@ def closed_loop(system: LoopSystem | None = None, reconstructor="mvm", *,
             after = cfg.warm_after if cfg.warm_after is not None else getattr(recon, "warm_after", None)
             warm = WarmRestart(recon, after)
             params.update(iterations=recon.iterations, prior=recon.prior, warm_after=warm.after)
+            if cfg.nope_step is not None:      # absent otherwise: the default run's record unchanged
+                params["nope_step"] = cfg.nope_step
     if callable(getattr(recon, "reset", None)):
         recon.reset()
     faults = FaultInjector(cfg.faults, system, np.random.default_rng(fault_seq)) if cfg.faults else None
