@@ -32,10 +32,12 @@ C++ ``CommandModel``), against detector-model NOPE through the same Python API
 (``NopeReconstructor``, float64), per iteration = (t(20) - t(2)) / 18.
 
 The sub-pixel phase model (docs/spec.md 4.12, ``--model subpixel``: the optics on the
-detector grid, the mirror's phase at the 2 x 2 fine points of each pixel) has its row in
+detector grid, the mirror's phase at the 2 x 2 fine points of each pixel) has its rows in
 the first table: its real-time form (``SubpixelModel``, subpixel_model.hpp) through the
-core's NOPE call, float32, as the fine2 rows. ``--first-table`` prints that table alone
-(no fixed-step calibration, no Python-API table, no floor).
+core's NOPE call, float32, as the fine2 rows, with steepest descent and with a fixed step
+(calibrated and its convergence measured as fine2's, on the same frames).
+``--first-table`` prints that table and the fixed steps' convergence lines alone (no
+Python-API table, no floor).
 
 Run::
 
@@ -88,20 +90,25 @@ def main() -> None:
     out = np.empty_like(c0)
     cal_rng = np.random.default_rng(2)
     cal_frames = [system.instrument_frame(cal_rng.normal(size=system.dm.actuators) * 0.5) for _ in range(4)]
-    step = None if a.first_table else calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, cal_frames, a.iterations)
     det32 = Sensor(system.model.pupil, system.model.mask_set, dtype="float32")
     chi32 = np.ascontiguousarray(fine, dtype=np.float32)
 
-    def fine_core(core, **opts):
-        return lambda k: core(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
+    def fine2(k, **opts):
+        return _core.FineNopeF32(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
 
-    variants = [("2x phase grid (fine2), FineModel", fine_core(_core.FineNopeF32))]
-    if step is not None:
-        variants.append((f"2x phase grid (fine2), FineModel, fixed step {step:.3g}",
-                         fine_core(_core.FineNopeF32, step="fixed", fixed_step=step)))
-    variants += [("2x phase grid, CommandModel", fine_core(_core.CommandNopeF32)),
-                 ("sub-pixel phase (subpixel), SubpixelModel",
-                  lambda k: _core.SubpixelNopeF32(fine_dm._core, det32._core, m, chi32, 0.01, k))]
+    def subpixel(k, **opts):
+        return _core.SubpixelNopeF32(fine_dm._core, det32._core, m, chi32, 0.01, k, **opts)
+
+    steps = {"fine2": calibrate_fixed_step(fine2, mvm, cal_frames, a.iterations),
+             "subpixel": calibrate_fixed_step(subpixel, mvm, cal_frames, a.iterations)}
+    variants = [("2x phase grid (fine2), FineModel", fine2),
+                (f"2x phase grid (fine2), FineModel, fixed step {steps['fine2']:.3g}",
+                 lambda k: fine2(k, step="fixed", fixed_step=steps["fine2"])),
+                ("2x phase grid, CommandModel",
+                 lambda k: _core.CommandNopeF32(fine_dm._core, fine_sensor._core, m, 0.01, k)),
+                ("sub-pixel phase (subpixel), SubpixelModel", subpixel),
+                (f"subpixel, fixed step {steps['subpixel']:.3g}",
+                 lambda k: subpixel(k, step="fixed", fixed_step=steps["subpixel"]))]
     for label, make in variants:
         sensors[label] = None
         for k in (lo, a.iterations):
@@ -129,16 +136,19 @@ def main() -> None:
     for name in sensors:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {spread[name] * 1e6:.1f} | "
               f"{per_it[name] / per_it['detector']:.2f} |")
+
+    for name, make in (("fine2", fine2), ("subpixel", subpixel)):
+        step = steps[name]
+        s0, sd, fx, r_sd, r_fx = convergence(make, mvm, frames, a.iterations, step)
+        print(f"\n{name}: fixed step {step:.3g} (calibrated on 4 other frames) against steepest descent, from the "
+              f"MVM seed, on the {len(frames)} timed frames: residual after {a.iterations} iterations "
+              f"{np.median(fx / sd):.4f}x steepest descent's (median; {np.min(fx / sd):.4f}-{np.max(fx / sd):.4f}; "
+              f"the seed's {np.median(s0 / sd):.3f}x); iterations to 99 % of steepest descent's residual reduction "
+              f"in {a.iterations}: steepest descent median {np.median(r_sd):.0f} "
+              f"({np.min(r_sd):.0f}-{np.max(r_sd):.0f}), fixed step {np.median(r_fx):.0f} "
+              f"({np.min(r_fx):.0f}-{np.max(r_fx):.0f}; {3 * a.iterations} = not reached)")
     if a.first_table:
         return
-
-    s0, sd, fx, r_sd, r_fx = convergence(fine_dm, fine_sensor, m, mvm, frames, a.iterations, step)
-    print(f"\nfixed step {step:.3g} (calibrated on 4 other frames) against steepest descent, from the MVM seed, "
-          f"on the {len(frames)} timed frames: residual after {a.iterations} iterations "
-          f"{np.median(fx / sd):.4f}x steepest descent's (median; {np.min(fx / sd):.4f}-{np.max(fx / sd):.4f}; "
-          f"the seed's {np.median(s0 / sd):.3f}x); iterations to 99 % of steepest descent's residual reduction "
-          f"in {a.iterations}: steepest descent median {np.median(r_sd):.0f} ({np.min(r_sd):.0f}-{np.max(r_sd):.0f}), "
-          f"fixed step {np.median(r_fx):.0f} ({np.min(r_fx):.0f}-{np.max(r_fx):.0f}; {3 * a.iterations} = not reached)")
 
     from fwfs_rt.reconstructors import NopeReconstructor, OversampledNope
 
@@ -187,14 +197,16 @@ def main() -> None:
         print(f"| {name} | {per_it[name] * 1e6:.1f} | {per_it[name] / base:.2f} |")
 
 
-def _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k, **opts):
-    """NOPE on the 2x model from the MVM seed (also the prior's centre), frames scaled to
-    the model's flux: each frame's residual norms (k + 1 values at most) and status."""
-    core = _core.FineNopeF32(fine_dm._core, fine_sensor._core, m, 0.01, k, **opts)
+def _runs(make, mvm, frames, k, **opts):
+    """NOPE on a command-space model (``make(k, **opts)``: the core's float32 solver) from
+    the MVM seed (also the prior's centre), frames scaled to the model's flux: each frame's
+    residual norms (k + 1 values at most) and status."""
+    core = make(k, **opts)
     N = frames[0].shape[0]
+    na = mvm.reconstruct(frames[0]).shape[0]
     flux = np.empty((N, N), np.float32)
-    core.frame(np.zeros(fine_dm.actuators, np.float32), flux)
-    out = np.empty(fine_dm.actuators, np.float32)
+    core.frame(np.zeros(na, np.float32), flux)
+    out = np.empty(na, np.float32)
     runs = []
     for f in frames:
         c0 = np.ascontiguousarray(mvm.reconstruct(f), dtype=np.float32)
@@ -205,11 +217,11 @@ def _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k, **opts):
     return runs
 
 
-def calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, frames, k):
+def calibrate_fixed_step(make, mvm, frames, k):
     """The fixed step minimising the median residual after k iterations on `frames`: a
     half-decade grid over 1e-8 .. 1e4, then quarter octaves around its best."""
     def cost(w):
-        runs = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, k, step="fixed", fixed_step=float(w))
+        runs = _runs(make, mvm, frames, k, step="fixed", fixed_step=float(w))
         return np.median([n[-1] if st == "completed" and np.isfinite(n[-1]) else np.inf for n, st in runs])
     coarse = 10.0 ** np.arange(-8.0, 4.01, 0.5)
     best = coarse[int(np.argmin([cost(w) for w in coarse]))]
@@ -217,13 +229,13 @@ def calibrate_fixed_step(fine_dm, fine_sensor, m, mvm, frames, k):
     return float(fine[int(np.argmin([cost(w) for w in fine]))])
 
 
-def convergence(fine_dm, fine_sensor, m, mvm, frames, k, step):
+def convergence(make, mvm, frames, k, step):
     """The seed's residual, steepest descent's and the fixed step's after k iterations, and
     the iterations each needs (up to 3 k) for 99 % of steepest descent's residual
     reduction in k iterations (the residual ends on the model's mismatch floor, so
     reaching steepest descent's exact value is a matter of its last digits)."""
-    steepest = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, 3 * k + 1)
-    fixed = _fine2_runs(fine_dm, fine_sensor, m, mvm, frames, 3 * k + 1, step="fixed", fixed_step=step)
+    steepest = _runs(make, mvm, frames, 3 * k + 1)
+    fixed = _runs(make, mvm, frames, 3 * k + 1, step="fixed", fixed_step=step)
     s0 = np.array([n[0] for n, _ in steepest])
     sd = np.array([n[k] for n, _ in steepest])
     fx = np.array([n[k] for n, _ in fixed])

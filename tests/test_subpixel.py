@@ -8,6 +8,9 @@ loop and refuses bad input."""
 import numpy as np
 import pytest
 
+import fwfs_rt
+from fwfs_rt import _core
+
 from fwfs_rt.reconstructors.subpixel import SubpixelModel, SubpixelNope
 from fwfs_rt.sim.loop import SUBPIXEL_M, LoopConfig, LoopSystem, Telescope
 
@@ -194,3 +197,71 @@ def test_core_bad_input(system):
                               np.ascontiguousarray(rec.model.chi, np.float32), -1.0, 2)
     with pytest.raises(ValueError, match="commands"):
         rec.model_frame(np.zeros(3))
+
+
+@pytest.mark.parametrize("masks, separable", [
+    (lambda n: fwfs_rt.masks.pyramid(n, n // 4), True),             # exp(2 pi i a (|kx| + |ky|) / n)
+    (lambda n: fwfs_rt.masks.n_sided_pyramid(n, 3, n / 4), False),  # a 3-sided pyramid is not separable
+    (lambda n: fwfs_rt.masks.cone(n, n / 4), False),                # nor is the cone
+])
+def test_both_core_paths_equal_the_reference(masks, separable):
+    """The core's separable 1-D passes (one channel, M = a b^T: the pyramid) and its 2-D
+    transforms (any other mask) evaluate the reference's operator: frame, derivative and
+    adjoint in float64 to ~1e-16 relative (the same sums in another order; the separable
+    path's factors of the stored mask add ~n eps_64 of the sampled phase's own rounding,
+    fine_model.hpp: measured ~6e-16 / 2e-15 relative; bounds 1e-13 / 1e-12 as
+    test_core_equals_the_reference argues)."""
+    N, D = 16, 8
+    pupil = fwfs_rt.disc_pupil(N, D)
+    sensor = fwfs_rt.Sensor(pupil, masks(N), dtype="float64", planner="estimate")
+    dm = fwfs_rt.FriedDM(D, pupil, dtype="float64")
+    ref = SubpixelModel(sensor, dm, m=2)
+    fine_dm = fwfs_rt.FriedDM(D, ref.chi, active=dm.active, dtype="float64")
+    core = _core.SubpixelNopeF64(fine_dm._core, sensor._core, 2, np.ascontiguousarray(ref.chi), 0.0, 5)
+    assert core.separable is separable
+    rng = np.random.default_rng(5)
+    c, h, r = 0.6 * rng.normal(size=dm.actuators), rng.normal(size=dm.actuators), rng.normal(size=(N, N))
+    f0 = ref.frame(c)
+    f1 = np.empty((N, N))
+    core.frame(c, f1)
+    np.testing.assert_allclose(f1, f0, rtol=0, atol=1e-13 * np.abs(f0).max())
+    ref.set_point(c)
+    d0, g0 = ref.derivative(h), ref.adjoint(r)
+    d1, g1 = np.empty((N, N)), np.empty(dm.actuators)
+    norm2 = core.derivative(c, h, d1)
+    core.adjoint(c, r, g1)
+    assert np.linalg.norm(d1 - d0) <= 1e-12 * np.linalg.norm(d0)
+    assert np.linalg.norm(g1 - g0) <= 1e-12 * np.linalg.norm(g0)
+    assert norm2 == pytest.approx(np.sum(d0 ** 2), rel=1e-11)
+
+
+def test_core_fixed_step():
+    """The core's fixed-step option (no step derivative) on the sub-pixel model: from the
+    model's own frame of a mirror shape, 20 fixed steps of a size below 2 / ||F'||^2
+    (here 0.3 of the steepest descent's first step, which is 1 / the local curvature
+    along the gradient) reduce the residual (measured 0.66 -> 0.07; bound: half), and a
+    non-positive step is refused."""
+    from fwfs_rt.sim.loop import LoopSystem, Telescope
+
+    system = LoopSystem(Telescope(diameter=4.0, subapertures=8, os=4))
+    ref = SubpixelNope(system.linear("mvm", 3e-2), iterations=2, dtype="float64")
+    args = (ref._core_dm._core, ref._core_sensor._core, 2, np.ascontiguousarray(ref.model.chi), 0.0)
+    steep = _core.SubpixelNopeF64(*args, 1)
+    na, N = system.dm.actuators, system.model.N
+    c = 0.3 * np.random.default_rng(6).normal(size=na)
+    frame = np.empty((N, N))
+    steep.frame(c, frame)
+    c0 = np.zeros(na)
+    # the steepest-descent step at the start: ||g||^2 / ||F' g||^2
+    r = np.empty((N, N))
+    steep.frame(c0, r)
+    g = np.empty(na)
+    steep.adjoint(c0, frame - r, g)
+    d = np.empty((N, N))
+    omega = 0.3 * float(g @ g) / steep.derivative(c0, g, d)
+    fixed = _core.SubpixelNopeF64(*args, 20, step="fixed", fixed_step=omega)
+    out = np.empty(na)
+    _, status, norms = fixed.reconstruct(frame, c0, out, None)
+    assert status == "completed" and norms[-1] < 0.5 * norms[0]
+    with pytest.raises(ValueError, match="fixed_step"):
+        _core.SubpixelNopeF64(*args, 20, step="fixed", fixed_step=0.0)

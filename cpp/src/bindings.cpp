@@ -424,17 +424,21 @@ void bind_subpixel_nope(py::module_& m, const char* name) {
                     "NOPE on the sub-pixel phase model in command space (see fwfs/subpixel_model.hpp); use "
                     "fwfs_rt.reconstructors.SubpixelNope.");
   cls.def(py::init([](const fwfs::FriedDM<T>& dm, const fwfs::Sensor<T>& sensor, int bin, const py::object& fine_pupil,
-                      double prior, int iterations, double alpha) {
+                      double prior, int iterations, double alpha, const std::string& step, double fixed_step) {
             const auto g = static_cast<py::ssize_t>(dm.grid());
             const T* chi = checked<T>(fine_pupil, square(g), "fine_pupil");
             std::vector<T> copy(chi, chi + static_cast<std::size_t>(g) * g);
-            auto o = nope_options(iterations, alpha, "steepest", 1.0, 0.0, 0.0, false);
+            auto o = nope_options(iterations, alpha, step, fixed_step, 0.0, 0.0, false);
             py::gil_scoped_release release;
             return new C(dm, sensor, bin, std::move(copy), prior, std::move(o));
           }),
           py::arg("mirror"), py::arg("sensor"), py::arg("bin"), py::arg("fine_pupil"), py::arg("prior"),
-          py::arg("iterations"), py::arg("alpha") = 3.0, py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
+          py::arg("iterations"), py::arg("alpha") = 3.0, py::arg("step") = "steepest", py::arg("fixed_step") = 1.0,
+          py::keep_alive<1, 2>(), py::keep_alive<1, 3>())
       .def_property_readonly("prior_weight", [](const C& c) { return c.model.prior_weight(); })
+      .def_property_readonly(
+          "separable", [](const C& c) { return c.model.separable(); },
+          "True when the model runs as separable 1-D passes (one channel, a separable mask: subpixel_model.hpp).")
       .def_property_readonly("fft_may_allocate", [](const C& c) { return c.model.fft_may_allocate(); });
   def_model_calls<T>(cls);
   cls.def("derivative",

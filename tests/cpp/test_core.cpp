@@ -234,11 +234,21 @@ void subpixel_nope_no_allocation() {
   fwfs::Sensor<T> s(n, det.data(), fwfs::sample(fwfs::masks::pyramid(n, 6), n), nullptr, opt);
   fwfs::FriedDM<T> dm(d, m * n, fine.data());
   fwfs::SubpixelModel<T> model(dm, s, m, fine.data(), 0.3);
+  check(model.separable(), "SubpixelModel: the pyramid's separable mask takes the 1-D passes");
   const auto [count, iterations] = command_nope_allocations(model, dm.actuators(), n * n);
-  std::printf("  sub-pixel NOPE %s: %ld allocations in 20 calls (%d iterations)\n", sizeof(T) == 4 ? "float" : "double",
-              count, iterations);
+  std::printf("  sub-pixel NOPE %s, separable passes: %ld allocations in 20 calls (%d iterations)\n",
+              sizeof(T) == 4 ? "float" : "double", count, iterations);
   check((count == 0 || model.fft_may_allocate()) && iterations == 100,
-        "no allocation in Nope<SubpixelModel>::reconstruct");
+        "no allocation in Nope<SubpixelModel>::reconstruct (separable passes)");
+  // a 3-sided pyramid is not separable: the 2-D transforms
+  fwfs::Sensor<T> s3(n, det.data(), fwfs::sample(fwfs::masks::three_sided_pyramid(n, 6), n), nullptr, opt);
+  fwfs::SubpixelModel<T> model3(dm, s3, m, fine.data(), 0.3);
+  check(!model3.separable(), "SubpixelModel: a 3-sided pyramid takes the 2-D transforms");
+  const auto [count3, iterations3] = command_nope_allocations(model3, dm.actuators(), n * n);
+  std::printf("  sub-pixel NOPE %s, 2-D transforms: %ld allocations in 20 calls (%d iterations)\n",
+              sizeof(T) == 4 ? "float" : "double", count3, iterations3);
+  check((count3 == 0 || model3.fft_may_allocate()) && iterations3 == 100,
+        "no allocation in Nope<SubpixelModel>::reconstruct (2-D transforms)");
   bool refused = false;
   try {
     fwfs::SubpixelModel<T> bad(dm, s, 3, fine.data());

@@ -52,6 +52,7 @@
 #include "command_prior.hpp"
 #include "fft.hpp"
 #include "reduce.hpp"
+#include "separable.hpp"
 #include "mirror.hpp"
 #include "sensor.hpp"
 
@@ -185,30 +186,9 @@ class FineModel : public CommandModelBase<FineModel<T>, T> {
     if (sensor_.channels() != 1) return;
     const int n = fine_;
     const auto nn = static_cast<std::size_t>(n) * n;
-    const Complex* M = sensor_.mask(0);
-    std::size_t piv = 0;
-    double big = 0;
-    for (std::size_t i = 0; i < nn; ++i)
-      if (std::abs(M[i]) > big) big = std::abs(M[i]), piv = i;
-    if (!(big > 0)) return;
-    const int p = static_cast<int>(piv / n), q = static_cast<int>(piv % n);
-    // a(ky) = M(ky, q), b(kx) = M(p, kx) / M(p, q), in double from the stored values
-    std::vector<std::complex<double>> a(n), b(n);
-    const std::complex<double> mpq(M[piv]);
-    for (int k = 0; k < n; ++k)
-      a[k] = std::complex<double>(M[static_cast<std::size_t>(k) * n + q]),
-      b[k] = std::complex<double>(M[static_cast<std::size_t>(p) * n + k]) / mpq;
-    // separable to rounding: each stored value is rounded once to T (relative eps_T; the
-    // product of two over a third carries ~3 such roundings, 16 eps_T allowed), and the
-    // sampled phase psi(k) itself was evaluated in double with an error ~ eps_64 |psi|,
-    // |psi| growing with the frequency: up to ~2 pi n / 4 for the pyramid (measured
-    // 0.5 n eps_64 for n = 32 ... 320; 4 n eps_64 allowed). A non-separable mask misses
-    // this by O(1).
-    const double tol =
-        (16.0 * std::numeric_limits<T>::epsilon() + 4.0 * n * std::numeric_limits<double>::epsilon()) * big;
-    for (int y = 0; y < n; ++y)
-      for (int x = 0; x < n; ++x)
-        if (std::abs(std::complex<double>(M[static_cast<std::size_t>(y) * n + x]) - a[y] * b[x]) > tol) return;
+    // a(ky), b(kx) in double from the stored values, separable to rounding (separable.hpp)
+    std::vector<std::complex<double>> a, b;
+    if (!detail::separable_factors(sensor_.mask(0), n, a, b)) return;
     // the pupil box
     int r0 = n, r1 = 0, c0 = n, c1 = 0;
     for (auto i : pix_) {

@@ -15,9 +15,31 @@
 // trace(H_m^T H_m), as fine2's). Per NOPE iteration: m^2 + n_c transforms for the set
 // point, as many for the derivative, n_c + m^2 for the adjoint (the forward transforms
 // of the pupil-supported u_q pruned to the pupil box's columns, the adjoint's inverse
-// ones to its rows), all n x n. Equal to fwfs_rt.reconstructors.subpixel (the NumPy
-// reference) to rounding (tests/test_subpixel.py). Every buffer and plan is made at
-// construction; no call below allocates.
+// ones to its rows), all n x n: the 2-D path, for any masks.
+// Separable path (one channel whose mask is separable, M(ky, kx) = a(ky) b(kx), as the
+// pyramid's; checked on the stored mask to rounding, separable.hpp; separable() says
+// which path runs): the ramps are separable too, and sum_q ramp_q F(u_q) is the fine
+// field's f = m n point spectrum at the detector grid's frequencies, times
+// t(fy) t(fx) / m^2 with t(f) = exp(-2 pi i f c / n), c = (1 - m) / (2 m) (the fine point
+// y sits at y / m + c pixel). With P(k) = (k < (n + 1) / 2 ? k : k + f - n) the place of
+// the frequency k in an f-point transform and G = F_f(u) the fine field's f x f spectrum,
+//     M . U = c_y(ky) c_x(kx) G(P(ky), P(kx)),   c_x = t b,  c_y = t a / m^2,
+// and the optics' field A = F_n^-1 (M . U) runs as 1-D passes, the x ones first:
+//     x: an f-point transform along each of the fine pupil box's R rows, kept at the n
+//        places P(kx) times c_x (one product pass), an n-point inverse along the same rows,
+//        written into those rows of an f x n array (its other rows zero once and for all);
+//     y: an f-point transform down each of its n columns, kept at the rows P(ky) times
+//        c_y, an n-point inverse down the columns;
+// the adjoint the exact transpose in reverse (y: n-point forward, times conj(c_y) into the
+// rows P(ky) of a zero f x n array, f-point inverse, the box's rows kept; x: n-point
+// forward, times conj(c_x) into the places P(kx) of zero rows of f, f-point inverse,
+// read at the pupil's pixels). Per application R (f + n) + n (f + n) points of 1-D
+// transforms (the 2-D path: m^2 (box columns + n) n + 2 n^2); the mirror's phase, its
+// sine and cosine (vectorised) and the field written straight into the x pass's input,
+// the frame's |A|^2 and the residual in one pass.
+// Equal to fwfs_rt.reconstructors.subpixel (the NumPy reference) to rounding on both
+// paths (tests/test_subpixel.py). Every buffer and plan is made at construction; no
+// call below allocates.
 #pragma once
 
 #include <Eigen/Core>
@@ -28,6 +50,7 @@
 #include <complex>
 #include <cstddef>
 #include <memory>
+#include <mutex>
 #include <numeric>
 #include <stdexcept>
 #include <string>
@@ -38,7 +61,9 @@
 #include "command_prior.hpp"
 #include "fft.hpp"
 #include "mirror.hpp"
+#include "reduce.hpp"
 #include "sensor.hpp"
+#include "separable.hpp"
 
 namespace fwfs {
 
@@ -124,14 +149,20 @@ class SubpixelModel {
     dphi_ = AlignedBuffer<T>(pix.size());
     support_.resize(na_);
     std::iota(support_.begin(), support_.end(), Eigen::Index(0));
+    setup_separable(pix, fft);
   }
 
   int n() const noexcept { return n_; }
+  /// True when the model runs the separable 1-D passes (one channel, a separable mask).
+  bool separable() const noexcept { return sep_ != nullptr; }
   int bin() const noexcept { return m_; }
   double prior_weight() const noexcept { return prior_.weight(); }
   void set_prior_centre(const T* c0) noexcept { prior_.set_centre(c0); }
   /// True when a plan the model executes may allocate (Fft2::may_allocate).
-  bool fft_may_allocate() const { return fft_.may_allocate() || pruned_->may_allocate(); }
+  bool fft_may_allocate() const {
+    if (sep_) return detail::may_allocate(sep_->description(), sizeof(T));
+    return fft_.may_allocate() || pruned_->may_allocate();
+  }
 
   // ---- NOPE's model interface (nope.hpp) ----
   std::size_t unknowns() const noexcept { return na_; }
@@ -140,6 +171,11 @@ class SubpixelModel {
 
   /// Evaluate at commands c (actuators), keeping the fine field and the channels' fields.
   void set_point(const T* c) noexcept {
+    if (sep_) {
+      sep_set_point(c);
+      prior_.set_point(c);
+      return;
+    }
     const std::size_t np = chi_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T phi = 0;
@@ -160,6 +196,12 @@ class SubpixelModel {
   /// The noise-free detector frame F(c) (n*n) at the current point.
   void frame(T* out) const noexcept {
     const std::size_t nn = data_size();
+    if (sep_) {
+      const T* a = reinterpret_cast<const T*>(A_[0].data());
+      const T w = weight_;
+      for (std::size_t i = 0; i < nn; ++i) out[i] = w * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+      return;
+    }
     for (std::size_t i = 0; i < nn; ++i) out[i] = T(0);
     for (int ch = 0; ch < nc_; ++ch) {
       const Complex* a = A_[static_cast<std::size_t>(ch)].data();
@@ -169,12 +211,24 @@ class SubpixelModel {
   }
 
   double residual(const T* s, T* r) noexcept {
+    if (sep_) {  // r = s - w |A|^2 in one pass, then its norm over independent lanes (reduce.hpp)
+      const std::size_t nn = data_size();
+      const T* a = reinterpret_cast<const T*>(A_[0].data());
+      const T w = weight_;
+      for (std::size_t i = 0; i < nn; ++i) r[i] = s[i] - w * (a[2 * i] * a[2 * i] + a[2 * i + 1] * a[2 * i + 1]);
+      return detail::lane_sum(0, nn, [&](std::size_t i) { return double(r[i]) * r[i]; }) + prior_.residual();
+    }
     frame(r);
     return detail::subtract_from_data(s, r, data_size()) + prior_.residual();
   }
 
   /// g = F'(c)^* r (actuators), minus the prior's gradient.
   void adjoint_on_support(const T* r, T* g) noexcept {
+    if (sep_) {
+      sep_adjoint(r, g);
+      prior_.subtract_gradient(g);
+      return;
+    }
     const std::size_t nn = data_size();
     for (std::size_t i = 0; i < nn; ++i) acc_[i] = Complex(0);
     for (int ch = 0; ch < nc_; ++ch) {
@@ -207,6 +261,7 @@ class SubpixelModel {
 
   /// out = F'(c) h (n*n); returns ||out||^2 plus the prior's mu ||L h||^2.
   double derivative(const T* h, T* out) noexcept {
+    if (sep_) return sep_derivative(h, out) + prior_.direction_norm2(h);
     const std::size_t np = chi_.size();
     for (std::size_t j = 0; j < np; ++j) {
       T d = 0;
@@ -245,6 +300,241 @@ class SubpixelModel {
     if (!fine_pupil) throw std::invalid_argument("fine_pupil: needed");
     if (!(std::isfinite(prior) && prior >= 0)) throw std::invalid_argument("prior: must be finite and >= 0");
   }
+
+  // ---- the separable path ----
+
+  // the 1-D passes, on f = m n point lines (the fine grid's) and n point lines:
+  //   XF: f-point forward along the box's R rows, bx_ -> sx_ (bx_'s zeros kept)
+  //   XB: n-point inverse along the box's rows of gy_, in place
+  //   YF: f-point forward down gy_'s n columns, gy_ -> sy_ (gy_'s zero rows kept)
+  //   YB: n-point inverse down the columns of an n x n array, in place
+  // and the adjoint's
+  //   YA: n-point forward down the columns of an n x n array, in place
+  //   YI: f-point inverse down ty_'s n columns, ty_ -> sy_ (ty_'s zero rows kept)
+  //   XA: n-point forward along the box's rows of sy_, in place
+  //   XI: f-point inverse along tx_'s R rows, tx_ -> sx_ (tx_'s zeros kept)
+  enum : std::size_t { XF, XB, YF, YB, YA, YI, XA, XI, kPasses };
+
+  void setup_separable(const std::vector<Eigen::Index>& pix, const FftOptions& fft) {
+    if (nc_ != 1) return;
+    std::vector<std::complex<double>> a, b;
+    if (!detail::separable_factors(sensor_.mask(0), n_, a, b)) return;
+    const int n = n_, f = m_ * n_;
+    int r0 = f, r1 = 0;
+    for (auto p : pix) {
+      const int y = static_cast<int>(p / f);
+      r0 = std::min(r0, y), r1 = std::max(r1, y + 1);
+    }
+    fr0_ = r0, rows_ = r1 - r0, f_ = f, h_ = (n + 1) / 2;
+    const auto R = static_cast<std::size_t>(rows_), fn = static_cast<std::size_t>(f) * n;
+    box_.resize(pix.size());
+    for (std::size_t j = 0; j < pix.size(); ++j)
+      box_[j] = static_cast<std::size_t>(pix[j]) - static_cast<std::size_t>(r0) * f;
+    bx_ = AlignedBuffer<Complex>(R * f);
+    sx_ = AlignedBuffer<Complex>(R * f);
+    tx_ = AlignedBuffer<Complex>(R * f);
+    gy_ = AlignedBuffer<Complex>(fn);
+    sy_ = AlignedBuffer<Complex>(fn);
+    ty_ = AlignedBuffer<Complex>(fn);
+    // c_x = t b as (Re, Re) and (-Im, Im) per frequency (and (Im, -Im) for its
+    // conjugate); c_y = t a / m^2 as (Re, Im) per frequency
+    const double pi = 3.14159265358979323846, cc = (1.0 - m_) / (2.0 * m_);
+    const auto n2 = 2 * static_cast<std::size_t>(n);
+    cx_re_ = AlignedBuffer<T>(n2), cx_im_ = AlignedBuffer<T>(n2), cxc_im_ = AlignedBuffer<T>(n2);
+    cy_ = AlignedBuffer<T>(n2);
+    for (int k = 0; k < n; ++k) {
+      const double fk = k < h_ ? k : k - n;
+      const std::complex<double> t = std::polar(1.0, -2 * pi * fk * cc / n);
+      const std::complex<double> x = t * b[static_cast<std::size_t>(k)];
+      const std::complex<double> y = t * a[static_cast<std::size_t>(k)] / double(m_ * m_);
+      const auto i = 2 * static_cast<std::size_t>(k);
+      cx_re_[i] = cx_re_[i + 1] = static_cast<T>(x.real());
+      cx_im_[i] = static_cast<T>(-x.imag()), cx_im_[i + 1] = static_cast<T>(x.imag());
+      cxc_im_[i] = -cx_im_[i], cxc_im_[i + 1] = -cx_im_[i + 1];
+      cy_[i] = static_cast<T>(y.real()), cy_[i + 1] = static_cast<T>(y.imag());
+    }
+    weight_ = sensor_.channel_weight(0);
+    const std::size_t np = pix.size();
+    phase_ = AlignedBuffer<T>(np), cos_ = AlignedBuffer<T>(np), sin_ = AlignedBuffer<T>(np);
+    // H_P's rows with kRow entries each (the bilinear Fried mirror's: every fine pixel in one
+    // actuator cell): the phase's sums unrolled, in the same order (the same bits)
+    rows4_ = true;
+    for (std::size_t j = 0; j < np; ++j) rows4_ = rows4_ && inf_.row_start[j + 1] - inf_.row_start[j] == kRow;
+    // H_P's columns padded to the longest with zero weights on a zero slot of dphi_ (at np):
+    // each adds an exact 0, the sum is the compact one's
+    col_len_ = 0;
+    for (std::size_t a = 0; a < na_; ++a) col_len_ = std::max(col_len_, inf_.col_start[a + 1] - inf_.col_start[a]);
+    const auto cl = static_cast<std::size_t>(col_len_);
+    col_pix_.assign(na_ * cl, static_cast<int>(np));
+    col_val_.assign(na_ * cl, T(0));
+    for (std::size_t a = 0; a < na_; ++a)
+      for (int k = inf_.col_start[a]; k < inf_.col_start[a + 1]; ++k) {
+        const auto at = a * cl + static_cast<std::size_t>(k - inf_.col_start[a]);
+        col_pix_[at] = inf_.col_pix[k], col_val_[at] = inf_.col_val[k];
+      }
+    dphi_ = AlignedBuffer<T>(np + 1);  // zero at np, always
+    auto sep = std::make_unique<detail::PassSet<T, kPasses>>();
+    bool ok = false;
+    {
+      AlignedBuffer<Complex> s1(fn), s2(fn);
+      Complex* x = s1.data();
+      Complex* y = s2.data();
+      Complex* xb = x + static_cast<std::size_t>(r0) * n;  // the box's rows of an f x n array
+      auto& P = sep->pass;
+      std::lock_guard<std::mutex> lock(detail::planner_mutex());
+      const unsigned flags = detail::begin_planning_locked<T>(fft);
+      const bool choose = fft.planner != Planner::Estimate;
+      ok = P[XF].plan(f, rows_, x, 1, f, y, 1, f, FFTW_FORWARD, flags, choose, true) &&
+           P[XB].plan(n, rows_, xb, 1, n, xb, 1, n, FFTW_BACKWARD, flags, choose, false) &&
+           P[YF].plan(f, n, x, n, 1, y, n, 1, FFTW_FORWARD, flags, choose, true) &&
+           P[YB].plan(n, n, x, n, 1, x, n, 1, FFTW_BACKWARD, flags, choose, false) &&
+           P[YA].plan(n, n, x, n, 1, x, n, 1, FFTW_FORWARD, flags, choose, false) &&
+           P[YI].plan(f, n, x, n, 1, y, n, 1, FFTW_BACKWARD, flags, choose, true) &&
+           P[XA].plan(n, rows_, xb, 1, n, xb, 1, n, FFTW_FORWARD, flags, choose, false) &&
+           P[XI].plan(f, rows_, x, 1, f, y, 1, f, FFTW_BACKWARD, flags, choose, true);
+      if (ok && !fft.wisdom_file.empty()) detail::fftw<T>::export_wisdom(fft.wisdom_file.c_str());
+    }
+    if (!ok) throw std::runtime_error("SubpixelModel: FFTW could not make a plan");  // sep's plans freed under the lock
+    sep_ = std::move(sep);
+  }
+
+  // d[0, 2 len) = c . s elementwise for complex values as (re, im) pairs, the factor c as
+  // re = (Re c, Re c), im = (-Im c, Im c) per value (no shuffles: the compiler vectorises it)
+  static void mul_pairs(T* d, const T* s, const T* re, const T* im, std::size_t len) noexcept {
+    for (std::size_t j = 0; j < 2 * len; j += 2) {
+      const T x = s[j], y = s[j + 1];
+      d[j] = re[j] * x + im[j] * y;
+      d[j + 1] = re[j + 1] * y + im[j + 1] * x;
+    }
+  }
+  // d[0, 2 len) = (cr + i ci) s for one complex factor
+  static void mul_scalar(T* d, const T* s, T cr, T ci, std::size_t len) noexcept {
+    for (std::size_t j = 0; j < 2 * len; j += 2) {
+      const T x = s[j], y = s[j + 1];
+      d[j] = cr * x - ci * y;
+      d[j + 1] = cr * y + ci * x;
+    }
+  }
+
+  // dst (n x n) = F_n^-1 (M . U) for the fine field held in bx_ (the box's rows, zero off
+  // the pupil): the x passes, then the y passes (see the header)
+  void apply(Complex* dst) noexcept {
+    const auto& P = sep_->pass;
+    const auto n = static_cast<std::size_t>(n_), f = static_cast<std::size_t>(f_), h = static_cast<std::size_t>(h_);
+    Complex* rows = gy_.data() + static_cast<std::size_t>(fr0_) * n;
+    P[XF].execute(bx_.data(), sx_.data());
+    for (int r = 0; r < rows_; ++r) {  // kept at the places P(kx), times c_x
+      const T* src = reinterpret_cast<const T*>(sx_.data() + static_cast<std::size_t>(r) * f);
+      T* d = reinterpret_cast<T*>(rows + static_cast<std::size_t>(r) * n);
+      mul_pairs(d, src, cx_re_.data(), cx_im_.data(), h);
+      mul_pairs(d + 2 * h, src + 2 * (h + f - n), cx_re_.data() + 2 * h, cx_im_.data() + 2 * h, n - h);
+    }
+    P[XB].execute(rows, rows);
+    P[YF].execute(gy_.data(), sy_.data());
+    for (std::size_t k = 0; k < n; ++k) {  // kept at the rows P(ky), times c_y
+      const std::size_t p = k < h ? k : k + f - n;
+      mul_scalar(reinterpret_cast<T*>(dst + k * n), reinterpret_cast<const T*>(sy_.data() + p * n), cy_[2 * k],
+                 cy_[2 * k + 1], n);
+    }
+    P[YB].execute(dst, dst);
+  }
+
+  // out[j] = (H_P v)[j] on the pupil's pixels
+  void pupil_phase(const T* v, T* out) const noexcept {
+    const std::size_t np = chi_.size();
+    if (rows4_) {
+      const int* act = inf_.row_act.data();
+      const T* val = inf_.row_val.data();
+      for (std::size_t j = 0; j < np; ++j) {
+        T phi = 0;
+        for (int k = 0; k < kRow; ++k) phi += val[kRow * j + k] * v[act[kRow * j + k]];
+        out[j] = phi;
+      }
+      return;
+    }
+    for (std::size_t j = 0; j < np; ++j) {
+      T phi = 0;
+      for (int k = inf_.row_start[j]; k < inf_.row_start[j + 1]; ++k) phi += inf_.row_val[k] * v[inf_.row_act[k]];
+      out[j] = phi;
+    }
+  }
+
+  void sep_set_point(const T* c) noexcept {
+    const std::size_t np = chi_.size();
+    pupil_phase(c, phase_.data());
+    detail::sincos(phase_.data(), cos_.data(), sin_.data(), np);  // one vectorised pass (sensor.hpp)
+    Complex* bx = bx_.data();
+    for (std::size_t j = 0; j < np; ++j) {
+      const Complex u(chi_[j] * cos_[j], -chi_[j] * sin_[j]);
+      u_[j] = u;
+      bx[box_[j]] = u;
+    }
+    apply(A_[0].data());
+  }
+
+  double sep_derivative(const T* h, T* out) noexcept {
+    const std::size_t np = chi_.size();
+    Complex* bx = bx_.data();
+    T* d = phase_.data();  // the set point's phase is not needed again
+    pupil_phase(h, d);
+    for (std::size_t j = 0; j < np; ++j) bx[box_[j]] = Complex(d[j] * u_[j].imag(), -d[j] * u_[j].real());  // du = -i u (H h)
+    apply(work_.data());
+    const std::size_t nn = data_size();
+    const T* a = reinterpret_cast<const T*>(A_[0].data());
+    const T* w = reinterpret_cast<const T*>(work_.data());
+    const T w2 = T(2) * weight_;
+    for (std::size_t i = 0; i < nn; ++i) out[i] = w2 * (a[2 * i] * w[2 * i] + a[2 * i + 1] * w[2 * i + 1]);
+    return detail::lane_sum(0, nn, [&](std::size_t i) { return double(out[i]) * out[i]; });
+  }
+
+  void sep_adjoint(const T* r, T* g) noexcept {
+    const auto& P = sep_->pass;
+    const auto n = static_cast<std::size_t>(n_), f = static_cast<std::size_t>(f_), h = static_cast<std::size_t>(h_);
+    const std::size_t nn = n * n;
+    {  // z = w r A
+      const T* a = reinterpret_cast<const T*>(A_[0].data());
+      T* z = reinterpret_cast<T*>(work_.data());
+      const T w = weight_;
+      for (std::size_t i = 0; i < nn; ++i) {
+        const T v = w * r[i];
+        z[2 * i] = v * a[2 * i], z[2 * i + 1] = v * a[2 * i + 1];
+      }
+    }
+    P[YA].execute(work_.data(), work_.data());
+    for (std::size_t k = 0; k < n; ++k) {  // times conj(c_y), into the rows P(ky) of ty_ (the others stay 0)
+      const std::size_t p = k < h ? k : k + f - n;
+      mul_scalar(reinterpret_cast<T*>(ty_.data() + p * n), reinterpret_cast<const T*>(work_.data() + k * n), cy_[2 * k],
+                 -cy_[2 * k + 1], n);
+    }
+    P[YI].execute(ty_.data(), sy_.data());
+    Complex* rows = sy_.data() + static_cast<std::size_t>(fr0_) * n;  // only the box's rows are read on
+    P[XA].execute(rows, rows);
+    for (int q = 0; q < rows_; ++q) {  // times conj(c_x), into the places P(kx) of tx_'s rows (the others stay 0)
+      T* d = reinterpret_cast<T*>(tx_.data() + static_cast<std::size_t>(q) * f);
+      const T* src = reinterpret_cast<const T*>(rows + static_cast<std::size_t>(q) * n);
+      mul_pairs(d, src, cx_re_.data(), cxc_im_.data(), h);
+      mul_pairs(d + 2 * (h + f - n), src + 2 * h, cx_re_.data() + 2 * h, cxc_im_.data() + 2 * h, n - h);
+    }
+    P[XI].execute(tx_.data(), sx_.data());
+    // 2 Im(u conj(E)) on the pupil, then H_P^T
+    const std::size_t np = chi_.size();
+    const Complex* E = sx_.data();
+    for (std::size_t j = 0; j < np; ++j) {
+      const Complex e = E[box_[j]], u = u_[j];
+      dphi_[j] = T(2) * (u.imag() * e.real() - u.real() * e.imag());
+    }
+    const auto cl = static_cast<std::size_t>(col_len_);
+    const int* cp = col_pix_.data();
+    const T* cv = col_val_.data();
+    const T* v = dphi_.data();
+    for (std::size_t a = 0; a < na_; ++a) {
+      T s = 0;
+      for (std::size_t k = 0; k < cl; ++k) s += cv[a * cl + k] * v[cp[a * cl + k]];
+      g[a] = s;
+    }
+  }
+
+  // ---- the 2-D path ----
 
   // acc_ = sum_q ramp_q . F(v_q) for the fine-point values v (compact on the pupil),
   // written into the polyphase parts (zero off the pupil); v = u, or with derivative
@@ -287,6 +577,19 @@ class SubpixelModel {
   AlignedBuffer<Complex> spec_, work_, acc_, u_;
   AlignedBuffer<T> dphi_;
   std::vector<Eigen::Index> support_;
+  // the separable path (null: the 2-D path)
+  std::unique_ptr<detail::PassSet<T, kPasses>> sep_;
+  int fr0_ = 0, rows_ = 0, f_ = 0, h_ = 0;  // the fine box's first row and rows; f = m n; (n + 1) / 2
+  T weight_ = T(1);
+  std::vector<std::size_t> box_;  // each pupil pixel's place in bx_ / sx_ (R x f)
+  static constexpr int kRow = 4;
+  bool rows4_ = false;  // every pixel's row of H_P has kRow entries
+  int col_len_ = 0;     // the longest column of H_P; col_pix_, col_val_: the columns padded to it
+  std::vector<int> col_pix_;
+  std::vector<T> col_val_;
+  AlignedBuffer<T> phase_, cos_, sin_;
+  AlignedBuffer<Complex> bx_, sx_, tx_, gy_, sy_, ty_;
+  AlignedBuffer<T> cx_re_, cx_im_, cxc_im_, cy_;
 };
 
 }  // namespace fwfs
