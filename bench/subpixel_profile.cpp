@@ -7,8 +7,9 @@
 // row is timed in blocks of calls interleaved with the others (the machine is shared);
 // medians of the blocks' per-call times.
 //
-//   g++ -O3 -std=c++17 -I cpp/include -I /usr/include/eigen3 bench/subpixel_profile.cpp \
+//   g++ -O3 -std=c++17 -I cpp/include -I /usr/include/eigen3 bench/subpixel_profile.cpp
 //       -o /tmp/subpixel_profile -lfftw3f -lfftw3 -lfftw3f_threads -lfftw3_threads -pthread
+//   (one command line)
 //   /tmp/subpixel_profile [blocks=200] [calls=50] [sided=4]
 #include <fwfs/fwfs.hpp>
 
