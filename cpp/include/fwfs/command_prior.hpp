@@ -111,7 +111,6 @@ class CommandPrior {
     for (Eigen::Index i = 0; i < LtL.rows(); ++i) tr += LtL.coeff(i, i);
     mu_ = prior * mirror.pupil_influence_norm2() / tr;
     centre_ = Vector::Zero(na);
-    point_ = Vector::Zero(na);
     res_ = Vector::Zero(L_.rows());
     dir_ = Vector::Zero(L_.rows());
     work_ = Vector::Zero(na);
@@ -125,20 +124,21 @@ class CommandPrior {
     if (mu_ > 0) centre_ = Eigen::Map<const Vector>(c0, centre_.size());
   }
 
-  /// The point c at which residual() is taken.
+  /// The point c at which residual() and subtract_gradient() are taken; keeps L (c - c0)
+  /// (the centre as set now).
   void set_point(const T* c) noexcept {
-    if (mu_ > 0) point_ = Eigen::Map<const Vector>(c, point_.size());
+    if (!(mu_ > 0)) return;
+    work_ = Eigen::Map<const Vector>(c, work_.size()) - centre_;
+    res_.noalias() = L_ * work_;
   }
 
-  /// mu ||L (c - c0)||^2 at the point; keeps L (c - c0) for subtract_gradient.
+  /// mu ||L (c - c0)||^2 at the point.
   double residual() noexcept {
     if (!(mu_ > 0)) return 0.0;
-    work_ = point_ - centre_;
-    res_.noalias() = L_ * work_;
     return mu_ * double(res_.squaredNorm());
   }
 
-  /// g -= mu L^T L (c - c0), with L (c - c0) from the last residual().
+  /// g -= mu L^T L (c - c0) at the point.
   void subtract_gradient(T* g) noexcept {
     if (!(mu_ > 0)) return;
     work_.noalias() = L_.transpose() * res_;
@@ -155,7 +155,7 @@ class CommandPrior {
  private:
   double mu_ = 0;
   Eigen::SparseMatrix<T, Eigen::RowMajor> L_;
-  Vector centre_, point_, res_, dir_, work_;  // res_ = L (c - c0) at the point
+  Vector centre_, res_, dir_, work_;  // res_ = L (c - c0) at the point
 };
 
 /// The scaffolding of a command-space model (CRTP: Derived provides frame(T* out), the

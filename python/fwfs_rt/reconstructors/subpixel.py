@@ -47,7 +47,6 @@ from .pcured import PCuReD
 __all__ = ["SubpixelModel", "SubpixelNope"]
 
 
-
 class SubpixelModel:
     """The sub-pixel phase model ``F(c)`` of the module docstring, with its derivative and
     adjoint, for the detector-grid `sensor` (its masks and weights; a disc pupil of the
@@ -129,11 +128,8 @@ class SubpixelNope(Reconstructor):
 
     step: ``"steepest"`` (the steepest-descent step ``omega_k = ||g||^2 / ||F' g||^2``,
     one derivative of the model per iteration) or a positive number, a fixed step
-    ``omega`` [rad^2 per frame unit^2 at the model's flux] that skips the derivative (5 of
-    the iteration's 15 transforms). The C++ core's binding runs steepest descent only,
-    so with a fixed step and a dtype the iteration runs here, in that dtype, over the
-    core's frame and adjoint calls (the core made without the prior; its gradient added
-    here): the update of fwfs::Nope's StepRule::Fixed, to rounding."""
+    ``omega`` [rad^2 per frame unit^2 at the model's flux] that skips the derivative
+    (fwfs::Nope's StepRule::Fixed on the core; the same update on the reference)."""
 
     FILE_KIND = "subpixel-nope"
     PARTS = ("seed", "nope")
@@ -160,11 +156,11 @@ class SubpixelNope(Reconstructor):
             self._core_sensor = Sensor(self.sensor.pupil, self.sensor.mask_set, dtype=name, planner=self.sensor.planner)
             self._core_dm = FriedDM(self.dm.n, self.model.chi, active=self.dm.active, dtype=name)
             core = _core.SubpixelNopeF32 if self.dtype == np.float32 else _core.SubpixelNopeF64
-            # a fixed step drives the core's model calls from iterate(), whose prior is added
-            # there: the binding's adjoint takes the prior's gradient from the last residual
+            fixed = self.step != "steepest"
             self._core = core(self._core_dm._core, self._core_sensor._core, self.m,
-                              np.ascontiguousarray(self.model.chi, dtype=self.dtype),
-                              self.prior if self.step == "steepest" else 0.0, self.iterations, self.alpha)
+                              np.ascontiguousarray(self.model.chi, dtype=self.dtype), self.prior,
+                              self.iterations, self.alpha, step="fixed" if fixed else "steepest",
+                              fixed_step=self.step if fixed else 1.0)
         L = self.dm.laplacian_sparse()
         self._LtL = (L.T @ L).tocsr()
         tr = float(self._LtL.diagonal().sum())
@@ -190,10 +186,7 @@ class SubpixelNope(Reconstructor):
 
     def iterate(self, s, c0, x0) -> tuple[np.ndarray, str, int]:
         """`iterations` NOPE steps on the frame `s` (model flux) from `x0`, the prior
-        centred on `c0`: (commands, status, iterations done). On the NumPy reference, or,
-        with a fixed step and a dtype, on the C++ core's model in that dtype."""
-        if self._core is not None:
-            return self._iterate_core(s, c0, x0)
+        centred on `c0`: (commands, status, iterations done), on the NumPy reference."""
         x_prev = x = np.array(x0, dtype=np.float64)
         for k in range(self.iterations):
             beta = (k - 1) / (k + self.alpha - 1)
@@ -220,33 +213,6 @@ class SubpixelNope(Reconstructor):
             x_prev, x = x, new
         return x, "completed", self.iterations
 
-    def _iterate_core(self, s, c0, x0) -> tuple[np.ndarray, str, int]:
-        """The fixed-step iteration in the core's dtype ``T`` over its frame and adjoint
-        calls, as fwfs::Nope runs StepRule::Fixed: ``psi = x + beta (x - x_prev)``,
-        ``g = F'(psi)^* (s - F(psi)) - mu L^T L (psi - c0)``, ``x <- psi + omega g``, every
-        vector in ``T`` (the prior's gradient summed in float64, then rounded to ``T``)."""
-        if self.step == "steepest":
-            raise RuntimeError("_iterate_core: the core runs steepest descent itself (reconstruct)")
-        T = self.dtype
-        N = self.sensor.N
-        s = np.ascontiguousarray(s, dtype=T)
-        c0 = np.asarray(c0, dtype=T).astype(np.float64)
-        om = T.type(self.step)
-        x_prev = x = np.array(x0, dtype=T)
-        f, g = np.empty((N, N), dtype=T), np.empty(self.dm.actuators, dtype=T)
-        for k in range(self.iterations):
-            beta = T.type((k - 1.0) / (k + self.alpha - 1.0))
-            psi = np.ascontiguousarray(x + beta * (x - x_prev), dtype=T)
-            self._core.frame(psi, f)
-            self._core.adjoint(psi, np.ascontiguousarray(s - f), g)
-            if self.mu > 0:
-                g -= (self.mu * (self._LtL @ (psi.astype(np.float64) - c0))).astype(T)
-            new = psi + om * g
-            if not np.isfinite(new).all():
-                return x.astype(np.float64), "non_finite_step", k
-            x_prev, x = x, new
-        return x.astype(np.float64), "completed", self.iterations
-
     def reconstruct(self, frame, start=None) -> np.ndarray:
         """Mirror commands (float64, actuators) for a detector frame (N, N), background
         subtracted (scaled here to the model's flux); `start`: NOPE's start commands
@@ -258,7 +224,7 @@ class SubpixelNope(Reconstructor):
         if total is None:
             return c0
         x0 = c0 if start is None else real_array("start", start, (self.dm.actuators,), np.float64)
-        if self._core is None or self.step != "steepest":
+        if self._core is None:
             out, status, iters = self.iterate(s * (self._flux / total), c0, x0)
         else:
             self._core.set_prior_centre(c0.astype(self.dtype))
