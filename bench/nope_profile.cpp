@@ -7,7 +7,10 @@
 //   /tmp/nope_profile [calls=400] [threads=1] [loop=0]
 // loop != 0: runs 3-iteration calls for `loop` seconds (for perf record). With threads
 // > 1 it also prints the pool's barriers per iteration (fwfs::Pool::barriers) and the
-// share of the calls' time the calling thread waited at them (barrier_wait_ns).
+// share of the calls' time the calling thread waited at them (barrier_wait_ns). On one
+// thread it also times the same calls with the sensor's transform hooks off
+// (Sensor::set_transform_hooks(false): the pointwise work in passes of its own), in
+// blocks interleaved with the others: the hooks' A/B on the same plans.
 #include <fwfs/masks.hpp>
 #include <fwfs/nope.hpp>
 #include <fwfs/pupil.hpp>
@@ -52,10 +55,25 @@ int main(int argc, char** argv) {
     while (std::chrono::duration<double>(clk::now() - t0).count() < loop) nope3.reconstruct(frame.data(), nullptr, out.data());
     return 0;
   }
-  std::vector<double> t1, t3, t6;
+  std::vector<double> t1, t3, t6, u1, u3;  // u: the sensor's transform hooks off (Sensor::set_transform_hooks)
   double wait3 = 0, busy3 = 0;  // barrier waits inside the 3-iteration calls, and their time [us]
   const int block = 10;
+  const bool ab = sensor.transform_hooks();  // A/B: hooks off and on, interleaved
   for (int b = 0; b < calls / block; ++b) {
+    if (ab) {
+      sensor.set_transform_hooks(false);
+      for (int i = 0; i < block; ++i) {
+        auto a = clk::now();
+        nope1.reconstruct(frame.data(), nullptr, out.data());
+        u1.push_back(std::chrono::duration<double, std::micro>(clk::now() - a).count());
+      }
+      for (int i = 0; i < block; ++i) {
+        auto a = clk::now();
+        nope3.reconstruct(frame.data(), nullptr, out.data());
+        u3.push_back(std::chrono::duration<double, std::micro>(clk::now() - a).count());
+      }
+      sensor.set_transform_hooks(true);
+    }
     for (int i = 0; i < block; ++i) {
       auto a = clk::now();
       nope1.reconstruct(frame.data(), nullptr, out.data());
@@ -85,6 +103,9 @@ int main(int argc, char** argv) {
                 static_cast<unsigned long long>(b1 - b0), static_cast<unsigned long long>(b3 - b1),
                 double((b3 - b1) - (b1 - b0)) / 2, 100 * wait3 / busy3);
   const double m1 = median(t1), m3 = median(t3), m6 = median(t6);
+  if (ab)
+    std::printf("hooks off: 1-it %.1f us, 3-it %.1f us, iteration %.1f us, ratio %.3f (the same plans, interleaved)\n",
+                median(u1), median(u3), (median(u3) - median(u1)) / 2, (median(u3) - median(u1)) / 2 / m6);
   std::printf("threads %d: 1-it %.1f us, 3-it %.1f us, iteration %.1f us, six best %.1f us, ratio %.3f\n", threads, m1,
               m3, (m3 - m1) / 2, m6, (m3 - m1) / 2 / m6);
   return 0;

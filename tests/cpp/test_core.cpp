@@ -1115,8 +1115,6 @@ void nope_fused_equals_plain() {
   const int n = 64;
   const auto p64 = fwfs::disc_pupil(n, 20);
   std::vector<T> pupil(p64.begin(), p64.end());
-  fwfs::FftOptions opt;
-  opt.planner = fwfs::Planner::Estimate;
   auto two = fwfs::sample(fwfs::masks::pyramid(n, 16), n);
   const auto other = fwfs::sample(fwfs::masks::pyramid(n, 12), n);
   two.masks.push_back(other.masks[0]), two.weights.push_back(0.5);
@@ -1125,12 +1123,22 @@ void nope_fused_equals_plain() {
   fwfs::Pool pool(2);
   bool same = true, fewer = true;
   int cases = 0;
+  // Estimate: FFTW's 2-D plans (the one-thread sensor's hooks run over the rows after the
+  // backward transforms); Measure: plans chosen by timing, on one thread usually stack-
+  // buffered passes (the hooks inside the last row pass's copy-out; see the description
+  // check below); on the pool the hooks are off, the sensor's own passes run
+  bool hooked_in_pass = false;
+  for (fwfs::Planner planner : {fwfs::Planner::Estimate, fwfs::Planner::Measure})
   for (int channels : {1, 2})
     for (bool weighted : {false, true})
       for (const fwfs::Pool* pp : {static_cast<const fwfs::Pool*>(nullptr), static_cast<const fwfs::Pool*>(&pool)})
         for (fwfs::StepRule rule : {fwfs::StepRule::SteepestDescent, fwfs::StepRule::Fixed}) {
           const auto masks = channels == 1 ? fwfs::sample(fwfs::masks::pyramid(n, 16), n) : two;
+          fwfs::FftOptions opt;
+          opt.planner = planner;
           fwfs::Sensor<T> s(n, pupil.data(), masks, weighted ? w.data() : nullptr, opt, pp);
+          hooked_in_pass = hooked_in_pass || (s.transform_hooks() &&
+                                              s.fft_description().find("(fwfs-column-row-passes") != std::string::npos);
           PlainSensor<T> plain{s};
           fwfs::NopeOptions no;
           no.iterations = 6, no.step = rule, no.fixed_step = 0.05;
@@ -1156,9 +1164,38 @@ void nope_fused_equals_plain() {
           same = same && ok && ra.iterations == 6;
           ++cases;
         }
-  check(same && fewer && cases == 16,
-        sizeof(T) == 4 ? "NOPE fused iteration == the plain calls bitwise (16 cases), fewer pool barriers, float"
-                       : "NOPE fused iteration == the plain calls bitwise (16 cases), fewer pool barriers, double");
+  std::printf("  NOPE fused: a one-thread backward of column then row passes (hooks in its copy-out) planned: %s\n",
+              hooked_in_pass ? "yes" : "no");
+  check(same && fewer && cases == 32,
+        sizeof(T) == 4 ? "NOPE fused iteration == the plain calls bitwise (32 cases), fewer pool barriers, float"
+                       : "NOPE fused iteration == the plain calls bitwise (32 cases), fewer pool barriers, double");
+}
+
+// detail::RunningBlockedSum (reduce.hpp), the sum a transform's copy-out hook feeds run
+// by run, against blocked_sum over the same terms: the same bits for every split of
+// [0, n) into adjacent runs (runs of a 160-pixel row, of odd lengths that cross the
+// lanes' groups and the 1024-element blocks, one element at a time), n with a short last
+// block whose length is not a multiple of the lanes (its tail), in double and float lanes.
+template <class Acc>
+bool running_sum_equals_blocked(std::size_t n) {
+  std::vector<float> x(n);
+  for (std::size_t i = 0; i < n; ++i) x[i] = float(std::sin(0.37 * double(i)) * (1.0 + 1e-3 * double(i % 97)));
+  auto term = [&](std::size_t i) { return Acc(x[i]) * Acc(x[i]); };
+  const double ref = fwfs::detail::blocked_sum<Acc>(n, [](std::size_t, std::size_t) {}, term);
+  bool ok = true;
+  for (std::size_t run : {std::size_t(160), std::size_t(1), std::size_t(7), std::size_t(1023), std::size_t(1500)}) {
+    fwfs::detail::RunningBlockedSum<Acc> sum(n);
+    for (std::size_t i0 = 0; i0 < n; i0 += run) sum.add(i0, std::min(n, i0 + run), term);
+    ok = ok && sum.total() == ref;
+  }
+  return ok;
+}
+
+void running_blocked_sum() {
+  bool ok = true;
+  for (std::size_t n : {std::size_t(25600), std::size_t(9216), std::size_t(5000), std::size_t(1029), std::size_t(3)})
+    ok = ok && running_sum_equals_blocked<double>(n) && running_sum_equals_blocked<float>(n);
+  check(ok, "RunningBlockedSum fed in runs == blocked_sum bitwise (5 sizes, 5 run lengths, double and float lanes)");
 }
 
 // detail::sincos (float), the phase's cos and sin of set_phase, against double std::cos,
@@ -1328,6 +1365,7 @@ int main(int argc, char** argv) {
   pool_nope_agrees<double>();
   nope_fused_equals_plain<float>();
   nope_fused_equals_plain<double>();
+  running_blocked_sum();
   sincos_accuracy();
   pipeline_threads<float>();
   pipeline_threads<double>();

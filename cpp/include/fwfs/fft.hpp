@@ -41,6 +41,7 @@
 #include <new>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <utility>
 
 #include "pool.hpp"
@@ -252,6 +253,53 @@ std::size_t fastest_of(const std::vector<std::function<void()>>& runs, Prepare&&
   return k;
 }
 
+/// A pass's copy-out hook (docs/architecture.md, "Latency"): the pass hands every run
+/// of `count` output elements that are adjacent in the output array to
+/// store(dst, src, stride, count), which writes dst[0, count) from the transformed
+/// values src[0], src[stride], ... -- the pass's stack buffer when it is stack-buffered
+/// (the hook then works on values still in L1, in the copy a buffered pass makes
+/// anyway), dst itself (stride 1) after a batch plan wrote its output. A hook may
+/// compute anything from those values and from other arrays at the same positions
+/// (dst's offset in the output array tells where), write other arrays, or not even
+/// write dst (a hook that only sums). `kCopy`: the hook is a plain copy (nothing to do
+/// after a batch plan). `kRowOrder`: the hook must see the output's rows, whole and in
+/// increasing order (a running sum in reduce.hpp's block order): a 2-D plan (Plan2)
+/// whose last pass is not its row pass then runs the hook over the rows after it.
+template <class T>
+struct CopyStore {
+  static constexpr bool kCopy = true;
+  static constexpr bool kRowOrder = false;
+  void operator()(std::complex<T>* dst, const std::complex<T>* src, std::ptrdiff_t stride, int count) const noexcept {
+    if (stride == 1) {
+      if (dst != src) std::memcpy(static_cast<void*>(dst), src, sizeof(std::complex<T>) * static_cast<std::size_t>(count));
+      return;
+    }
+    for (int k = 0; k < count; ++k) dst[k] = src[static_cast<std::ptrdiff_t>(k) * stride];
+  }
+};
+
+/// dst = mul . src elementwise, `mul` of the output's layout (its element for dst at
+/// mul + (dst - out)); in real arithmetic (std::complex's operator* checks for NaN and
+/// does not vectorise).
+template <class T>
+struct MulStore {
+  static constexpr bool kCopy = false;
+  static constexpr bool kRowOrder = false;
+  const std::complex<T>* mul;
+  const std::complex<T>* out;
+  void operator()(std::complex<T>* dst, const std::complex<T>* src, std::ptrdiff_t stride, int count) const noexcept {
+    T* op = reinterpret_cast<T*>(dst);
+    const T* mp = reinterpret_cast<const T*>(mul + (dst - out));
+    const T* bp = reinterpret_cast<const T*>(src);
+    const std::ptrdiff_t s = 2 * stride;
+    for (int k = 0; k < count; ++k) {
+      const T mr = mp[2 * k], mi = mp[2 * k + 1], br = bp[s * k], bi = bp[s * k + 1];
+      op[2 * k] = mr * br - mi * bi;
+      op[2 * k + 1] = mr * bi + mi * br;
+    }
+  }
+};
+
 /// One batch of `howmany` 1-D transforms of length n: element j of transform t at
 /// in[t * idist + j * istride] to out[t * odist + j * ostride] (in == out: in place).
 /// Executed either as one FFTW batch plan, or stack-buffered: chunks of B transforms
@@ -325,9 +373,17 @@ class Pass {
   /// the array); a batch plan multiplies its output afterwards.
   void execute(const C* in, C* out, const C* mul = nullptr) const noexcept {
     if (mul)
-      run<true>(in, out, mul);
+      run(in, out, MulStore<T>{mul, out});
     else
-      run<false>(in, out, nullptr);
+      run(in, out, CopyStore<T>{});
+  }
+
+  /// Runs the pass with a copy-out hook (see CopyStore): the output's adjacent runs in
+  /// the pass's order (rows: the transforms in increasing order; columns: each chunk's
+  /// rows in increasing order).
+  template <class Store>
+  void execute_store(const C* in, C* out, Store& store) const noexcept {
+    run(in, out, store);
   }
 
   const std::string& description() const noexcept { return description_; }
@@ -366,101 +422,63 @@ class Pass {
     return chunk_ && (!rest || rest_);
   }
 
-  // o = m b for n complex values, in real arithmetic (std::complex's operator* checks
-  // for NaN and does not vectorise)
-  static void mul_row(C* o, const C* m, const C* b, int n) noexcept {
-    T* op = reinterpret_cast<T*>(o);
-    const T* mp = reinterpret_cast<const T*>(m);
-    const T* bp = reinterpret_cast<const T*>(b);
-    for (int j = 0; j < n; ++j) {
-      const T mr = mp[2 * j], mi = mp[2 * j + 1], br = bp[2 * j], bi = bp[2 * j + 1];
-      op[2 * j] = mr * br - mi * bi;
-      op[2 * j + 1] = mr * bi + mi * br;
-    }
-  }
-
-  // out = mul . out over the pass's output elements (a batch plan's multiplier)
-  void multiply(C* out, const C* mul) const noexcept {
-    if (os_ == 1) {
-      for (int k = 0; k < howmany_; ++k) {
-        const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_;
-        mul_row(out + at, mul + at, out + at, n_);
-      }
-    } else if (od_ == 1) {
-      for (int j = 0; j < n_; ++j) {
-        const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(j) * os_;
-        mul_row(out + at, mul + at, out + at, howmany_);
-      }
-    } else {
-      for (int k = 0; k < howmany_; ++k)
-        for (int j = 0; j < n_; ++j) {
-          const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
-          mul_row(out + at, mul + at, out + at, 1);
-        }
-    }
-  }
-
-  // execute(), with the product compiled in or out (the plain path has no test per element)
-  template <bool Mul>
-  void run(const C* in, C* out, const C* mul) const noexcept {
+  // the pass, its output handed to store run by run (see CopyStore)
+  template <class Store>
+  void run(const C* in, C* out, Store&& store) const noexcept {
     auto* i = const_cast<WC*>(reinterpret_cast<const WC*>(in));
     if (!b_) {
       W::execute(plan_, i, reinterpret_cast<WC*>(out));
-      if constexpr (Mul) multiply(out, mul);
+      if constexpr (!std::decay_t<Store>::kCopy) store_in_place(out, store);
       return;
     }
     alignas(64) unsigned char raw[kStackBufferBytes];
     C* buf = reinterpret_cast<C*>(raw);
     int t = 0;
     for (; t + b_ <= howmany_; t += b_) {
-      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
       W::execute(chunk_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out<Mul>(buf, out + at, Mul ? mul + at : nullptr, b_);
+      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, b_, store);
     }
     if (t < howmany_) {
-      const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(t) * od_;
       W::execute(rest_, i + static_cast<std::ptrdiff_t>(t) * id_, reinterpret_cast<WC*>(buf));
-      copy_out<Mul>(buf, out + at, Mul ? mul + at : nullptr, howmany_ - t);
+      copy_out(buf, out + static_cast<std::ptrdiff_t>(t) * od_, howmany_ - t, store);
     }
   }
 
-  // the buffer's `count` transforms to out, times mul (of out's layout) when Mul
-  template <bool Mul>
-  void copy_out(const C* buf, C* out, const C* mul, int count) const noexcept {
-    if (od_ == 1) {  // adjacent transforms (columns of a row-major array): row by row
+  // a batch plan's output, handed to store in place, run by run
+  template <class Store>
+  void store_in_place(C* out, Store& store) const noexcept {
+    if (os_ == 1) {
+      for (int k = 0; k < howmany_; ++k) {
+        C* o = out + static_cast<std::ptrdiff_t>(k) * od_;
+        store(o, o, 1, n_);
+      }
+    } else if (od_ == 1) {
       for (int j = 0; j < n_; ++j) {
         C* o = out + static_cast<std::ptrdiff_t>(j) * os_;
-        if constexpr (Mul) {  // element j of each of the `count` transforms, times mul, into o[0, count)
-          const C* m = mul + static_cast<std::ptrdiff_t>(j) * os_;
-          T* op = reinterpret_cast<T*>(o);
-          const T* mp = reinterpret_cast<const T*>(m);
-          for (int k = 0; k < count; ++k) {
-            const C b = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
-            const T mr = mp[2 * k], mi = mp[2 * k + 1];
-            op[2 * k] = mr * b.real() - mi * b.imag();
-            op[2 * k + 1] = mr * b.imag() + mi * b.real();
-          }
-        } else
-          for (int k = 0; k < count; ++k) o[k] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
-      }
-    } else if (os_ == 1) {  // contiguous transforms (rows)
-      for (int k = 0; k < count; ++k) {
-        C* o = out + static_cast<std::ptrdiff_t>(k) * od_;
-        const C* b = buf + static_cast<std::ptrdiff_t>(k) * d_;
-        if constexpr (Mul)
-          mul_row(o, mul + static_cast<std::ptrdiff_t>(k) * od_, b, n_);
-        else
-          std::memcpy(static_cast<void*>(o), b, sizeof(C) * static_cast<std::size_t>(n_));
+        store(o, o, 1, howmany_);
       }
     } else {
-      for (int k = 0; k < count; ++k)
+      for (int k = 0; k < howmany_; ++k)
         for (int j = 0; j < n_; ++j) {
-          const std::ptrdiff_t at = static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
-          if constexpr (Mul)
-            mul_row(out + at, mul + at, buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1);
-          else
-            out[at] = buf[static_cast<std::ptrdiff_t>(k) * d_ + j];
+          C* o = out + static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_;
+          store(o, o, 1, 1);
         }
+    }
+  }
+
+  // the buffer's `count` transforms to out through store
+  template <class Store>
+  void copy_out(const C* buf, C* out, int count, Store& store) const noexcept {
+    if (od_ == 1) {  // adjacent transforms (columns of a row-major array): row by row
+      for (int j = 0; j < n_; ++j) store(out + static_cast<std::ptrdiff_t>(j) * os_, buf + j, d_, count);
+    } else if (os_ == 1) {  // contiguous transforms (rows)
+      for (int k = 0; k < count; ++k)
+        store(out + static_cast<std::ptrdiff_t>(k) * od_, buf + static_cast<std::ptrdiff_t>(k) * d_, 1, n_);
+    } else {
+      for (int k = 0; k < count; ++k)
+        for (int j = 0; j < n_; ++j)
+          store(out + static_cast<std::ptrdiff_t>(k) * od_ + static_cast<std::ptrdiff_t>(j) * os_,
+                buf + static_cast<std::ptrdiff_t>(k) * d_ + j, 1, 1);
     }
   }
 
@@ -549,6 +567,20 @@ class SplitPass {
     if (const Pass<T>* p = parts_[k].get()) p->execute(in + in_at_[k], out + out_at_[k], mul ? mul + out_at_[k] : nullptr);
   }
 
+  /// The pass with a copy-out hook (see CopyStore and Pass::execute_store): the shares
+  /// in turn without a pool (each share's runs in its order, shares in increasing
+  /// order: for a row pass, the rows in increasing order); on the pool's shares
+  /// concurrently (store must then take disjoint runs from several threads at once).
+  template <class Store>
+  void execute_store(const Pool* pool, const C* in, C* out, Store& store) const noexcept {
+    if (shares_ == 1 || !pool) {
+      for (int s = 0; s < shares_; ++s) store_share(s, in, out, store);
+      return;
+    }
+    StoreJob<Store> job{this, in, out, &store};
+    pool->run(static_cast<std::size_t>(shares_), &StoreJob<Store>::run, &job, 1);
+  }
+
   const std::string& description() const noexcept { return description_; }
 
   /// Caller holds planner_mutex().
@@ -567,6 +599,23 @@ class SplitPass {
     static void run(void* c, std::size_t b, std::size_t e, int) {
       const Job& j = *static_cast<const Job*>(c);
       for (std::size_t s = b; s < e; ++s) j.self->execute_share(static_cast<int>(s), j.in, j.out, j.mul);
+    }
+  };
+
+  template <class Store>
+  void store_share(int s, const C* in, C* out, Store& store) const noexcept {
+    const auto k = static_cast<std::size_t>(s);
+    if (const Pass<T>* p = parts_[k].get()) p->execute_store(in + in_at_[k], out + out_at_[k], store);
+  }
+  template <class Store>
+  struct StoreJob {
+    const SplitPass* self;
+    const C* in;
+    C* out;
+    Store* store;
+    static void run(void* c, std::size_t b, std::size_t e, int) {
+      const StoreJob& j = *static_cast<const StoreJob*>(c);
+      for (std::size_t s = b; s < e; ++s) j.self->store_share(static_cast<int>(s), j.in, j.out, *j.store);
     }
   };
 
@@ -593,12 +642,14 @@ class Plan2 {
   ~Plan2() { destroy(); }
 
   /// Caller holds planner_mutex(). See Pass::plan for `choose` and `preserve`.
-  /// cols_first (split plans only, shares > 1): the column pass first, then the row pass
-  /// (Fft2's backward transform: see Fft2's note on the split passes' orientation).
+  /// cols_first: the column pass first, then the row pass (Fft2's backward transform: see
+  /// Fft2's note on the split passes' orientation; on one thread, when passes are chosen,
+  /// so that a copy-out hook sees the rows in the last pass: execute_store).
   bool plan(int n0, int n1, C* in, C* out, int sign, unsigned flags, bool choose, bool preserve, int shares = 1,
             bool cols_first = false) {
     destroy();
     nn_ = static_cast<std::size_t>(n0) * n1;
+    n1_ = static_cast<std::size_t>(n1);
     const bool in_place = in == out;
     const unsigned keep = (preserve && !in_place) ? FFTW_PRESERVE_INPUT : 0u;
     auto* i = reinterpret_cast<WC*>(in);
@@ -624,11 +675,17 @@ class Plan2 {
         if (may_allocate(d, sizeof(T))) W::destroy(best2), best2 = nullptr;
       }
       // a row pass, then a column pass in place, each the fastest of its candidates
+      // (cols_first: the column pass, then the row pass, so that a copy-out hook that
+      // wants the rows in order sees them in the last pass's copy: Fft2's backward)
       SplitPass<T> rows, cols;
-      const bool passes = plan_passes(rows, cols, 1, n0, n1, in, out, sign, flags, true, preserve);
+      const bool passes =
+          cols_first ? cols.plan(1, column_grain<T>(), n0, n1, in, n1, 1, out, n1, 1, sign, flags, true, preserve) &&
+                           rows.plan(1, 1, n1, n0, out, 1, n1, out, 1, n1, sign, flags, true, false)
+                     : plan_passes(rows, cols, 1, n0, n1, in, out, sign, flags, true, preserve);
       std::vector<std::function<void()>> runs{[&] { W::execute(p2_, i, o); }};
       if (best2) runs.push_back([&] { W::execute(best2, i, o); });
-      if (passes) runs.push_back([&] { rows.execute(nullptr, in, out), cols.execute(nullptr, out, out); });
+      if (passes && cols_first) runs.push_back([&] { cols.execute(nullptr, in, out), rows.execute(nullptr, out, out); });
+      else if (passes) runs.push_back([&] { rows.execute(nullptr, in, out), cols.execute(nullptr, out, out); });
       const std::size_t nn = static_cast<std::size_t>(n0) * n1;
       const std::size_t k = fastest_of(runs, [&] { fill_pattern(in, nn); });
       if (k > 0) W::destroy(p2_), p2_ = nullptr;
@@ -637,6 +694,7 @@ class Plan2 {
       } else if (k > 0) {
         std::swap(rows_, rows), std::swap(cols_, cols);
         passes_ = true;
+        cols_first_ = cols_first;
       }
       if (best2) W::destroy(best2);
       rows.destroy(), cols.destroy();
@@ -674,6 +732,29 @@ class Plan2 {
     }
   }
 
+  /// out = transform(in), its output handed to a copy-out hook (see CopyStore): in the
+  /// last pass's copy out of its stack buffer when that pass is stack-buffered, else
+  /// over the output after the transform. With Store::kRowOrder the hook sees the rows,
+  /// whole and in increasing order (the shares' rows concurrently with a pool): in the
+  /// last pass when that is the row pass (cols_first), else in a pass after.
+  template <class Store>
+  void execute_store(const C* in, C* out, Store& store, const Pool* pool = nullptr) const noexcept {
+    if (p2_) {
+      W::execute(p2_, const_cast<WC*>(reinterpret_cast<const WC*>(in)), reinterpret_cast<WC*>(out));
+      for (std::size_t r = 0; r < nn_; r += n1_) store(out + r, out + r, 1, static_cast<int>(n1_));
+    } else if (cols_first_) {
+      cols_.execute(pool, in, out);
+      rows_.execute_store(pool, out, out, store);
+    } else if constexpr (Store::kRowOrder) {
+      rows_.execute(pool, in, out);
+      cols_.execute(pool, out, out);
+      for (std::size_t r = 0; r < nn_; r += n1_) store(out + r, out + r, 1, static_cast<int>(n1_));
+    } else {
+      rows_.execute(pool, in, out);
+      cols_.execute_store(pool, out, out, store);
+    }
+  }
+
   const std::string& description() const noexcept { return description_; }
 
   void destroy() noexcept {
@@ -694,8 +775,8 @@ class Plan2 {
   typename W::plan p2_ = nullptr;
   SplitPass<T> rows_, cols_;
   bool passes_ = false;
-  bool cols_first_ = false;  // split plan: the column pass first
-  std::size_t nn_ = 0;
+  bool cols_first_ = false;  // passes: the column pass first
+  std::size_t nn_ = 0, n1_ = 0;
   std::string description_;
 };
 
@@ -776,6 +857,12 @@ class Fft2 {
   void forward_times(complex* data, const complex* mul) const noexcept { fwd_.execute(data, data, mul, pool_); }
   /// Backward unnormalised DFT (no 1/N^2), in place.
   void backward(complex* data) const noexcept { bwd_.execute(data, data, nullptr, pool_); }
+  /// backward(data) with a copy-out hook (detail::CopyStore; Plan2::execute_store):
+  /// data = F^-1(data) handed to store run by run (store writes data or not).
+  template <class Store>
+  void backward_store(complex* data, Store& store) const noexcept {
+    bwd_.execute_store(data, data, store, pool_);
+  }
   /// Forward unnormalised DFT from `in` (left unchanged) to `out`, both AlignedBuffers.
   void forward(const complex* in, complex* out) const noexcept { fwd_oop_.execute(in, out, nullptr, pool_); }
   /// out = mul . F(in), `in` left unchanged (see forward_times(data, mul)).
@@ -889,6 +976,16 @@ class PrunedFft2 {
     cols_bwd_.execute(pool_, data, data);
     complex* rows = data + static_cast<std::size_t>(r0_) * n_;
     rows_bwd_.execute(pool_, rows, rows);
+  }
+
+  /// backward_rows(data) with a copy-out hook on its row pass (detail::CopyStore): the
+  /// box's rows, whole and in increasing order without a pool, handed to store in the
+  /// row pass's copy (store writes data or not; rows outside the box are not handed).
+  template <class Store>
+  void backward_rows_store(complex* data, Store& store) const noexcept {
+    cols_bwd_.execute(pool_, data, data);
+    complex* rows = data + static_cast<std::size_t>(r0_) * n_;
+    rows_bwd_.execute_store(pool_, rows, rows, store);
   }
 
  private:

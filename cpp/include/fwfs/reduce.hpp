@@ -82,4 +82,66 @@ inline double parallel_blocked_sum(const Pool* pool, std::size_t n, double* part
   return total;
 }
 
+/// blocked_sum's sum fed in runs: add(i0, i1, term) takes the terms of elements
+/// [i0, i1), the runs in increasing order and adjacent (the first at 0, each the end of
+/// the one before), e.g. the rows of an array handed out by a transform's copy-out hook
+/// (fft.hpp, CopyStore); total() after the last run (elements [0, n)). Each block of
+/// kSumBlock elements is summed as lane_sum sums it (lane j taking the terms at
+/// i - b0 = j mod kLanes, in increasing order, the block's last n mod kLanes elements of a
+/// short last block in `tail`), and the blocks in order: the same bits as
+/// blocked_sum(n, .., term) and parallel_blocked_sum with any pool.
+template <class Acc = double>
+class RunningBlockedSum {
+ public:
+  explicit RunningBlockedSum(std::size_t n) noexcept : n_(n) { open(0); }
+
+  template <class Term>
+#if defined(__GNUC__)
+  __attribute__((always_inline))  // inside a transform's copy-out hook: its loop then sees the hook's arrays
+#endif
+  inline void add(std::size_t i0, std::size_t i1, Term&& term) noexcept {
+    while (i0 < i1) {
+      const std::size_t e = i1 < b1_ ? i1 : b1_;
+      const std::size_t le = e < full_ ? e : full_;  // [i0, le): the lanes; [.., e): the tail
+      // the lanes in locals (members could alias what term writes: the loop would not vectorise)
+      Acc lanes[kLanes];
+      for (std::size_t j = 0; j < kLanes; ++j) lanes[j] = lanes_[j];
+      Acc tail = tail_;
+      std::size_t i = i0;
+      for (; i < le && (i - b0_) % kLanes != 0; ++i) lanes[(i - b0_) % kLanes] += Acc(term(i));
+      for (; i + kLanes <= le; i += kLanes)
+        for (std::size_t j = 0; j < kLanes; ++j) lanes[j] += Acc(term(i + j));
+      for (; i < le; ++i) lanes[(i - b0_) % kLanes] += Acc(term(i));
+      for (; i < e; ++i) tail += Acc(term(i));
+      for (std::size_t j = 0; j < kLanes; ++j) lanes_[j] = lanes[j];
+      tail_ = tail;
+      i0 = e;
+      if (i0 == b1_) close();
+    }
+  }
+
+  /// The sum of the terms of [0, n).
+  double total() const noexcept { return total_; }
+
+ private:
+  void open(std::size_t b0) noexcept {
+    b0_ = b0;
+    b1_ = b0 + kSumBlock < n_ ? b0 + kSumBlock : n_;
+    full_ = b0 + (b1_ - b0) / kLanes * kLanes;
+    for (auto& l : lanes_) l = Acc(0);
+    tail_ = Acc(0);
+  }
+  void close() noexcept {
+    for (std::size_t w = kLanes / 2; w > 0; w /= 2)
+      for (std::size_t j = 0; j < w; ++j) lanes_[j] += lanes_[j + w];
+    total_ += double(lanes_[0] + tail_);
+    if (b1_ < n_) open(b1_);
+  }
+
+  std::size_t n_, b0_ = 0, b1_ = 0, full_ = 0;
+  Acc lanes_[kLanes] = {};
+  Acc tail_ = Acc(0);
+  double total_ = 0;
+};
+
 }  // namespace fwfs::detail

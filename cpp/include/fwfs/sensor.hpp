@@ -32,6 +32,7 @@
 #include <memory>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "fft.hpp"
@@ -430,6 +431,16 @@ class Sensor {
   /// stored at all (NOPE needs its norm alone), with several it is left there.
   double derivative_fused(T* out) noexcept { return derivative_from_pupil(out, false); }
 
+  /// Whether derivative_fused takes its product and norm inside the backward
+  /// transform's last pass (a copy-out hook, fft.hpp CopyStore), where it can: one
+  /// channel, no pool. On by default; off, the same value (bit for bit) from a pass of
+  /// its own after the transform (an A/B switch for benchmarks and tests). Measured,
+  /// the same hook for the residual after set_phase's backward (A, the residual, its
+  /// norm and A . W r written in the copy-out) and for the adjoint's scatter gained
+  /// nothing (README, "Fourth round"): they stay passes of their own.
+  void set_transform_hooks(bool on) noexcept { hooks_ = on; }
+  bool transform_hooks() const noexcept { return hooks_ && masks_.size() == 1 && !pool_; }
+
   /// I'(phi) h at the current phase into out (n*n); out may alias h. Only the pupil's
   /// pixels of h are read. Returns ||I'(phi) h||_W^2.
   double derivative(const T* h, T* out) noexcept {
@@ -444,6 +455,40 @@ class Sensor {
   }
 
  private:
+  // derivative_fused's hook on the backward of T(-i g u) (the rows in order): the norm
+  // of w Re(conj(A) b) alone, as real_conj_norm sums it (dst is not written)
+  struct DerivativeNormStore {
+    static constexpr bool kCopy = false;
+    static constexpr bool kRowOrder = true;
+    const Complex* base;  // the transformed array (work_)
+    const T* a;           // A, interleaved
+    const T* pw;          // pixel weights, or null
+    T w;
+    detail::RunningBlockedSum<T> sum;
+    void operator()(Complex* dst, const Complex* src, std::ptrdiff_t stride, int count) noexcept {
+      if (stride == 1)
+        run(dst, reinterpret_cast<const T*>(src), std::integral_constant<std::ptrdiff_t, 2>{}, count);
+      else
+        run(dst, reinterpret_cast<const T*>(src), 2 * stride, count);
+    }
+    template <class S2>
+    void run(Complex* dst, const T* y, S2 s2, int count) noexcept {  // element i at y[s2 (i - i0)]
+      const auto i0 = static_cast<std::size_t>(dst - base);
+      if (pw)
+        sum.add(i0, i0 + static_cast<std::size_t>(count), [&](std::size_t i) {
+          const auto k = static_cast<std::ptrdiff_t>(i - i0);
+          const T v = w * (a[2 * i] * y[s2 * k] + a[2 * i + 1] * y[s2 * k + 1]);
+          return pw[i] * v * v;
+        });
+      else
+        sum.add(i0, i0 + static_cast<std::size_t>(count), [&](std::size_t i) {
+          const auto k = static_cast<std::ptrdiff_t>(i - i0);
+          const T v = w * (a[2 * i] * y[s2 * k] + a[2 * i + 1] * y[s2 * k + 1]);
+          return v * v;
+        });
+    }
+  };
+
   // derivative()'s transforms and product from on_pupil_ = -i h u
   // (store: out receives I'h; else, with one channel, only its norm is computed)
   double derivative_from_pupil(T* out, bool store = true) noexcept {
@@ -452,6 +497,12 @@ class Sensor {
       forward_on_pupil(work_.data(), masks_[0].data());
     else
       forward_on_pupil(acc_.data());
+    if (!store && transform_hooks()) {  // the norm alone, in the backward's last copy-out
+      DerivativeNormStore st{work_.data(), reinterpret_cast<const T*>(fields_[0].data()), weights_px_.data(),
+                             T(2) * channel_weights_[0], detail::RunningBlockedSum<T>(nn_)};
+      fft_.backward_store(work_.data(), st);
+      return st.sum.total();
+    }
     double norm2 = 0;
     for (std::size_t c = 0; c < nc; ++c) {
       if (nc > 1)
@@ -611,6 +662,7 @@ class Sensor {
   AlignedBuffer<Complex> on_pupil_;  // FFT input; zero off the pupil, always
   std::unique_ptr<PrunedFft2<T>> pruned_;  // null when FftOptions::prune is off
   std::vector<Eigen::Index> support_;  // pixels where the pupil is non-zero
+  bool hooks_ = true;                  // set_transform_hooks
   RArr support_phase_, support_cos_, support_sin_;
 };
 
