@@ -978,16 +978,6 @@ class PrunedFft2 {
     rows_bwd_.execute(pool_, rows, rows);
   }
 
-  /// backward_rows(data) with a copy-out hook on its row pass (detail::CopyStore): the
-  /// box's rows, whole and in increasing order without a pool, handed to store in the
-  /// row pass's copy (store writes data or not; rows outside the box are not handed).
-  template <class Store>
-  void backward_rows_store(complex* data, Store& store) const noexcept {
-    cols_bwd_.execute(pool_, data, data);
-    complex* rows = data + static_cast<std::size_t>(r0_) * n_;
-    rows_bwd_.execute_store(pool_, rows, rows, store);
-  }
-
  private:
   void destroy_locked() noexcept {
     for (auto* p : {&cols_fwd_, &rows_fwd_, &cols_bwd_, &rows_bwd_}) p->destroy();
