@@ -471,6 +471,18 @@ bool pcured_replay_case(int n, double obstruction, int domains, int taps, unsign
   pc.reconstruct_reference(sx.data(), sy.data(), b.data());
   bool same = true;
   for (std::size_t i = 0; i < a.size(); ++i) same = same && a[i] == b[i];
+  // split over a pool of 2 (preprocessing rows or chords, every domain's passes on the
+  // two threads), then the same pool run serially: the same bits as the reference
+  static fwfs::Pool pool(2);
+  pc.set_pool(&pool);
+  for (bool serial : {false, true}) {
+    pool.set_serial(serial);
+    std::fill(a.begin(), a.end(), T(0));
+    same = same && pc.reconstruct(sx.data(), sy.data(), a.data()) == fwfs::PCuReDStatus::Ok;
+    for (std::size_t i = 0; i < a.size(); ++i) same = same && a[i] == b[i];
+  }
+  pool.set_serial(false);
+  pc.set_pool(nullptr);
   return same;
 }
 
@@ -487,7 +499,8 @@ void pcured_replay_equals_reference() {
           ++cases;
         }
   std::printf("  %d geometries x 2 precisions\n", cases);
-  check(ok, "PCuReD's replayed schedule equals its reference algorithm bit for bit");
+  check(ok, "PCuReD's replayed schedule equals its reference algorithm bit for bit (1 thread, a pool of 2, the "
+            "pool serial)");
   // the row-global preprocessing: packed chords against the dense operators
   int row_cases = 0;
   bool row_ok = true;
@@ -499,7 +512,8 @@ void pcured_replay_equals_reference() {
         ++row_cases;
       }
   std::printf("  row-global: %d geometries x widths x 2 precisions\n", row_cases);
-  check(row_ok, "PCuReD's row-global preprocessing (packed chords) equals its dense definition bit for bit");
+  check(row_ok, "PCuReD's row-global preprocessing (packed chords) equals its dense definition bit for bit (1 thread, "
+                "a pool of 2, the pool serial)");
 }
 
 // A pipeline on a 48 x 48 pyramid (12 subapertures): PCuReD-free calibration with a
@@ -1196,8 +1210,14 @@ void sincos_accuracy() {
 // the estimated plans are the same in both); the commands of threads = 1 to rounding
 // (other plans; the bound as in pool_nope_agrees, on the integrated commands).
 template <class T>
-void pipeline_threads() {
-  auto cal = small_calibration<T>(fwfs::SeedKind::MvmFullFrame, 1);
+void pipeline_threads(fwfs::SeedKind seed = fwfs::SeedKind::MvmFullFrame) {
+  auto cal = small_calibration<T>(seed, 1);
+  if (seed == fwfs::SeedKind::PCuReD) {  // 12 x 12 slope maps: taps, zero references, 2 x 2 domains
+    cal.R.clear(), cal.reference.clear();
+    cal.taps_x = cal.taps_y = {-0.2, 1.0, -0.2};
+    cal.reference_x.assign(144, T(0)), cal.reference_y.assign(144, T(0));
+    cal.domains = 2;
+  }
   cal.options.threads = 2;
   fwfs::Pipeline<T> p(cal), q(cal);
   auto cal1 = cal;
@@ -1241,14 +1261,15 @@ void pipeline_threads() {
   p.offer(std::move(next));
   const long swap = allocations_during([&] { p.process(frames[0].data(), cp.data()); });
   const double rel = err / big;
-  std::printf("  pipeline %s, 2 threads: %ld allocations in 30 frames (%d refused), %ld in the swap; against 1 thread "
-              "%.2g relative\n", sizeof(T) == 4 ? "float" : "double", count, refused, swap, rel);
+  std::printf("  pipeline %s, seed %s, 2 threads: %ld allocations in 30 frames (%d refused), %ld in the swap; against "
+              "1 thread %.2g relative\n", sizeof(T) == 4 ? "float" : "double", fwfs::to_string(seed), count, refused,
+              swap, rel);
+  const std::string what = std::string("pipeline threads = 2, seed ") + fwfs::to_string(seed) +
+                           ": no allocation, threaded == serial == a twin bitwise, refusals keep the state, == "
+                           "threads = 1 to rounding, " + (sizeof(T) == 4 ? "float" : "double");
   check(same && kept && count == 0 && swap == 0 && refused == 6 && p.collect() == 1 &&
             rel <= 1e3 * std::numeric_limits<T>::epsilon(),
-        sizeof(T) == 4 ? "pipeline threads = 2: no allocation, threaded == serial == a twin bitwise, refusals keep "
-                         "the state, == threads = 1 to rounding, float"
-                       : "pipeline threads = 2: no allocation, threaded == serial == a twin bitwise, refusals keep "
-                         "the state, == threads = 1 to rounding, double");
+        what.c_str());
 }
 
 // Frames processed on a pool of 2 (the workers' hand-over of every pass) under TSan.
@@ -1265,6 +1286,20 @@ void pipeline_threads_concurrent() {
     for (float v : cmd) bad += std::isfinite(v) ? 0 : 1;
   }
   check(bad == 0, "40 frames on a pool of 2 threads");
+  // the PCuReD seed: the slopes and PCuReD's rows and passes split as well
+  auto cp = small_calibration<float>(fwfs::SeedKind::PCuReD, 7, 2);
+  cp.R.clear(), cp.reference.clear();
+  cp.taps_x = cp.taps_y = {-0.2, 1.0, -0.2};
+  cp.reference_x.assign(144, 0.f), cp.reference_y.assign(144, 0.f);
+  cp.domains = 2;
+  cp.options.threads = 2;
+  fwfs::Pipeline<float> q(cp);
+  int bad_p = 0;
+  for (int k = 0; k < 40; ++k) {
+    bad_p += fwfs::refused(q.process(frame.data(), cmd.data())) ? 1 : 0;
+    for (float v : cmd) bad_p += std::isfinite(v) ? 0 : 1;
+  }
+  check(bad_p == 0, "40 frames of a PCuReD-seeded pipeline on a pool of 2 threads");
 }
 
 #if defined(__has_feature)
@@ -1331,6 +1366,8 @@ int main(int argc, char** argv) {
   sincos_accuracy();
   pipeline_threads<float>();
   pipeline_threads<double>();
+  pipeline_threads<float>(fwfs::SeedKind::PCuReD);
+  pipeline_threads<double>(fwfs::SeedKind::PCuReD);
   commands_fit_agrees<float>();
   commands_fit_agrees<double>();
   concurrency_tests();

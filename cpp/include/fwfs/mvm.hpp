@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "geometry.hpp"
+#include "pool.hpp"
 
 namespace fwfs {
 
@@ -107,18 +108,31 @@ class MVM {
 
   /// commands = R (signal(frame) - reference); any status but Ok leaves the commands
   /// untouched (the product goes to an owned buffer, copied out once it is finite).
-  MvmStatus reconstruct(const T* frame, T* commands) noexcept {
+  /// pool (optional): the product split over it by blocks of kRowGrain rows of R, each
+  /// block one gemv of its rows (a row's dot product does not depend on the others), so
+  /// the commands are the same bits with any number of shares for one pool size; with
+  /// no pool (or one share) R is applied as one gemv, equal to the split one to rounding.
+  MvmStatus reconstruct(const T* frame, T* commands, const Pool* pool = nullptr) noexcept {
     if (R_.size() == 0) return MvmStatus::NotCalibrated;
     const MvmStatus s = signal_status(frame, signal_.data());
     if (s != MvmStatus::Ok) return s;
     signal_ -= reference_;
-    result_.noalias() = R_ * signal_;
+    if (pool && pool->shares() > 1) {
+      const auto rows = static_cast<std::size_t>(R_.rows());
+      detail::parallel_for(pool, rows, kRowGrain, [&](std::size_t b, std::size_t e, int) {
+        const auto b0 = static_cast<Eigen::Index>(b), m = static_cast<Eigen::Index>(e - b);
+        result_.segment(b0, m).noalias() = R_.middleRows(b0, m) * signal_;
+      });
+    } else {
+      result_.noalias() = R_ * signal_;
+    }
     if (!result_.allFinite()) return MvmStatus::NonFiniteResult;
     Eigen::Map<Vector>(commands, R_.rows()) = result_;
     return MvmStatus::Ok;
   }
 
  private:
+  static constexpr std::size_t kRowGrain = 64;  // rows of R per block of the split product
   int n_;
   SignalKind kind_;
   std::unique_ptr<ImageGeometry<T>> geometry_;

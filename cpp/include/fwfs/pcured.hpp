@@ -70,6 +70,7 @@
 #include <string>
 #include <vector>
 
+#include "pool.hpp"
 #include "reduce.hpp"
 
 namespace fwfs {
@@ -207,12 +208,33 @@ class PCuReD {
     row_mats_ = std::move(mats), row_def_ = std::move(def);
     row_in_buf_.assign(widest_in, T(0)), row_out_buf_.assign(widest_out, T(0));
     row_width_ = width;
+    set_pool(pool_);  // the shares' chord buffers at the new widths
   }
 
   /// -1 while the taps preprocess, else the row-global operators' width w.
   int row_width() const noexcept { return row_width_; }
   /// multiply-adds of one row-global preprocessing (0 with taps).
   std::size_t row_operator_size() const noexcept { return row_mats_.size(); }
+
+  /// Splits reconstruct() over a pool (null: one thread, the default): the
+  /// preprocessing by rows (or the row-global chords), every CuReD pass of every domain
+  /// (they depend only on the preprocessed differences), leaving the domains' merges,
+  /// which chain from domain to domain, on the calling thread. Each share has its own
+  /// scratch, made here (not real time: allocates); the split is fixed by the pool's
+  /// shares, and every value is made by the same operations as on one thread, so the
+  /// commands are the same bits with any pool or none (tests/cpp). The pool must outlive
+  /// this object's reconstruct() calls.
+  void set_pool(const Pool* pool) {
+    const int shares = pool ? pool->shares() : 1;
+    const std::size_t kk = static_cast<std::size_t>(k_) * k_;
+    share_val_.assign(static_cast<std::size_t>(shares), std::vector<double>(kk, 0.0));
+    share_off_.assign(static_cast<std::size_t>(shares), std::vector<double>(kk, 0.0));
+    share_in_.assign(static_cast<std::size_t>(shares), std::vector<T>(row_in_buf_.size(), T(0)));
+    share_out_.assign(static_cast<std::size_t>(shares), std::vector<T>(row_out_buf_.size(), T(0)));
+    share_bad_.assign(static_cast<std::size_t>(shares) * kFlagStride, Bits(0));
+    pool_ = pool;
+  }
+  const Pool* pool() const noexcept { return pool_; }
 
   /// commands (actuators()) from slope maps sx, sy (n*n, row-major, reference
   /// subtracted): the recorded schedule replayed (see the file's header).
@@ -324,45 +346,53 @@ class PCuReD {
   // the chord's outputs, four inputs per sweep; each output still adds its terms one by
   // one in the reference's order (so the result is the same, bit for bit), while its
   // running sum stays in a register across the four.
+  // Split over the pool: chords [c0, c1) per share, each share with its own gather and
+  // output buffers (a chord's outputs are its own row of dx or column of dy), then the
+  // steps by rows.
   void replay_rows(const T* sx, const T* sy) noexcept {
     const std::size_t nn = static_cast<std::size_t>(n_) * n_;
-    T* __restrict in = row_in_buf_.data();
-    T* __restrict acc = row_out_buf_.data();
-    for (const RowChord& ch : row_chords_) {
-      const int* ins = row_ins_.data() + ch.in0;
-      const std::size_t P = ch.ins, q = ch.outs;
-      for (std::size_t p = 0; p < P; ++p) {
-        const std::size_t g = static_cast<std::size_t>(ins[p]);
-        in[p] = g < nn ? sx[g] : sy[g - nn];
-      }
-      for (std::size_t r = 0; r < q; ++r) acc[r] = T(0);
-      const T* __restrict mat = row_mats_.data() + ch.mat0;
-      std::size_t p = 0;
-      for (; p + 4 <= P; p += 4) {
-        const T b0 = in[p], b1 = in[p + 1], b2 = in[p + 2], b3 = in[p + 3];
-        const T* __restrict c0 = mat + p * q;
-        const T* __restrict c1 = c0 + q;
-        const T* __restrict c2 = c1 + q;
-        const T* __restrict c3 = c2 + q;
-        for (std::size_t r = 0; r < q; ++r) {
-          T v = acc[r];
-          v += c0[r] * b0;
-          v += c1[r] * b1;
-          v += c2[r] * b2;
-          v += c3[r] * b3;
-          acc[r] = v;
+    detail::parallel_for(pool_, row_chords_.size(), 1, [&](std::size_t c0, std::size_t c1, int share) {
+      T* __restrict in = share_in_[static_cast<std::size_t>(share)].data();
+      T* __restrict acc = share_out_[static_cast<std::size_t>(share)].data();
+      for (std::size_t cc = c0; cc < c1; ++cc) {
+        const RowChord& ch = row_chords_[cc];
+        const int* ins = row_ins_.data() + ch.in0;
+        const std::size_t P = ch.ins, q = ch.outs;
+        for (std::size_t p = 0; p < P; ++p) {
+          const std::size_t g = static_cast<std::size_t>(ins[p]);
+          in[p] = g < nn ? sx[g] : sy[g - nn];
         }
+        for (std::size_t r = 0; r < q; ++r) acc[r] = T(0);
+        const T* __restrict mat = row_mats_.data() + ch.mat0;
+        std::size_t p = 0;
+        for (; p + 4 <= P; p += 4) {
+          const T b0 = in[p], b1 = in[p + 1], b2 = in[p + 2], b3 = in[p + 3];
+          const T* __restrict m0 = mat + p * q;
+          const T* __restrict m1 = m0 + q;
+          const T* __restrict m2 = m1 + q;
+          const T* __restrict m3 = m2 + q;
+          for (std::size_t r = 0; r < q; ++r) {
+            T v = acc[r];
+            v += m0[r] * b0;
+            v += m1[r] * b1;
+            v += m2[r] * b2;
+            v += m3[r] * b3;
+            acc[r] = v;
+          }
+        }
+        for (; p < P; ++p) {
+          const T b = in[p];
+          const T* __restrict col = mat + p * q;
+          for (std::size_t r = 0; r < q; ++r) acc[r] += col[r] * b;
+        }
+        T* d = ch.axis == 0 ? dx_.data() : dy_.data();
+        const int* outs = row_outs_.data() + ch.out0;
+        for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
       }
-      for (; p < P; ++p) {
-        const T b = in[p];
-        const T* __restrict col = mat + p * q;
-        for (std::size_t r = 0; r < q; ++r) acc[r] += col[r] * b;
-      }
-      T* d = ch.axis == 0 ? dx_.data() : dy_.data();
-      const int* outs = row_outs_.data() + ch.out0;
-      for (std::size_t r = 0; r < q; ++r) d[outs[r]] = acc[r];
-    }
-    make_steps(0, nn);
+    });
+    detail::parallel_for(pool_, static_cast<std::size_t>(n_), 1, [&](std::size_t i0, std::size_t i1, int) {
+      make_steps(i0 * static_cast<std::size_t>(n_), i1 * static_cast<std::size_t>(n_));
+    });
   }
 
   // the steps' table: a = dx + dy and b = dx - dy in double (block kA, then kB), for
@@ -641,9 +671,7 @@ class PCuReD {
         final_div_.push_back({static_cast<int>(a), double(h)});
     }
     steps_.assign(2 * nn, 0.0);
-    std::size_t widest = 0;
-    for (const PassRec& p : passes_rec_) widest = std::max(widest, p.emit1 - p.emit0);
-    emit_buf_.assign(widest, 0.0);
+    pass_out_.assign(emits_rec_.size(), 0.0);
     valid_bits64_.resize(nn);
     for (std::size_t s = 0; s < nn; ++s) valid_bits64_[s] = valid_[s] ? ~std::uint64_t(0) : 0;
     const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
@@ -651,6 +679,7 @@ class PCuReD {
     for (std::size_t s = 0; s < nn; ++s) valid_bits_[s] = valid_[s] ? ~Bits(0) : Bits(0);
     rows_pad_.assign(static_cast<std::size_t>(n_) * (n_ + 2 * hx), T(0));
     cols_pad_.assign(static_cast<std::size_t>(n_ + 2 * hy) * n_, T(0));
+    set_pool(pool_);
   }
 
   /// preprocess() as contiguous passes: the slopes of valid subapertures copied into
@@ -670,57 +699,73 @@ class PCuReD {
     T* __restrict rp = rows_pad_.data();
     T* __restrict cp = cols_pad_.data();
     constexpr Bits kExponent = sizeof(T) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
-    Bits bad = 0;
-    for (int i = 0; i < n; ++i) {
-      const std::size_t s0 = static_cast<std::size_t>(i) * n;
-      T* __restrict rr = rp + static_cast<std::size_t>(i) * wx + hx;
-      T* __restrict cr = cp + static_cast<std::size_t>(i + hy) * n;
-      for (int j = 0; j < n; ++j) {
-        Bits x, y;
-        std::memcpy(&x, sx + s0 + j, sizeof(T));
-        std::memcpy(&y, sy + s0 + j, sizeof(T));
-        x &= mask[s0 + j], y &= mask[s0 + j];
-        bad |= Bits((x & kExponent) == kExponent) | Bits((y & kExponent) == kExponent);
-        std::memcpy(rr + j, &x, sizeof(T));
-        std::memcpy(cr + j, &y, sizeof(T));
-      }
-    }
-    if (bad) return false;
-    // the taps added over a whole row (contiguous lanes), three per sweep, each output
-    // still summing its terms one by one in tap order from 0 as the reference does
     const T* hxs = htx_.data();
     const T* hys = hty_.data();
     const int lx = 2 * hx + 1, ly = 2 * hy + 1;
-    for (int i = 0; i < n; ++i) {
-      const T* __restrict r = rp + static_cast<std::size_t>(i) * wx;
-      const T* __restrict c = cp + static_cast<std::size_t>(i) * n;
-      T* __restrict ax = dx_.data() + static_cast<std::size_t>(i) * n;
-      T* __restrict ay = dy_.data() + static_cast<std::size_t>(i) * n;
-      for (int j = 0; j < n; ++j) ax[j] = T(0), ay[j] = T(0);
-      int t = 0;
-      for (; t + 3 <= lx; t += 3) {
-        const T h0 = hxs[t], h1 = hxs[t + 1], h2 = hxs[t + 2];
-        const T* __restrict rt = r + t;
-        for (int j = 0; j < n; ++j) ax[j] = ((ax[j] + h0 * rt[j]) + h1 * rt[j + 1]) + h2 * rt[j + 2];
+    Bits* flags = share_bad_.data();
+    // rows [i0, i1): the slopes copied (and checked), then the x-taps of the row, which
+    // read that row of the padded sx map only
+    detail::parallel_for(pool_, static_cast<std::size_t>(n), 1, [&](std::size_t i0, std::size_t i1, int share) {
+      Bits bad = 0;
+      for (std::size_t i = i0; i < i1; ++i) {
+        const std::size_t s0 = i * static_cast<std::size_t>(n);
+        T* __restrict rr = rp + i * static_cast<std::size_t>(wx) + hx;
+        T* __restrict cr = cp + (i + static_cast<std::size_t>(hy)) * n;
+        for (int j = 0; j < n; ++j) {
+          Bits x, y;
+          std::memcpy(&x, sx + s0 + j, sizeof(T));
+          std::memcpy(&y, sy + s0 + j, sizeof(T));
+          x &= mask[s0 + j], y &= mask[s0 + j];
+          bad |= Bits((x & kExponent) == kExponent) | Bits((y & kExponent) == kExponent);
+          std::memcpy(rr + j, &x, sizeof(T));
+          std::memcpy(cr + j, &y, sizeof(T));
+        }
+        // the taps added over a whole row (contiguous lanes), three per sweep, each output
+        // still summing its terms one by one in tap order from 0 as the reference does
+        const T* __restrict r = rp + i * static_cast<std::size_t>(wx);
+        T* __restrict ax = dx_.data() + s0;
+        for (int j = 0; j < n; ++j) ax[j] = T(0);
+        int t = 0;
+        for (; t + 3 <= lx; t += 3) {
+          const T h0 = hxs[t], h1 = hxs[t + 1], h2 = hxs[t + 2];
+          const T* __restrict rt = r + t;
+          for (int j = 0; j < n; ++j) ax[j] = ((ax[j] + h0 * rt[j]) + h1 * rt[j + 1]) + h2 * rt[j + 2];
+        }
+        for (; t < lx; ++t) {
+          const T h = hxs[t];
+          for (int j = 0; j < n; ++j) ax[j] += h * r[j + t];
+        }
       }
-      for (; t < lx; ++t) {
-        const T h = hxs[t];
-        for (int j = 0; j < n; ++j) ax[j] += h * r[j + t];
-      }
-      for (t = 0; t + 3 <= ly; t += 3) {
-        const T h0 = hys[t], h1 = hys[t + 1], h2 = hys[t + 2];
-        const T* __restrict c0 = c + static_cast<std::size_t>(t) * n;
-        const T* __restrict c1 = c0 + n;
-        const T* __restrict c2 = c1 + n;
-        for (int j = 0; j < n; ++j) ay[j] = ((ay[j] + h0 * c0[j]) + h1 * c1[j]) + h2 * c2[j];
-      }
-      for (; t < ly; ++t) {
-        const T h = hys[t];
-        const T* __restrict ct = c + static_cast<std::size_t>(t) * n;
-        for (int j = 0; j < n; ++j) ay[j] += h * ct[j];
-      }
-      make_steps(static_cast<std::size_t>(i) * n, static_cast<std::size_t>(i + 1) * n);  // the row, still in L1
+      flags[static_cast<std::size_t>(share) * kFlagStride] = bad;
+    });
+    Bits bad = 0;
+    for (int sh = 0, shares = pool_ ? pool_->shares() : 1; sh < shares; ++sh) {
+      bad |= flags[static_cast<std::size_t>(sh) * kFlagStride];
+      flags[static_cast<std::size_t>(sh) * kFlagStride] = 0;  // a share with no rows leaves its flag alone
     }
+    if (bad) return false;
+    // rows [i0, i1): the y-taps (rows i .. i + 2 hy of the padded sy map) and the steps
+    detail::parallel_for(pool_, static_cast<std::size_t>(n), 1, [&](std::size_t i0, std::size_t i1, int) {
+      for (std::size_t i = i0; i < i1; ++i) {
+        const T* __restrict c = cp + i * static_cast<std::size_t>(n);
+        T* __restrict ay = dy_.data() + i * static_cast<std::size_t>(n);
+        for (int j = 0; j < n; ++j) ay[j] = T(0);
+        int t = 0;
+        for (; t + 3 <= ly; t += 3) {
+          const T h0 = hys[t], h1 = hys[t + 1], h2 = hys[t + 2];
+          const T* __restrict c0 = c + static_cast<std::size_t>(t) * n;
+          const T* __restrict c1 = c0 + n;
+          const T* __restrict c2 = c1 + n;
+          for (int j = 0; j < n; ++j) ay[j] = ((ay[j] + h0 * c0[j]) + h1 * c1[j]) + h2 * c2[j];
+        }
+        for (; t < ly; ++t) {
+          const T h = hys[t];
+          const T* __restrict ct = c + static_cast<std::size_t>(t) * n;
+          for (int j = 0; j < n; ++j) ay[j] += h * ct[j];
+        }
+        make_steps(i * static_cast<std::size_t>(n), (i + 1) * static_cast<std::size_t>(n));  // the row, still in L1
+      }
+    });
     return true;
   }
 
@@ -733,9 +778,8 @@ class PCuReD {
   /// r0, j < c1), val = val(i-1, j+1) - b(i-1, j) (the reference adds -b: the same
   /// value); an unlinked corner starts a segment at +0. The same operation on the same
   /// operands as the reference, so the same value: the mask is applied to the bits.
-  void replay_walk(const PassRec& p) noexcept {
+  void replay_walk(const PassRec& p, double* val) noexcept {
     const std::size_t nn = static_cast<std::size_t>(n_) * n_;
-    double* val = val_.data();
     const std::uint64_t* mask = valid_bits64_.data();
     for (int j = p.c0; j <= p.c1; ++j) val[static_cast<std::size_t>(p.r0) * k_ + j] = 0.0;
     for (int i = p.r0 + 1; i <= p.r1; ++i) {
@@ -767,11 +811,12 @@ class PCuReD {
     }
   }
 
-  void replay_pass(const PassRec& p, double* part) noexcept {
-    double* __restrict val = val_.data();
-    double* __restrict off = seg_off_.data();
+  // one pass on a share's scratch (val, off: k_ * k_ doubles each): its emitted values,
+  // each minus its sub-lattice's mean, into out[k - emit0] for the pass's emits k
+  void replay_pass(const PassRec& p, double* __restrict val, double* __restrict off,
+                   double* __restrict out) noexcept {
     const double* __restrict st = steps_.data();
-    replay_walk(p);
+    replay_walk(p, val);
     const Link* links = links_rec_.data();
     for (std::size_t k = p.eval0; k < p.eval1; ++k) {
       const Eval& e = evals_rec_[k];
@@ -790,9 +835,9 @@ class PCuReD {
       off[e.seg] = s / e.count;
     }
     // part = (val + off) - the sub-lattice's mean of (val + off): the values gathered
-    // once into a contiguous buffer, summed there, then scattered
+    // into the contiguous output, summed there, then reduced by the mean in place
     const Emit* emits = emits_rec_.data();
-    double* __restrict v = emit_buf_.data();  // v[k - emit0], k in [emit0, emit1)
+    double* __restrict v = out;  // v[k - emit0], k in [emit0, emit1)
     const std::size_t e0 = p.emit0, mid = p.emit_mid - e0, e1 = p.emit1 - e0;
     for (std::size_t k = 0; k < e1; ++k) v[k] = val[emits[e0 + k].g] + off[emits[e0 + k].seg];
     auto mean = [&](std::size_t k0, std::size_t k1) {
@@ -800,20 +845,32 @@ class PCuReD {
                      : 0.0;
     };
     const double m0 = mean(0, mid), m1 = mean(mid, e1);
-    for (std::size_t k = 0; k < mid; ++k) part[emits[e0 + k].g] = v[k] - m0;
-    for (std::size_t k = mid; k < e1; ++k) part[emits[e0 + k].g] = v[k] - m1;
+    for (std::size_t k = 0; k < mid; ++k) v[k] -= m0;
+    for (std::size_t k = mid; k < e1; ++k) v[k] -= m1;
   }
 
   void replay(T* commands) noexcept {
+    // every pass of every domain (they read only the steps), split over the pool
+    double* pv = pass_out_.data();
+    detail::parallel_for(pool_, passes_rec_.size(), 1, [&](std::size_t k0, std::size_t k1, int share) {
+      double* val = share_val_[static_cast<std::size_t>(share)].data();
+      double* off = share_off_[static_cast<std::size_t>(share)].data();
+      for (std::size_t k = k0; k < k1; ++k) replay_pass(passes_rec_[k], val, off, pv + passes_rec_[k].emit0);
+    });
     std::fill(acc_.begin(), acc_.end(), 0.0);
     double* __restrict acc = acc_.data();
     double* __restrict p1 = part_.data();
     double* __restrict p2 = part2_.data();
     const int* mg = merge_g_.data();
     const Shared* shared = shared_rec_.data();
+    const Emit* emits = emits_rec_.data();
     for (std::size_t d = 0; d < domains_rec_.size(); ++d) {
-      replay_pass(passes_rec_[2 * d], p1);
-      replay_pass(passes_rec_[2 * d + 1], p2);
+      // the domain's two passes' values placed on their actuators
+      for (int q = 0; q < 2; ++q) {
+        const PassRec& p = passes_rec_[2 * d + static_cast<std::size_t>(q)];
+        double* __restrict part = q ? p2 : p1;
+        for (std::size_t k = p.emit0; k < p.emit1; ++k) part[emits[k].g] = pv[k];
+      }
       const DomainRec& dr = domains_rec_[d];
       // the reference's (part1 or 0) + (part2 or 0), over c = 1 or 2 passes: the
       // reciprocal of c is exact, so the product equals the quotient
@@ -867,11 +924,17 @@ class PCuReD {
   std::vector<Shared> shared_rec_;
   std::vector<DomainRec> domains_rec_;
   std::vector<Emit> emit_par_[2];  // one pass's emits per sub-lattice, while recording
-  std::vector<double> steps_, emit_buf_;
+  std::vector<double> steps_, pass_out_;  // pass_out_: every pass's emitted values, in emit order
+  // the split: the pool (null: one thread) and each share's scratch (set_pool())
+  const Pool* pool_ = nullptr;
+  static constexpr std::size_t kFlagStride = 64;  // share flags a cache line (or more) apart
+  std::vector<std::vector<double>> share_val_, share_off_;
+  std::vector<std::vector<T>> share_in_, share_out_;
   std::vector<T> rows_pad_, cols_pad_;  // the replay's zero-padded slope maps
   using Bits = std::conditional_t<sizeof(T) == 4, std::uint32_t, std::uint64_t>;
   static_assert(sizeof(Bits) == sizeof(T), "PCuReD: T must be float or double");
   std::vector<Bits> valid_bits_;  // all ones on valid subapertures, else 0
+  std::vector<Bits> share_bad_;   // the preprocessing's per-share "a slope is not finite" flags
   std::vector<std::uint64_t> valid_bits64_;  // the same for the walk's doubles
 
   int n_, k_;

@@ -234,6 +234,8 @@ class PipelineStages {
       } else if (!cal.row_x.empty() || !cal.row_y.empty()) {
         throw std::invalid_argument("row_x, row_y: expected none with the taps (row_width = -1)");
       }
+      pcured_->set_pool(pool_.get());
+      slope_partials_.assign(geometry_->slope_partials(), 0.0);
       ref_x_.assign(cal.reference_x.begin(), cal.reference_x.end());
       ref_y_.assign(cal.reference_y.begin(), cal.reference_y.end());
       sx_ = AlignedBuffer<T>(box);
@@ -292,15 +294,16 @@ class PipelineStages {
     // the seed
     PipelineStatus seed = PipelineStatus::Ok;
     if (pcured_) {
-      if (geometry_->slopes(pre_.data(), sx_.data(), sy_.data())) {
-        for (std::size_t i = 0; i < ref_x_.size(); ++i) sx_[i] -= ref_x_[i], sy_[i] -= ref_y_[i];
+      // the slopes with the reference subtracted, then PCuReD, both split over the pool
+      if (geometry_->slopes(pre_.data(), sx_.data(), sy_.data(), pool_.get(), slope_partials_.data(), ref_x_.data(),
+                            ref_y_.data())) {
         if (pcured_->reconstruct(sx_.data(), sy_.data(), c0_.data()) != PCuReDStatus::Ok)
           seed = PipelineStatus::NonFiniteResult;
       } else {
         seed = PipelineStatus::NoFlux;
       }
     } else {
-      const MvmStatus s = mvm_->reconstruct(pre_.data(), c0_.data());
+      const MvmStatus s = mvm_->reconstruct(pre_.data(), c0_.data(), pool_.get());
       if (s == MvmStatus::NonFiniteFrame || s == MvmStatus::NonFiniteResult)
         seed = PipelineStatus::NonFiniteResult;
       else if (s != MvmStatus::Ok)
@@ -436,6 +439,7 @@ class PipelineStages {
   std::unique_ptr<CommandsFit<T, float>> fit32_;   // ... float, float-refined
   AlignedBuffer<T> pre_, scaled_, phi0_, phi_, ref_frame_, c0_, sx_, sy_;
   std::vector<T> background_, inv_flat_, ref_x_, ref_y_;
+  std::vector<double> slope_partials_;  // the slopes' block sums (ImageGeometry::slope_partials())
   std::vector<std::size_t> good_, bad_;
   double ref_good_flux_ = 0, model_flux_ = 0, good_flux_ = 1;
 };
