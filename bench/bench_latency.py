@@ -27,8 +27,8 @@ is shared: both see the same load); ratios are of medians, and of 10th percentil
 * the same frame split over 2 threads (``Pipeline(threads=2)``: fwfs/pool.hpp, a worker
   spinning between frames) against the 1-thread frame, timed interleaved with it
   (target: 1 thread / 2 threads >= 1.6), and the per-stage medians of both (the
-  pipeline's records: NOPE and the commands fit are split over the threads, the seed is
-  not), and the seed and fit stages' medians as multiples of one best-plan 160^2
+  pipeline's records: preprocessing, the seed, NOPE and the commands fit are split over
+  the threads, the controller is not), and the seed and fit stages' medians as multiples of one best-plan 160^2
   transform (the eighteen's median / 18, same race).
   ``--pin A B`` pins the loop thread to CPU A and the worker to CPU B. The speedup needs
   two idle cores: on a loaded machine the worker's share waits for a core.
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
         add_ratio("ELT pipeline frame, 2 threads / 18 best-plan transforms", t["pipe2"], t["eighteen"])
         med = {k: np.median(np.concatenate(v), axis=0) / 1e3 for k, v in stages.items()}
         for s, name in enumerate(stage_names):
-            if name in ("seed", "nope", "fit"):
+            if name in ("preprocess", "seed", "nope", "fit", "control"):
                 add(f"ELT {name} stage [us], 1 thread", med[1][s])
                 add(f"ELT {name} stage [us], 2 threads", med[2][s])
             if name in ("seed", "fit"):

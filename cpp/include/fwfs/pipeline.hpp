@@ -194,6 +194,10 @@ class PipelineStages {
       (cal.bad_pixels.empty() || !cal.bad_pixels[i] ? good_ : bad_).push_back(i);
     }
     if (good_.empty()) throw std::invalid_argument("bad_pixels: every pixel is bad");
+    good_vals_ = AlignedBuffer<T>(good_.size());
+    const std::size_t pre_blocks = detail::sum_blocks(good_.size());
+    pre_partials_.assign(pre_blocks, 0.0);
+    pre_finite_.assign(pre_blocks, 1), pre_saturated_.assign(pre_blocks, 0);
     std::vector<T> zero(nn_, T(0));
     sensor_.intensity(zero.data(), ref_frame_.data());
     for (auto i : good_) ref_good_flux_ += ref_frame_[i];
@@ -402,19 +406,41 @@ class PipelineStages {
     return w;
   }
 
-  // stage 1 into pre_; good_flux_ set
+  // stage 1 into pre_; good_flux_ set. Split over the pool in blocks of kSumBlock good
+  // pixels: each block records whether a raw value is not finite, its saturated pixels
+  // and the sum of its values (fwfs/reduce.hpp's lanes); the blocks are then read in
+  // order, so the statuses and the flux are the same with any pool or none. A frame with
+  // a non-finite good pixel is refused before its flux or saturation are looked at.
   PipelineStatus preprocess(const T* frame) noexcept {
+    const T level = static_cast<T>(opt_.saturation);
+    const std::size_t* good = good_.data();
+    const T* bg = background_.data();
+    const T* inv_flat = inv_flat_.data();
+    T* pre = pre_.data();
+    T* vals = good_vals_.data();
+    detail::parallel_for(pool_.get(), good_.size(), detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
+      for (std::size_t b0 = b; b0 < e; b0 += detail::kSumBlock) {
+        const std::size_t b1 = std::min(e, b0 + detail::kSumBlock);
+        std::uint32_t finite = 1, saturated = 0;
+        for (std::size_t k = b0; k < b1; ++k) {
+          const T raw = frame[good[k]];
+          finite &= static_cast<std::uint32_t>(std::isfinite(raw));
+          saturated += static_cast<std::uint32_t>(level > 0 && raw >= level);
+          const T v = (raw - bg[good[k]]) * inv_flat[good[k]];
+          vals[k] = v;
+          pre[good[k]] = v;
+        }
+        const std::size_t blk = b0 / detail::kSumBlock;
+        pre_finite_[blk] = finite, pre_saturated_[blk] = saturated;
+        pre_partials_[blk] = detail::lane_sum(b0, b1, [&](std::size_t k) { return double(vals[k]); });
+      }
+    });
+    const std::size_t blocks = pre_partials_.size();
+    for (std::size_t k = 0; k < blocks; ++k)
+      if (!pre_finite_[k]) return PipelineStatus::NonFiniteFrame;
     double flux = 0;
     std::size_t saturated = 0;
-    const T level = static_cast<T>(opt_.saturation);
-    for (auto i : good_) {
-      const T raw = frame[i];
-      if (!std::isfinite(raw)) return PipelineStatus::NonFiniteFrame;
-      if (level > 0 && raw >= level) ++saturated;
-      const T v = (raw - background_[i]) * inv_flat_[i];
-      pre_[i] = v;
-      flux += v;
-    }
+    for (std::size_t k = 0; k < blocks; ++k) flux += pre_partials_[k], saturated += pre_saturated_[k];
     if (!(flux > 0) || !std::isfinite(flux)) return PipelineStatus::NoFlux;
     if (level > 0 && static_cast<double>(saturated) > opt_.max_saturated * static_cast<double>(good_.size()))
       return PipelineStatus::Saturated;
@@ -440,6 +466,11 @@ class PipelineStages {
   AlignedBuffer<T> pre_, scaled_, phi0_, phi_, ref_frame_, c0_, sx_, sy_;
   std::vector<T> background_, inv_flat_, ref_x_, ref_y_;
   std::vector<double> slope_partials_;  // the slopes' block sums (ImageGeometry::slope_partials())
+  // preprocessing: the good pixels' values in order, and per block of kSumBlock of them
+  // the sum, "every raw value finite" and the saturated count
+  AlignedBuffer<T> good_vals_;
+  std::vector<double> pre_partials_;
+  std::vector<std::uint32_t> pre_finite_, pre_saturated_;
   std::vector<std::size_t> good_, bad_;
   double ref_good_flux_ = 0, model_flux_ = 0, good_flux_ = 1;
 };
