@@ -79,6 +79,13 @@ static void report(const char* stage, std::vector<Variant>& vs) {
       std::printf("\n    %zu passes a call; per call [us]: loop shares %.1f, worker shares %.1f, loop waits %.1f, "
                   "outside the passes (serial) %.1f", v.traces.front().size(), pct(sc, 0.5), pct(sw, 0.5), pct(sx, 0.5),
                   pct(rest, 0.5));
+      if (std::getenv("SEED_SPLIT_PASSES"))  // each pass: medians of the loop's share, the worker's, the wait
+        for (std::size_t k = 0; k < v.traces.front().size(); ++k) {
+          std::vector<double> a, b, w;
+          for (const auto& t : v.traces)
+            if (t.size() > k) a.push_back(t[k].caller), b.push_back(t[k].worker), w.push_back(t[k].wait);
+          std::printf("\n      pass %zu: loop %.1f, worker %.1f, wait %.1f us", k, pct(a, 0.5), pct(b, 0.5), pct(w, 0.5));
+        }
     }
     std::printf("\n");
   }
