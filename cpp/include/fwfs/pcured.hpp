@@ -601,7 +601,7 @@ class PCuReD {
         if (c && placed_[g]) {
           ref_par_[p][static_cast<std::size_t>(m[p]++)] = acc_[g] / hits_[g] - part_[g];
           if (recording_)
-            shared[p].push_back({g, power_of_two(hits_[g]) ? 1 : 0, double(hits_[g]), 1.0 / hits_[g]});
+            shared[p].push_back({g, power_of_two(hits_[g]) ? 1 : 0, double(hits_[g]), 1.0 / hits_[g], 0});
         }
       }
     double shift[2];
@@ -647,7 +647,8 @@ class PCuReD {
   enum MergeGroup { kBoth = 0, kFirst = 1, kSecond = 2, kEven = 3, kOdd = 4, kMergeGroups = 5 };
   // an actuator an earlier domain placed: mismatch term acc[g] / hits - part[g]
   // (pow2: hits a power of two, the division is the product with inv_hits)
-  struct Shared { int g, pow2; double hits, inv_hits; };
+  // (slot: g's place in avg_, set after recording)
+  struct Shared { int g, pow2; double hits, inv_hits; std::size_t slot = 0; };
   struct DomainRec { std::size_t group0[kMergeGroups + 1] = {}, shared0[2] = {}, shared1[2] = {}; };
 
   /// Runs the reference once on zero slopes, recording the schedule.
@@ -672,6 +673,33 @@ class PCuReD {
     }
     steps_.assign(2 * nn, 0.0);
     pass_out_.assign(emits_rec_.size(), 0.0);
+    // the merges' tables: for each actuator of a domain's groups kBoth, kFirst, kSecond
+    // (merge_g_ entries k), where its first and second pass put its value in pass_out_;
+    // for each entry of the groups kEven, kOdd and each shared actuator, its slot k
+    const std::size_t kk = static_cast<std::size_t>(k_) * k_;
+    merge_pv1_.assign(merge_g_.size(), 0), merge_pv2_.assign(merge_g_.size(), 0);
+    merge_slot_.assign(merge_g_.size(), 0);
+    avg_.assign(merge_g_.size(), 0.0);
+    std::vector<int> at1(kk, -1), at2(kk, -1), at_slot(kk, -1);
+    for (std::size_t d = 0; d < domains_rec_.size(); ++d) {
+      const PassRec& p1 = passes_rec_[2 * d];
+      const PassRec& p2 = passes_rec_[2 * d + 1];
+      for (std::size_t k = p1.emit0; k < p1.emit1; ++k) at1[static_cast<std::size_t>(emits_rec_[k].g)] = static_cast<int>(k);
+      for (std::size_t k = p2.emit0; k < p2.emit1; ++k) at2[static_cast<std::size_t>(emits_rec_[k].g)] = static_cast<int>(k);
+      DomainRec& dr = domains_rec_[d];
+      for (std::size_t k = dr.group0[kBoth]; k < dr.group0[kEven]; ++k) {
+        const auto g = static_cast<std::size_t>(merge_g_[k]);
+        merge_pv1_[k] = std::max(at1[g], 0), merge_pv2_[k] = std::max(at2[g], 0);
+        at_slot[g] = static_cast<int>(k);
+      }
+      for (std::size_t k = dr.group0[kEven]; k < dr.group0[kMergeGroups]; ++k)
+        merge_slot_[k] = at_slot[static_cast<std::size_t>(merge_g_[k])];
+      for (int q = 0; q < 2; ++q)
+        for (std::size_t k = dr.shared0[q]; k < dr.shared1[q]; ++k)
+          shared_rec_[k].slot = static_cast<std::size_t>(at_slot[static_cast<std::size_t>(shared_rec_[k].g)]);
+      for (std::size_t k = p1.emit0; k < p1.emit1; ++k) at1[static_cast<std::size_t>(emits_rec_[k].g)] = -1;
+      for (std::size_t k = p2.emit0; k < p2.emit1; ++k) at2[static_cast<std::size_t>(emits_rec_[k].g)] = -1;
+    }
     valid_bits64_.resize(nn);
     for (std::size_t s = 0; s < nn; ++s) valid_bits64_[s] = valid_[s] ? ~std::uint64_t(0) : 0;
     const int hx = static_cast<int>(hx_.size()) / 2, hy = static_cast<int>(hy_.size()) / 2;
@@ -849,46 +877,65 @@ class PCuReD {
     for (std::size_t k = mid; k < e1; ++k) v[k] -= m1;
   }
 
+  // domain d's two passes' values combined where the reference's merge averages them,
+  // into avg_ in merge_g_'s order (its groups kBoth, kFirst, kSecond): the reference's
+  // (part1 or 0) + (part2 or 0) over c = 1 or 2 passes (the reciprocal of c is exact,
+  // so the product equals the quotient), on the same operands
+  void combine(std::size_t d) noexcept {
+    const double* __restrict pv = pass_out_.data();
+    double* __restrict avg = avg_.data();
+    const int* __restrict i1 = merge_pv1_.data();
+    const int* __restrict i2 = merge_pv2_.data();
+    const std::size_t* gr = domains_rec_[d].group0;
+    for (std::size_t k = gr[kBoth]; k < gr[kBoth + 1]; ++k) avg[k] = (pv[i1[k]] + pv[i2[k]]) * 0.5;
+    for (std::size_t k = gr[kFirst]; k < gr[kFirst + 1]; ++k) avg[k] = (pv[i1[k]] + 0.0) * 1.0;
+    for (std::size_t k = gr[kSecond]; k < gr[kSecond + 1]; ++k) avg[k] = (0.0 + pv[i2[k]]) * 1.0;
+  }
+
   void replay(T* commands) noexcept {
-    // every pass of every domain (they read only the steps), split over the pool
+    // every pass of every domain (they read only the steps) and each domain's average of
+    // its two passes, split over the pool: by domains when there are at least as many
+    // as shares, else by passes (the averages then on this thread)
     double* pv = pass_out_.data();
-    detail::parallel_for(pool_, passes_rec_.size(), 1, [&](std::size_t k0, std::size_t k1, int share) {
+    const std::size_t domains = domains_rec_.size();
+    const int shares = pool_ ? pool_->shares() : 1;
+    auto run = [&](std::size_t k, int share) {
       double* val = share_val_[static_cast<std::size_t>(share)].data();
       double* off = share_off_[static_cast<std::size_t>(share)].data();
-      for (std::size_t k = k0; k < k1; ++k) replay_pass(passes_rec_[k], val, off, pv + passes_rec_[k].emit0);
-    });
+      replay_pass(passes_rec_[k], val, off, pv + passes_rec_[k].emit0);
+    };
+    if (domains >= static_cast<std::size_t>(shares)) {
+      detail::parallel_for(pool_, domains, 1, [&](std::size_t d0, std::size_t d1, int share) {
+        for (std::size_t d = d0; d < d1; ++d) run(2 * d, share), run(2 * d + 1, share), combine(d);
+      });
+    } else {
+      detail::parallel_for(pool_, passes_rec_.size(), 1, [&](std::size_t k0, std::size_t k1, int share) {
+        for (std::size_t k = k0; k < k1; ++k) run(k, share);
+      });
+      for (std::size_t d = 0; d < domains; ++d) combine(d);
+    }
+    // the merges, domain after domain: each sub-lattice shifted to match what the
+    // earlier domains placed on the shared actuators, then accumulated
     std::fill(acc_.begin(), acc_.end(), 0.0);
     double* __restrict acc = acc_.data();
-    double* __restrict p1 = part_.data();
-    double* __restrict p2 = part2_.data();
+    const double* __restrict avg = avg_.data();
     const int* mg = merge_g_.data();
+    const int* slot = merge_slot_.data();
     const Shared* shared = shared_rec_.data();
-    const Emit* emits = emits_rec_.data();
-    for (std::size_t d = 0; d < domains_rec_.size(); ++d) {
-      // the domain's two passes' values placed on their actuators
-      for (int q = 0; q < 2; ++q) {
-        const PassRec& p = passes_rec_[2 * d + static_cast<std::size_t>(q)];
-        double* __restrict part = q ? p2 : p1;
-        for (std::size_t k = p.emit0; k < p.emit1; ++k) part[emits[k].g] = pv[k];
-      }
+    for (std::size_t d = 0; d < domains; ++d) {
       const DomainRec& dr = domains_rec_[d];
-      // the reference's (part1 or 0) + (part2 or 0), over c = 1 or 2 passes: the
-      // reciprocal of c is exact, so the product equals the quotient
       const std::size_t* gr = dr.group0;
-      for (std::size_t k = gr[kBoth]; k < gr[kBoth + 1]; ++k) p1[mg[k]] = (p1[mg[k]] + p2[mg[k]]) * 0.5;
-      for (std::size_t k = gr[kFirst]; k < gr[kFirst + 1]; ++k) p1[mg[k]] = (p1[mg[k]] + 0.0) * 1.0;
-      for (std::size_t k = gr[kSecond]; k < gr[kSecond + 1]; ++k) p1[mg[k]] = (0.0 + p2[mg[k]]) * 1.0;
       double shift[2];
       for (int q = 0; q < 2; ++q) {
         const std::size_t k0 = dr.shared0[q], k1 = dr.shared1[q];
         // a division by a power of two is the product with its exact reciprocal
         shift[q] = k1 > k0 ? detail::lane_sum(k0, k1, [&](std::size_t k) {
           const Shared& x = shared[k];
-          return (x.pow2 ? acc[x.g] * x.inv_hits : acc[x.g] / x.hits) - p1[x.g];
+          return (x.pow2 ? acc[x.g] * x.inv_hits : acc[x.g] / x.hits) - avg[x.slot];
         }) / static_cast<int>(k1 - k0) : 0.0;
       }
       for (int q = 0; q < 2; ++q)
-        for (std::size_t k = gr[kEven + q]; k < gr[kEven + q + 1]; ++k) acc[mg[k]] += p1[mg[k]] + shift[q];
+        for (std::size_t k = gr[kEven + q]; k < gr[kEven + q + 1]; ++k) acc[mg[k]] += avg[slot[k]] + shift[q];
     }
     const int* active = active_.data();
     const double* inv = final_inv_.data();
@@ -921,6 +968,8 @@ class PCuReD {
   std::vector<Emit> emits_rec_;
   std::vector<PassRec> passes_rec_;
   std::vector<int> merge_g_;  // the domains' merge groups (DomainRec::group0)
+  std::vector<int> merge_pv1_, merge_pv2_, merge_slot_;  // the merges' tables (compile())
+  std::vector<double> avg_;  // the domains' averaged pass values, in merge_g_'s order
   std::vector<Shared> shared_rec_;
   std::vector<DomainRec> domains_rec_;
   std::vector<Emit> emit_par_[2];  // one pass's emits per sub-lattice, while recording
