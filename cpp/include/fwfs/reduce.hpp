@@ -41,8 +41,13 @@ inline Acc lane_sum(std::size_t i0, std::size_t i1, Term&& term) noexcept {
   return lanes[0] + tail;
 }
 
-/// Elements per block of blocked_sum: its outputs are read back from L1 (4 KiB of float).
-constexpr std::size_t kSumBlock = 1024;
+/// Elements per block of blocked_sum: its outputs are read back from L1 (1 KiB of float).
+/// Also the grain of every pass split over a pool with such sums (a share takes whole
+/// blocks): 256 rather than 1024 so that a pass over the pupil (~4300 pixels at the ELT
+/// case: 17 blocks, not 5) splits 8 / 9 instead of 2 / 3 over two threads (measured with
+/// bench/nope_split.cpp: the loop's waits at NOPE's 55 barriers 31 -> 24 us a call; one
+/// thread unchanged).
+constexpr std::size_t kSumBlock = 256;
 
 /// A pointwise pass with a sum of its outputs, block by block: write(b0, b1) computes
 /// elements [b0, b1) of the pass (a plain loop, vectorised with the compiler's alias
