@@ -1213,6 +1213,7 @@ template <class T>
 void pipeline_threads(fwfs::SeedKind seed = fwfs::SeedKind::MvmFullFrame) {
   auto cal = small_calibration<T>(seed, 1);
   if (seed == fwfs::SeedKind::PCuReD) {  // 12 x 12 slope maps: taps, zero references, 2 x 2 domains
+    cal.bad_pixels.clear();  // and no bad pixel: the preprocessing's contiguous path
     cal.R.clear(), cal.reference.clear();
     cal.taps_x = cal.taps_y = {-0.2, 1.0, -0.2};
     cal.reference_x.assign(144, T(0)), cal.reference_y.assign(144, T(0));

@@ -418,21 +418,34 @@ class PipelineStages {
     const T* inv_flat = inv_flat_.data();
     T* pre = pre_.data();
     T* vals = good_vals_.data();
+    const bool all_good = bad_.empty();
     detail::parallel_for(pool_.get(), good_.size(), detail::kSumBlock, [&](std::size_t b, std::size_t e, int) {
       for (std::size_t b0 = b; b0 < e; b0 += detail::kSumBlock) {
         const std::size_t b1 = std::min(e, b0 + detail::kSumBlock);
         std::uint32_t finite = 1, saturated = 0;
-        for (std::size_t k = b0; k < b1; ++k) {
-          const T raw = frame[good[k]];
-          finite &= static_cast<std::uint32_t>(std::isfinite(raw));
-          saturated += static_cast<std::uint32_t>(level > 0 && raw >= level);
-          const T v = (raw - bg[good[k]]) * inv_flat[good[k]];
-          vals[k] = v;
-          pre[good[k]] = v;
-        }
         const std::size_t blk = b0 / detail::kSumBlock;
+        if (all_good) {  // good pixel k is pixel k: contiguous, vectorised; the same operations
+          for (std::size_t k = b0; k < b1; ++k) {
+            const T raw = frame[k];
+            finite &= static_cast<std::uint32_t>(raw - raw == T(0));  // false for inf and NaN
+            const T v = (raw - bg[k]) * inv_flat[k];
+            pre[k] = v;
+          }
+          if (level > 0)
+            for (std::size_t k = b0; k < b1; ++k) saturated += static_cast<std::uint32_t>(frame[k] >= level);
+          pre_partials_[blk] = detail::lane_sum(b0, b1, [&](std::size_t k) { return double(pre[k]); });
+        } else {
+          for (std::size_t k = b0; k < b1; ++k) {
+            const T raw = frame[good[k]];
+            finite &= static_cast<std::uint32_t>(raw - raw == T(0));
+            saturated += static_cast<std::uint32_t>(level > 0 && raw >= level);
+            const T v = (raw - bg[good[k]]) * inv_flat[good[k]];
+            vals[k] = v;
+            pre[good[k]] = v;
+          }
+          pre_partials_[blk] = detail::lane_sum(b0, b1, [&](std::size_t k) { return double(vals[k]); });
+        }
         pre_finite_[blk] = finite, pre_saturated_[blk] = saturated;
-        pre_partials_[blk] = detail::lane_sum(b0, b1, [&](std::size_t k) { return double(vals[k]); });
       }
     });
     const std::size_t blocks = pre_partials_.size();
