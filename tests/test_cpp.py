@@ -105,7 +105,8 @@ def test_cpp_concurrency_tests_under_thread_sanitizer(workdir):
     """The concurrency tests (`test_core concurrency`: a calibration swapped from another
     thread while frames are processed, the telemetry ring drained by another thread, one
     FFTW plan executed from 4 threads, 4 sensors planned concurrently, the worker pool's
-    dispatch and 40 frames on a pipeline split over 2 threads) under TSan (clang-14):
+    dispatch, and 40 frames on each of two pipelines split over 2 threads, MVM- and
+    PCuReD-seeded) under TSan (clang-14):
     no data race, no lock-order inversion."""
     clang = require_clang("tsan")
     build = workdir / "cpptests_tsan"
@@ -116,7 +117,7 @@ def test_cpp_concurrency_tests_under_thread_sanitizer(workdir):
                          env=TSAN_ENV)
     assert res.returncode == 0 and "ThreadSanitizer" not in res.stderr, res.stdout + res.stderr
     assert "sanitizers: thread" in res.stdout, res.stdout
-    assert res.stdout.rstrip().endswith("6 passed, 0 failed"), res.stdout
+    assert res.stdout.rstrip().endswith("7 passed, 0 failed"), res.stdout
 
 
 # ---- the C API --------------------------------------------------------------------------
