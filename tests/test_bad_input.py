@@ -76,9 +76,12 @@ def test_sensor_constructor_bad_arguments(pupil):
 
 
 def test_sensor_accepts_arrays_with_weights(pupil):
+    # estimate plans: a measuring planner times its candidate plans per sensor, so two
+    # sensors of the same operator may sum in another order (measured 5e-16 relative);
+    # with the same plans the two must agree bit for bit
     s = fwfs_rt.Sensor(pupil, np.stack(CATALOGUE["two_roofs"].masks), weights=[0.5, 0.5],
-                       dtype="float64")
-    ref = fwfs_rt.Sensor(pupil, CATALOGUE["two_roofs"], dtype="float64")
+                       dtype="float64", planner="estimate")
+    ref = fwfs_rt.Sensor(pupil, CATALOGUE["two_roofs"], dtype="float64", planner="estimate")
     phi = np.zeros_like(pupil)
     assert np.array_equal(s.intensity(phi), ref.intensity(phi))
 

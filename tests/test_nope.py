@@ -49,19 +49,22 @@ def _sensor(name, pupil, dtype="float64", **kw):
     return fwfs_rt.Sensor(pupil, CATALOGUE[name], dtype=dtype, planner="estimate", **kw)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("weights", [None, "graded"])
 @pytest.mark.parametrize("alpha", [3.0, 4.5, 12.0])
 @pytest.mark.parametrize("step", ["steepest", 0.05])
-def test_iterates_match_the_papers_formula(pupil, truth, step, alpha, weights):
+def test_iterates_match_the_papers_formula(pupil, truth, step, alpha, weights, threads):
     # across the Nesterov parameter (the momentum (k-1)/(k+alpha-1) differs from the
     # second iterate on) and with non-binary pixel weights (0.2..1.8, some pixels 0),
     # which weight both the adjoint's residual and the step's denominator; float64:
-    # the core and the reference differ by FFT rounding only, ~1e-15 per iterate
+    # the core and the reference differ by FFT rounding only, ~1e-15 per iterate. On one
+    # thread the step's denominator is summed in the backward transform's last pass, on
+    # a pool of two in a pass of its own: both paths against the formula
     pw = None
     if weights:
         pw = 0.2 + 1.6 * np.random.default_rng(4).random((N, N))
         pw[::7, ::5] = 0.0
-    s = _sensor("pyramid", pupil, pixel_weights=pw)
+    s = _sensor("pyramid", pupil, pixel_weights=pw, threads=threads)
     frame = s.intensity(truth)
     got = fwfs_rt.Nope(s, iterations=8, step=step, alpha=alpha).reconstruct(frame, record=True)
     ref = reference_nope(s, frame, 8, alpha=alpha, fixed=None if step == "steepest" else step)

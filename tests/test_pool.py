@@ -32,18 +32,23 @@ def _commands(pipe, frames):
     return np.array(seq)
 
 
-@pytest.mark.parametrize("seed", ["mvm", "pcured"])
-def test_two_threads_give_the_commands_of_one(model, seed):
+@pytest.mark.parametrize("seed, bad", [("mvm", False), ("pcured", False), ("mvm", True)])
+def test_two_threads_give_the_commands_of_one(model, seed, bad):
     """Six integrated frames, 3 NOPE iterations. The two pipelines run other FFT plans
     (two threads always use row and column passes, one thread may use FFTW's 2-D plan),
     so they differ by the transforms' rounding, a few float32 eps per transform, carried
     through a contracting iteration, the fit and the integrator: the bound 1e3 eps of the
     largest command (1.2e-4 relative) is far above that (~1e-6 seen) and far below any
-    wrong split of a pass (a share left undone or done twice moves the commands by O(1))."""
+    wrong split of a pass (a share left undone or done twice moves the commands by O(1)).
+    With bad pixels (every tenth pixel: weight 0 in NOPE's norms) the two paths of the
+    weighted sums are both taken: one thread sums the step's denominator in the backward
+    transform's last pass, two in a pass of its own; a path that drops the weights
+    changes the step by the bad pixels' share of ||I' g||^2 (~10 %)."""
     sensor, dm, frames = model
     seeded = fwfs_rt.PCuReD(sensor, dm, domains=1, training=4) if seed == "pcured" else seed
-    one = fwfs_rt.Pipeline(sensor, dm, seed=seeded, iterations=3)
-    two = fwfs_rt.Pipeline(sensor, dm, seed=seeded, iterations=3, threads=2)
+    kw = dict(bad_pixels=(np.arange(N * N) % 10 == 3).reshape(N, N)) if bad else {}
+    one = fwfs_rt.Pipeline(sensor, dm, seed=seeded, iterations=3, **kw)
+    two = fwfs_rt.Pipeline(sensor, dm, seed=seeded, iterations=3, threads=2, **kw)
     assert (one.threads, two.threads) == (1, 2)
     c1, c2 = _commands(one, frames), _commands(two, frames)
     scale = np.abs(c1).max()
