@@ -22,12 +22,10 @@
 #include <random>
 #include <vector>
 
+#include "driver.hpp"
+
 using clk = std::chrono::steady_clock;
 
-static double pct(std::vector<double> v, double q) {
-  std::sort(v.begin(), v.end());
-  return v[static_cast<std::size_t>(q * (v.size() - 1))];
-}
 
 int main(int argc, char** argv) {
   const int calls = argc > 1 ? std::atoi(argv[1]) : 400;

@@ -24,15 +24,14 @@
 #include <fwfs/pupil.hpp>
 #include <fwfs/sensor.hpp>
 
-#include <pthread.h>
-#include <sched.h>
-
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <random>
 #include <vector>
+
+#include "driver.hpp"
 
 using clk = std::chrono::steady_clock;
 using C = std::complex<float>;
@@ -42,19 +41,7 @@ static double median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   return v[v.size() / 2];
 }
-static double pct(std::vector<double> v, double q) {
-  if (v.empty()) return 0;
-  std::sort(v.begin(), v.end());
-  return v[static_cast<std::size_t>(q * (v.size() - 1))];
-}
 static double us(clk::time_point a) { return std::chrono::duration<double, std::micro>(clk::now() - a).count(); }
-
-static void pin_self(int cpu) {
-  cpu_set_t set;
-  CPU_ZERO(&set);
-  CPU_SET(cpu, &set);
-  if (pthread_setaffinity_np(pthread_self(), sizeof(set), &set) != 0) std::fprintf(stderr, "cannot pin to %d\n", cpu);
-}
 
 // ---- the trace of one call's pool passes ----
 struct Pass {

@@ -19,9 +19,6 @@
 #include <fwfs/pool.hpp>
 #include <fwfs/pupil.hpp>
 
-#include <pthread.h>
-#include <sched.h>
-
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -31,20 +28,10 @@
 #include <random>
 #include <vector>
 
+#include "driver.hpp"
+
 using clk = std::chrono::steady_clock;
 
-static double pct(std::vector<double> v, double q) {
-  if (v.empty()) return 0;
-  std::sort(v.begin(), v.end());
-  return v[static_cast<std::size_t>(q * (v.size() - 1))];
-}
-
-static void pin_self(int cpu) {
-  cpu_set_t set;
-  CPU_ZERO(&set);
-  CPU_SET(cpu, &set);
-  if (pthread_setaffinity_np(pthread_self(), sizeof(set), &set) != 0) std::fprintf(stderr, "cannot pin to %d\n", cpu);
-}
 
 struct Pass {
   double caller, worker, wait;  // [us]
