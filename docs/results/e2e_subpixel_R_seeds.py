@@ -5,8 +5,9 @@ runs the loops and writes e2e_subpixel_R_seeds.json and .md there (committed in 
 No retuning: every reconstructor's loop is the task dict of its stored seed-1 table run,
 only the seed changed -- the subpixel model's steepest-descent float32 rows from
 docs/results/e2e_subpixel_R_f32.json, its fixed-step rows from
-docs/results/e2e_subpixel_R_f32_fixed.json, the MVM and fine2 NOPE at their per-r0 gains
-from docs/results/e2e_model2x_R139.json. Seeds 1 to 6 are run (300 steps, settle 100) on
+docs/results/e2e_subpixel_R_f32_fixed.json, the MVM, mvm-og and fine2 NOPE at their per-r0
+gains from docs/results/e2e_model2x_R139.json (its row-global PCuReD runs do not store
+their loops' settings, so that row is not rerun here). Seeds 1 to 6 are run (300 steps, settle 100) on
 the loops of docs/results/e2e_subpixel_R.py (its ``_one``: ``SUBPIXEL_DTYPE = "float32"``,
 2 worker processes), seed by seed, so the table's six seeds all come from this code. Seeds
 1 and 2 are also the stored runs: the outputs give each rerun's difference from its stored
@@ -16,7 +17,7 @@ in place of the reruns, as the stored tables were made.
 
 Runs are appended to OUTPUT_DIR/runs.json as they finish (a rerun skips the loops already
 there), so ``--assemble OUTPUT_DIR`` writes the outputs from the loops run so far: an r0
-enters the tables only when all its seeds of all four kinds are there.
+enters the tables only when all its seeds of every kind are there.
 
 Statistics over the n = 6 paired seeds: the mean of each row; the paired differences
 per seed and their mean with its standard error s / sqrt(n) (s the sample standard
@@ -48,7 +49,9 @@ SEEDS = (1, 2) + NEW_SEEDS
 FINE2 = "mvm+nope (fine2 model)"
 #: kind -> (stored file, how its table names the row)
 KINDS = {"subpixel": "subpixel NOPE, steepest (float32)", "subpixel-fixed": "subpixel NOPE, fixed step (float32)",
-         "mvm": "MVM", "fine2": "fine2 NOPE"}
+         "mvm": "MVM", "mvm-og": "mvm-og", "fine2": "fine2 NOPE"}
+#: The stored baselines of e2e_model2x_R139.json: kind -> its row there.
+BASELINES = {"mvm": "mvm", "mvm-og": "mvm-og", "fine2": FINE2}
 #: The kinds whose rerun must be bit for bit (their loops do not depend on SUBPIXEL_DTYPE).
 EXACT = ("mvm",)
 
@@ -82,7 +85,7 @@ def stored() -> dict:
         if r["steps"] == 300 and r["prior"] == fixed["prior"] and r["gain"] == g and r.get("nope_step") == st:
             out[("subpixel-fixed", r["r0"], r["seed"])] = r
     for r in json.loads((HERE / "e2e_model2x_R139.json").read_text())["runs"]:
-        for kind, row in (("mvm", "mvm"), ("fine2", FINE2)):
+        for kind, row in BASELINES.items():
             if r["reconstructor"] == f"{row} (per-r0 gain)":
                 out[(kind, r["r0"], r["seed"])] = r
     # the stored tables' values must be these runs'
@@ -112,7 +115,7 @@ def tasks_for(r0s) -> list:
 def _kind(t) -> str:
     if t["model"] == "subpixel":
         return "subpixel-fixed" if t.get("nope_step") is not None else "subpixel"
-    return {"mvm": "mvm", "mvm+nope": "fine2"}[t["reconstructor"]]
+    return {"mvm+nope": "fine2"}.get(t["reconstructor"], t["reconstructor"])
 
 
 def _key(t) -> str:
@@ -157,8 +160,9 @@ def ratio(x, y) -> tuple:
     return float(q), _se((x - q * y) / y.mean())
 
 
-PAIRS = [(a, b) for a in ("subpixel", "subpixel-fixed") for b in ("mvm", "fine2")]
-SHORT = {"subpixel": "steepest", "subpixel-fixed": "fixed", "mvm": "MVM", "fine2": "fine2"}
+PAIRS = [(a, b) for a in ("subpixel", "subpixel-fixed") for b in ("mvm", "fine2")] + \
+    [("subpixel", "mvm-og")]
+SHORT = {"subpixel": "steepest", "subpixel-fixed": "fixed", "mvm": "MVM", "mvm-og": "mvm-og", "fine2": "fine2"}
 
 
 def stats(v: dict) -> dict:
@@ -218,7 +222,8 @@ def write(out: pathlib.Path) -> None:
           "Strehl (K band), 300 steps (settle 100), seeds 1-6 paired across rows. No retuning: every loop is its "
           "stored seed-1 table run's task dict with only the seed changed -- steepest descent from "
           "docs/results/e2e_subpixel_R_f32.json, the fixed step from docs/results/e2e_subpixel_R_f32_fixed.json, "
-          "the MVM and fine2 NOPE at their per-r0 gains from docs/results/e2e_model2x_R139.json. The subpixel "
+          "the MVM, mvm-og and fine2 NOPE at their per-r0 gains from "
+          "docs/results/e2e_model2x_R139.json. The subpixel "
           "loops on the C++ core's float32 form. Means over the 6 seeds; paired differences as mean +- standard "
           "error (s / sqrt(6)); ratios of the 6-seed means +- their first-order standard error.", "",
           "## All six seeds run with this code (the table)", "", *_summary(rerun), "",
