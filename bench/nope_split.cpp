@@ -36,11 +36,6 @@
 using clk = std::chrono::steady_clock;
 using C = std::complex<float>;
 
-static double median(std::vector<double> v) {
-  if (v.empty()) return 0;
-  std::sort(v.begin(), v.end());
-  return v[v.size() / 2];
-}
 static double us(clk::time_point a) { return std::chrono::duration<double, std::micro>(clk::now() - a).count(); }
 
 // ---- the trace of one call's pool passes ----

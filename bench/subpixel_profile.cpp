@@ -24,12 +24,10 @@
 #include <utility>
 #include <vector>
 
+#include "driver.hpp"
+
 using clk = std::chrono::steady_clock;
 
-static double median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  return v[v.size() / 2];
-}
 
 int main(int argc, char** argv) {
   const int blocks = argc > 1 ? std::atoi(argv[1]) : 200;

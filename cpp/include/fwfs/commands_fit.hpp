@@ -174,19 +174,8 @@ class CommandsFit {
       mean += double(phi[i]) - double(phi0[i]);
     }
     if (refine_ > 0) return fit_refined(phi, phi0, c0, c, mean / static_cast<double>(np), pool);
-    const S m = static_cast<S>(mean / static_cast<double>(np));
-    // rhs = H_P^T (d - mean(d)) in elimination order
     S* x = x_.data();
-    detail::parallel_for(pool, na, 512, [&](std::size_t b, std::size_t e, int) {
-      for (std::size_t p = b; p < e; ++p) {
-        S v = 0;
-        for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
-          const int i = row_pixel_[k];
-          v += row_weight_[k] * ((S(phi[i]) - S(phi0[i])) - m);
-        }
-        x[p] = v;
-      }
-    });
+    rhs(row_weight_.data(), phi, phi0, static_cast<S>(mean / static_cast<double>(np)), x, pool);
     ldlt_.solve(x, pool);
     for (std::size_t a = 0; a < na; ++a) c[a] = static_cast<T>(S(c0[a]) + x[position_[a]]);
   }
@@ -195,22 +184,30 @@ class CommandsFit {
   // the fit with refine_ steps: b = H_P^T (d - m) and x in double; x = solve_S(b), then
   // refine_ times r = b - A x (double), x += solve_S(r). Each row's sum is one thread's
   // fixed sequence: the same bits with any split.
+  // the right-hand side H_P^T (d - m) in elimination order, summed in R with the
+  // weights w (H_P^T's, stored in R): out[p] in R and x_[p] its value in S (out may be x_)
+  template <class R>
+  void rhs(const R* w, const T* phi, const T* phi0, R m, R* out, const Pool* pool) noexcept {
+    S* x = x_.data();
+    detail::parallel_for(pool, x_.size(), 512, [&](std::size_t lo, std::size_t hi, int) {
+      for (std::size_t p = lo; p < hi; ++p) {
+        R v = 0;
+        for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
+          const int i = row_pixel_[k];
+          v += w[k] * ((R(phi[i]) - R(phi0[i])) - m);
+        }
+        out[p] = v;
+        x[p] = static_cast<S>(v);
+      }
+    });
+  }
+
   void fit_refined(const T* phi, const T* phi0, const T* c0, T* c, double m, const Pool* pool) noexcept {
     const std::size_t na = x_.size();
     double* b = b_.data();
     double* xd = xd_.data();
     S* x = x_.data();
-    detail::parallel_for(pool, na, 512, [&](std::size_t lo, std::size_t hi, int) {
-      for (std::size_t p = lo; p < hi; ++p) {
-        double v = 0;
-        for (std::size_t k = row_start_[p]; k < row_start_[p + 1]; ++k) {
-          const int i = row_pixel_[k];
-          v += weight_d_[k] * ((double(phi[i]) - double(phi0[i])) - m);
-        }
-        b[p] = v;
-        x[p] = static_cast<S>(v);
-      }
-    });
+    rhs(weight_d_.data(), phi, phi0, m, b, pool);
     ldlt_.solve(x, pool);
     for (std::size_t p = 0; p < na; ++p) xd[p] = double(x[p]);
     for (int step = 0; step < refine_; ++step) {
